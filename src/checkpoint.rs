@@ -1,0 +1,583 @@
+//! Reading checkpoints: Hugging Face model directories, single safetensors files and
+//! hub ids resolved offline from the local cache.
+//!
+//! A [`Checkpoint`] memory-maps every shard read-only and parses each header with the
+//! safetensors crate (zero copy). It owns the list of tensors in storage order
+//! (shard by shard, by data offset within a shard) with their dtype, shape and byte
+//! range, and validates up front what later stages rely on: every shard named by the
+//! index exists and holds the tensors the index says, no tensor is stored twice, every
+//! header is well formed and covers its file exactly. Tensor data is only touched
+//! when a caller asks for it ([`Checkpoint::bytes`], [`Checkpoint::read_f32`]), so
+//! header-only work (inspect, budget) reads a few kilobytes per shard.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use memmap2::Mmap;
+use safetensors::{Dtype, SafeTensors};
+
+use crate::dtype::FloatDtype;
+use crate::error::{Error, IoContext, Result};
+use crate::hub;
+
+pub const INDEX_FILE: &str = "model.safetensors.index.json";
+pub const SINGLE_FILE: &str = "model.safetensors";
+
+/// Where the checkpoint came from.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Source {
+    /// A model directory (HF layout).
+    Dir(PathBuf),
+    /// A single `.safetensors` file.
+    File(PathBuf),
+    /// A hub id resolved from the cache into its snapshot directory.
+    Hub {
+        id: String,
+        revision: String,
+        snapshot: PathBuf,
+    },
+}
+
+/// One memory-mapped safetensors file.
+pub struct Shard {
+    pub path: PathBuf,
+    /// File name as written in the index (`model-00001-of-00002.safetensors`).
+    pub file_name: String,
+    /// `__metadata__` of the header, kept by writers.
+    pub metadata: Option<HashMap<String, String>>,
+    /// Tensor indices (into [`Checkpoint::tensors`]) in offset order.
+    pub tensors: Vec<usize>,
+    /// Bytes before the data section (8 + header length).
+    pub data_start: usize,
+    mmap: Mmap,
+}
+
+impl Shard {
+    pub fn file_len(&self) -> usize {
+        self.mmap.len()
+    }
+}
+
+/// One tensor of a checkpoint, as its header describes it.
+#[derive(Clone, Debug)]
+pub struct TensorInfo {
+    pub name: String,
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    /// Index into [`Checkpoint::shards`].
+    pub shard: usize,
+    /// Absolute byte range in the shard file.
+    pub range: Range<usize>,
+}
+
+impl TensorInfo {
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+    pub fn float_dtype(&self) -> Option<FloatDtype> {
+        FloatDtype::from_safetensors(self.dtype)
+    }
+}
+
+pub struct Checkpoint {
+    pub source: Source,
+    /// The directory holding the shards and the non-weight files.
+    pub dir: PathBuf,
+    /// The index file, when the checkpoint is sharded.
+    pub index: Option<PathBuf>,
+    /// The index's `metadata` object (other than `total_size`), kept by writers.
+    pub index_metadata: serde_json::Map<String, serde_json::Value>,
+    pub shards: Vec<Shard>,
+    pub tensors: Vec<TensorInfo>,
+    by_name: HashMap<String, usize>,
+}
+
+impl std::fmt::Debug for Checkpoint {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Checkpoint")
+            .field("source", &self.source)
+            .field("shards", &self.shards.len())
+            .field("tensors", &self.tensors.len())
+            .finish()
+    }
+}
+
+const LFS_MAGIC: &[u8] = b"version https://git-lfs.github.com/spec/";
+
+impl Checkpoint {
+    /// Opens `spec`: a directory, a `.safetensors` file, or a hub id (`org/name`)
+    /// looked up offline in the Hugging Face cache at `revision` (default `main`).
+    pub fn open(spec: &str, revision: Option<&str>) -> Result<Self> {
+        let path = Path::new(spec);
+        if path.is_dir() {
+            return Self::open_dir(path, Source::Dir(path.to_path_buf()));
+        }
+        if path.is_file() {
+            return Self::open_file(path);
+        }
+        if hub::looks_like_hub_id(spec) {
+            let revision = revision.unwrap_or("main");
+            let snapshot = hub::resolve(spec, revision)?;
+            return Self::open_dir(
+                &snapshot,
+                Source::Hub {
+                    id: spec.to_string(),
+                    revision: revision.to_string(),
+                    snapshot: snapshot.clone(),
+                },
+            );
+        }
+        Err(Error::NotFound {
+            path: path.to_path_buf(),
+        })
+    }
+
+    fn open_file(path: &Path) -> Result<Self> {
+        let dir = path
+            .parent()
+            .map(|p| {
+                if p.as_os_str().is_empty() {
+                    Path::new(".")
+                } else {
+                    p
+                }
+            })
+            .unwrap_or(Path::new("."))
+            .to_path_buf();
+        let file_name = file_name_of(path);
+        let mut ck = Checkpoint {
+            source: Source::File(path.to_path_buf()),
+            dir,
+            index: None,
+            index_metadata: Default::default(),
+            shards: Vec::new(),
+            tensors: Vec::new(),
+            by_name: HashMap::new(),
+        };
+        ck.add_shard(path.to_path_buf(), file_name)?;
+        Ok(ck)
+    }
+
+    fn open_dir(dir: &Path, source: Source) -> Result<Self> {
+        let index_path = dir.join(INDEX_FILE);
+        let single = dir.join(SINGLE_FILE);
+        let mut ck = Checkpoint {
+            source,
+            dir: dir.to_path_buf(),
+            index: None,
+            index_metadata: Default::default(),
+            shards: Vec::new(),
+            tensors: Vec::new(),
+            by_name: HashMap::new(),
+        };
+        if index_path.is_file() {
+            let index = read_index(&index_path)?;
+            for file in index.shard_order() {
+                let shard_path = dir.join(file);
+                if !shard_path.is_file() {
+                    return Err(Error::MissingShard {
+                        index: index_path.clone(),
+                        shard: shard_path,
+                    });
+                }
+                ck.add_shard(shard_path, file.to_string())?;
+            }
+            // The index and the shards must agree tensor for tensor.
+            for (tensor, file) in &index.weight_map {
+                let shard_path = dir.join(file);
+                match ck.by_name.get(tensor) {
+                    Some(&i) if ck.shards[ck.tensors[i].shard].file_name == *file => {}
+                    _ => {
+                        return Err(Error::IndexMismatch {
+                            tensor: tensor.clone(),
+                            index: index_path.clone(),
+                            shard: shard_path,
+                        })
+                    }
+                }
+            }
+            if let Some(t) = ck
+                .tensors
+                .iter()
+                .find(|t| !index.weight_map.contains_key(&t.name))
+            {
+                return Err(Error::BadIndex {
+                    path: index_path.clone(),
+                    reason: format!(
+                        "tensor `{}` of `{}` is not in its `weight_map`",
+                        t.name, ck.shards[t.shard].file_name
+                    ),
+                });
+            }
+            ck.index_metadata = index.metadata;
+            ck.index = Some(index_path);
+        } else if single.is_file() {
+            ck.add_shard(single, SINGLE_FILE.to_string())?;
+        } else {
+            // Accept a directory with exactly one safetensors file of another name.
+            let mut found: Vec<PathBuf> = list_dir(dir)?
+                .into_iter()
+                .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
+                .collect();
+            found.sort();
+            match found.len() {
+                1 => {
+                    let p = found.pop().unwrap_or_default();
+                    let name = file_name_of(&p);
+                    ck.add_shard(p, name)?;
+                }
+                0 => {
+                    return Err(Error::NotFound {
+                        path: dir.join(SINGLE_FILE),
+                    })
+                }
+                _ => {
+                    return Err(Error::BadIndex {
+                        path: index_path,
+                        reason: format!(
+                            "missing, and `{}` holds {} safetensors files, so the shard order is unknown",
+                            dir.display(),
+                            found.len()
+                        ),
+                    })
+                }
+            }
+        }
+        Ok(ck)
+    }
+
+    fn add_shard(&mut self, path: PathBuf, file_name: String) -> Result<()> {
+        let file = File::open(&path).at("open", &path)?;
+        // SAFETY: the map is read-only and private; gse never writes to its inputs, and
+        // writers refuse output paths inside the input directory. A concurrent external
+        // truncation of the file is outside what any mmap-based reader can defend against.
+        let mmap = unsafe { Mmap::map(&file) }.at("memory-map", &path)?;
+        if mmap.starts_with(LFS_MAGIC) {
+            return Err(Error::LfsPointer { path });
+        }
+        let (header_len, meta) = SafeTensors::read_metadata(&mmap)
+            .map_err(|e| Error::bad_safetensors(&path, describe_st_error(&e, &mmap)))?;
+        let data_start = 8 + header_len;
+        let shard_idx = self.shards.len();
+        let mut ids = Vec::new();
+        for name in meta.offset_keys() {
+            let info = meta.info(&name).ok_or_else(|| {
+                Error::bad_safetensors(&path, format!("tensor `{name}` vanished from its header"))
+            })?;
+            let (s, e) = info.data_offsets;
+            if let Some(&prev) = self.by_name.get(&name) {
+                return Err(Error::DuplicateTensor {
+                    tensor: name,
+                    first: self.shards[self.tensors[prev].shard].path.clone(),
+                    second: path,
+                });
+            }
+            let idx = self.tensors.len();
+            self.by_name.insert(name.clone(), idx);
+            self.tensors.push(TensorInfo {
+                name,
+                dtype: info.dtype,
+                shape: info.shape.clone(),
+                shard: shard_idx,
+                range: data_start + s..data_start + e,
+            });
+            ids.push(idx);
+        }
+        self.shards.push(Shard {
+            path,
+            file_name,
+            metadata: meta.metadata().clone(),
+            tensors: ids,
+            data_start,
+            mmap,
+        });
+        Ok(())
+    }
+
+    pub fn get(&self, name: &str) -> Option<&TensorInfo> {
+        self.by_name.get(name).map(|&i| &self.tensors[i])
+    }
+
+    pub fn require(&self, name: &str) -> Result<&TensorInfo> {
+        self.get(name).ok_or_else(|| Error::TensorNotFound {
+            tensor: name.to_string(),
+            path: self.display_path(),
+        })
+    }
+
+    /// The path to name in messages about the checkpoint as a whole.
+    pub fn display_path(&self) -> PathBuf {
+        match &self.source {
+            Source::File(p) => p.clone(),
+            _ => self.dir.clone(),
+        }
+    }
+
+    pub fn shard_path(&self, t: &TensorInfo) -> &Path {
+        &self.shards[t.shard].path
+    }
+
+    /// The raw little-endian bytes of a tensor, straight from the map.
+    pub fn bytes(&self, t: &TensorInfo) -> &[u8] {
+        &self.shards[t.shard].mmap[t.range.clone()]
+    }
+
+    /// Checks that the tensor is BF16, F16 or F32 and returns that dtype.
+    pub fn float_dtype(&self, t: &TensorInfo) -> Result<FloatDtype> {
+        t.float_dtype().ok_or_else(|| Error::UnsupportedDtype {
+            tensor: t.name.clone(),
+            path: self.shard_path(t).to_path_buf(),
+            dtype: crate::dtype::dtype_name(t.dtype),
+            expected: "bf16, f16 or f32",
+        })
+    }
+
+    /// Decodes a float tensor into a fresh f32 buffer (row-major, its own shape).
+    pub fn read_f32(&self, t: &TensorInfo) -> Result<Vec<f32>> {
+        let dt = self.float_dtype(t)?;
+        Ok(dt.decode(self.bytes(t)))
+    }
+
+    /// Like [`read_f32`](Self::read_f32), and rejects NaN or infinity naming the element.
+    pub fn read_f32_finite(&self, t: &TensorInfo) -> Result<Vec<f32>> {
+        let v = self.read_f32(t)?;
+        if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+            return Err(Error::NonFinite {
+                tensor: t.name.clone(),
+                path: self.shard_path(t).to_path_buf(),
+                index: i,
+                value: *x,
+            });
+        }
+        Ok(v)
+    }
+
+    /// Name, dtype and shape of every tensor in storage order: what plans are made from.
+    pub fn metas(&self) -> Vec<crate::plan::TensorMeta> {
+        self.tensors
+            .iter()
+            .map(|t| crate::plan::TensorMeta {
+                name: t.name.clone(),
+                dtype: t.dtype,
+                shape: t.shape.clone(),
+            })
+            .collect()
+    }
+
+    pub fn total_params(&self) -> u64 {
+        self.tensors.iter().map(|t| t.numel() as u64).sum()
+    }
+
+    pub fn total_bytes(&self) -> u64 {
+        self.tensors.iter().map(|t| t.range.len() as u64).sum()
+    }
+
+    /// `config.json` of the model directory, when there is one.
+    pub fn config(&self) -> Result<Option<serde_json::Value>> {
+        let p = self.dir.join("config.json");
+        if matches!(self.source, Source::File(_)) || !p.is_file() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&p).at("read", &p)?;
+        let v = serde_json::from_str(&text).map_err(|e| Error::BadConfig {
+            path: p.clone(),
+            reason: format!("invalid JSON: {e}"),
+        })?;
+        Ok(Some(v))
+    }
+
+    /// The files of the model directory that are not weights (config, tokenizer,
+    /// processor, chat template, …): what a writer copies. Empty for a bare file.
+    pub fn non_weight_files(&self) -> Result<Vec<PathBuf>> {
+        if matches!(self.source, Source::File(_)) {
+            return Ok(Vec::new());
+        }
+        let mut files: Vec<PathBuf> = list_dir(&self.dir)?
+            .into_iter()
+            .filter(|p| p.is_file())
+            .filter(|p| {
+                let name = file_name_of(p);
+                !(name.ends_with(".safetensors") || name == INDEX_FILE || name.starts_with('.'))
+            })
+            .collect();
+        files.sort();
+        Ok(files)
+    }
+}
+
+/// A parsed `model.safetensors.index.json`.
+pub struct Index {
+    pub weight_map: BTreeMap<String, String>,
+    pub metadata: serde_json::Map<String, serde_json::Value>,
+    order: Vec<String>,
+}
+
+impl Index {
+    /// Shard file names in first-appearance order of the (sorted) weight map, which for
+    /// HF's `model-0000k-of-0000n` names is shard-number order.
+    pub fn shard_order(&self) -> &[String] {
+        &self.order
+    }
+}
+
+pub fn read_index(path: &Path) -> Result<Index> {
+    let bad = |reason: String| Error::BadIndex {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let text = std::fs::read(path).at("read", path)?;
+    if text.starts_with(LFS_MAGIC) {
+        return Err(Error::LfsPointer {
+            path: path.to_path_buf(),
+        });
+    }
+    // Parse weight_map by hand from the raw JSON so that a key given twice is caught
+    // (serde_json would silently keep the last one).
+    let v: serde_json::Value =
+        serde_json::from_slice(&text).map_err(|e| bad(format!("invalid JSON: {e}")))?;
+    let obj = v
+        .as_object()
+        .ok_or_else(|| bad("not a JSON object".into()))?;
+    let wm = obj
+        .get("weight_map")
+        .and_then(|w| w.as_object())
+        .ok_or_else(|| bad("no `weight_map` object".into()))?;
+    let mut weight_map = BTreeMap::new();
+    let mut order: Vec<String> = Vec::new();
+    for (k, f) in wm {
+        let f = f
+            .as_str()
+            .ok_or_else(|| bad(format!("`weight_map` entry `{k}` is not a file name")))?;
+        if f.contains('/') || f.contains('\\') || f == ".." {
+            return Err(bad(format!(
+                "`weight_map` entry `{k}` names `{f}` outside the directory"
+            )));
+        }
+        if !order.iter().any(|o| o == f) {
+            order.push(f.to_string());
+        }
+        weight_map.insert(k.clone(), f.to_string());
+    }
+    if let Some(dup) = duplicate_key_in(&text, wm.len()) {
+        return Err(bad(format!("tensor `{dup}` appears twice in `weight_map`")));
+    }
+    order.sort();
+    let metadata = obj
+        .get("metadata")
+        .and_then(|m| m.as_object())
+        .cloned()
+        .unwrap_or_default();
+    Ok(Index {
+        weight_map,
+        metadata,
+        order,
+    })
+}
+
+/// Finds a key repeated inside the `weight_map` object of raw index JSON.
+fn duplicate_key_in(text: &[u8], unique: usize) -> Option<String> {
+    use serde::de::{MapAccess, Visitor};
+    struct Keys(Vec<String>);
+    impl<'de> serde::Deserialize<'de> for Keys {
+        fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+            struct V;
+            impl<'de> Visitor<'de> for V {
+                type Value = Keys;
+                fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                    f.write_str("a map")
+                }
+                fn visit_map<A: MapAccess<'de>>(
+                    self,
+                    mut m: A,
+                ) -> std::result::Result<Keys, A::Error> {
+                    let mut keys = Vec::new();
+                    while let Some((k, _)) = m.next_entry::<String, serde::de::IgnoredAny>()? {
+                        keys.push(k);
+                    }
+                    Ok(Keys(keys))
+                }
+            }
+            d.deserialize_map(V)
+        }
+    }
+    #[derive(serde::Deserialize)]
+    struct Top {
+        weight_map: Keys,
+    }
+    let top: Top = serde_json::from_slice(text).ok()?;
+    if top.weight_map.0.len() == unique {
+        return None;
+    }
+    let mut seen = std::collections::HashSet::new();
+    top.weight_map
+        .0
+        .into_iter()
+        .find(|k| !seen.insert(k.clone()))
+}
+
+fn describe_st_error(e: &safetensors::SafeTensorError, file: &[u8]) -> String {
+    use safetensors::SafeTensorError as E;
+    let file_len = file.len();
+    match e {
+        E::HeaderTooSmall => format!("file is {file_len} bytes, too short for the 8-byte header length"),
+        E::InvalidHeaderLength => "header length points past the end of the file".into(),
+        E::HeaderTooLarge => "header length is larger than 100 MB".into(),
+        E::InvalidHeader(u) => format!("header is not UTF-8 ({u})"),
+        E::InvalidHeaderDeserialization(j) => format!("header is not valid JSON ({j})"),
+        E::InvalidOffset(t) => format!(
+            "tensor `{t}` has overlapping, out-of-order or out-of-bounds data offsets"
+        ),
+        E::TensorInvalidInfo => match tensor_with_bad_size(file) {
+            Some((t, want, got)) => format!(
+                "tensor `{t}` spans {got} bytes but its shape × dtype needs {want}"
+            ),
+            None => "a tensor's data size does not match its shape × dtype".into(),
+        },
+        E::MetadataIncompleteBuffer => {
+            "the data offsets do not cover the data section exactly (truncated file or trailing bytes)".into()
+        }
+        E::ValidationOverflow => "a tensor's shape overflows".into(),
+        other => other.to_string(),
+    }
+}
+
+/// Names the tensor whose byte span disagrees with shape × dtype (the safetensors
+/// crate reports the fault without the name).
+fn tensor_with_bad_size(file: &[u8]) -> Option<(String, usize, usize)> {
+    let n = u64::from_le_bytes(file.get(..8)?.try_into().ok()?) as usize;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(file.get(8..8usize.checked_add(n)?)?).ok()?;
+    for (name, v) in header {
+        if name == "__metadata__" {
+            continue;
+        }
+        let info: safetensors::tensor::TensorInfo = serde_json::from_value(v).ok()?;
+        let numel = info
+            .shape
+            .iter()
+            .try_fold(1usize, |a, &b| a.checked_mul(b))?;
+        let want = numel.checked_mul(info.dtype.bitsize())? / 8;
+        let got = info.data_offsets.1.wrapping_sub(info.data_offsets.0);
+        if want != got {
+            return Some((name, want, got));
+        }
+    }
+    None
+}
+
+pub(crate) fn file_name_of(p: &Path) -> String {
+    p.file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
+fn list_dir(dir: &Path) -> Result<Vec<PathBuf>> {
+    let rd = std::fs::read_dir(dir).at("read directory", dir)?;
+    let mut out = Vec::new();
+    for e in rd {
+        out.push(e.at("read directory", dir)?.path());
+    }
+    Ok(out)
+}

@@ -1,0 +1,218 @@
+//! Storage dtypes and their conversion to compute precision.
+//!
+//! Storage dtype is not compute dtype: BF16, F16 and F32 tensors are decoded into
+//! f32 buffers (with `half`) when a computation needs them, accumulations run in f32
+//! or f64, and results are rounded **once** (round-to-nearest-even) when written.
+//! Every other safetensors dtype is carried through byte for byte and never targeted.
+//! Decoding works on little-endian byte chunks, so it has no alignment requirement on
+//! the memory-mapped input.
+
+use half::{bf16, f16};
+use safetensors::Dtype;
+
+/// A floating-point storage dtype that gse can compute with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FloatDtype {
+    F32,
+    F16,
+    Bf16,
+}
+
+impl FloatDtype {
+    pub fn from_safetensors(dtype: Dtype) -> Option<Self> {
+        match dtype {
+            Dtype::F32 => Some(FloatDtype::F32),
+            Dtype::F16 => Some(FloatDtype::F16),
+            Dtype::BF16 => Some(FloatDtype::Bf16),
+            _ => None,
+        }
+    }
+
+    pub fn to_safetensors(self) -> Dtype {
+        match self {
+            FloatDtype::F32 => Dtype::F32,
+            FloatDtype::F16 => Dtype::F16,
+            FloatDtype::Bf16 => Dtype::BF16,
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "f32" | "float32" => Some(FloatDtype::F32),
+            "f16" | "float16" => Some(FloatDtype::F16),
+            "bf16" | "bfloat16" => Some(FloatDtype::Bf16),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            FloatDtype::F32 => "f32",
+            FloatDtype::F16 => "f16",
+            FloatDtype::Bf16 => "bf16",
+        }
+    }
+
+    pub fn size(self) -> usize {
+        match self {
+            FloatDtype::F32 => 4,
+            FloatDtype::F16 | FloatDtype::Bf16 => 2,
+        }
+    }
+
+    /// Unit roundoff u = 2^-p (half an ulp of 1): 2^-24, 2^-11, 2^-8.
+    pub fn unit_roundoff(self) -> f64 {
+        match self {
+            FloatDtype::F32 => 2f64.powi(-24),
+            FloatDtype::F16 => 2f64.powi(-11),
+            FloatDtype::Bf16 => 2f64.powi(-8),
+        }
+    }
+
+    /// Decodes little-endian `bytes` into `out` (`out.len()` elements).
+    pub fn decode_into(self, bytes: &[u8], out: &mut [f32]) {
+        assert_eq!(
+            bytes.len(),
+            out.len() * self.size(),
+            "decode length mismatch"
+        );
+        match self {
+            FloatDtype::F32 => {
+                for (o, c) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+                    *o = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+                }
+            }
+            FloatDtype::F16 => {
+                for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+                    *o = f16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32();
+                }
+            }
+            FloatDtype::Bf16 => {
+                for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+                    // bf16 is the top half of an f32: exact widening.
+                    *o = f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16);
+                }
+            }
+        }
+    }
+
+    pub fn decode(self, bytes: &[u8]) -> Vec<f32> {
+        let mut out = vec![0f32; bytes.len() / self.size()];
+        self.decode_into(bytes, &mut out);
+        out
+    }
+
+    /// Rounds each value once (nearest-even) to this dtype and appends its little-endian bytes.
+    pub fn encode_into(self, values: &[f32], out: &mut Vec<u8>) {
+        out.reserve(values.len() * self.size());
+        match self {
+            FloatDtype::F32 => {
+                for v in values {
+                    out.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            FloatDtype::F16 => {
+                for v in values {
+                    out.extend_from_slice(&f16::from_f32(*v).to_bits().to_le_bytes());
+                }
+            }
+            FloatDtype::Bf16 => {
+                for v in values {
+                    out.extend_from_slice(&bf16::from_f32(*v).to_bits().to_le_bytes());
+                }
+            }
+        }
+    }
+
+    pub fn encode(self, values: &[f32]) -> Vec<u8> {
+        let mut out = Vec::new();
+        self.encode_into(values, &mut out);
+        out
+    }
+
+    /// Rounds an f64 once to this dtype (via f64 → dtype directly, no double rounding
+    /// through f32 for the 16-bit types) and returns the stored value as f32.
+    pub fn round_f64(self, x: f64) -> f32 {
+        match self {
+            FloatDtype::F32 => x as f32,
+            FloatDtype::F16 => f16::from_f64(x).to_f32(),
+            FloatDtype::Bf16 => bf16::from_f64(x).to_f32(),
+        }
+    }
+
+    /// The spacing of representable values at |x| (ulp), for the error bounds of verify.
+    pub fn ulp(self, x: f32) -> f64 {
+        let x = x.abs();
+        match self {
+            FloatDtype::F32 => {
+                let next = f32::from_bits(x.to_bits() + 1);
+                (next as f64) - (x as f64)
+            }
+            FloatDtype::F16 => {
+                let h = f16::from_f32(x);
+                let next = f16::from_bits(h.to_bits() + 1);
+                next.to_f64() - h.to_f64()
+            }
+            FloatDtype::Bf16 => {
+                let h = bf16::from_f32(x);
+                let next = bf16::from_bits(h.to_bits() + 1);
+                next.to_f64() - h.to_f64()
+            }
+        }
+    }
+}
+
+impl std::fmt::Display for FloatDtype {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The lowercase name of any safetensors dtype (`bf16`, `i64`, …) for reports.
+pub fn dtype_name(dtype: Dtype) -> String {
+    format!("{dtype:?}").to_ascii_lowercase()
+}
+
+/// Bytes of one element, for dtypes of a whole number of bytes (None for sub-byte types).
+pub fn dtype_bytes(dtype: Dtype) -> Option<usize> {
+    let bits = dtype.bitsize();
+    (bits % 8 == 0).then_some(bits / 8)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bf16_round_trip_and_rounding() {
+        // 1 + 2^-8 lies exactly between bf16 neighbours 1 and 1 + 2^-7: ties to even gives 1.
+        let x = 1.0f32 + 2f32.powi(-8);
+        let b = FloatDtype::Bf16.encode(&[x, 3.0]);
+        let back = FloatDtype::Bf16.decode(&b);
+        assert_eq!(back, vec![1.0, 3.0]);
+        // 1 + 3·2^-9 rounds up to 1 + 2^-7.
+        let y = 1.0f32 + 3.0 * 2f32.powi(-9);
+        assert_eq!(
+            FloatDtype::Bf16.decode(&FloatDtype::Bf16.encode(&[y])),
+            vec![1.0 + 2f32.powi(-7)]
+        );
+    }
+
+    #[test]
+    fn ulp_values() {
+        // ulp(1) = 2^-23, 2^-10, 2^-7 for f32, f16, bf16.
+        assert_eq!(FloatDtype::F32.ulp(1.0), 2f64.powi(-23));
+        assert_eq!(FloatDtype::F16.ulp(1.0), 2f64.powi(-10));
+        assert_eq!(FloatDtype::Bf16.ulp(1.0), 2f64.powi(-7));
+    }
+
+    #[test]
+    fn f16_decode_matches_bits() {
+        // 0x3C00 = 1.0, 0xC000 = -2.0 in IEEE binary16.
+        assert_eq!(
+            FloatDtype::F16.decode(&[0x00, 0x3C, 0x00, 0xC0]),
+            vec![1.0, -2.0]
+        );
+    }
+}

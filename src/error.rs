@@ -1,0 +1,162 @@
+//! The library's error type.
+//!
+//! Every variant that concerns a file carries its `path`, and every variant that
+//! concerns a tensor carries its name, so that a message always says where the
+//! problem is. Messages follow the house style: lowercase, no trailing period,
+//! names in backticks; hints are separate (see [`Error::hint`]).
+
+use std::path::{Path, PathBuf};
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("cannot {action} `{path}`")]
+    Io {
+        action: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+
+    #[error("`{path}` not found")]
+    NotFound { path: PathBuf },
+
+    #[error("`{path}` is a Git LFS pointer file, not tensor data")]
+    LfsPointer { path: PathBuf },
+
+    #[error("`{path}` is not a valid safetensors file: {reason}")]
+    BadSafetensors { path: PathBuf, reason: String },
+
+    #[error("`{path}` is not a valid checkpoint index: {reason}")]
+    BadIndex { path: PathBuf, reason: String },
+
+    #[error("shard `{shard}` named by `{index}` is missing")]
+    MissingShard { index: PathBuf, shard: PathBuf },
+
+    #[error("tensor `{tensor}` is stored twice: in `{first}` and in `{second}`")]
+    DuplicateTensor {
+        tensor: String,
+        first: PathBuf,
+        second: PathBuf,
+    },
+
+    #[error(
+        "tensor `{tensor}` is listed in `{index}` for `{shard}` but that shard does not hold it"
+    )]
+    IndexMismatch {
+        tensor: String,
+        index: PathBuf,
+        shard: PathBuf,
+    },
+
+    #[error("tensor `{tensor}` not found in `{path}`")]
+    TensorNotFound { tensor: String, path: PathBuf },
+
+    #[error("tensor `{tensor}` in `{path}` has dtype {dtype}, expected {expected}")]
+    UnsupportedDtype {
+        tensor: String,
+        path: PathBuf,
+        dtype: String,
+        expected: &'static str,
+    },
+
+    #[error("tensor `{tensor}` in `{path}` has shape {got:?}, expected {expected:?}")]
+    Shape {
+        tensor: String,
+        path: PathBuf,
+        expected: Vec<usize>,
+        got: Vec<usize>,
+    },
+
+    #[error("tensor `{tensor}` in `{path}` holds a non-finite value ({value}) at element {index}")]
+    NonFinite {
+        tensor: String,
+        path: PathBuf,
+        index: usize,
+        value: f32,
+    },
+
+    #[error("`{path}`: {reason}")]
+    BadConfig { path: PathBuf, reason: String },
+
+    #[error("model `{id}` (revision `{revision}`) is not in the local Hugging Face cache: looked in `{looked}`")]
+    HubMiss {
+        id: String,
+        revision: String,
+        looked: PathBuf,
+    },
+
+    #[error("invalid regular expression `{pattern}`")]
+    Regex {
+        pattern: String,
+        #[source]
+        source: regex::Error,
+    },
+
+    #[error("refusing to write into `{out}`: it is {relation} the input `{input}`")]
+    OutputOverlapsInput {
+        out: PathBuf,
+        input: PathBuf,
+        relation: &'static str,
+    },
+
+    #[error("{0}")]
+    Usage(String),
+
+    #[error("tensor `{tensor}`: {reason}")]
+    Numeric { tensor: String, reason: String },
+
+    #[error("tensor `{tensor}`: SVD failed: {reason}")]
+    Svd { tensor: String, reason: String },
+}
+
+impl Error {
+    pub fn io(action: &'static str, path: impl AsRef<Path>, source: std::io::Error) -> Self {
+        if source.kind() == std::io::ErrorKind::NotFound && action == "open" {
+            return Error::NotFound {
+                path: path.as_ref().to_path_buf(),
+            };
+        }
+        Error::Io {
+            action,
+            path: path.as_ref().to_path_buf(),
+            source,
+        }
+    }
+
+    pub fn bad_safetensors(path: impl AsRef<Path>, reason: impl Into<String>) -> Self {
+        Error::BadSafetensors {
+            path: path.as_ref().to_path_buf(),
+            reason: reason.into(),
+        }
+    }
+
+    /// A short suggestion printed after the error chain, when one helps.
+    pub fn hint(&self) -> Option<String> {
+        match self {
+            Error::LfsPointer { .. } => Some(
+                "the weights were not downloaded; run `git lfs pull` in the model repository".into(),
+            ),
+            Error::HubMiss { id, .. } => Some(format!(
+                "gse never downloads; fetch it first (e.g. `huggingface-cli download {id}`) or pass a local directory"
+            )),
+            Error::NotFound { .. } => None,
+            Error::OutputOverlapsInput { .. } => {
+                Some("choose an output directory outside the input".into())
+            }
+            _ => None,
+        }
+    }
+}
+
+/// Extension to attach a path to `std::io::Result`s.
+pub trait IoContext<T> {
+    fn at(self, action: &'static str, path: impl AsRef<Path>) -> Result<T>;
+}
+
+impl<T> IoContext<T> for std::io::Result<T> {
+    fn at(self, action: &'static str, path: impl AsRef<Path>) -> Result<T> {
+        self.map_err(|e| Error::io(action, path, e))
+    }
+}

@@ -1,0 +1,17 @@
+//! gse: offline, verified VLA-GSE initialization and checkpoint surgery.
+pub mod checkpoint;
+pub mod dtype;
+pub mod error;
+pub mod hub;
+pub mod plan;
+pub mod qwen3vl;
+pub mod rng;
+pub mod svd;
+
+pub use error::{Error, Result};
+pub mod cli;
+pub mod commands;
+pub mod pipeline;
+pub mod progress;
+pub mod synth;
+pub mod writer;

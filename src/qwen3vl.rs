@@ -1,0 +1,386 @@
+//! The Qwen3-VL tensor layout derived from a `config.json`.
+//!
+//! Names and shapes follow transformers' `modeling_qwen3_vl.py` (and
+//! `modeling_qwen3_vl_moe.py` for `qwen3_vl_moe`), in the order the modules are
+//! declared: the vision tower (`model.visual.*`: patch embed, position embed,
+//! `depth` blocks, merger, deepstack mergers), then the language model
+//! (`model.language_model.*`), then `lm_head.weight` unless embeddings are tied.
+//! Shapes are PyTorch's: a linear weight is `[out, in]`.
+//!
+//! Vision block: `attn.qkv [3h, h]`, `attn.proj [h, h]`, `mlp.linear_fc1 [I, h]`,
+//! `mlp.linear_fc2 [h, I]` (all with bias). Mergers act on `h·s²` features (s the
+//! spatial merge size): `linear_fc1 [h·s², h·s²]`, `linear_fc2 [out_hidden, h·s²]`;
+//! the main merger normalizes before the shuffle (`norm [h]`), the deepstack mergers
+//! after it (`norm [h·s²]`). Text layer: `q_proj [heads·d, H]`, `k_proj`/`v_proj
+//! [kv·d, H]`, `o_proj [H, heads·d]`, `q_norm`/`k_norm [d]`, and either a dense MLP
+//! (`gate_proj`/`up_proj [I, H]`, `down_proj [H, I]`) or, for MoE layers, a router
+//! `mlp.gate [experts, H]` plus fused expert tensors `mlp.experts.gate_up_proj
+//! [experts, H, 2·I_moe]` and `mlp.experts.down_proj [experts, I_moe, H]`.
+//!
+//! The five official configs are embedded (`--model qwen3-vl-4b`), so no file
+//! outside the binary is needed.
+
+use safetensors::Dtype;
+use serde_json::Value;
+
+use crate::plan::TensorMeta;
+
+/// An embedded official config: (short name, hub id, config.json text).
+pub const BUILTIN_CONFIGS: &[(&str, &str, &str)] = &[
+    (
+        "qwen3-vl-2b",
+        "Qwen/Qwen3-VL-2B-Instruct",
+        include_str!("../fixtures/configs/Qwen3-VL-2B-Instruct/config.json"),
+    ),
+    (
+        "qwen3-vl-4b",
+        "Qwen/Qwen3-VL-4B-Instruct",
+        include_str!("../fixtures/configs/Qwen3-VL-4B-Instruct/config.json"),
+    ),
+    (
+        "qwen3-vl-8b",
+        "Qwen/Qwen3-VL-8B-Instruct",
+        include_str!("../fixtures/configs/Qwen3-VL-8B-Instruct/config.json"),
+    ),
+    (
+        "qwen3-vl-32b",
+        "Qwen/Qwen3-VL-32B-Instruct",
+        include_str!("../fixtures/configs/Qwen3-VL-32B-Instruct/config.json"),
+    ),
+    (
+        "qwen3-vl-30b-a3b",
+        "Qwen/Qwen3-VL-30B-A3B-Instruct",
+        include_str!("../fixtures/configs/Qwen3-VL-30B-A3B-Instruct/config.json"),
+    ),
+];
+
+pub fn builtin_config(name: &str) -> Option<&'static str> {
+    let key = name.to_ascii_lowercase();
+    BUILTIN_CONFIGS
+        .iter()
+        .find(|(short, id, _)| *short == key || id.to_ascii_lowercase() == key)
+        .map(|(_, _, text)| *text)
+}
+
+/// The dimensions of a Qwen3-VL model that determine its tensor shapes.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct Dims {
+    pub moe: bool,
+    pub tie_word_embeddings: bool,
+    pub vocab_size: usize,
+    pub hidden_size: usize,
+    pub intermediate_size: usize,
+    pub num_hidden_layers: usize,
+    pub num_attention_heads: usize,
+    pub num_key_value_heads: usize,
+    pub head_dim: usize,
+    pub num_experts: usize,
+    pub moe_intermediate_size: usize,
+    /// Layers with a dense MLP in an MoE model.
+    pub mlp_only_layers: Vec<usize>,
+    pub decoder_sparse_step: usize,
+    pub vision_depth: usize,
+    pub vision_hidden_size: usize,
+    pub vision_intermediate_size: usize,
+    pub vision_out_hidden_size: usize,
+    pub in_channels: usize,
+    pub patch_size: usize,
+    pub temporal_patch_size: usize,
+    pub spatial_merge_size: usize,
+    pub num_position_embeddings: usize,
+    pub deepstack_visual_indexes: Vec<usize>,
+    pub initializer_range: Option<f64>,
+}
+
+fn get_usize(obj: &Value, key: &str, section: &str) -> Result<usize, String> {
+    obj.get(key)
+        .and_then(Value::as_u64)
+        .map(|v| v as usize)
+        .ok_or_else(|| format!("`{section}.{key}` is missing or not an integer"))
+}
+
+impl Dims {
+    /// Reads the dimensions from a parsed config.json of model_type `qwen3_vl` or
+    /// `qwen3_vl_moe`; any other model type is an error message.
+    pub fn from_config(cfg: &Value) -> Result<Dims, String> {
+        let model_type = cfg.get("model_type").and_then(Value::as_str).unwrap_or("");
+        let moe = match model_type {
+            "qwen3_vl" => false,
+            "qwen3_vl_moe" => true,
+            other => {
+                return Err(format!(
+                    "model_type `{other}` is not supported here (only `qwen3_vl` and `qwen3_vl_moe` configs can be expanded into a tensor layout)"
+                ))
+            }
+        };
+        let text = cfg.get("text_config").ok_or("`text_config` is missing")?;
+        let vision = cfg
+            .get("vision_config")
+            .ok_or("`vision_config` is missing")?;
+        let t = |k: &str| get_usize(text, k, "text_config");
+        let v = |k: &str| get_usize(vision, k, "vision_config");
+        let hidden = t("hidden_size")?;
+        let heads = t("num_attention_heads")?;
+        let head_dim = t("head_dim").unwrap_or(hidden / heads.max(1));
+        let tie = cfg
+            .get("tie_word_embeddings")
+            .or_else(|| text.get("tie_word_embeddings"))
+            .and_then(Value::as_bool)
+            .unwrap_or(false);
+        Ok(Dims {
+            moe,
+            tie_word_embeddings: tie,
+            vocab_size: t("vocab_size")?,
+            hidden_size: hidden,
+            intermediate_size: t("intermediate_size")?,
+            num_hidden_layers: t("num_hidden_layers")?,
+            num_attention_heads: heads,
+            num_key_value_heads: t("num_key_value_heads")?,
+            head_dim,
+            num_experts: if moe { t("num_experts")? } else { 0 },
+            moe_intermediate_size: if moe { t("moe_intermediate_size")? } else { 0 },
+            mlp_only_layers: text
+                .get("mlp_only_layers")
+                .and_then(Value::as_array)
+                .map(|a| {
+                    a.iter()
+                        .filter_map(Value::as_u64)
+                        .map(|x| x as usize)
+                        .collect()
+                })
+                .unwrap_or_default(),
+            decoder_sparse_step: if moe {
+                t("decoder_sparse_step").unwrap_or(1)
+            } else {
+                1
+            },
+            vision_depth: v("depth")?,
+            vision_hidden_size: v("hidden_size")?,
+            vision_intermediate_size: v("intermediate_size")?,
+            vision_out_hidden_size: v("out_hidden_size")?,
+            in_channels: v("in_channels").unwrap_or(3),
+            patch_size: v("patch_size")?,
+            temporal_patch_size: v("temporal_patch_size")?,
+            spatial_merge_size: v("spatial_merge_size")?,
+            num_position_embeddings: v("num_position_embeddings")?,
+            deepstack_visual_indexes: vision
+                .get("deepstack_visual_indexes")
+                .and_then(Value::as_array)
+                .map(|a| {
+                    a.iter()
+                        .filter_map(Value::as_u64)
+                        .map(|x| x as usize)
+                        .collect()
+                })
+                .unwrap_or_default(),
+            initializer_range: text
+                .get("initializer_range")
+                .or_else(|| cfg.get("initializer_range"))
+                .and_then(Value::as_f64),
+        })
+    }
+
+    /// The same structure (layer counts, heads ratio, deepstack count, tying, MoE)
+    /// with every width shrunk so a checkpoint is a few MB, and every linear weight
+    /// keeps `min(out, in) ≥ 16` so the default rank-16 plan has the same targets.
+    pub fn tiny(&self) -> Dims {
+        let heads = 4;
+        let kv = (heads * self.num_key_value_heads / self.num_attention_heads.max(1)).max(1);
+        Dims {
+            vocab_size: 512,
+            hidden_size: 64,
+            intermediate_size: 128,
+            num_attention_heads: heads,
+            num_key_value_heads: kv,
+            head_dim: 16,
+            num_experts: if self.moe { 8 } else { 0 },
+            moe_intermediate_size: if self.moe { 32 } else { 0 },
+            vision_hidden_size: 32,
+            vision_intermediate_size: 64,
+            vision_out_hidden_size: 64,
+            patch_size: 4,
+            num_position_embeddings: 64,
+            ..self.clone()
+        }
+    }
+
+    fn is_moe_layer(&self, layer: usize) -> bool {
+        self.moe
+            && !self.mlp_only_layers.contains(&layer)
+            && self.decoder_sparse_step > 0
+            && (layer + 1) % self.decoder_sparse_step == 0
+    }
+
+    /// Every tensor of the checkpoint, in module declaration order, with `dtype`.
+    pub fn layout(&self, dtype: Dtype) -> Vec<TensorMeta> {
+        let mut out = Vec::new();
+        let mut push =
+            |name: String, shape: Vec<usize>| out.push(TensorMeta { name, dtype, shape });
+        let (h, vi) = (self.vision_hidden_size, self.vision_intermediate_size);
+        let merged = h * self.spatial_merge_size * self.spatial_merge_size;
+        let vis = "model.visual";
+        push(
+            format!("{vis}.patch_embed.proj.weight"),
+            vec![
+                h,
+                self.in_channels,
+                self.temporal_patch_size,
+                self.patch_size,
+                self.patch_size,
+            ],
+        );
+        push(format!("{vis}.patch_embed.proj.bias"), vec![h]);
+        push(
+            format!("{vis}.pos_embed.weight"),
+            vec![self.num_position_embeddings, h],
+        );
+        for i in 0..self.vision_depth {
+            let b = format!("{vis}.blocks.{i}");
+            for n in ["norm1", "norm2"] {
+                push(format!("{b}.{n}.weight"), vec![h]);
+                push(format!("{b}.{n}.bias"), vec![h]);
+            }
+            for (name, o, inp) in [
+                ("attn.qkv", 3 * h, h),
+                ("attn.proj", h, h),
+                ("mlp.linear_fc1", vi, h),
+                ("mlp.linear_fc2", h, vi),
+            ] {
+                push(format!("{b}.{name}.weight"), vec![o, inp]);
+                push(format!("{b}.{name}.bias"), vec![o]);
+            }
+        }
+        let merger = |out: &mut dyn FnMut(String, Vec<usize>), p: String, norm: usize| {
+            out(format!("{p}.norm.weight"), vec![norm]);
+            out(format!("{p}.norm.bias"), vec![norm]);
+            out(format!("{p}.linear_fc1.weight"), vec![merged, merged]);
+            out(format!("{p}.linear_fc1.bias"), vec![merged]);
+            out(
+                format!("{p}.linear_fc2.weight"),
+                vec![self.vision_out_hidden_size, merged],
+            );
+            out(
+                format!("{p}.linear_fc2.bias"),
+                vec![self.vision_out_hidden_size],
+            );
+        };
+        merger(&mut push, format!("{vis}.merger"), h);
+        for j in 0..self.deepstack_visual_indexes.len() {
+            merger(
+                &mut push,
+                format!("{vis}.deepstack_merger_list.{j}"),
+                merged,
+            );
+        }
+        let hs = self.hidden_size;
+        let lm = "model.language_model";
+        push(
+            format!("{lm}.embed_tokens.weight"),
+            vec![self.vocab_size, hs],
+        );
+        let (q, kv) = (
+            self.num_attention_heads * self.head_dim,
+            self.num_key_value_heads * self.head_dim,
+        );
+        for i in 0..self.num_hidden_layers {
+            let l = format!("{lm}.layers.{i}");
+            push(format!("{l}.input_layernorm.weight"), vec![hs]);
+            push(format!("{l}.self_attn.q_proj.weight"), vec![q, hs]);
+            push(format!("{l}.self_attn.k_proj.weight"), vec![kv, hs]);
+            push(format!("{l}.self_attn.v_proj.weight"), vec![kv, hs]);
+            push(format!("{l}.self_attn.o_proj.weight"), vec![hs, q]);
+            push(format!("{l}.self_attn.q_norm.weight"), vec![self.head_dim]);
+            push(format!("{l}.self_attn.k_norm.weight"), vec![self.head_dim]);
+            if self.is_moe_layer(i) {
+                let (e, mi) = (self.num_experts, self.moe_intermediate_size);
+                push(format!("{l}.mlp.gate.weight"), vec![e, hs]);
+                push(format!("{l}.mlp.experts.gate_up_proj"), vec![e, hs, 2 * mi]);
+                push(format!("{l}.mlp.experts.down_proj"), vec![e, mi, hs]);
+            } else {
+                let mi = self.intermediate_size;
+                push(format!("{l}.mlp.gate_proj.weight"), vec![mi, hs]);
+                push(format!("{l}.mlp.up_proj.weight"), vec![mi, hs]);
+                push(format!("{l}.mlp.down_proj.weight"), vec![hs, mi]);
+            }
+            push(format!("{l}.post_attention_layernorm.weight"), vec![hs]);
+        }
+        push(format!("{lm}.norm.weight"), vec![hs]);
+        if !self.tie_word_embeddings {
+            push("lm_head.weight".to_string(), vec![self.vocab_size, hs]);
+        }
+        out
+    }
+
+    /// Writes these dimensions back into a copy of `cfg` (for a tiny checkpoint's config.json).
+    pub fn apply_to_config(&self, cfg: &Value) -> Value {
+        let mut cfg = cfg.clone();
+        let set = |obj: &mut Value, k: &str, v: usize| {
+            if let Some(o) = obj.as_object_mut() {
+                o.insert(k.to_string(), Value::from(v));
+            }
+        };
+        if let Some(t) = cfg.get_mut("text_config") {
+            set(t, "vocab_size", self.vocab_size);
+            set(t, "hidden_size", self.hidden_size);
+            set(t, "intermediate_size", self.intermediate_size);
+            set(t, "num_attention_heads", self.num_attention_heads);
+            set(t, "num_key_value_heads", self.num_key_value_heads);
+            set(t, "head_dim", self.head_dim);
+            if self.moe {
+                set(t, "num_experts", self.num_experts);
+                set(t, "moe_intermediate_size", self.moe_intermediate_size);
+                set(t, "num_experts_per_tok", 2);
+            }
+        }
+        if let Some(v) = cfg.get_mut("vision_config") {
+            set(v, "hidden_size", self.vision_hidden_size);
+            set(v, "intermediate_size", self.vision_intermediate_size);
+            set(v, "out_hidden_size", self.vision_out_hidden_size);
+            set(v, "patch_size", self.patch_size);
+            set(v, "num_position_embeddings", self.num_position_embeddings);
+        }
+        cfg
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The 4B layout must equal the checked list of the real checkpoint's tensors.
+    #[test]
+    fn layout_4b_matches_tensors_tsv() {
+        let cfg: Value = serde_json::from_str(builtin_config("qwen3-vl-4b").unwrap()).unwrap();
+        let dims = Dims::from_config(&cfg).unwrap();
+        let layout = dims.layout(Dtype::BF16);
+        let tsv = include_str!("../fixtures/configs/Qwen3-VL-4B-Instruct/tensors.tsv");
+        let want: Vec<(String, Vec<usize>)> = tsv
+            .lines()
+            .skip(1)
+            .map(|l| {
+                let mut f = l.split('\t');
+                let name = f.next().unwrap().to_string();
+                let shape = f
+                    .next()
+                    .unwrap()
+                    .split('x')
+                    .map(|d| d.parse().unwrap())
+                    .collect();
+                (name, shape)
+            })
+            .collect();
+        let got: Vec<(String, Vec<usize>)> = layout
+            .iter()
+            .map(|t| (t.name.clone(), t.shape.clone()))
+            .collect();
+        assert_eq!(got, want);
+        // Published total of the real checkpoint (configs/README.md).
+        assert_eq!(layout.iter().map(|t| t.numel()).sum::<u64>(), 4_437_815_808);
+    }
+
+    #[test]
+    fn other_model_types_are_rejected() {
+        let cfg: Value = serde_json::json!({"model_type": "llama"});
+        assert!(Dims::from_config(&cfg).unwrap_err().contains("llama"));
+    }
+}

@@ -1,0 +1,404 @@
+//! Writing checkpoints: streaming safetensors files, the shard index, and the
+//! staging directory that makes a whole output appear at once.
+//!
+//! Atomicity: every output directory is built inside a staging directory
+//! `.<name>.gse-partial` beside it and renamed into place only when every file is
+//! complete ([`Staging::commit`]); a failed or interrupted run leaves no half-written
+//! result under the final name, and the next run clears the stale staging directory.
+//! An output that is the input, inside it, or contains it is refused.
+//!
+//! Streaming: a [`SafetensorsWriter`] writes the header first (it is computed from
+//! names, dtypes and shapes alone, by the safetensors crate's own `Metadata`
+//! serializer) and then each tensor's bytes in order, so peak memory is one tensor,
+//! never the model. Data is written through a buffered file, never through a memory
+//! map of an input.
+
+use std::collections::HashMap;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::{Metadata, TensorInfo as StInfo};
+use safetensors::Dtype;
+
+use crate::checkpoint::{Checkpoint, INDEX_FILE};
+use crate::error::{Error, IoContext, Result};
+use crate::plan::TensorMeta;
+
+/// A directory being built under a temporary name.
+#[derive(Debug)]
+pub struct Staging {
+    final_dir: PathBuf,
+    tmp_dir: PathBuf,
+    force: bool,
+    committed: bool,
+}
+
+fn absolute(p: &Path) -> PathBuf {
+    let abs = if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        std::env::current_dir().unwrap_or_default().join(p)
+    };
+    // Canonicalize the longest existing ancestor so symlinks cannot hide an overlap.
+    let mut existing = abs.clone();
+    let mut rest = Vec::new();
+    while !existing.exists() {
+        match (
+            existing.file_name().map(|s| s.to_os_string()),
+            existing.parent(),
+        ) {
+            (Some(name), Some(parent)) => {
+                rest.push(name);
+                existing = parent.to_path_buf();
+            }
+            _ => break,
+        }
+    }
+    let mut out = std::fs::canonicalize(&existing).unwrap_or(existing);
+    for c in rest.into_iter().rev() {
+        out.push(c);
+    }
+    out
+}
+
+impl Staging {
+    /// Prepares to build `out`. `inputs` are the paths (files or directories) this
+    /// run reads; `out` may not be one of them, lie inside one, or contain one.
+    /// An existing non-empty `out` is replaced only with `force`.
+    pub fn new(out: &Path, inputs: &[&Path], force: bool) -> Result<Self> {
+        let out_abs = absolute(out);
+        for input in inputs {
+            let in_abs = absolute(input);
+            let relation = if out_abs == in_abs {
+                Some("the same path as")
+            } else if out_abs.starts_with(&in_abs) {
+                Some("inside")
+            } else if in_abs.starts_with(&out_abs) {
+                Some("a parent of")
+            } else {
+                None
+            };
+            if let Some(relation) = relation {
+                return Err(Error::OutputOverlapsInput {
+                    out: out.to_path_buf(),
+                    input: input.to_path_buf(),
+                    relation,
+                });
+            }
+        }
+        if out_abs.is_file() {
+            return Err(Error::Usage(format!(
+                "output `{}` exists and is a file, not a directory",
+                out.display()
+            )));
+        }
+        if out_abs.is_dir() && !force {
+            let nonempty = std::fs::read_dir(&out_abs)
+                .at("read directory", &out_abs)?
+                .next()
+                .is_some();
+            if nonempty {
+                return Err(Error::Usage(format!(
+                    "output directory `{}` exists and is not empty (pass `--force` to replace it)",
+                    out.display()
+                )));
+            }
+        }
+        let parent = out_abs.parent().map(Path::to_path_buf).unwrap_or_default();
+        let name = out_abs
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .ok_or_else(|| Error::Usage(format!("`{}` is not a directory name", out.display())))?;
+        std::fs::create_dir_all(&parent).at("create directory", &parent)?;
+        let tmp_dir = parent.join(format!(".{name}.gse-partial"));
+        if tmp_dir.exists() {
+            std::fs::remove_dir_all(&tmp_dir).at("remove stale staging directory", &tmp_dir)?;
+        }
+        std::fs::create_dir(&tmp_dir).at("create directory", &tmp_dir)?;
+        Ok(Staging {
+            final_dir: out_abs,
+            tmp_dir,
+            force,
+            committed: false,
+        })
+    }
+
+    /// Where files are written until [`commit`](Self::commit).
+    pub fn path(&self) -> &Path {
+        &self.tmp_dir
+    }
+
+    pub fn final_path(&self) -> &Path {
+        &self.final_dir
+    }
+
+    /// Renames the staging directory into place (replacing an old output when forced).
+    pub fn commit(mut self) -> Result<PathBuf> {
+        if self.final_dir.exists() {
+            if !self.force {
+                // Only an empty directory can be here (checked in `new`).
+                std::fs::remove_dir(&self.final_dir).at("replace", &self.final_dir)?;
+            } else {
+                let old = self.tmp_dir.with_extension("gse-old");
+                if old.exists() {
+                    std::fs::remove_dir_all(&old).at("remove", &old)?;
+                }
+                std::fs::rename(&self.final_dir, &old).at("move aside", &self.final_dir)?;
+                std::fs::rename(&self.tmp_dir, &self.final_dir)
+                    .at("rename into place", &self.final_dir)?;
+                self.committed = true;
+                std::fs::remove_dir_all(&old).at("remove", &old)?;
+                return Ok(self.final_dir.clone());
+            }
+        }
+        std::fs::rename(&self.tmp_dir, &self.final_dir).at("rename into place", &self.final_dir)?;
+        self.committed = true;
+        Ok(self.final_dir.clone())
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_dir_all(&self.tmp_dir);
+        }
+    }
+}
+
+/// Bytes of a tensor of this dtype and shape.
+pub fn tensor_bytes(dtype: Dtype, shape: &[usize]) -> usize {
+    shape.iter().product::<usize>() * dtype.bitsize() / 8
+}
+
+/// Streams one safetensors file: header at creation, then tensors in the given order.
+pub struct SafetensorsWriter {
+    path: PathBuf,
+    file: BufWriter<File>,
+    specs: Vec<TensorMeta>,
+    next: usize,
+    data_len: u64,
+}
+
+impl SafetensorsWriter {
+    pub fn create(
+        path: &Path,
+        metadata: Option<HashMap<String, String>>,
+        specs: Vec<TensorMeta>,
+    ) -> Result<Self> {
+        let header = header_bytes(metadata, &specs)
+            .map_err(|e| Error::bad_safetensors(path, format!("cannot build header: {e}")))?;
+        let file = File::create(path).at("create", path)?;
+        let mut file = BufWriter::with_capacity(8 << 20, file);
+        file.write_all(&(header.len() as u64).to_le_bytes())
+            .at("write", path)?;
+        file.write_all(&header).at("write", path)?;
+        Ok(SafetensorsWriter {
+            path: path.to_path_buf(),
+            file,
+            specs,
+            next: 0,
+            data_len: 0,
+        })
+    }
+
+    /// The tensor expected next, if any.
+    pub fn next_name(&self) -> Option<&str> {
+        self.specs.get(self.next).map(|s| s.name.as_str())
+    }
+
+    /// Writes the next tensor's little-endian bytes; the name and size must match.
+    pub fn write(&mut self, name: &str, bytes: &[u8]) -> Result<()> {
+        let spec = self.specs.get(self.next).ok_or_else(|| Error::Numeric {
+            tensor: name.to_string(),
+            reason: format!("`{}` has no room for another tensor", self.path.display()),
+        })?;
+        let want = tensor_bytes(spec.dtype, &spec.shape);
+        // Internal invariant: callers produce tensors in header order.
+        assert_eq!(
+            spec.name,
+            name,
+            "tensor written out of order to {}",
+            self.path.display()
+        );
+        if bytes.len() != want {
+            return Err(Error::Numeric {
+                tensor: name.to_string(),
+                reason: format!("{} bytes produced, {} expected", bytes.len(), want),
+            });
+        }
+        self.file.write_all(bytes).at("write", &self.path)?;
+        self.data_len += bytes.len() as u64;
+        self.next += 1;
+        Ok(())
+    }
+
+    /// Flushes and syncs the file; every tensor must have been written.
+    pub fn finish(self) -> Result<u64> {
+        assert_eq!(
+            self.next,
+            self.specs.len(),
+            "{} is missing tensors",
+            self.path.display()
+        );
+        let file = self
+            .file
+            .into_inner()
+            .map_err(|e| Error::io("write", &self.path, e.into_error()))?;
+        file.sync_all().at("sync", &self.path)?;
+        Ok(self.data_len)
+    }
+}
+
+/// The header JSON (padded with spaces to a multiple of 8 bytes, as the safetensors
+/// crate does) for tensors laid out back to back in `specs` order.
+pub fn header_bytes(
+    metadata: Option<HashMap<String, String>>,
+    specs: &[TensorMeta],
+) -> std::result::Result<Vec<u8>, String> {
+    let mut offset = 0usize;
+    let mut infos = Vec::with_capacity(specs.len());
+    for s in specs {
+        let n = tensor_bytes(s.dtype, &s.shape);
+        infos.push((
+            s.name.clone(),
+            StInfo {
+                dtype: s.dtype,
+                shape: s.shape.clone(),
+                data_offsets: (offset, offset + n),
+            },
+        ));
+        offset += n;
+    }
+    let meta = Metadata::new(metadata, infos).map_err(|e| e.to_string())?;
+    let mut header = serde_json::to_vec(&meta).map_err(|e| e.to_string())?;
+    let pad = (8 - header.len() % 8) % 8;
+    header.extend(std::iter::repeat_n(b' ', pad));
+    Ok(header)
+}
+
+/// Writes `model.safetensors.index.json` with `total_size` (bytes of tensor data) and
+/// the `weight_map`, keeping any other `metadata` entries of the input's index.
+pub fn write_index(
+    path: &Path,
+    mut metadata: serde_json::Map<String, serde_json::Value>,
+    total_size: u64,
+    weight_map: &[(String, String)],
+) -> Result<()> {
+    metadata.insert("total_size".into(), total_size.into());
+    let mut wm: Vec<&(String, String)> = weight_map.iter().collect();
+    wm.sort();
+    let mut map = serde_json::Map::new();
+    for (t, f) in wm {
+        map.insert(t.clone(), f.clone().into());
+    }
+    let v = serde_json::json!({ "metadata": metadata, "weight_map": map });
+    let mut text = serde_json::to_string_pretty(&v).map_err(|e| Error::BadIndex {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    text.push('\n');
+    write_file(path, text.as_bytes())
+}
+
+pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut f = File::create(path).at("create", path)?;
+    f.write_all(bytes).at("write", path)?;
+    f.sync_all().at("sync", path)
+}
+
+pub fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
+    let mut text = serde_json::to_string_pretty(v).unwrap_or_default();
+    text.push('\n');
+    write_file(path, text.as_bytes())
+}
+
+/// Copies the input's non-weight files (config, tokenizer, processor, chat template…).
+pub fn copy_non_weight_files(ck: &Checkpoint, dest: &Path) -> Result<()> {
+    for src in ck.non_weight_files()? {
+        let name = src.file_name().unwrap_or_default();
+        let to = dest.join(name);
+        std::fs::copy(&src, &to).at("copy", &src)?;
+    }
+    Ok(())
+}
+
+/// Writes a complete checkpoint into `dir` that mirrors `ck`: same shard file names,
+/// tensor names and order, `__metadata__`, index (rewritten) and non-weight files.
+/// `dtype_of` gives each output tensor's dtype; `produce` is called once per tensor,
+/// in storage order, and returns its bytes. Returns the bytes of tensor data written.
+pub fn write_mirror<'a, F>(
+    ck: &'a Checkpoint,
+    dir: &Path,
+    dtype_of: impl Fn(&crate::checkpoint::TensorInfo) -> Dtype,
+    mut produce: F,
+) -> Result<u64>
+where
+    F: FnMut(&'a crate::checkpoint::TensorInfo, &mut dyn FnMut(&[u8]) -> Result<()>) -> Result<()>,
+{
+    let mut total = 0u64;
+    let mut weight_map = Vec::new();
+    for shard in &ck.shards {
+        let specs: Vec<TensorMeta> = shard
+            .tensors
+            .iter()
+            .map(|&i| {
+                let t = &ck.tensors[i];
+                TensorMeta {
+                    name: t.name.clone(),
+                    dtype: dtype_of(t),
+                    shape: t.shape.clone(),
+                }
+            })
+            .collect();
+        let path = dir.join(&shard.file_name);
+        let mut w = SafetensorsWriter::create(&path, shard.metadata.clone(), specs)?;
+        for &i in &shard.tensors {
+            let t = &ck.tensors[i];
+            produce(t, &mut |bytes| w.write(&t.name, bytes))?;
+            weight_map.push((t.name.clone(), shard.file_name.clone()));
+        }
+        total += w.finish()?;
+    }
+    if ck.index.is_some() {
+        write_index(
+            &dir.join(INDEX_FILE),
+            ck.index_metadata.clone(),
+            total,
+            &weight_map,
+        )?;
+    }
+    copy_non_weight_files(ck, dir)?;
+    Ok(total)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn header_is_padded_and_parses() {
+        let specs = vec![
+            TensorMeta {
+                name: "b".into(),
+                dtype: Dtype::BF16,
+                shape: vec![3],
+            },
+            TensorMeta {
+                name: "a".into(),
+                dtype: Dtype::F32,
+                shape: vec![2, 2],
+            },
+        ];
+        let h = header_bytes(None, &specs).unwrap();
+        assert_eq!(h.len() % 8, 0);
+        let mut file = (h.len() as u64).to_le_bytes().to_vec();
+        file.extend_from_slice(&h);
+        file.extend(std::iter::repeat_n(0u8, 6 + 16));
+        let st = safetensors::SafeTensors::deserialize(&file).unwrap();
+        assert_eq!(st.tensor("a").unwrap().shape(), &[2, 2]);
+        // Order by offset is the given order, not the alphabetical one.
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&file).unwrap();
+        assert_eq!(meta.offset_keys(), vec!["b".to_string(), "a".to_string()]);
+    }
+}
