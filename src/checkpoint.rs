@@ -117,7 +117,8 @@ impl Checkpoint {
         if path.is_file() {
             return Self::open_file(path);
         }
-        if hub::looks_like_hub_id(spec) {
+        // `out/model.safetensors` is a mistyped path, not a repository of that name.
+        if hub::looks_like_hub_id(spec) && !spec.ends_with(".safetensors") {
             let revision = revision.unwrap_or("main");
             let snapshot = hub::resolve(spec, revision)?;
             return Self::open_dir(
@@ -262,7 +263,22 @@ impl Checkpoint {
         let data_start = 8 + header_len;
         let shard_idx = self.shards.len();
         let mut ids = Vec::new();
-        for name in meta.offset_keys() {
+        let mut names = meta.offset_keys();
+        // Zero-byte tensors share their offset with a neighbour, and safetensors orders
+        // such ties through a hash map (differently on every run); break them by their
+        // position in the header JSON so storage order, and every mirror, is stable.
+        let offsets = |n: &String| meta.info(n).map(|i| i.data_offsets);
+        if names.windows(2).any(|w| offsets(&w[0]) == offsets(&w[1])) {
+            let doc: serde_json::Map<String, serde_json::Value> =
+                serde_json::from_slice(&mmap[8..data_start]).unwrap_or_default();
+            let pos: HashMap<&str, usize> = doc
+                .keys()
+                .enumerate()
+                .map(|(i, k)| (k.as_str(), i))
+                .collect();
+            names.sort_by_key(|n| (offsets(n), pos.get(n.as_str()).copied()));
+        }
+        for name in names {
             let info = meta.info(&name).ok_or_else(|| {
                 Error::bad_safetensors(&path, format!("tensor `{name}` vanished from its header"))
             })?;
@@ -535,12 +551,34 @@ fn describe_st_error(e: &safetensors::SafeTensorError, file: &[u8]) -> String {
             ),
             None => "a tensor's data size does not match its shape × dtype".into(),
         },
-        E::MetadataIncompleteBuffer => {
-            "the data offsets do not cover the data section exactly (truncated file or trailing bytes)".into()
-        }
+        E::MetadataIncompleteBuffer => match data_overrun(file) {
+            Some((t, end, have)) => format!(
+                "tensor `{t}` ends at byte {end} of the data section, but the file holds only {have} bytes of data (truncated file or out-of-bounds offsets)"
+            ),
+            None => "the data offsets do not cover the data section exactly (truncated file or trailing bytes)".into(),
+        },
         E::ValidationOverflow => "a tensor's shape overflows".into(),
         other => other.to_string(),
     }
+}
+
+/// The tensor that ends furthest past the data section, with its end offset and the
+/// data section's length (the safetensors crate reports the fault without the name).
+fn data_overrun(file: &[u8]) -> Option<(String, usize, usize)> {
+    let n = u64::from_le_bytes(file.get(..8)?.try_into().ok()?) as usize;
+    let have = file.len().checked_sub(8usize.checked_add(n)?)?;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(file.get(8..8 + n)?).ok()?;
+    header
+        .into_iter()
+        .filter(|(name, _)| name != "__metadata__")
+        .filter_map(|(name, v)| {
+            let info: safetensors::tensor::TensorInfo = serde_json::from_value(v).ok()?;
+            Some((name, info.data_offsets.1))
+        })
+        .filter(|&(_, end)| end > have)
+        .max_by_key(|&(_, end)| end)
+        .map(|(name, end)| (name, end, have))
 }
 
 /// Names the tensor whose byte span disagrees with shape × dtype (the safetensors

@@ -88,6 +88,18 @@ pub enum Command {
     Inspect(InspectArgs),
     /// Build a Qwen3-VL checkpoint with real tensor names and shapes and generated weights
     Synth(SynthArgs),
+    /// Report parameter budgets from a checkpoint or a config.json (a CI gate with --max-trainable-percent)
+    Budget(BudgetArgs),
+    /// Initialize GSE experts from a truncated SVD of every target and write the adjusted backbone
+    Init(InitArgs),
+    /// Check an adapter directory against its base model numerically (exit 1 on a violation)
+    Verify(VerifyArgs),
+    /// Fold the experts back into dense weights, or export them as a PEFT LoRA adapter
+    Merge(MergeArgs),
+    /// Run one target's GSE layer on a batch of inputs and write golden vectors
+    Forward(ForwardArgs),
+    /// Reference training run of GSE and baselines on a synthetic multi-skill task
+    Train(TrainArgs),
 }
 
 #[derive(Debug, Args)]
@@ -149,6 +161,226 @@ pub struct SynthArgs {
     /// Number of shard files (1 writes model.safetensors without an index)
     #[arg(long, default_value_t = 1, value_name = "N")]
     pub shards: usize,
+    /// Replace an existing output directory
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ActionHeadArg {
+    None,
+    Oft,
+}
+
+#[derive(Debug, Args)]
+pub struct BudgetArgs {
+    /// Checkpoint (directory, file or hub id) or a Qwen3-VL config.json
+    #[arg(value_name = "MODEL|CONFIG.json")]
+    pub model: String,
+    /// Revision of a hub id in the local cache
+    #[arg(long, value_name = "REV")]
+    pub revision: Option<String>,
+    #[command(flatten)]
+    pub targets: TargetArgs,
+    #[command(flatten)]
+    pub experts: ExpertArgs,
+    /// Count an OpenVLA-OFT MLP action head as trainable
+    #[arg(long, value_enum, default_value_t = ActionHeadArg::None)]
+    pub action_head: ActionHeadArg,
+    /// Action dimension of the head
+    #[arg(long, default_value_t = 7, value_name = "A")]
+    pub action_dim: usize,
+    /// Exit 1 when trainable parameters exceed X percent of all parameters
+    #[arg(long, value_name = "X")]
+    pub max_trainable_percent: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ConventionArg {
+    Paper,
+    Reference,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ScalingArg {
+    TraceInverse,
+    Constant,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SvdArg {
+    Truncated,
+    Exact,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum AdapterDtypeArg {
+    F32,
+    Bf16,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum BaseDtypeArg {
+    Same,
+    F32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum AblationArg {
+    /// B Gaussian, A zero (LoRA-style), W0 untouched
+    NoSvd,
+    /// The generalized expert becomes one more specialized expert
+    NoGeneralized,
+    /// All experts generalized (always on)
+    NoSpecialized,
+}
+
+#[derive(Debug, Args)]
+pub struct InitArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Output directory: adapter_config.json, adapter_model.safetensors, base/, init_report.json
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub targets: TargetArgs,
+    #[command(flatten)]
+    pub experts: ExpertArgs,
+    /// paper: the paper's scales and E[W_eq] = W0; reference: the public PyTorch code's defaults
+    #[arg(long, value_enum, default_value_t = ConventionArg::Paper)]
+    pub convention: ConventionArg,
+    /// Scale s_g of every generalized expert (paper convention)
+    #[arg(long, default_value_t = 2.0, value_name = "S")]
+    pub s_g: f64,
+    /// Base s_base of the specialized scales (paper convention)
+    #[arg(long, default_value_t = 2.0, value_name = "S")]
+    pub s_base: f64,
+    /// Specialized scales: trace-inverse gradient balancing (Theorem 1) or constant s_base
+    #[arg(long, value_enum, default_value_t = ScalingArg::TraceInverse)]
+    pub specialized_scaling: ScalingArg,
+    /// Router init std (default: the config's initializer_range, else 0.02)
+    #[arg(long, value_name = "X")]
+    pub router_std: Option<f64>,
+    /// Reference convention only: replace the specialized sqrt(3ηn/r) scales by the trace-inverse rule
+    #[arg(long)]
+    pub gradient_scale_balancing: bool,
+    /// Truncated (certified Krylov) or exact (dense f64) SVD
+    #[arg(long, value_enum, default_value_t = SvdArg::Truncated)]
+    pub svd: SvdArg,
+    /// Certificate tolerance: residuals of every triplet relative to σ₁
+    #[arg(long, default_value_t = 1e-5, value_name = "T")]
+    pub svd_tol: f64,
+    /// Storage dtype of the expert factors and router
+    #[arg(long, value_enum, default_value_t = AdapterDtypeArg::F32)]
+    pub adapter_dtype: AdapterDtypeArg,
+    /// Storage dtype of the adjusted backbone W̃0: the input's, or f32
+    #[arg(long, value_enum, default_value_t = BaseDtypeArg::Same)]
+    pub base_dtype: BaseDtypeArg,
+    /// One of the paper's ablations
+    #[arg(long, value_enum, value_name = "ABLATION")]
+    pub ablation: Option<AblationArg>,
+    /// Replace an existing output directory
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct VerifyArgs {
+    /// Adapter directory written by `gse init` or `gse train`
+    #[arg(value_name = "DIR")]
+    pub dir: PathBuf,
+    /// The original checkpoint the adapter was made from
+    #[arg(long, value_name = "MODEL")]
+    pub base_model: String,
+    /// Revision of a hub id in the local cache
+    #[arg(long, value_name = "REV")]
+    pub revision: Option<String>,
+    /// Treat the reference convention's expected-weight gap as a failure
+    #[arg(long)]
+    pub strict: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RoutingArg {
+    /// Every specialized expert weighted 1/E: the expected equivalent weight
+    Uniform,
+    /// Per-target expert weights from --stats FILE
+    Stats,
+    /// Generalized experts only
+    GeneralizedOnly,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MergeDtypeArg {
+    Same,
+    F32,
+    Bf16,
+}
+
+#[derive(Debug, Args)]
+pub struct MergeArgs {
+    /// Adapter directory written by `gse init` or `gse train`
+    #[arg(value_name = "DIR")]
+    pub dir: PathBuf,
+    /// Output directory (a complete checkpoint, or a PEFT LoRA adapter with --to-lora)
+    #[arg(long, value_name = "OUT")]
+    pub out: PathBuf,
+    /// How the routed experts are weighted when folded
+    #[arg(long, value_enum, default_value_t = RoutingArg::Uniform)]
+    pub routing: RoutingArg,
+    /// Routing statistics (JSON: module path → E weights summing to 1) for --routing stats
+    #[arg(long, value_name = "FILE")]
+    pub stats: Option<PathBuf>,
+    /// Storage dtype of merged weights
+    #[arg(long, value_enum, default_value_t = MergeDtypeArg::Same)]
+    pub dtype: MergeDtypeArg,
+    /// Export ΔW = W_merged − W0 as a PEFT LoRA adapter of this rank on the original model
+    #[arg(long, value_name = "RANK")]
+    pub to_lora: Option<usize>,
+    /// The original checkpoint (default: `base_model` of adapter_config.json)
+    #[arg(long, value_name = "MODEL")]
+    pub base_model: Option<String>,
+    /// Replace an existing output directory
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ForwardArgs {
+    /// Adapter directory written by `gse init` or `gse train`
+    #[arg(value_name = "DIR")]
+    pub dir: PathBuf,
+    /// Module path P of the target (`P.weight`)
+    #[arg(long, value_name = "P")]
+    pub module: String,
+    /// safetensors file holding one f32 tensor [T, n]
+    #[arg(long, value_name = "X.safetensors")]
+    pub input: PathBuf,
+    /// Output safetensors file (y, topk_indices, topk_weights, f, P, l_bal)
+    #[arg(long, value_name = "Y.safetensors")]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Checkpoint to take the MLP blocks from (default: a synthesized tiny Qwen3-VL-4B)
+    #[arg(long, value_name = "MODEL")]
+    pub model: Option<String>,
+    /// Output directory: log, plot, trained adapters, routing stats
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Variants to run (default: all)
+    #[arg(long = "variant", value_name = "NAME")]
+    pub variants: Vec<String>,
+    /// Number of text MLP blocks in the model
+    #[arg(long, default_value_t = 2, value_name = "K")]
+    pub blocks: usize,
+    /// Training steps per variant
+    #[arg(long, default_value_t = 300, value_name = "N")]
+    pub steps: usize,
+    /// Measure Theorem 1: per-expert gradient norms at init under both scalings
+    #[arg(long)]
+    pub probe_gradients: bool,
     /// Replace an existing output directory
     #[arg(long)]
     pub force: bool,

@@ -131,13 +131,39 @@ impl FloatDtype {
         out
     }
 
+    /// Rounds each f64 once (nearest-even, directly from f64) and appends the bytes.
+    pub fn encode_f64_into(self, values: &[f64], out: &mut Vec<u8>) {
+        out.reserve(values.len() * self.size());
+        match self {
+            FloatDtype::F32 => {
+                for v in values {
+                    out.extend_from_slice(&(*v as f32).to_le_bytes());
+                }
+            }
+            FloatDtype::F16 => {
+                for v in values {
+                    out.extend_from_slice(
+                        &f16::from_f32(f64_to_f32_odd(*v)).to_bits().to_le_bytes(),
+                    );
+                }
+            }
+            FloatDtype::Bf16 => {
+                for v in values {
+                    out.extend_from_slice(
+                        &bf16::from_f32(f64_to_f32_odd(*v)).to_bits().to_le_bytes(),
+                    );
+                }
+            }
+        }
+    }
+
     /// Rounds an f64 once to this dtype (via f64 → dtype directly, no double rounding
     /// through f32 for the 16-bit types) and returns the stored value as f32.
     pub fn round_f64(self, x: f64) -> f32 {
         match self {
             FloatDtype::F32 => x as f32,
-            FloatDtype::F16 => f16::from_f64(x).to_f32(),
-            FloatDtype::Bf16 => bf16::from_f64(x).to_f32(),
+            FloatDtype::F16 => f16::from_f32(f64_to_f32_odd(x)).to_f32(),
+            FloatDtype::Bf16 => bf16::from_f32(f64_to_f32_odd(x)).to_f32(),
         }
     }
 
@@ -169,6 +195,26 @@ impl std::fmt::Display for FloatDtype {
     }
 }
 
+/// f64 → f32 rounded to odd: truncate toward zero, and set the last bit when the
+/// conversion was inexact. Rounding that result to nearest-even in a format with at
+/// least two fewer significand bits (bf16: 8, f16: 11, against f32's 24) equals a
+/// single correct rounding of the f64 (Boldo & Melquiond, "Emulation of FMA and
+/// correctly rounded sums: proved algorithms using rounding to odd", 2008). `half`'s
+/// own f64 → bf16 conversion truncates the low 32 bits first, which can misround
+/// values just above a tie, so gse does not use it.
+pub fn f64_to_f32_odd(x: f64) -> f32 {
+    let t = x as f32; // nearest-even
+    if !x.is_finite() || t as f64 == x {
+        return t;
+    }
+    // Step to the neighbour toward zero if nearest-even rounded away from zero.
+    let mut bits = t.to_bits();
+    if (t as f64).abs() > x.abs() {
+        bits -= 1; // magnitude down by one ulp (sign bit untouched; t ≠ 0 here)
+    }
+    f32::from_bits(bits | 1)
+}
+
 /// The lowercase name of any safetensors dtype (`bf16`, `i64`, …) for reports.
 pub fn dtype_name(dtype: Dtype) -> String {
     format!("{dtype:?}").to_ascii_lowercase()
@@ -197,6 +243,32 @@ mod tests {
             FloatDtype::Bf16.decode(&FloatDtype::Bf16.encode(&[y])),
             vec![1.0 + 2f32.powi(-7)]
         );
+    }
+
+    #[test]
+    fn f64_to_bf16_is_correctly_rounded_just_above_a_tie() {
+        // 1 + 2^-8 is the tie between bf16 1 and 1 + 2^-7; 1 + 2^-8 + 2^-40 is above it
+        // by an amount only the low 32 bits of the f64 hold, so the correct rounding is up.
+        let x = 1.0 + 2f64.powi(-8) + 2f64.powi(-40);
+        assert_eq!(FloatDtype::Bf16.round_f64(x), 1.0 + 2f32.powi(-7));
+        // Just below the tie rounds down; the tie itself goes to even (1.0).
+        assert_eq!(
+            FloatDtype::Bf16.round_f64(1.0 + 2f64.powi(-8) - 2f64.powi(-40)),
+            1.0
+        );
+        assert_eq!(FloatDtype::Bf16.round_f64(1.0 + 2f64.powi(-8)), 1.0);
+        assert_eq!(
+            FloatDtype::Bf16.round_f64(-(1.0 + 2f64.powi(-8) + 2f64.powi(-40))),
+            -(1.0 + 2f32.powi(-7))
+        );
+        // f16: tie between 1 and 1 + 2^-10 is 1 + 2^-11.
+        assert_eq!(
+            FloatDtype::F16.round_f64(1.0 + 2f64.powi(-11) + 2f64.powi(-45)),
+            1.0 + 2f32.powi(-10)
+        );
+        let mut b = Vec::new();
+        FloatDtype::Bf16.encode_f64_into(&[x], &mut b);
+        assert_eq!(FloatDtype::Bf16.decode(&b), vec![1.0 + 2f32.powi(-7)]);
     }
 
     #[test]

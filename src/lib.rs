@@ -1,4 +1,5 @@
 //! gse: offline, verified VLA-GSE initialization and checkpoint surgery.
+pub mod budget;
 pub mod checkpoint;
 pub mod dtype;
 pub mod error;
@@ -9,8 +10,10 @@ pub mod rng;
 pub mod svd;
 
 pub use error::{Error, Result};
+pub mod adapter;
 pub mod cli;
 pub mod commands;
+pub mod init;
 pub mod pipeline;
 pub mod progress;
 pub mod synth;

@@ -62,6 +62,16 @@ pub fn builtin_config(name: &str) -> Option<&'static str> {
         .map(|(_, _, text)| *text)
 }
 
+/// `initializer_range` of a config (top level, else `text_config`), any architecture.
+pub fn initializer_range(cfg: &Value) -> Option<f64> {
+    cfg.get("initializer_range")
+        .or_else(|| {
+            cfg.get("text_config")
+                .and_then(|t| t.get("initializer_range"))
+        })
+        .and_then(Value::as_f64)
+}
+
 /// The dimensions of a Qwen3-VL model that determine its tensor shapes.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct Dims {

@@ -323,53 +323,194 @@ pub fn copy_non_weight_files(ck: &Checkpoint, dest: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Writes a complete checkpoint into `dir` that mirrors `ck`: same shard file names,
-/// tensor names and order, `__metadata__`, index (rewritten) and non-weight files.
-/// `dtype_of` gives each output tensor's dtype; `produce` is called once per tensor,
-/// in storage order, and returns its bytes. Returns the bytes of tensor data written.
-pub fn write_mirror<'a, F>(
+/// Writes a complete checkpoint into a directory that mirrors `ck`: same shard file
+/// names, tensor names and order, `__metadata__`, index (rewritten) and non-weight
+/// files. Tensors are handed over one at a time in storage order with
+/// [`write`](Self::write); shard files are opened and finished as the order crosses
+/// them, so any pipeline (sequential or the ordered worker pool) can feed it.
+pub struct MirrorWriter<'a> {
     ck: &'a Checkpoint,
-    dir: &Path,
-    dtype_of: impl Fn(&crate::checkpoint::TensorInfo) -> Dtype,
-    mut produce: F,
-) -> Result<u64>
-where
-    F: FnMut(&'a crate::checkpoint::TensorInfo, &mut dyn FnMut(&[u8]) -> Result<()>) -> Result<()>,
-{
-    let mut total = 0u64;
-    let mut weight_map = Vec::new();
-    for shard in &ck.shards {
+    dir: PathBuf,
+    dtypes: Vec<Dtype>,
+    shard: usize,
+    current: Option<SafetensorsWriter>,
+    total: u64,
+    weight_map: Vec<(String, String)>,
+}
+
+impl<'a> MirrorWriter<'a> {
+    /// `dtype_of` gives each output tensor's dtype (the input's, unless a verb converts).
+    pub fn new(
+        ck: &'a Checkpoint,
+        dir: &Path,
+        dtype_of: impl Fn(&crate::checkpoint::TensorInfo) -> Dtype,
+    ) -> Self {
+        MirrorWriter {
+            ck,
+            dir: dir.to_path_buf(),
+            dtypes: ck.tensors.iter().map(dtype_of).collect(),
+            shard: 0,
+            current: None,
+            total: 0,
+            weight_map: Vec::new(),
+        }
+    }
+
+    fn open_shard(&mut self, s: usize) -> Result<()> {
+        let shard = &self.ck.shards[s];
         let specs: Vec<TensorMeta> = shard
             .tensors
             .iter()
             .map(|&i| {
-                let t = &ck.tensors[i];
+                let t = &self.ck.tensors[i];
                 TensorMeta {
                     name: t.name.clone(),
-                    dtype: dtype_of(t),
+                    dtype: self.dtypes[i],
                     shape: t.shape.clone(),
                 }
             })
             .collect();
-        let path = dir.join(&shard.file_name);
-        let mut w = SafetensorsWriter::create(&path, shard.metadata.clone(), specs)?;
+        let path = self.dir.join(&shard.file_name);
+        self.current = Some(SafetensorsWriter::create(
+            &path,
+            shard.metadata.clone(),
+            specs,
+        )?);
+        self.shard = s;
+        Ok(())
+    }
+
+    /// Writes the next tensor of storage order (`t` must be it).
+    pub fn write(&mut self, t: &crate::checkpoint::TensorInfo, bytes: &[u8]) -> Result<()> {
+        if self.current.is_none() {
+            self.open_shard(t.shard)?;
+        }
+        if self.shard != t.shard {
+            let done = self
+                .current
+                .take()
+                .map(SafetensorsWriter::finish)
+                .transpose()?;
+            self.total += done.unwrap_or(0);
+            self.open_shard(t.shard)?;
+        }
+        if let Some(w) = self.current.as_mut() {
+            w.write(&t.name, bytes)?;
+        }
+        self.weight_map
+            .push((t.name.clone(), self.ck.shards[t.shard].file_name.clone()));
+        Ok(())
+    }
+
+    /// Finishes the last shard, writes the index and copies the non-weight files.
+    /// Returns the bytes of tensor data written.
+    pub fn finish(mut self) -> Result<u64> {
+        if let Some(w) = self.current.take() {
+            self.total += w.finish()?;
+        }
+        if self.weight_map.len() != self.ck.tensors.len() {
+            return Err(Error::Usage(format!(
+                "internal: {} of {} tensors written to `{}`",
+                self.weight_map.len(),
+                self.ck.tensors.len(),
+                self.dir.display()
+            )));
+        }
+        if self.ck.index.is_some() {
+            write_index(
+                &self.dir.join(INDEX_FILE),
+                self.ck.index_metadata.clone(),
+                self.total,
+                &self.weight_map,
+            )?;
+        }
+        copy_non_weight_files(self.ck, &self.dir)?;
+        Ok(self.total)
+    }
+}
+
+/// [`MirrorWriter`] fed sequentially: `produce` returns each tensor's bytes in storage order.
+pub fn write_mirror<'a>(
+    ck: &'a Checkpoint,
+    dir: &Path,
+    dtype_of: impl Fn(&crate::checkpoint::TensorInfo) -> Dtype,
+    mut produce: impl FnMut(&'a crate::checkpoint::TensorInfo) -> Result<std::borrow::Cow<'a, [u8]>>,
+) -> Result<u64> {
+    let mut w = MirrorWriter::new(ck, dir, dtype_of);
+    for shard in &ck.shards {
         for &i in &shard.tensors {
             let t = &ck.tensors[i];
-            produce(t, &mut |bytes| w.write(&t.name, bytes))?;
-            weight_map.push((t.name.clone(), shard.file_name.clone()));
+            let bytes = produce(t)?;
+            w.write(t, &bytes)?;
         }
-        total += w.finish()?;
     }
-    if ck.index.is_some() {
-        write_index(
-            &dir.join(INDEX_FILE),
-            ck.index_metadata.clone(),
-            total,
-            &weight_map,
-        )?;
+    w.finish()
+}
+
+/// A safetensors file whose tensor list is only known at the end: data is spilled
+/// to a temporary file as it comes, and the header + data are assembled by
+/// [`finish`](Self::finish) (one extra sequential copy of the data, memory bounded).
+pub struct DeferredSafetensorsWriter {
+    path: PathBuf,
+    spill_path: PathBuf,
+    spill: BufWriter<File>,
+    specs: Vec<TensorMeta>,
+}
+
+impl DeferredSafetensorsWriter {
+    pub fn create(path: &Path) -> Result<Self> {
+        let spill_path = path.with_extension("spill");
+        let f = File::create(&spill_path).at("create", &spill_path)?;
+        Ok(DeferredSafetensorsWriter {
+            path: path.to_path_buf(),
+            spill_path,
+            spill: BufWriter::with_capacity(4 << 20, f),
+            specs: Vec::new(),
+        })
     }
-    copy_non_weight_files(ck, dir)?;
-    Ok(total)
+
+    pub fn write(&mut self, name: &str, dtype: Dtype, shape: &[usize], bytes: &[u8]) -> Result<()> {
+        let want = tensor_bytes(dtype, shape);
+        if bytes.len() != want {
+            return Err(Error::Numeric {
+                tensor: name.to_string(),
+                reason: format!("{} bytes produced, {} expected", bytes.len(), want),
+            });
+        }
+        self.spill.write_all(bytes).at("write", &self.spill_path)?;
+        self.specs.push(TensorMeta {
+            name: name.to_string(),
+            dtype,
+            shape: shape.to_vec(),
+        });
+        Ok(())
+    }
+
+    pub fn finish(self, metadata: Option<HashMap<String, String>>) -> Result<u64> {
+        let DeferredSafetensorsWriter {
+            path,
+            spill_path,
+            spill,
+            specs,
+        } = self;
+        spill
+            .into_inner()
+            .map_err(|e| Error::io("write", &spill_path, e.into_error()))?;
+        let header = header_bytes(metadata, &specs)
+            .map_err(|e| Error::bad_safetensors(&path, format!("cannot build header: {e}")))?;
+        let mut out = BufWriter::with_capacity(4 << 20, File::create(&path).at("create", &path)?);
+        out.write_all(&(header.len() as u64).to_le_bytes())
+            .at("write", &path)?;
+        out.write_all(&header).at("write", &path)?;
+        let mut data = File::open(&spill_path).at("open", &spill_path)?;
+        let n = std::io::copy(&mut data, &mut out).at("write", &path)?;
+        let f = out
+            .into_inner()
+            .map_err(|e| Error::io("write", &path, e.into_error()))?;
+        f.sync_all().at("sync", &path)?;
+        std::fs::remove_file(&spill_path).at("remove", &spill_path)?;
+        Ok(n)
+    }
 }
 
 #[cfg(test)]

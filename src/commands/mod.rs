@@ -4,8 +4,14 @@
 use crate::cli::{Cli, Command, GlobalArgs, OutputFormat};
 use crate::progress::Reporter;
 
+pub mod budget;
+pub mod forward;
+pub mod init;
 pub mod inspect;
+pub mod merge;
 pub mod synth;
+pub mod train;
+pub mod verify;
 
 /// How a successful run ended: the verb worked, or a check it ran failed (exit 1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -45,6 +51,12 @@ pub fn run(cli: Cli) -> crate::Result<Outcome> {
     match cli.command {
         Command::Inspect(a) => inspect::run(&ctx, a),
         Command::Synth(a) => synth::run(&ctx, a),
+        Command::Budget(a) => budget::run(&ctx, a),
+        Command::Init(a) => init::run(&ctx, a),
+        Command::Verify(a) => verify::run(&ctx, a),
+        Command::Merge(a) => merge::run(&ctx, a),
+        Command::Forward(a) => forward::run(&ctx, a),
+        Command::Train(a) => train::run(&ctx, a),
     }
 }
 

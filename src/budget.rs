@@ -1,0 +1,507 @@
+//! Parameter budgets: how many parameters GSE experts (and an optional action head)
+//! add to a model, counted from shapes alone.
+//!
+//! A target is a linear weight `W0` of shape `[m, n]` = `[out, in]` (see
+//! [`crate::plan`]). Its total rank `r` is split by an [`ExpertLayout`] into `G`
+//! generalized experts of rank `r_g` and `E` specialized experts of rank `d`, with
+//! `r = G·r_g + E·d` and `r_g = d = r / (G + E)`. Each expert of rank `q` holds
+//! `B [m, q]` and `A [q, n]`, so one target spends
+//!
+//! - adapter: `G·r_g·(m+n) + E·d·(m+n) = r·(m+n)`,
+//! - router `W_z [E, n]`: `E·n` (no bias; none when `E = 0`).
+//!
+//! The OpenVLA-OFT MLP action head on the language model's hidden size `H`
+//! (`h = 2H`, two residual blocks, action dimension `a`) is
+//! `LayerNorm(H) → Linear(H, h) → ReLU → 2 × [LayerNorm(h) → Linear(h, h) → ReLU → +res]
+//! → LayerNorm(h) → Linear(h, a)`, i.e. `2H + (H·h + h) + 2·(h² + 3h) + 2h + (h·a + a)`
+//! parameters (see [`OftActionHead::params`]).
+//!
+//! Trainable = GSE (adapter + router) + action head; frozen = every parameter of the
+//! base model (the adjusted backbone `W̃0` has the shapes of `W0`); total = frozen +
+//! trainable. A [`Budget`] is a plain value computed from the base model's parameter
+//! count and a resolved [`Plan`]; it never looks at tensor data.
+
+use std::ops::Range;
+
+use crate::error::{Error, Result};
+use crate::plan::Plan;
+
+/// How one target's rank `r` is split into experts: `G` generalized experts of rank
+/// `r_g` (always on) and `E` specialized experts of rank `d` (routed, top-`k`), with
+/// `r = G·r_g + E·d`.
+///
+/// gse uses the even split `r_g = d = r / (G + E)` (the paper: `r = 16`, 8 experts,
+/// `G = 1` → rank 2 each, `E = 7`, `k = 2`), so `r` must be a positive multiple of
+/// `G + E`. Components are numbered from the top of the spectrum: generalized expert
+/// `j` owns singular components `j·r_g .. (j+1)·r_g`, specialized expert `i` owns
+/// `G·r_g + i·d .. G·r_g + (i+1)·d` (0-based, half-open).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct ExpertLayout {
+    /// Total rank per target, `G·r_g + E·d`.
+    pub rank: usize,
+    /// `G + E`.
+    pub num_experts: usize,
+    /// `G`.
+    pub num_generalized: usize,
+    /// `E`.
+    pub num_specialized: usize,
+    /// `r_g`.
+    pub generalized_rank: usize,
+    /// `d`.
+    pub specialized_rank: usize,
+    /// Specialized experts routed per token, `1 ≤ k ≤ E` (`0` when `E = 0`).
+    pub top_k: usize,
+}
+
+impl ExpertLayout {
+    /// Splits `rank` over `experts` experts of which `generalized` are generalized.
+    ///
+    /// Errors ([`Error::Usage`], exit 2) unless `experts ≥ 1`, `generalized ≤ experts`,
+    /// `rank` is a positive multiple of `experts`, and `1 ≤ top_k ≤ E` (with no
+    /// specialized experts there is nothing to route and `top_k` must be 0).
+    pub fn new(rank: usize, experts: usize, generalized: usize, top_k: usize) -> Result<Self> {
+        if experts == 0 {
+            return Err(Error::Usage("`--experts` must be at least 1".into()));
+        }
+        if generalized > experts {
+            return Err(Error::Usage(format!(
+                "`--generalized` {generalized} exceeds `--experts` {experts}"
+            )));
+        }
+        if rank == 0 || rank % experts != 0 {
+            let below = rank / experts * experts;
+            let above = below + experts;
+            let such_as = if below == 0 {
+                above.to_string()
+            } else {
+                format!("{below} or {above}")
+            };
+            return Err(Error::Usage(format!(
+                "`--rank` {rank} cannot be split evenly over {experts} experts \
+                 (r = G·r_g + E·d with r_g = d = r / (G + E)); use a multiple of {experts} such as {such_as}"
+            )));
+        }
+        let specialized = experts - generalized;
+        if specialized == 0 && top_k != 0 {
+            return Err(Error::Usage(format!(
+                "`--top-k` {top_k} routes specialized experts, but all {experts} experts are generalized; pass `--top-k 0`"
+            )));
+        }
+        if specialized > 0 && (top_k == 0 || top_k > specialized) {
+            return Err(Error::Usage(format!(
+                "`--top-k` {top_k} must be between 1 and the {specialized} specialized experts \
+                 (`--experts` {experts} − `--generalized` {generalized})"
+            )));
+        }
+        let per_expert = rank / experts;
+        Ok(ExpertLayout {
+            rank,
+            num_experts: experts,
+            num_generalized: generalized,
+            num_specialized: specialized,
+            generalized_rank: per_expert,
+            specialized_rank: per_expert,
+            top_k,
+        })
+    }
+
+    /// Adapter parameters of one target `[m, n]`: `r·(m+n)`.
+    pub fn adapter_params(&self, shape: [usize; 2]) -> u64 {
+        self.rank as u64 * (shape[0] as u64 + shape[1] as u64)
+    }
+
+    /// Router parameters of one target `[m, n]`: `E·n`.
+    pub fn router_params(&self, shape: [usize; 2]) -> u64 {
+        self.num_specialized as u64 * shape[1] as u64
+    }
+
+    /// Singular components (0-based, half-open) of generalized expert `j < G`.
+    pub fn generalized_components(&self, j: usize) -> Range<usize> {
+        assert!(
+            j < self.num_generalized,
+            "generalized expert {j} out of range"
+        );
+        j * self.generalized_rank..(j + 1) * self.generalized_rank
+    }
+
+    /// Singular components (0-based, half-open) of specialized expert `i < E`.
+    pub fn specialized_components(&self, i: usize) -> Range<usize> {
+        assert!(
+            i < self.num_specialized,
+            "specialized expert {i} out of range"
+        );
+        let start = self.num_generalized * self.generalized_rank + i * self.specialized_rank;
+        start..start + self.specialized_rank
+    }
+}
+
+/// The OpenVLA-OFT MLP action head: hidden size `H` of the language model,
+/// `h = 2H`, two residual blocks, action dimension `a`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct OftActionHead {
+    /// `H`.
+    pub hidden_size: usize,
+    /// `a`.
+    pub action_dim: usize,
+}
+
+impl OftActionHead {
+    /// Residual blocks of the head.
+    pub const BLOCKS: u64 = 2;
+
+    /// `h = 2H`.
+    pub fn head_hidden(&self) -> usize {
+        2 * self.hidden_size
+    }
+
+    /// `2H + (H·h + h) + 2·(h² + 3h) + 2h + (h·a + a)`: input LayerNorm, input Linear,
+    /// two blocks of LayerNorm + Linear(h, h), output LayerNorm, output Linear.
+    pub fn params(&self) -> u64 {
+        let hh = self.hidden_size as u64;
+        let h = self.head_hidden() as u64;
+        let a = self.action_dim as u64;
+        2 * hh + (hh * h + h) + Self::BLOCKS * (h * h + 3 * h) + 2 * h + (h * a + a)
+    }
+}
+
+/// The targets of one module kind and shape.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct KindRow {
+    /// Module kind ([`crate::plan::Target::kind`]), e.g. `text.mlp.down_proj`.
+    pub kind: String,
+    /// `[m, n]` = `[out, in]`.
+    pub shape: [usize; 2],
+    /// Number of targets of this kind and shape.
+    pub targets: u64,
+    /// `targets · r·(m+n)`.
+    pub adapter_params: u64,
+    /// `targets · E·n`.
+    pub router_params: u64,
+    /// `adapter_params + router_params`.
+    pub gse_params: u64,
+    /// `targets · G`.
+    pub generalized_experts: u64,
+    /// `targets · E`.
+    pub specialized_experts: u64,
+}
+
+/// The LoRA rank that spends the GSE parameter count on the same targets.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ComparableLora {
+    /// `gse_params / Σ(m+n)`, unrounded.
+    pub exact: f64,
+    /// `exact` rounded to the nearest integer (halves up).
+    pub rank: u64,
+    /// `rank · Σ(m+n)`: what LoRA at that rank spends.
+    pub params: u64,
+}
+
+/// A model's parameter budget under a GSE layout (and an optional action head).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Budget {
+    pub layout: ExpertLayout,
+    pub action_head: Option<OftActionHead>,
+    /// Every parameter of the base model.
+    pub base_params: u64,
+    pub targets: u64,
+    /// Linear weights the default rule would take but `min(m, n) < r` excludes.
+    pub skipped: u64,
+    /// `targets · G`.
+    pub generalized_experts: u64,
+    /// `targets · E`.
+    pub specialized_experts: u64,
+    /// `Σ r·(m+n)`.
+    pub adapter_params: u64,
+    /// `Σ E·n`.
+    pub router_params: u64,
+    /// `adapter_params + router_params`.
+    pub gse_params: u64,
+    /// 0 without a head.
+    pub action_head_params: u64,
+    /// `gse_params + action_head_params`.
+    pub trainable_params: u64,
+    /// `base_params`.
+    pub frozen_params: u64,
+    /// `frozen_params + trainable_params`.
+    pub total_params: u64,
+    /// `Σ (m+n)` over the targets: LoRA's parameters per unit of rank.
+    pub lora_params_per_rank: u64,
+    /// Sorted by kind, then shape.
+    pub by_kind: Vec<KindRow>,
+}
+
+impl Budget {
+    /// Counts the budget of `plan`'s targets on a base model of `base_params`.
+    pub fn new(
+        base_params: u64,
+        plan: &Plan,
+        layout: ExpertLayout,
+        action_head: Option<OftActionHead>,
+    ) -> Budget {
+        let mut by_kind: Vec<KindRow> = Vec::new();
+        let mut lora_params_per_rank = 0u64;
+        for t in &plan.targets {
+            lora_params_per_rank += t.shape[0] as u64 + t.shape[1] as u64;
+            let adapter = layout.adapter_params(t.shape);
+            let router = layout.router_params(t.shape);
+            let row = match by_kind
+                .iter_mut()
+                .find(|r| r.kind == t.kind && r.shape == t.shape)
+            {
+                Some(r) => r,
+                None => {
+                    by_kind.push(KindRow {
+                        kind: t.kind.clone(),
+                        shape: t.shape,
+                        targets: 0,
+                        adapter_params: 0,
+                        router_params: 0,
+                        gse_params: 0,
+                        generalized_experts: 0,
+                        specialized_experts: 0,
+                    });
+                    by_kind.last_mut().expect("just pushed")
+                }
+            };
+            row.targets += 1;
+            row.adapter_params += adapter;
+            row.router_params += router;
+            row.gse_params += adapter + router;
+            row.generalized_experts += layout.num_generalized as u64;
+            row.specialized_experts += layout.num_specialized as u64;
+        }
+        by_kind.sort_by(|a, b| (&a.kind, a.shape).cmp(&(&b.kind, b.shape)));
+        let sum = |f: fn(&KindRow) -> u64| by_kind.iter().map(f).sum::<u64>();
+        let adapter_params = sum(|r| r.adapter_params);
+        let router_params = sum(|r| r.router_params);
+        let gse_params = adapter_params + router_params;
+        let action_head_params = action_head.map_or(0, |h| h.params());
+        let trainable_params = gse_params + action_head_params;
+        Budget {
+            layout,
+            action_head,
+            base_params,
+            targets: plan.targets.len() as u64,
+            skipped: plan.skipped.len() as u64,
+            generalized_experts: sum(|r| r.generalized_experts),
+            specialized_experts: sum(|r| r.specialized_experts),
+            adapter_params,
+            router_params,
+            gse_params,
+            action_head_params,
+            trainable_params,
+            frozen_params: base_params,
+            total_params: base_params + trainable_params,
+            lora_params_per_rank,
+            by_kind,
+        }
+    }
+
+    /// `100 · trainable / total` (0 for an empty model).
+    pub fn trainable_percent(&self) -> f64 {
+        if self.total_params == 0 {
+            return 0.0;
+        }
+        100.0 * self.trainable_params as f64 / self.total_params as f64
+    }
+
+    /// The LoRA rank with the same parameter count on the same targets (none without
+    /// targets).
+    pub fn comparable_lora(&self) -> Option<ComparableLora> {
+        let per_rank = self.lora_params_per_rank;
+        if per_rank == 0 {
+            return None;
+        }
+        // Nearest integer, halves up, in exact integer arithmetic.
+        let rank = (2 * self.gse_params + per_rank) / (2 * per_rank);
+        Some(ComparableLora {
+            exact: self.gse_params as f64 / per_rank as f64,
+            rank,
+            params: rank * per_rank,
+        })
+    }
+
+    /// Whether the trainable share is over `max_percent` (the CI gate).
+    pub fn exceeds(&self, max_percent: f64) -> bool {
+        self.trainable_percent() > max_percent
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::plan::{Target, TargetRule, TensorMeta};
+
+    #[test]
+    fn paper_split() {
+        let l = ExpertLayout::new(16, 8, 1, 2).unwrap();
+        assert_eq!(
+            (
+                l.num_generalized,
+                l.num_specialized,
+                l.generalized_rank,
+                l.specialized_rank
+            ),
+            (1, 7, 2, 2)
+        );
+        assert_eq!(l.generalized_components(0), 0..2);
+        assert_eq!(l.specialized_components(0), 2..4);
+        assert_eq!(l.specialized_components(6), 14..16);
+        // r(m+n) and E·n on a [10, 3] weight: 16·13 and 7·3.
+        assert_eq!(l.adapter_params([10, 3]), 208);
+        assert_eq!(l.router_params([10, 3]), 21);
+    }
+
+    #[test]
+    fn ablation_splits() {
+        // w/o generalized: 8 specialized of rank 2.
+        let l = ExpertLayout::new(16, 8, 0, 2).unwrap();
+        assert_eq!((l.num_specialized, l.specialized_rank), (8, 2));
+        assert_eq!(l.specialized_components(0), 0..2);
+        // w/o specialized: 8 generalized, nothing routed, no router.
+        let l = ExpertLayout::new(16, 8, 8, 0).unwrap();
+        assert_eq!(l.router_params([10, 3]), 0);
+        assert_eq!(l.generalized_components(7), 14..16);
+        // 2 generalized + 2 specialized of rank 4.
+        let l = ExpertLayout::new(16, 4, 2, 1).unwrap();
+        assert_eq!(l.generalized_components(1), 4..8);
+        assert_eq!(l.specialized_components(1), 12..16);
+    }
+
+    #[test]
+    fn invalid_splits_are_usage_errors() {
+        for (r, e, g, k) in [
+            (16, 0, 0, 0), // no experts
+            (16, 8, 9, 2), // more generalized than experts
+            (15, 8, 1, 2), // 15 not a multiple of 8
+            (4, 8, 1, 2),  // rank below one per expert
+            (0, 8, 1, 2),  // zero rank
+            (16, 8, 1, 0), // nothing routed
+            (16, 8, 1, 8), // top-k above E = 7
+            (16, 8, 8, 2), // top-k with no specialized experts
+        ] {
+            let err = ExpertLayout::new(r, e, g, k).unwrap_err();
+            assert!(matches!(err, Error::Usage(_)), "{r} {e} {g} {k}: {err}");
+        }
+        let msg = ExpertLayout::new(15, 8, 1, 2).unwrap_err().to_string();
+        assert!(
+            msg.contains("`--rank` 15") && msg.contains("8 or 16"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn oft_head_by_layers() {
+        // H = 1, h = 2, a = 1, layer by layer: LayerNorm(1) 2; Linear(1, 2) 2 + 2;
+        // 2 × [LayerNorm(2) 4 + Linear(2, 2) 6]; LayerNorm(2) 4; Linear(2, 1) 2 + 1.
+        let head = OftActionHead {
+            hidden_size: 1,
+            action_dim: 1,
+        };
+        assert_eq!(head.params(), 2 + 4 + 2 * 10 + 4 + 3);
+    }
+
+    fn target(kind: &str, shape: [usize; 2]) -> Target {
+        Target {
+            name: format!("{kind}.weight"),
+            module: kind.to_string(),
+            shape,
+            dtype: crate::dtype::FloatDtype::Bf16,
+            kind: kind.to_string(),
+            pattern: kind.to_string(),
+        }
+    }
+
+    #[test]
+    fn budget_sums_and_lora_rank() {
+        let plan = Plan {
+            targets: vec![
+                target("b", [32, 16]),
+                target("a", [16, 64]),
+                target("b", [32, 16]),
+            ],
+            skipped: vec![],
+        };
+        let l = ExpertLayout::new(16, 8, 1, 2).unwrap();
+        let b = Budget::new(1000, &plan, l, None);
+        // a: 16·80 = 1280 adapter, 7·64 = 448 router; b ×2: 2·16·48 = 1536, 2·7·16 = 224.
+        assert_eq!(b.by_kind.len(), 2);
+        assert_eq!(b.by_kind[0].kind, "a");
+        assert_eq!(
+            (b.by_kind[1].targets, b.by_kind[1].adapter_params),
+            (2, 1536)
+        );
+        assert_eq!(b.adapter_params, 2816);
+        assert_eq!(b.router_params, 672);
+        assert_eq!(b.gse_params, 3488);
+        assert_eq!((b.generalized_experts, b.specialized_experts), (3, 21));
+        assert_eq!(b.total_params, 4488);
+        // Σ(m+n) = 80 + 48 + 48 = 176; 3488 / 176 = 19.818… → 20.
+        let c = b.comparable_lora().unwrap();
+        assert_eq!((c.rank, c.params), (20, 3520));
+        assert!((c.exact - 3488.0 / 176.0).abs() < 1e-12);
+        assert!(b.exceeds(77.0) && !b.exceeds(78.0)); // 3488/4488 = 77.7…%
+    }
+
+    #[test]
+    fn lora_rank_rounds_to_nearest_halves_up() {
+        let one = |shape| Plan {
+            targets: vec![target("x", shape)],
+            skipped: vec![],
+        };
+        // [1, 1], r = 2 as 1 G + 1 E: adapter 2·2 = 4, router 1·1 = 1; 5 / 2 = 2.5 → 3.
+        let b = Budget::new(
+            1,
+            &one([1, 1]),
+            ExpertLayout::new(2, 2, 1, 1).unwrap(),
+            None,
+        );
+        let c = b.comparable_lora().unwrap();
+        assert_eq!((b.gse_params, c.rank, c.params), (5, 3, 6));
+        // [2, 3], r = 3 as 1 G + 2 E: adapter 3·5 = 15, router 2·3 = 6; 21 / 5 = 4.2 → 4.
+        let b = Budget::new(
+            6,
+            &one([2, 3]),
+            ExpertLayout::new(3, 3, 1, 1).unwrap(),
+            None,
+        );
+        assert_eq!(b.comparable_lora().unwrap().rank, 4);
+        // [2, 3], r = 4 as 1 G + 3 E: adapter 20, router 9; 29 / 5 = 5.8 → 6.
+        let b = Budget::new(
+            6,
+            &one([2, 3]),
+            ExpertLayout::new(4, 4, 1, 1).unwrap(),
+            None,
+        );
+        assert_eq!(b.comparable_lora().unwrap().rank, 6);
+        let l = ExpertLayout::new(2, 2, 1, 1).unwrap();
+        assert!(Budget::new(6, &Plan::default(), l, None)
+            .comparable_lora()
+            .is_none());
+    }
+
+    #[test]
+    fn plan_skips_are_counted() {
+        let metas = [
+            TensorMeta {
+                name: "a.weight".into(),
+                dtype: safetensors::Dtype::F32,
+                shape: vec![32, 32],
+            },
+            TensorMeta {
+                name: "b.weight".into(),
+                dtype: safetensors::Dtype::F32,
+                shape: vec![8, 32],
+            },
+        ];
+        let rule = TargetRule {
+            rank: 16,
+            ..Default::default()
+        };
+        let plan = Plan::resolve(&metas, &rule).unwrap();
+        let b = Budget::new(1280, &plan, ExpertLayout::new(16, 8, 1, 2).unwrap(), None);
+        assert_eq!((b.targets, b.skipped), (1, 1));
+        // 16·64 + 7·32.
+        assert_eq!(b.gse_params, 1024 + 224);
+    }
+}

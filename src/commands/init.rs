@@ -1,0 +1,192 @@
+//! `gse init`: resolve the flags into an adapter config and a target plan, run the
+//! streaming initialization into a staging directory, commit it, report.
+
+use serde_json::json;
+
+use super::{human_bytes, print_json, Context, Outcome};
+use crate::adapter::{AdapterConfig, Convention, Init, SpecializedScaling, SvdSettings};
+use crate::budget::ExpertLayout;
+use crate::checkpoint::Checkpoint;
+use crate::cli::{
+    AblationArg, AdapterDtypeArg, BaseDtypeArg, ConventionArg, InitArgs, ScalingArg, SvdArg,
+};
+use crate::dtype::FloatDtype;
+use crate::error::Error;
+use crate::init::{svd_options, InitSettings};
+use crate::plan::{Plan, TargetRule};
+use crate::svd::SvdMethod;
+use crate::writer::Staging;
+
+/// The public PyTorch code's constants (gse-math.md, convention `reference`).
+const REFERENCE_RHO: f64 = 10.0;
+const REFERENCE_ETA: f64 = 1.0;
+const REFERENCE_INIT_COF: f64 = 1.0;
+
+pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
+    let ck = Checkpoint::open(&args.model.model, args.model.revision.as_deref())?;
+    let generalized = match args.ablation {
+        Some(AblationArg::NoGeneralized) => 0,
+        Some(AblationArg::NoSpecialized) => args.experts.experts,
+        _ => args.experts.generalized,
+    };
+    let top_k = if generalized == args.experts.experts {
+        0
+    } else {
+        args.experts.top_k
+    };
+    let layout = ExpertLayout::new(args.targets.rank, args.experts.experts, generalized, top_k)?;
+    let plan = Plan::resolve(&ck.metas(), &TargetRule::from(&args.targets))?;
+    if plan.targets.is_empty() {
+        return Err(Error::Usage(format!(
+            "no target weights in `{}` (rank {}, {} linear weights skipped)",
+            args.model.model,
+            args.targets.rank,
+            plan.skipped.len()
+        )));
+    }
+    let config_json = ck.config()?;
+    let initializer_range = config_json
+        .as_ref()
+        .and_then(|c| crate::qwen3vl::initializer_range(c));
+    let router_std = args.router_std.or(initializer_range).unwrap_or(0.02);
+    if !(router_std.is_finite() && router_std >= 0.0) {
+        return Err(Error::Usage(format!(
+            "`--router-std` {router_std} must be a finite non-negative number"
+        )));
+    }
+    for (flag, v) in [
+        ("--s-g", args.s_g),
+        ("--s-base", args.s_base),
+        ("--svd-tol", args.svd_tol),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(Error::Usage(format!(
+                "`{flag}` {v} must be a positive number"
+            )));
+        }
+    }
+    let convention = match args.convention {
+        ConventionArg::Paper => Convention::Paper,
+        ConventionArg::Reference => Convention::Reference,
+    };
+    let specialized_scaling = match (
+        convention,
+        args.specialized_scaling,
+        args.gradient_scale_balancing,
+    ) {
+        (Convention::Paper, ScalingArg::TraceInverse, _) => SpecializedScaling::TraceInverse,
+        (Convention::Paper, ScalingArg::Constant, _) => SpecializedScaling::Constant,
+        (Convention::Reference, _, true) => SpecializedScaling::TraceInverse,
+        (Convention::Reference, _, false) => SpecializedScaling::Sqrt3EtaNOverR,
+    };
+    let method = match args.svd {
+        SvdArg::Truncated => SvdMethod::Truncated,
+        SvdArg::Exact => SvdMethod::Exact,
+    };
+    let svd = svd_options(method, args.svd_tol);
+    let reference = convention == Convention::Reference;
+    let config = AdapterConfig {
+        format: crate::adapter::FORMAT.into(),
+        format_version: crate::adapter::FORMAT_VERSION,
+        gse_version: env!("CARGO_PKG_VERSION").into(),
+        convention,
+        init: if args.ablation == Some(AblationArg::NoSvd) {
+            Init::NoSvd
+        } else {
+            Init::Svd
+        },
+        rank: layout.rank,
+        num_experts: layout.num_experts,
+        num_generalized_experts: layout.num_generalized,
+        num_specialized_experts: layout.num_specialized,
+        generalized_rank: layout.generalized_rank,
+        specialized_rank: layout.specialized_rank,
+        top_k: layout.top_k,
+        s_g: args.s_g,
+        s_base: args.s_base,
+        specialized_scaling,
+        router_std,
+        router_init: if reference {
+            "uniform(-1/sqrt(n), 1/sqrt(n))".into()
+        } else {
+            "normal(0, router_std)".into()
+        },
+        adapter_dtype: match args.adapter_dtype {
+            AdapterDtypeArg::F32 => FloatDtype::F32,
+            AdapterDtypeArg::Bf16 => FloatDtype::Bf16,
+        },
+        base_dtype: match args.base_dtype {
+            BaseDtypeArg::Same => "same".into(),
+            BaseDtypeArg::F32 => "f32".into(),
+        },
+        svd: SvdSettings {
+            method: match method {
+                SvdMethod::Truncated => "truncated".into(),
+                SvdMethod::Exact => "exact".into(),
+            },
+            tol: svd.tol,
+            max_passes: svd.max_passes,
+        },
+        seed: ctx.seed,
+        base_model: args.model.model.clone(),
+        target_modules: Vec::new(),
+        rho: reference.then_some(REFERENCE_RHO),
+        eta: reference.then_some(REFERENCE_ETA),
+        init_cof: reference.then_some(REFERENCE_INIT_COF),
+        at_init: true,
+    };
+    let mut settings = InitSettings {
+        config,
+        svd,
+        base_dtype: (args.base_dtype == BaseDtypeArg::F32).then_some(FloatDtype::F32),
+    };
+    let input_path = ck.display_path();
+    let staging = Staging::new(&args.out, &[&input_path, &ck.dir], args.force)?;
+    ctx.reporter.debug(&format!(
+        "init: {} targets, {} threads, staging in `{}`",
+        plan.targets.len(),
+        ctx.threads,
+        staging.path().display()
+    ));
+    let summary = crate::init::run(
+        &ck,
+        &plan,
+        &mut settings,
+        staging.path(),
+        ctx.threads,
+        &ctx.reporter,
+    )?;
+    let out = staging.commit()?;
+    if ctx.json {
+        print_json(&json!({
+            "schema": 1,
+            "out": out,
+            "convention": settings.config.convention,
+            "summary": summary,
+        }));
+    } else {
+        let st = &summary.stage_seconds;
+        ctx.reporter.info(&format!(
+            "initialized {} targets ({} skipped) into `{}` in {:.1} s: read {}, wrote {}",
+            summary.targets,
+            summary.skipped,
+            out.display(),
+            summary.wall_seconds,
+            human_bytes(summary.bytes_read),
+            human_bytes(summary.bytes_written),
+        ));
+        ctx.reporter.info(&format!(
+            "worst SVD certificate residual {:.2e} (`{}`), {} target(s) above --svd-tol {:.0e}; worker seconds: decode {:.1}, svd {:.1}, factors {:.1}, backbone {:.1}; write {:.1}",
+            summary.worst_residual,
+            summary.worst_residual_tensor,
+            summary.not_converged,
+            settings.svd.tol,
+            st.decode,
+            st.svd,
+            st.factors,
+            st.backbone,
+            st.write
+        ));
+    }
+    Ok(Outcome::Ok)
+}

@@ -1,0 +1,617 @@
+//! GSE initialization of one target, and the streaming run over a checkpoint.
+//!
+//! Shapes: W0 is `[m, n]` (out × in), row-major as stored. Thin SVD
+//! `W0 = U Σ Vᵀ` truncated to the top r = G·r_g + E·d triplets (certified, see
+//! `crate::svd`). Expert e covers a slice of the spectrum (generalized first, then
+//! specialized) and stores `B_e [m, rank_e]`, `A_e [rank_e, n]` with scale `s_e`:
+//!
+//! - convention `paper`: `B = √(1/s)·U Σ^{1/2}`, `A = √(1/s)·Σ^{1/2} Vᵀ`, so
+//!   `s·B·A = U Σ Vᵀ` of the slice; `s_g` given; specialized `s_i = s_base·C/Tr(Σ_i)`
+//!   with `C = (1/E)Σ_j Tr(Σ_j)` (trace-inverse) or `s_base` (constant); residual
+//!   `W_res = (1/G)Σ_j s_g B_j A_j + (1/E)Σ_i s_i B_i A_i`.
+//! - convention `reference` (the public PyTorch code): `s_e = √(3ηn/r_e)`,
+//!   `B = U·diag(√(σ/(sρ)))`, `A = diag(√(σ/(sρ)))·Vᵀ`, so `s·B·A = UΣVᵀ/ρ`;
+//!   residual `W_res = init_cof·Σ_e s_e B_e A_e`.
+//!
+//! `W̃0 = W0 − W_res` is computed in f64 **from the factors as stored** (after their
+//! rounding to the adapter dtype) and rounded once to the base dtype, so the stored
+//! backbone plus the stored experts reproduce W0 in expectation up to that one
+//! rounding. Every random draw (SVD start, router) is seeded by `--seed` and the
+//! tensor name.
+
+use std::time::Instant;
+
+use faer::{Accum, Mat, MatMut, MatRef, Par};
+use safetensors::Dtype;
+use serde::Serialize;
+
+use crate::adapter::{AdapterConfig, Convention, Init, Keys, SpecializedScaling};
+use crate::dtype::FloatDtype;
+use crate::error::{Error, Result};
+use crate::plan::Target;
+use crate::rng::Rng;
+use crate::svd::{SvdMethod, SvdOptions};
+
+/// One tensor for `adapter_model.safetensors`.
+pub struct OutTensor {
+    pub name: String,
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    pub bytes: Vec<u8>,
+}
+
+/// Time spent per stage on one target (seconds of one worker).
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct Timing {
+    pub decode: f64,
+    pub svd: f64,
+    pub factors: f64,
+    pub backbone: f64,
+}
+
+/// What `init_report.json` says about one target.
+#[derive(Clone, Debug, Serialize)]
+pub struct TargetReport {
+    pub name: String,
+    pub shape: [usize; 2],
+    pub kind: String,
+    pub singular_values: Vec<f64>,
+    pub residuals: Vec<f64>,
+    pub max_residual: f64,
+    pub passes: usize,
+    pub converged: bool,
+    pub scaling: Vec<f64>,
+    pub skipped: Option<String>,
+    pub seconds: Timing,
+}
+
+/// The result of one target: its adapter tensors, W̃0 bytes, and report.
+pub struct TargetOutcome {
+    pub adapter: Vec<OutTensor>,
+    /// W̃0 in the base dtype; `None` when skipped (W0 is then kept as it is).
+    pub base: Option<Vec<u8>>,
+    pub report: TargetReport,
+}
+
+/// Settings of a run that the per-target computation needs.
+#[derive(Clone, Debug)]
+pub struct InitSettings {
+    pub config: AdapterConfig,
+    pub svd: SvdOptions,
+    /// `None`: W̃0 keeps each target's input dtype.
+    pub base_dtype: Option<FloatDtype>,
+}
+
+impl InitSettings {
+    pub fn base_dtype_of(&self, input: FloatDtype) -> FloatDtype {
+        self.base_dtype.unwrap_or(input)
+    }
+}
+
+/// Scales of all experts (generalized, then specialized) from the kept singular values.
+/// Returns an error message when a trace-inverse scale would divide by a zero trace.
+pub fn scales(
+    cfg: &AdapterConfig,
+    sigma: &[f64],
+    n: usize,
+    noise_floor: f64,
+) -> std::result::Result<Vec<f64>, String> {
+    let (g, e) = (cfg.num_generalized_experts, cfg.num_specialized_experts);
+    let (rg, d) = (cfg.generalized_rank, cfg.specialized_rank);
+    let traces: Vec<f64> = (0..e)
+        .map(|i| sigma[g * rg + i * d..g * rg + (i + 1) * d].iter().sum())
+        .collect();
+    let trace_inverse = |out: &mut Vec<f64>| -> std::result::Result<(), String> {
+        let c = traces.iter().sum::<f64>() / e as f64;
+        for (i, t) in traces.iter().enumerate() {
+            if *t <= noise_floor {
+                return Err(format!(
+                    "rank-deficient: Tr(Σ_{}) = {t:.3e} is at the noise floor {noise_floor:.3e}, so the trace-inverse scale is undefined",
+                    i + 1
+                ));
+            }
+            out.push(cfg.s_base * c / t);
+        }
+        Ok(())
+    };
+    let mut s = Vec::with_capacity(g + e);
+    match cfg.convention {
+        Convention::Paper => {
+            s.extend(std::iter::repeat_n(cfg.s_g, g));
+            match cfg.specialized_scaling {
+                SpecializedScaling::TraceInverse if cfg.init == Init::Svd => trace_inverse(&mut s)?,
+                _ => s.extend(std::iter::repeat_n(cfg.s_base, e)),
+            }
+        }
+        Convention::Reference => {
+            let eta = cfg.eta.unwrap_or(1.0);
+            s.extend(std::iter::repeat_n(
+                (3.0 * eta * n as f64 / rg as f64).sqrt(),
+                g,
+            ));
+            match cfg.specialized_scaling {
+                SpecializedScaling::TraceInverse => trace_inverse(&mut s)?,
+                _ => s.extend(std::iter::repeat_n(
+                    (3.0 * eta * n as f64 / d as f64).sqrt(),
+                    e,
+                )),
+            }
+        }
+    }
+    Ok(s)
+}
+
+/// Weight of expert e in the residual `W_res` (and in the expected equivalent weight).
+pub fn residual_weight(cfg: &AdapterConfig, e: usize) -> f64 {
+    let (g, ne) = (cfg.num_generalized_experts, cfg.num_specialized_experts);
+    match cfg.convention {
+        Convention::Paper => {
+            if e < g {
+                1.0 / g as f64
+            } else {
+                1.0 / ne as f64
+            }
+        }
+        Convention::Reference => cfg.init_cof.unwrap_or(1.0),
+    }
+}
+
+/// (first component, rank) of expert e's spectrum slice.
+pub fn slice_of(cfg: &AdapterConfig, e: usize) -> (usize, usize) {
+    let (g, rg, d) = (
+        cfg.num_generalized_experts,
+        cfg.generalized_rank,
+        cfg.specialized_rank,
+    );
+    if e < g {
+        (e * rg, rg)
+    } else {
+        (g * rg + (e - g) * d, d)
+    }
+}
+
+/// Initializes one target from its decoded weight `w0` (`[m, n]` row-major f32).
+pub fn init_target(
+    set: &InitSettings,
+    t: &Target,
+    w0: &[f32],
+    decode_s: f64,
+) -> Result<TargetOutcome> {
+    let cfg = &set.config;
+    let (m, n) = (t.shape[0], t.shape[1]);
+    let (g, e) = (cfg.num_generalized_experts, cfg.num_specialized_experts);
+    let experts = g + e;
+    let adt = cfg.adapter_dtype;
+    let mut timing = Timing {
+        decode: decode_s,
+        ..Default::default()
+    };
+    let seed = cfg.seed;
+
+    // 1. Truncated SVD (skipped by the no-SVD ablation).
+    let t0 = Instant::now();
+    let (sigma, u, v, residuals, passes, converged) = if cfg.init == Init::Svd {
+        let mut opts = set.svd.clone();
+        opts.rank = cfg.rank;
+        opts.seed = Rng::for_tensor(seed, &t.name, "svd").next_u64();
+        let w = MatRef::from_row_major_slice(w0, m, n);
+        let svd = crate::svd::svd(w, &opts).map_err(|e| Error::Svd {
+            tensor: t.name.clone(),
+            reason: e.to_string(),
+        })?;
+        (
+            svd.s,
+            svd.u,
+            svd.v,
+            svd.residuals,
+            svd.passes,
+            svd.converged,
+        )
+    } else {
+        (
+            vec![0.0; cfg.rank],
+            Mat::zeros(m, cfg.rank),
+            Mat::zeros(n, cfg.rank),
+            vec![0.0; cfg.rank],
+            0,
+            true,
+        )
+    };
+    timing.svd = t0.elapsed().as_secs_f64();
+
+    let t1 = Instant::now();
+    let noise_floor = (m.max(n) as f64)
+        * f64::from(f32::EPSILON)
+        * sigma.first().copied().unwrap_or(0.0)
+        * cfg.specialized_rank as f64;
+    let mut report = TargetReport {
+        name: t.name.clone(),
+        shape: t.shape,
+        kind: t.kind.clone(),
+        singular_values: sigma.clone(),
+        max_residual: residuals.iter().cloned().fold(0.0, f64::max),
+        residuals,
+        passes,
+        converged,
+        scaling: Vec::new(),
+        skipped: None,
+        seconds: timing,
+    };
+    let s = match scales(cfg, &sigma, n, noise_floor) {
+        Ok(s) => s,
+        Err(reason) => {
+            report.skipped = Some(reason);
+            report.seconds.factors = t1.elapsed().as_secs_f64();
+            return Ok(TargetOutcome {
+                adapter: Vec::new(),
+                base: None,
+                report,
+            });
+        }
+    };
+    report.scaling = s.clone();
+
+    // 2. Factors in f64, rounded once to the adapter dtype. Stored layout: A_e
+    //    [rank, n] row-major, B_e [m, rank] row-major.
+    let rho = cfg.rho.unwrap_or(1.0);
+    let mut a_all: Vec<Vec<f32>> = Vec::with_capacity(experts);
+    let mut b_all: Vec<Vec<f32>> = Vec::with_capacity(experts);
+    let mut brng = Rng::for_tensor(seed, &t.name, "no-svd-B");
+    for (ei, &se) in s.iter().enumerate() {
+        let (c0, rk) = slice_of(cfg, ei);
+        let mut a = vec![0f64; rk * n];
+        let mut b = vec![0f64; m * rk];
+        if cfg.init == Init::Svd {
+            for c in 0..rk {
+                let sig = sigma[c0 + c].max(0.0);
+                let f = match cfg.convention {
+                    Convention::Paper => (sig / se).sqrt(),
+                    Convention::Reference => (sig / (se * rho)).sqrt(),
+                };
+                for j in 0..n {
+                    a[c * n + j] = f * v[(j, c0 + c)];
+                }
+                for i in 0..m {
+                    b[i * rk + c] = f * u[(i, c0 + c)];
+                }
+            }
+        } else {
+            b.iter_mut()
+                .for_each(|x| *x = cfg.router_std * brng.normal());
+        }
+        a_all.push(round_all(adt, &a));
+        b_all.push(round_all(adt, &b));
+    }
+    let router: Vec<f32> = {
+        let mut rng = Rng::for_tensor(seed, &t.name, "router");
+        let bound = 1.0 / (n as f64).sqrt();
+        let raw: Vec<f64> = (0..e * n)
+            .map(|_| match cfg.convention {
+                Convention::Paper => cfg.router_std * rng.normal(),
+                Convention::Reference => rng.uniform_in(-bound, bound),
+            })
+            .collect();
+        round_all(adt, &raw)
+    };
+    timing.factors = t1.elapsed().as_secs_f64();
+
+    // 3. W̃0 = W0 − Σ_e w_e s_e B̂_e Â_e in f64 from the stored factors, rounded once.
+    let t2 = Instant::now();
+    let base_dt = set.base_dtype_of(t.dtype);
+    let base = if cfg.init == Init::Svd {
+        Some(backbone(cfg, w0, m, n, &s, &a_all, &b_all, base_dt))
+    } else if base_dt == t.dtype {
+        None
+    } else {
+        Some(base_dt.encode(w0))
+    };
+    timing.backbone = t2.elapsed().as_secs_f64();
+    report.seconds = timing;
+
+    // 4. Adapter tensors, in the key order of the format.
+    let keys = Keys::new(&t.module);
+    let (rg, d) = (cfg.generalized_rank, cfg.specialized_rank);
+    let cat = |parts: &[Vec<f32>]| -> Vec<u8> {
+        let mut out = Vec::new();
+        for p in parts {
+            adt.encode_into(p, &mut out);
+        }
+        out
+    };
+    let sd = adt.to_safetensors();
+    let adapter = vec![
+        OutTensor {
+            name: keys.gen_a,
+            dtype: sd,
+            shape: vec![g, rg, n],
+            bytes: cat(&a_all[..g]),
+        },
+        OutTensor {
+            name: keys.gen_b,
+            dtype: sd,
+            shape: vec![g, m, rg],
+            bytes: cat(&b_all[..g]),
+        },
+        OutTensor {
+            name: keys.spec_a,
+            dtype: sd,
+            shape: vec![e, d, n],
+            bytes: cat(&a_all[g..]),
+        },
+        OutTensor {
+            name: keys.spec_b,
+            dtype: sd,
+            shape: vec![e, m, d],
+            bytes: cat(&b_all[g..]),
+        },
+        OutTensor {
+            name: keys.router,
+            dtype: sd,
+            shape: vec![e, n],
+            bytes: adt.encode(&router),
+        },
+        OutTensor {
+            name: keys.scaling,
+            dtype: Dtype::F32,
+            shape: vec![g + e],
+            bytes: FloatDtype::F32.encode(&s.iter().map(|&x| x as f32).collect::<Vec<_>>()),
+        },
+        OutTensor {
+            name: keys.sigma,
+            dtype: Dtype::F32,
+            shape: vec![cfg.rank],
+            bytes: FloatDtype::F32.encode(&sigma.iter().map(|&x| x as f32).collect::<Vec<_>>()),
+        },
+    ];
+    Ok(TargetOutcome {
+        adapter,
+        base,
+        report,
+    })
+}
+
+fn round_all(dt: FloatDtype, v: &[f64]) -> Vec<f32> {
+    v.iter().map(|&x| dt.round_f64(x)).collect()
+}
+
+/// W̃0 bytes: `round(W0 − Σ_e w_e s_e B̂_e Â_e)`, the product in f64 over blocks of
+/// rows so the f64 workspace stays about 8 MB whatever the weight's size.
+#[allow(clippy::too_many_arguments)]
+fn backbone(
+    cfg: &AdapterConfig,
+    w0: &[f32],
+    m: usize,
+    n: usize,
+    s: &[f64],
+    a_all: &[Vec<f32>],
+    b_all: &[Vec<f32>],
+    dt: FloatDtype,
+) -> Vec<u8> {
+    let r: usize = (0..s.len()).map(|e| slice_of(cfg, e).1).sum();
+    // Âᵀ as n × r (column c = row c of the stacked A), and (w·s·B̂)ᵀ as r × m.
+    let mut at = Mat::<f64>::zeros(n, r);
+    let mut bwt = Mat::<f64>::zeros(r, m);
+    let mut col = 0;
+    for (e, &se) in s.iter().enumerate() {
+        let rk = slice_of(cfg, e).1;
+        let w = residual_weight(cfg, e) * se;
+        for c in 0..rk {
+            for j in 0..n {
+                at[(j, col)] = a_all[e][c * n + j] as f64;
+            }
+            for i in 0..m {
+                bwt[(col, i)] = w * b_all[e][i * rk + c] as f64;
+            }
+            col += 1;
+        }
+    }
+    let rows = (1usize << 20).div_ceil(n).clamp(1, m.max(1));
+    let mut buf = vec![0f64; rows * n];
+    let mut out = Vec::with_capacity(m * n * dt.size());
+    let mut r0 = 0;
+    while r0 < m {
+        let nr = rows.min(m - r0);
+        let blk = &mut buf[..nr * n];
+        // Column-major n × nr = row-major nr × n: W_res rows r0..r0+nr.
+        let dst = MatMut::from_column_major_slice_mut(blk, n, nr);
+        faer::linalg::matmul::matmul(
+            dst,
+            Accum::Replace,
+            at.as_ref(),
+            bwt.as_ref().subcols(r0, nr),
+            1.0,
+            Par::Seq,
+        );
+        for (x, w) in blk.iter_mut().zip(&w0[r0 * n..(r0 + nr) * n]) {
+            *x = *w as f64 - *x;
+        }
+        dt.encode_f64_into(blk, &mut out);
+        r0 += nr;
+    }
+    out
+}
+
+/// The SVD options a run starts from (rank and seed are set per target).
+pub fn svd_options(method: SvdMethod, tol: f64) -> SvdOptions {
+    SvdOptions {
+        method,
+        tol,
+        ..SvdOptions::default()
+    }
+}
+
+/// Totals of a run, for the summary line and `init_report.json`.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct RunSummary {
+    pub targets: usize,
+    pub skipped: usize,
+    pub not_converged: usize,
+    pub worst_residual: f64,
+    pub worst_residual_tensor: String,
+    pub bytes_read: u64,
+    pub bytes_written: u64,
+    pub wall_seconds: f64,
+    /// Summed over workers (CPU seconds per stage).
+    pub stage_seconds: StageSeconds,
+}
+
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct StageSeconds {
+    pub decode: f64,
+    pub svd: f64,
+    pub factors: f64,
+    pub backbone: f64,
+    /// Time the (single) writer spent writing and copying, wall-clock.
+    pub write: f64,
+}
+
+/// Runs the whole init: streams every tensor of `ck` in storage order through the
+/// worker pool, writes `dir/base/` (mirroring `ck`), `dir/adapter_model.safetensors`,
+/// `dir/adapter_config.json` and `dir/init_report.json`. `dir` is a staging
+/// directory; the caller commits it.
+pub fn run(
+    ck: &crate::checkpoint::Checkpoint,
+    plan: &crate::plan::Plan,
+    set: &mut InitSettings,
+    dir: &std::path::Path,
+    threads: usize,
+    rep: &crate::progress::Reporter,
+) -> Result<RunSummary> {
+    use crate::writer::{DeferredSafetensorsWriter, MirrorWriter};
+    let start = Instant::now();
+    let base_dir = dir.join(crate::adapter::BASE_DIR);
+    std::fs::create_dir(&base_dir).map_err(|e| Error::io("create directory", &base_dir, e))?;
+    let target_of: std::collections::HashMap<&str, &Target> =
+        plan.targets.iter().map(|t| (t.name.as_str(), t)).collect();
+    let base_dtype = set.base_dtype;
+    let mut mirror = MirrorWriter::new(ck, &base_dir, |t| {
+        match (target_of.get(t.name.as_str()), base_dtype) {
+            (Some(_), Some(dt)) => dt.to_safetensors(),
+            _ => t.dtype,
+        }
+    });
+    let mut adapter = DeferredSafetensorsWriter::create(&dir.join(crate::adapter::MODEL_FILE))?;
+    let total_bytes = ck.total_bytes();
+    let bar = rep.bytes_bar(total_bytes, "init");
+    let mut reports: Vec<TargetReport> = Vec::new();
+    let mut summary = RunSummary::default();
+    let items: Vec<usize> = ck
+        .shards
+        .iter()
+        .flat_map(|s| s.tensors.iter().copied())
+        .collect();
+    let settings: &InitSettings = set;
+    let mut write_s = 0f64;
+    crate::pipeline::ordered_map(
+        &items,
+        threads,
+        2 * threads,
+        |_, &i| {
+            let t = &ck.tensors[i];
+            let Some(target) = target_of.get(t.name.as_str()) else {
+                return Ok(None);
+            };
+            let t0 = Instant::now();
+            let w0 = ck.read_f32_finite(t)?;
+            let decode = t0.elapsed().as_secs_f64();
+            init_target(settings, target, &w0, decode).map(Some)
+        },
+        |_, &i, outcome| {
+            let t = &ck.tensors[i];
+            let tw = Instant::now();
+            match outcome {
+                None => mirror.write(t, ck.bytes(t))?,
+                Some(o) => {
+                    match &o.base {
+                        Some(b) => mirror.write(t, b)?,
+                        None => {
+                            let input = ck.float_dtype(t)?;
+                            let want = settings.base_dtype_of(input);
+                            if want == input {
+                                mirror.write(t, ck.bytes(t))?
+                            } else {
+                                mirror.write(t, &want.encode(&ck.read_f32(t)?))?
+                            }
+                        }
+                    }
+                    for ot in &o.adapter {
+                        adapter.write(&ot.name, ot.dtype, &ot.shape, &ot.bytes)?;
+                    }
+                    let r = o.report;
+                    if let Some(why) = &r.skipped {
+                        rep.warn(&format!(
+                            "skipped `{}`: {why}; its weight is kept unchanged",
+                            r.name
+                        ));
+                    } else if !r.converged {
+                        rep.warn(&format!(
+                            "`{}`: SVD certificate not met after {} passes (worst residual {:.2e} > tol {:.1e})",
+                            r.name, r.passes, r.max_residual, settings.svd.tol
+                        ));
+                    }
+                    reports.push(r);
+                }
+            }
+            write_s += tw.elapsed().as_secs_f64();
+            bar.inc(t.range.len() as u64);
+            Ok(())
+        },
+    )?;
+    let tw = Instant::now();
+    let base_bytes = mirror.finish()?;
+    let adapter_bytes = adapter.finish(Some(
+        [
+            ("format".to_string(), "gse".to_string()),
+            (
+                "format_version".to_string(),
+                crate::adapter::FORMAT_VERSION.to_string(),
+            ),
+        ]
+        .into_iter()
+        .collect(),
+    ))?;
+    write_s += tw.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+
+    set.config.target_modules = reports
+        .iter()
+        .filter(|r| r.skipped.is_none())
+        .map(|r| {
+            r.name
+                .strip_suffix(".weight")
+                .unwrap_or(&r.name)
+                .to_string()
+        })
+        .collect();
+    summary.targets = set.config.target_modules.len();
+    summary.skipped = reports.iter().filter(|r| r.skipped.is_some()).count();
+    summary.not_converged = reports
+        .iter()
+        .filter(|r| r.skipped.is_none() && !r.converged)
+        .count();
+    for r in &reports {
+        let st = &mut summary.stage_seconds;
+        st.decode += r.seconds.decode;
+        st.svd += r.seconds.svd;
+        st.factors += r.seconds.factors;
+        st.backbone += r.seconds.backbone;
+        if r.max_residual >= summary.worst_residual {
+            summary.worst_residual = r.max_residual;
+            summary.worst_residual_tensor = r.name.clone();
+        }
+    }
+    summary.stage_seconds.write = write_s;
+    summary.bytes_read = total_bytes;
+    summary.bytes_written = base_bytes + adapter_bytes;
+    summary.wall_seconds = start.elapsed().as_secs_f64();
+
+    crate::writer::write_json(
+        &dir.join(crate::adapter::CONFIG_FILE),
+        &serde_json::to_value(&set.config).unwrap_or_default(),
+    )?;
+    crate::writer::write_json(
+        &dir.join(crate::adapter::REPORT_FILE),
+        &serde_json::json!({ "schema": 1, "summary": summary, "targets": reports }),
+    )?;
+    Ok(summary)
+}

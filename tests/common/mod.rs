@@ -1,0 +1,256 @@
+//! Shared helpers of the integration tests: running the real `gse` binary, building
+//! safetensors files byte by byte (independently of the safetensors crate), calling
+//! numpy as an independent reference, and comparing snapshot files.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// What a run of the binary produced.
+#[derive(Debug)]
+pub struct Run {
+    pub code: i32,
+    pub stdout: String,
+    pub stderr: String,
+}
+
+impl Run {
+    /// Asserts exit code 0 and returns stdout.
+    pub fn ok(self) -> String {
+        assert_eq!(self.code, 0, "gse failed:\n{}", self.stderr);
+        self.stdout
+    }
+
+    /// Asserts exit code 2 and returns stderr.
+    pub fn fails(self) -> String {
+        assert_eq!(
+            self.code, 2,
+            "expected exit 2, got {}\nstdout:\n{}\nstderr:\n{}",
+            self.code, self.stdout, self.stderr
+        );
+        self.stderr
+    }
+}
+
+/// A `gse` command with a clean environment: no Hugging Face variables from the
+/// machine running the tests, a fixed help width, no colours.
+pub fn gse_cmd(cwd: &Path) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_gse"));
+    c.current_dir(cwd)
+        .env_remove("HF_HUB_CACHE")
+        .env_remove("HF_HOME")
+        .env_remove("HUGGINGFACE_HUB_CACHE")
+        .env("HOME", cwd)
+        .env("COLUMNS", "100")
+        .env("NO_COLOR", "1");
+    c
+}
+
+pub fn run_cmd(mut c: Command) -> Run {
+    let out = c.output().expect("cannot run the gse binary");
+    Run {
+        code: out.status.code().unwrap_or(-1),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    }
+}
+
+/// Runs `gse ARGS` in `cwd`.
+pub fn gse(cwd: &Path, args: &[&str]) -> Run {
+    let mut c = gse_cmd(cwd);
+    c.args(args);
+    run_cmd(c)
+}
+
+/// `gse synth` of the tiny Qwen3-VL-4B into `out` (quiet).
+pub fn synth(out: &Path, dtype: &str, shards: usize, seed: u64, threads: usize) {
+    let (s, t, n) = (seed.to_string(), threads.to_string(), shards.to_string());
+    let cwd = out.parent().unwrap();
+    gse(
+        cwd,
+        &[
+            "-q",
+            "synth",
+            "--out",
+            out.to_str().unwrap(),
+            "--dtype",
+            dtype,
+            "--shards",
+            &n,
+            "--seed",
+            &s,
+            "--threads",
+            &t,
+        ],
+    )
+    .ok();
+}
+
+/// A fresh temporary directory.
+pub fn tmp() -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix("gse-test-")
+        .tempdir()
+        .expect("cannot create a temporary directory")
+}
+
+/// One tensor of a hand-built file: name, safetensors dtype string, shape, raw bytes.
+pub struct Raw<'a> {
+    pub name: &'a str,
+    pub dtype: &'a str,
+    pub shape: Vec<usize>,
+    pub data: Vec<u8>,
+}
+
+pub fn raw<'a>(name: &'a str, dtype: &'a str, shape: &[usize], data: Vec<u8>) -> Raw<'a> {
+    Raw {
+        name,
+        dtype,
+        shape: shape.to_vec(),
+        data,
+    }
+}
+
+/// f32 values as little-endian bytes.
+pub fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// A safetensors file written by hand from the format's definition: 8-byte little-endian
+/// header length N, N bytes of JSON (`{name: {dtype, shape, data_offsets: [begin, end]}}`
+/// with offsets relative to the data section, optional `__metadata__` string map),
+/// padded with spaces to a multiple of 8, then the tensors back to back in the order given.
+pub fn st_file(tensors: &[Raw], metadata: Option<&[(&str, &str)]>) -> Vec<u8> {
+    let mut header = String::from("{");
+    let mut first = true;
+    if let Some(m) = metadata {
+        let obj: serde_json::Map<String, serde_json::Value> = m
+            .iter()
+            .map(|(k, v)| (k.to_string(), serde_json::Value::from(*v)))
+            .collect();
+        header += &format!("\"__metadata__\":{}", serde_json::Value::Object(obj));
+        first = false;
+    }
+    let mut offset = 0;
+    let mut data = Vec::new();
+    for t in tensors {
+        if !first {
+            header.push(',');
+        }
+        first = false;
+        let shape: Vec<String> = t.shape.iter().map(|d| d.to_string()).collect();
+        header += &format!(
+            "{}:{{\"dtype\":\"{}\",\"shape\":[{}],\"data_offsets\":[{},{}]}}",
+            serde_json::Value::from(t.name),
+            t.dtype,
+            shape.join(","),
+            offset,
+            offset + t.data.len()
+        );
+        offset += t.data.len();
+        data.extend_from_slice(&t.data);
+    }
+    header.push('}');
+    raw_file(&header, &data)
+}
+
+/// A file from a literal header text (padded to 8 bytes) and a data section.
+pub fn raw_file(header: &str, data: &[u8]) -> Vec<u8> {
+    let mut h = header.as_bytes().to_vec();
+    while h.len() % 8 != 0 {
+        h.push(b' ');
+    }
+    let mut out = (h.len() as u64).to_le_bytes().to_vec();
+    out.extend_from_slice(&h);
+    out.extend_from_slice(data);
+    out
+}
+
+pub fn write(path: &Path, bytes: impl AsRef<[u8]>) {
+    if let Some(p) = path.parent() {
+        std::fs::create_dir_all(p).unwrap();
+    }
+    std::fs::write(path, bytes).unwrap_or_else(|e| panic!("cannot write {}: {e}", path.display()));
+}
+
+/// Decodes bf16 bits by hand: a bf16 is the upper 16 bits of an IEEE binary32.
+pub fn bf16_bits_to_f32(lo: u8, hi: u8) -> f32 {
+    f32::from_bits(((hi as u32) << 24) | ((lo as u32) << 16))
+}
+
+/// Runs a Python script (numpy is the independent reference) and returns its stdout.
+pub fn python(script: &str, args: &[&str]) -> String {
+    let out = Command::new("python3")
+        .arg("-c")
+        .arg(script)
+        .args(args)
+        .output()
+        .expect("python3 is needed by the tests (with numpy: `pip install numpy`)");
+    assert!(
+        out.status.success(),
+        "python3 failed (numpy is needed: `pip install numpy`):\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// Compares `actual` with `tests/snapshots/inspect/NAME`.
+/// `GSE_UPDATE_SNAPSHOTS=1 cargo test --test foundation` rewrites the stored files from
+/// the current output instead (review the diff before committing it).
+pub fn snapshot(name: &str, actual: &str) {
+    let path: PathBuf = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/snapshots/inspect")
+        .join(name);
+    if std::env::var("GSE_UPDATE_SNAPSHOTS").as_deref() == Ok("1") {
+        write(&path, actual);
+        return;
+    }
+    let expected = std::fs::read_to_string(&path).unwrap_or_else(|_| {
+        panic!(
+            "snapshot {} is missing; run with GSE_UPDATE_SNAPSHOTS=1 to create it",
+            path.display()
+        )
+    });
+    if expected != actual {
+        let line = expected
+            .lines()
+            .zip(actual.lines())
+            .position(|(a, b)| a != b)
+            .unwrap_or(expected.lines().count().min(actual.lines().count()));
+        panic!(
+            "output differs from snapshot {} at line {}:\n--- expected\n{}\n--- actual\n{}\n(GSE_UPDATE_SNAPSHOTS=1 rewrites it)",
+            path.display(),
+            line + 1,
+            expected.lines().nth(line).unwrap_or("<end>"),
+            actual.lines().nth(line).unwrap_or("<end>")
+        );
+    }
+}
+
+/// Every file of a directory (recursively), relative path → bytes, sorted.
+pub fn dir_contents(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    fn walk(root: &Path, d: &Path, out: &mut Vec<(String, Vec<u8>)>) {
+        for e in std::fs::read_dir(d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
+                out.push((rel, std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(dir, dir, &mut out);
+    out.sort();
+    out
+}
+
+/// Names in `dir` that are staging leftovers.
+pub fn partial_leftovers(dir: &Path) -> Vec<String> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".gse-partial") || n.contains(".gse-old"))
+        .collect()
+}
