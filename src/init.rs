@@ -237,8 +237,10 @@ pub fn init_target(
         skipped: None,
         seconds: timing,
     };
+    // Scales are stored as f32: round them once here so the factors and W̃0 are built
+    // from the stored values (otherwise W̃0 + Σ s_stored·B·A misses W0 by ~2⁻²⁴·|W_res|).
     let s = match scales(cfg, &sigma, n, noise_floor) {
-        Ok(s) => s,
+        Ok(s) => s.into_iter().map(|x| x as f32 as f64).collect::<Vec<f64>>(),
         Err(reason) => {
             report.skipped = Some(reason);
             report.seconds.factors = t1.elapsed().as_secs_f64();

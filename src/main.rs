@@ -5,7 +5,26 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
+/// Restores the default SIGPIPE action so `gse inspect … | head` ends quietly like
+/// other Unix tools instead of panicking in `println!` (Rust ignores SIGPIPE).
+#[cfg(unix)]
+fn reset_sigpipe() {
+    extern "C" {
+        fn signal(signum: i32, handler: usize) -> usize;
+    }
+    const SIGPIPE: i32 = 13; // the same on Linux and the BSDs/macOS
+    const SIG_DFL: usize = 0;
+    // SAFETY: installing the default disposition for one signal, before any thread starts.
+    unsafe {
+        signal(SIGPIPE, SIG_DFL);
+    }
+}
+
+#[cfg(not(unix))]
+fn reset_sigpipe() {}
+
 fn main() -> ExitCode {
+    reset_sigpipe();
     let cli = gse::cli::Cli::parse();
     match gse::commands::run(cli) {
         Ok(gse::commands::Outcome::Ok) => ExitCode::SUCCESS,

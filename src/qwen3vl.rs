@@ -203,7 +203,7 @@ impl Dims {
             num_attention_heads: heads,
             num_key_value_heads: kv,
             head_dim: 16,
-            num_experts: if self.moe { 8 } else { 0 },
+            num_experts: if self.moe { 16 } else { 0 },
             moe_intermediate_size: if self.moe { 32 } else { 0 },
             vision_hidden_size: 32,
             vision_intermediate_size: 64,

@@ -14,22 +14,29 @@
 //! and the projection `H = Uᵀ A V₁..ⱼ` (jb × jb) such that
 //!   `A V₁..ⱼ = U H` and `Aᵀ U = V₁..ⱼ Hᵀ + V_{j+1} L E_jᵀ`,
 //! where `L` (b × b) is the R factor of the last step's remainder. One step costs two
-//! passes over `W` (one f32 GEMM `A·V_j`, one `Aᵀ·U_j`, blocks of b columns); the
-//! orthogonalization (block classical Gram–Schmidt twice, then Householder QR) is in
-//! f64. Rayleigh–Ritz on the small `H = X Θ Yᵀ` (dense f64 SVD) gives Ritz triplets
-//! `(θᵢ, U xᵢ, V yᵢ)` whose first residual is zero and second is `‖L x_{i,last}‖`;
-//! when those estimates are below `tol/2` for all k triplets the certificate is
-//! computed, and iteration resumes if it fails. When the basis is full the leading
-//! Ritz vectors are kept (thick restart) and the pending block `V_{j+1}` continues.
+//! passes over `W` (one f32 GEMM `A·V_pending`, one `Aᵀ·U_j`, b columns each, f64
+//! vectors rounded to f32 for the product); everything else is f64. Orthogonalization
+//! subtracts the coupling the recurrence already knows (`Lᵀ` resp. `Rᵀ`), then one
+//! block classical Gram–Schmidt sweep against the whole basis (more while a sweep
+//! removes over half a column, Kahan–Parlett), then CholeskyQR2 (Householder QR when
+//! the block is ill-conditioned). Rayleigh–Ritz on the small `H = X Θ Yᵀ` (dense f64
+//! SVD) gives Ritz triplets `(θᵢ, U xᵢ, V yᵢ)` whose first residual is zero and second
+//! is `‖L x_{i,last}‖`; once those estimates are ≤ 0.8·tol·θ₁ for all k triplets the
+//! certificate is computed, and iteration resumes (with a 10× tighter estimate target)
+//! if it fails. When the basis is full (10 blocks, or n columns) the leading b Ritz
+//! triplets are kept (thick restart) and the pending block continues the recurrence.
 //! Deficient blocks (exact rank deficiency, `W = 0`) are completed with seeded random
 //! orthonormal columns, so zero singular values come with an orthonormal completion.
+//! Accuracy floor: the f32 products limit residuals to roughly 1e-7·‖W‖_F/σ₁, so a
+//! `tol` much below 1e-6 may be unreachable (the result then says `converged: false`).
 //!
 //! Invariants: total passes ≤ `max_passes` (certificate included, 2 passes, one read
 //! of `W` for both products); single-threaded (`Par::Seq`); same input, options and
-//! seed ⇒ bit-identical output; each triplet is sign-normalized so that the entry of
-//! largest |value| of `uᵢ` is positive (first such entry on ties), `vᵢ` flipped with it.
-//! `SvdMethod::Exact`, and matrices too small for the block iteration
-//! (min(m, n) < 3b), use faer's dense thin SVD in f64 on the converted matrix.
+//! seed ⇒ bit-identical output on a given CPU (faer picks SIMD kernels at run time);
+//! each triplet is sign-normalized so that the entry of largest |value| of `uᵢ` is
+//! positive (first such entry on ties), `vᵢ` flipped with it. `SvdMethod::Exact`, and
+//! matrices too small for the block iteration (min(m, n) < 3b), use faer's dense thin
+//! SVD in f64 on the converted matrix.
 
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::matmul::matmul;
@@ -361,19 +368,28 @@ fn normalize_signs(mut u: MatMut<'_, f64>, mut v: MatMut<'_, f64>) {
     }
 }
 
-/// Dense thin SVD in f64 (`Par::Seq`): singular values (non-increasing), U, V.
-fn dense_svd(a: MatRef<'_, f64>) -> Result<(Vec<f64>, Mat<f64>, Mat<f64>), SvdError> {
+/// Dense thin SVD in f64 (`Par::Seq`): singular values (non-increasing), U and, when
+/// `with_v`, V.
+fn dense_svd(
+    a: MatRef<'_, f64>,
+    with_v: bool,
+) -> Result<(Vec<f64>, Mat<f64>, Option<Mat<f64>>), SvdError> {
     use faer::linalg::svd::{svd as faer_svd, svd_scratch, ComputeSvdVectors};
     let (m, n) = a.shape();
     let size = m.min(n);
     let mut s = faer::diag::Diag::<f64>::zeros(size);
     let mut u = Mat::<f64>::zeros(m, size);
-    let mut v = Mat::<f64>::zeros(n, size);
+    let mut v = with_v.then(|| Mat::<f64>::zeros(n, size));
+    let compute_v = if with_v {
+        ComputeSvdVectors::Thin
+    } else {
+        ComputeSvdVectors::No
+    };
     let req = svd_scratch::<f64>(
         m,
         n,
         ComputeSvdVectors::Thin,
-        ComputeSvdVectors::Thin,
+        compute_v,
         PAR,
         Default::default(),
     );
@@ -382,7 +398,7 @@ fn dense_svd(a: MatRef<'_, f64>) -> Result<(Vec<f64>, Mat<f64>, Mat<f64>), SvdEr
         a,
         s.as_mut(),
         Some(u.as_mut()),
-        Some(v.as_mut()),
+        v.as_mut().map(|v| v.as_mut()),
         PAR,
         MemStack::new(&mut buf),
         Default::default(),
@@ -397,7 +413,8 @@ fn dense_svd(a: MatRef<'_, f64>) -> Result<(Vec<f64>, Mat<f64>, Mat<f64>), SvdEr
 fn exact(a: MatRef<'_, f32>, w: MatRef<'_, f32>, k: usize) -> Result<Svd, SvdError> {
     check_finite(w)?;
     let a64 = Mat::<f64>::from_fn(a.nrows(), a.ncols(), |i, j| a[(i, j)] as f64);
-    let (s, u, v) = dense_svd(a64.as_ref())?;
+    let (s, u, v) = dense_svd(a64.as_ref(), true)?;
+    let v = v.expect("right vectors requested");
     drop(a64);
     let s: Vec<f64> = s[..k].to_vec();
     let u = u.subcols(0, k).to_owned();
@@ -432,13 +449,23 @@ fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64>, f64)> {
             1.0f32,
             PAR,
         );
-        for i in 0..m {
-            for (j, &s) in pt.col_as_slice(i).iter().enumerate() {
-                finite &= s.is_finite();
-                let d = s as f64;
-                p[(i, j)] = d;
-                sq[j] += d * d;
+        // Blocked transpose into the column-major f64 result.
+        const CHUNK: usize = 64;
+        let mut i0 = 0;
+        while i0 < m {
+            let h = CHUNK.min(m - i0);
+            for j in 0..w {
+                let dst = &mut p.col_as_slice_mut(j)[i0..i0 + h];
+                let mut acc = 0.0f64;
+                for (ii, d) in dst.iter_mut().enumerate() {
+                    let s = pt.col_as_slice(i0 + ii)[j];
+                    finite &= s.is_finite();
+                    *d = s as f64;
+                    acc += *d * *d;
+                }
+                sq[j] += acc;
             }
+            i0 += h;
         }
     } else {
         let mut p32 = Mat::<f32>::zeros(m, w);
@@ -455,6 +482,84 @@ fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64>, f64)> {
         return None;
     }
     Some((p, sq.iter().copied().fold(0.0f64, f64::max).sqrt()))
+}
+
+/// ‖a[:, j]‖₂ by a plain sum of squares (f64 holds any f32-range value squared).
+fn col_norm(a: MatRef<'_, f64>, j: usize) -> f64 {
+    let col = a.col(j);
+    match col.try_as_col_major() {
+        Some(c) => c.as_slice().iter().map(|x| x * x).sum::<f64>().sqrt(),
+        None => (0..col.nrows())
+            .map(|i| col[i] * col[i])
+            .sum::<f64>()
+            .sqrt(),
+    }
+}
+
+/// Cholesky QR, twice (CholeskyQR2): GEMM-shaped, and as accurate as Householder
+/// when cond(a) ≲ 1e6; `None` when the Gram matrix is too ill-conditioned for that
+/// (the caller falls back to Householder).
+fn chol_qr2(a: MatRef<'_, f64>) -> Option<(Mat<f64>, Mat<f64>)> {
+    let w = a.ncols();
+    // Pivot floors: R_jj ≥ 1e-6·max‖a_j‖ in the first pass (orthogonality after it
+    // ≈ u·cond² ≤ 1e-4), ≥ 0.1 in the second (then ≈ u·100).
+    let (q1, r1) = chol_qr_once(a, 1e-12)?;
+    let (q2, r2) = chol_qr_once(q1.as_ref(), 1e-2)?;
+    let mut r = Mat::<f64>::zeros(w, w);
+    matmul(
+        r.as_mut(),
+        Accum::Replace,
+        r2.as_ref(),
+        r1.as_ref(),
+        1.0,
+        PAR,
+    );
+    Some((q2, r))
+}
+
+/// One Cholesky QR pass: `aᵀa = RᵀR`, `Q = a R⁻¹`; `None` when a pivot R_jj² falls
+/// below `min_pivot · max_j ‖a_j‖²`.
+fn chol_qr_once(a: MatRef<'_, f64>, min_pivot: f64) -> Option<(Mat<f64>, Mat<f64>)> {
+    let (m, w) = a.shape();
+    let mut g = Mat::<f64>::zeros(w, w);
+    matmul(g.as_mut(), Accum::Replace, a.transpose(), a, 1.0, PAR);
+    let gmax = (0..w).map(|j| g[(j, j)]).fold(0.0f64, f64::max);
+    if !(gmax > 0.0 && gmax.is_finite()) {
+        return None;
+    }
+    let mut r = Mat::<f64>::zeros(w, w);
+    for j in 0..w {
+        for i in 0..j {
+            let mut x = g[(i, j)];
+            for l in 0..i {
+                x -= r[(l, i)] * r[(l, j)];
+            }
+            r[(i, j)] = x / r[(i, i)];
+        }
+        let mut d = g[(j, j)];
+        for l in 0..j {
+            d -= r[(l, j)] * r[(l, j)];
+        }
+        if !(d > min_pivot * gmax) {
+            return None;
+        }
+        r[(j, j)] = d.sqrt();
+    }
+    // R⁻¹ by back substitution, column by column (upper triangular).
+    let mut rinv = Mat::<f64>::zeros(w, w);
+    for j in 0..w {
+        rinv[(j, j)] = 1.0 / r[(j, j)];
+        for i in (0..j).rev() {
+            let mut x = 0.0;
+            for l in i + 1..=j {
+                x += r[(i, l)] * rinv[(l, j)];
+            }
+            rinv[(i, j)] = -x / r[(i, i)];
+        }
+    }
+    let mut q = Mat::<f64>::zeros(m, w);
+    matmul(q.as_mut(), Accum::Replace, a, rinv.as_ref(), 1.0, PAR);
+    Some((q, r))
 }
 
 /// Thin Householder QR (`Par::Seq`) of `a` (m × w, m ≥ w): (Q m × w, R w × w).
@@ -507,86 +612,119 @@ fn thin_qr(a: MatRef<'_, f64>) -> (Mat<f64>, Mat<f64>) {
     (q, r)
 }
 
-/// Remove from `p` its components along the orthonormal `basis` (block CGS, twice),
-/// returning the coefficients `basisᵀ p_original`.
-fn project_out(basis: MatRef<'_, f64>, mut p: MatMut<'_, f64>) -> Mat<f64> {
-    let mut coeff = Mat::<f64>::zeros(basis.ncols(), p.ncols());
-    if basis.ncols() == 0 {
-        return coeff;
+/// Remove from `p` its components along the orthonormal `basis` by block classical
+/// Gram–Schmidt, adding the coefficients to `coeff` (basis.ncols() × w). `known`
+/// (row offset, block) is a coupling `basis[:, off..]ᵀ p` known from the recurrence;
+/// it is subtracted first and then one full sweep suffices, otherwise two. A further
+/// sweep (at most 3 in all) follows any sweep that removed more than half of a
+/// column's norm ("twice is enough", Kahan–Parlett).
+fn project_out(
+    basis: MatRef<'_, f64>,
+    mut p: MatMut<'_, f64>,
+    coeff: &mut Mat<f64>,
+    known: Option<(usize, MatRef<'_, f64>)>,
+) {
+    let (c, w) = (basis.ncols(), p.ncols());
+    if c == 0 {
+        return;
     }
-    let mut c = Mat::<f64>::zeros(basis.ncols(), p.ncols());
-    for _ in 0..2 {
+    let mut sweeps = 2;
+    if let Some((off, kn)) = known {
+        let rows = kn.nrows();
         matmul(
-            c.as_mut(),
+            p.rb_mut(),
+            Accum::Add,
+            basis.subcols(off, rows),
+            kn,
+            -1.0,
+            PAR,
+        );
+        let mut dst = coeff.as_mut().subrows_mut(off, rows);
+        dst += kn;
+        sweeps = 1;
+    }
+    let norms = |p: MatRef<'_, f64>| (0..w).map(|j| col_norm(p, j)).collect::<Vec<_>>();
+    let mut before = norms(p.rb());
+    let mut cj = Mat::<f64>::zeros(c, w);
+    for sweep in 1..=3 {
+        matmul(
+            cj.as_mut(),
             Accum::Replace,
             basis.transpose(),
             p.rb(),
             1.0,
             PAR,
         );
-        matmul(p.rb_mut(), Accum::Add, basis, c.as_ref(), -1.0, PAR);
-        coeff += &c;
+        matmul(p.rb_mut(), Accum::Add, basis, cj.as_ref(), -1.0, PAR);
+        *coeff += &cj;
+        let after = norms(p.rb());
+        let dropped = before.iter().zip(&after).any(|(&b0, &a0)| a0 < 0.5 * b0);
+        if sweep >= sweeps && !dropped {
+            break;
+        }
+        before = after;
     }
-    coeff
 }
 
 /// Orthonormalize the block `p` against the orthonormal `basis` and within itself:
-/// on return `p` holds Q with `p_original = basis·C + Q·R` (up to `thr` per column),
-/// `[basis Q]` orthonormal. Columns whose remainder is ≤ `thr` are replaced by random
-/// orthonormal directions (their row of R is zero).
+/// on return `p` holds Q with `p_original = basis·C + Q·R` (up to `thr` per column)
+/// and `[basis Q]` orthonormal; returns (C, R). Columns whose remainder is ≤ `thr`
+/// are replaced by random orthonormal directions (their row of R is zero).
 fn orthonormalize(
     basis: MatRef<'_, f64>,
     p: &mut Mat<f64>,
+    known: Option<(usize, MatRef<'_, f64>)>,
     thr: f64,
     rng: &mut Rng,
 ) -> (Mat<f64>, Mat<f64>) {
-    let mut coeff = project_out(basis, p.as_mut());
-    let (q, r) = thin_qr(p.as_ref());
     let w = p.ncols();
-    let ok = (0..w).all(|j| r[(j, j)].abs() > thr);
-    if ok {
+    let mut coeff = Mat::<f64>::zeros(basis.ncols(), w);
+    project_out(basis, p.as_mut(), &mut coeff, known);
+    let (q, r) = chol_qr2(p.as_ref()).unwrap_or_else(|| thin_qr(p.as_ref()));
+    if (0..w).all(|j| r[(j, j)].abs() > thr) {
         *p = q;
         return (coeff, r);
     }
-    // Rare path (exactly deficient block): column-wise Gram–Schmidt with replacement.
+    // Rare path (a deficient block, e.g. W = 0 or exactly low rank): column-wise
+    // Gram–Schmidt, twice, with random replacement of the deficient columns.
     let mut r = Mat::<f64>::zeros(w, w);
     for j in 0..w {
         for _ in 0..2 {
             let (done, mut rest) = p.as_mut().split_at_col_mut(j);
             let mut col = rest.rb_mut().subcols_mut(0, 1);
             let c = project_out_once(basis, col.rb_mut());
-            for i in 0..basis.ncols() {
-                coeff[(i, j)] += c[i];
+            for (i, ci) in c.iter().enumerate() {
+                coeff[(i, j)] += ci;
             }
             let d = project_out_once(done.rb(), col.rb_mut());
-            for i in 0..j {
-                r[(i, j)] += d[i];
+            for (i, di) in d.iter().enumerate() {
+                r[(i, j)] += di;
             }
         }
         let nrm = p.col(j).norm_l2();
         if nrm > thr {
             r[(j, j)] = nrm;
-            let inv = 1.0 / nrm;
-            p.col_as_slice_mut(j).iter_mut().for_each(|x| *x *= inv);
         } else {
-            loop {
+            // A random direction keeps at least ~1/√2 of its norm after projection
+            // on a basis this small relative to the dimension; retry a few times.
+            for _ in 0..8 {
                 for x in p.col_as_slice_mut(j).iter_mut() {
                     *x = rng.normal();
                 }
+                let n0 = p.col(j).norm_l2();
                 for _ in 0..2 {
                     let (done, mut rest) = p.as_mut().split_at_col_mut(j);
                     let mut col = rest.rb_mut().subcols_mut(0, 1);
                     project_out_once(basis, col.rb_mut());
                     project_out_once(done.rb(), col.rb_mut());
                 }
-                let nrm = p.col(j).norm_l2();
-                if nrm > 1e-3 {
-                    let inv = 1.0 / nrm;
-                    p.col_as_slice_mut(j).iter_mut().for_each(|x| *x *= inv);
+                if p.col(j).norm_l2() > 1e-3 * n0 {
                     break;
                 }
             }
         }
+        let inv = 1.0 / p.col(j).norm_l2();
+        p.col_as_slice_mut(j).iter_mut().for_each(|x| *x *= inv);
     }
     (coeff, r)
 }
@@ -611,11 +749,12 @@ fn project_out_once(basis: MatRef<'_, f64>, mut x: MatMut<'_, f64>) -> Vec<f64> 
     (0..c_len).map(|i| c[(i, 0)]).collect()
 }
 
-/// Ritz decomposition of the current projection.
+/// Ritz decomposition of the current projection `H = X Θ Yᵀ`.
 struct Ritz {
     theta: Vec<f64>,
     x: Mat<f64>,
-    y: Mat<f64>,
+    /// Right vectors, computed only when the Ritz vectors are formed.
+    y: Option<Mat<f64>>,
     /// Residual estimates ‖L x_{i,last}‖ (absolute).
     est: Vec<f64>,
 }
@@ -625,13 +764,17 @@ struct Lanczos<'a> {
     a: MatRef<'a, f32>,
     b: usize,
     cap: usize,
+    /// m × cap, the first `cu` columns in use.
     u: Mat<f64>,
+    /// n × cap, the first `cu + b` columns in use (the pending block last).
     v: Mat<f64>,
+    /// cap × cap, `Uᵀ A V` on the first cu × cu.
     h: Mat<f64>,
-    /// Columns of u in use; v has `cu + b` (the pending block last).
     cu: usize,
-    /// R factor of the last V remainder (b × b).
+    /// R factor of the last V remainder (b × b): `Aᵀ U_last = … + V_pending L`.
     tail: Mat<f64>,
+    /// Known `Uᵀ A V_pending` (row offset into U, block), from the recurrence.
+    coupling: Option<(usize, Mat<f64>)>,
     passes: usize,
     /// Running estimate of ‖A‖ (largest product column norm seen).
     scale: f64,
@@ -643,7 +786,8 @@ impl<'a> Lanczos<'a> {
         let (m, n) = a.shape();
         let cap = (MAX_BASIS_BLOCKS * b).min(n);
         let mut start = Mat::<f64>::from_fn(n, b, |_, _| rng.normal());
-        orthonormalize(Mat::<f64>::zeros(n, 0).as_ref(), &mut start, 0.0, &mut rng);
+        let empty = Mat::<f64>::zeros(n, 0);
+        orthonormalize(empty.as_ref(), &mut start, None, 0.0, &mut rng);
         let mut v = Mat::<f64>::zeros(n, cap);
         v.as_mut().subcols_mut(0, b).copy_from(&start);
         Lanczos {
@@ -655,21 +799,30 @@ impl<'a> Lanczos<'a> {
             h: Mat::zeros(cap, cap),
             cu: 0,
             tail: Mat::zeros(b, b),
+            coupling: None,
             passes: 0,
             scale: 0.0,
             rng,
         }
     }
 
-    /// One block step: U_{j} from A V_j, V_{j+1} from Aᵀ U_j. Two passes.
+    /// One block step: U_j from A V_pending, the next V_pending from Aᵀ U_j. Two passes.
     fn step(&mut self) -> Option<()> {
         let (b, cu) = (self.b, self.cu);
         debug_assert!(cu + 2 * b <= self.cap);
         let (mut p, pn) = product(self.a, self.v.as_ref().subcols(cu, b))?;
         self.passes += 1;
         self.scale = self.scale.max(pn);
+        let coupling = self.coupling.take();
+        let known = coupling.as_ref().map(|(off, c)| (*off, c.as_ref()));
         let thr = DEFICIENT * self.scale;
-        let (coeff, r) = orthonormalize(self.u.as_ref().subcols(0, cu), &mut p, thr, &mut self.rng);
+        let (coeff, r) = orthonormalize(
+            self.u.as_ref().subcols(0, cu),
+            &mut p,
+            known,
+            thr,
+            &mut self.rng,
+        );
         self.h
             .as_mut()
             .submatrix_mut(0, cu, cu, b)
@@ -681,21 +834,26 @@ impl<'a> Lanczos<'a> {
         let (mut z, zn) = product(self.a.transpose(), self.u.as_ref().subcols(cu, b))?;
         self.passes += 1;
         self.scale = self.scale.max(zn);
+        // U_jᵀ A V = [0 … 0 R]: the only known coupling is Rᵀ on the pending block.
+        let rt = r.transpose().to_owned();
         let thr = DEFICIENT * self.scale;
         let (_, l) = orthonormalize(
             self.v.as_ref().subcols(0, cu + b),
             &mut z,
+            Some((cu, rt.as_ref())),
             thr,
             &mut self.rng,
         );
         self.v.as_mut().subcols_mut(cu + b, b).copy_from(&z);
+        self.coupling = Some((cu, l.transpose().to_owned()));
         self.tail = l;
         Some(())
     }
 
-    fn ritz(&self) -> Result<Ritz, SvdError> {
+    /// Ritz values, left vectors of H and residual estimates; `with_y` adds the right vectors.
+    fn ritz(&self, with_y: bool) -> Result<Ritz, SvdError> {
         let c = self.cu;
-        let (theta, x, y) = dense_svd(self.h.as_ref().submatrix(0, 0, c, c))?;
+        let (theta, x, y) = dense_svd(self.h.as_ref().submatrix(0, 0, c, c), with_y)?;
         let last = x.as_ref().subrows(c - self.b, self.b);
         let mut lx = Mat::<f64>::zeros(self.b, c);
         matmul(
@@ -713,12 +871,14 @@ impl<'a> Lanczos<'a> {
     /// The leading `r` Ritz vectors: (U X_r, V Y_r).
     fn vectors(&self, ritz: &Ritz, r: usize) -> (Mat<f64>, Mat<f64>) {
         let c = self.cu;
+        let y = ritz.y.as_ref().expect("right Ritz vectors computed");
         let mut u = Mat::<f64>::zeros(self.u.nrows(), r);
         let mut v = Mat::<f64>::zeros(self.v.nrows(), r);
+        let (ub, vb) = (self.u.as_ref().subcols(0, c), self.v.as_ref().subcols(0, c));
         matmul(
             u.as_mut(),
             Accum::Replace,
-            self.u.as_ref().subcols(0, c),
+            ub,
             ritz.x.as_ref().subcols(0, r),
             1.0,
             PAR,
@@ -726,8 +886,8 @@ impl<'a> Lanczos<'a> {
         matmul(
             v.as_mut(),
             Accum::Replace,
-            self.v.as_ref().subcols(0, c),
-            ritz.y.as_ref().subcols(0, r),
+            vb,
+            y.as_ref().subcols(0, r),
             1.0,
             PAR,
         );
@@ -735,6 +895,7 @@ impl<'a> Lanczos<'a> {
     }
 
     /// Thick restart: keep the leading `r` Ritz triplets and the pending block.
+    /// Then `A V_r = U_r Θ_r` and `Aᵀ U_r = V_r Θ_r + V_pending L X_{last,r}`.
     fn restart(&mut self, ritz: &Ritz, r: usize) {
         let (b, c) = (self.b, self.cu);
         let (u, v) = self.vectors(ritz, r);
@@ -746,27 +907,37 @@ impl<'a> Lanczos<'a> {
         for i in 0..r {
             self.h[(i, i)] = ritz.theta[i];
         }
+        let mut lx = Mat::<f64>::zeros(b, r);
+        let last = ritz.x.as_ref().submatrix(c - b, 0, b, r);
+        matmul(
+            lx.as_mut(),
+            Accum::Replace,
+            self.tail.as_ref(),
+            last,
+            1.0,
+            PAR,
+        );
+        self.coupling = Some((0, lx.transpose().to_owned()));
         self.cu = r;
     }
 
     fn run(&mut self, w: MatRef<'_, f32>, k: usize, opts: &SvdOptions) -> Result<Svd, SvdError> {
         let b = self.b;
         let keep = b;
-        let mut tol_inner = 0.5 * opts.tol;
-        let mut ritz: Option<Ritz> = None;
+        let mut tol_inner = 0.8 * opts.tol;
         loop {
-            if self.cu + 2 * b > self.cap {
-                let rz = ritz.as_ref().expect("a full basis has Ritz vectors");
-                self.restart(rz, keep);
-            }
             if self.step().is_none() {
                 return Err(product_failure(w));
             }
-            let rz = self.ritz()?;
+            let mut rz = self.ritz(false)?;
             let theta1 = rz.theta[0];
             let est_max = rz.est[..k].iter().copied().fold(0.0f64, f64::max);
             let est_rel = if theta1 > 0.0 { est_max / theta1 } else { 0.0 };
             let can_step = self.passes + STEP_PASSES + CERTIFICATE_PASSES <= opts.max_passes;
+            let full = self.cu + 2 * b > self.cap;
+            if est_rel <= tol_inner || !can_step || full {
+                rz = self.ritz(true)?;
+            }
             if est_rel <= tol_inner || !can_step {
                 let (u, v) = self.vectors(&rz, k);
                 let s = rz.theta[..k].to_vec();
@@ -786,7 +957,451 @@ impl<'a> Lanczos<'a> {
                 }
                 tol_inner = tol_inner.min(est_rel) * 0.1;
             }
-            ritz = Some(rz);
+            if full {
+                self.restart(&rz, keep);
+            }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const EPS32: f64 = f32::EPSILON as f64;
+
+    /// Orthonormal m × r (QR of a seeded Gaussian).
+    fn orthonormal(m: usize, r: usize, rng: &mut Rng) -> Mat<f64> {
+        let g = Mat::<f64>::from_fn(m, r, |_, _| rng.normal());
+        let (q, _) = thin_qr(g.as_ref());
+        q
+    }
+
+    /// Row-major f32 buffer of `U diag(sig) Vᵀ + noise·G` (m × n).
+    fn spectral(m: usize, n: usize, sig: &[f64], noise: f64, seed: u64) -> Vec<f32> {
+        let mut rng = Rng::new(seed);
+        let r = sig.len();
+        let u = orthonormal(m, r, &mut rng);
+        let v = orthonormal(n, r, &mut rng);
+        let mut us = u.clone();
+        for j in 0..r {
+            for i in 0..m {
+                us[(i, j)] *= sig[j];
+            }
+        }
+        let mut w = Mat::<f64>::zeros(m, n);
+        matmul(
+            w.as_mut(),
+            Accum::Replace,
+            us.as_ref(),
+            v.transpose(),
+            1.0,
+            PAR,
+        );
+        let mut buf = vec![0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                buf[i * n + j] = (w[(i, j)] + noise * rng.normal()) as f32;
+            }
+        }
+        buf
+    }
+
+    fn power_law(r: usize, c: f64) -> Vec<f64> {
+        (1..=r).map(|i| c * (i as f64).powf(-0.5)).collect()
+    }
+
+    fn gaussian(m: usize, n: usize, seed: u64) -> Vec<f32> {
+        let mut rng = Rng::new(seed);
+        (0..m * n).map(|_| rng.normal() as f32).collect()
+    }
+
+    fn opts(rank: usize) -> SvdOptions {
+        SvdOptions {
+            rank,
+            seed: 42,
+            ..SvdOptions::default()
+        }
+    }
+
+    fn max_ortho_err(q: MatRef<'_, f64>) -> f64 {
+        let k = q.ncols();
+        let mut g = Mat::<f64>::zeros(k, k);
+        matmul(g.as_mut(), Accum::Replace, q.transpose(), q, 1.0, PAR);
+        let mut e = 0.0f64;
+        for i in 0..k {
+            for j in 0..k {
+                let t = if i == j { 1.0 } else { 0.0 };
+                e = e.max((g[(i, j)] - t).abs());
+            }
+        }
+        e
+    }
+
+    /// Everything a certified result must satisfy, whatever the matrix.
+    fn check_invariants(w: MatRef<'_, f32>, r: &Svd, o: &SvdOptions) {
+        let k = o.rank;
+        assert_eq!(r.s.len(), k);
+        assert_eq!((r.u.nrows(), r.u.ncols()), (w.nrows(), k));
+        assert_eq!((r.v.nrows(), r.v.ncols()), (w.ncols(), k));
+        assert!(
+            r.s.windows(2).all(|p| p[0] >= p[1]),
+            "s not sorted: {:?}",
+            r.s
+        );
+        assert!(r.s.iter().all(|&x| x >= 0.0));
+        assert!(max_ortho_err(r.u.as_ref()) < 1e-10);
+        assert!(max_ortho_err(r.v.as_ref()) < 1e-10);
+        if o.method == SvdMethod::Truncated {
+            assert!(
+                r.passes <= o.max_passes,
+                "{} passes > {}",
+                r.passes,
+                o.max_passes
+            );
+        }
+        // The reported certificate is the one `residuals` recomputes.
+        let again = residuals(w, &r.s, r.u.as_ref(), r.v.as_ref());
+        for (a, b) in again.iter().zip(&r.residuals) {
+            assert!((a - b).abs() <= 1e-12, "{a} vs {b}");
+        }
+        assert_eq!(r.converged, r.residuals.iter().all(|&x| x <= o.tol));
+        // Sign convention: the entry of largest |value| of each uᵢ is positive.
+        for i in 0..k {
+            let col = r.u.col(i);
+            let mut best = 0.0f64;
+            let mut val = 0.0f64;
+            for x in col.iter() {
+                if x.abs() > best {
+                    best = x.abs();
+                    val = *x;
+                }
+            }
+            assert!(val >= 0.0);
+        }
+    }
+
+    /// Truncated and exact agree: every σᵢ within 2·tol·σ₁ (a residual ε bounds the
+    /// distance of a Ritz value to the spectrum by √2·ε), plus the f32 noise floor.
+    fn check_against_exact(w: MatRef<'_, f32>, o: &SvdOptions) -> Svd {
+        let t = svd(w, o).unwrap();
+        check_invariants(w, &t, o);
+        assert!(t.converged, "not converged: {:?}", t.residuals);
+        let eo = SvdOptions {
+            method: SvdMethod::Exact,
+            ..o.clone()
+        };
+        let e = svd(w, &eo).unwrap();
+        check_invariants(w, &e, &eo);
+        assert!(
+            e.residuals.iter().all(|&x| x < 1e-12),
+            "exact residuals {:?}",
+            e.residuals
+        );
+        for i in 0..o.rank {
+            let d = (t.s[i] - e.s[i]).abs() / e.s[0];
+            assert!(
+                d <= 2.0 * o.tol + 10.0 * EPS32,
+                "σ{} {} vs exact {} ({d:e})",
+                i + 1,
+                t.s[i],
+                e.s[i]
+            );
+        }
+        t
+    }
+
+    #[test]
+    fn tall_decaying_plus_noise_matches_exact() {
+        let (m, n) = (300, 160);
+        let buf = spectral(m, n, &power_law(64, 3.0), 1e-3, 1);
+        let w = MatRef::from_row_major_slice(&buf, m, n);
+        let t = check_against_exact(w, &opts(16));
+        assert!(t.passes > 2, "the block iteration ran");
+    }
+
+    #[test]
+    fn wide_exponential_decay_matches_exact() {
+        let (m, n) = (128, 320);
+        let sig: Vec<f64> = (0..64).map(|i| (-(i as f64) / 8.0).exp()).collect();
+        let buf = spectral(m, n, &sig, 1e-4, 2);
+        check_against_exact(MatRef::from_row_major_slice(&buf, m, n), &opts(16));
+    }
+
+    #[test]
+    fn square_full_power_law_needs_restart_and_matches_exact() {
+        // σᵢ ∝ i^-0.5 over the whole spectrum: slow decay, the basis (capped at n)
+        // fills before convergence, so this goes through thick restarts.
+        let n = 200;
+        let buf = spectral(n, n, &power_law(n, 1.0), 0.0, 3);
+        let w = MatRef::from_row_major_slice(&buf, n, n);
+        let t = check_against_exact(w, &opts(16));
+        // The basis holds n columns: (n − b)/b steps fit before the first restart.
+        let b = 16 + OVERSAMPLE;
+        let before_restart = STEP_PASSES * ((n - b) / b) + CERTIFICATE_PASSES;
+        assert!(t.passes > before_restart, "{} passes: no restart", t.passes);
+    }
+
+    #[test]
+    fn column_major_view_matches_row_major() {
+        let (m, n) = (240, 120);
+        let buf = spectral(m, n, &power_law(40, 1.0), 1e-3, 4);
+        let row = MatRef::from_row_major_slice(&buf, m, n);
+        let col = row.to_owned();
+        let o = opts(12);
+        let a = svd(row, &o).unwrap();
+        let b = svd(col.as_ref(), &o).unwrap();
+        check_invariants(col.as_ref(), &b, &o);
+        assert!(a.converged && b.converged);
+        for i in 0..12 {
+            assert!((a.s[i] - b.s[i]).abs() <= 2.0 * o.tol * a.s[0]);
+        }
+    }
+
+    #[test]
+    fn rank_deficient_has_zero_tail_and_orthonormal_completion() {
+        let (m, n) = (200, 120);
+        let sig = [5.0, 4.0, 3.0, 2.0, 1.0];
+        let buf = spectral(m, n, &sig, 0.0, 5);
+        let w = MatRef::from_row_major_slice(&buf, m, n);
+        let o = opts(16);
+        let t = svd(w, &o).unwrap();
+        check_invariants(w, &t, &o);
+        assert!(t.converged, "{:?}", t.residuals);
+        for (i, &s) in sig.iter().enumerate() {
+            // W is rounded to f32: its singular values move by ≲ ‖E‖₂ ≤ ‖E‖_F ≈ u·‖W‖_F.
+            assert!(
+                (t.s[i] - s).abs() <= 1e-5 * sig[0],
+                "σ{} = {}",
+                i + 1,
+                t.s[i]
+            );
+        }
+        for i in sig.len()..16 {
+            assert!(
+                t.s[i] <= 100.0 * EPS32 * sig[0],
+                "σ{} = {} should be ~0",
+                i + 1,
+                t.s[i]
+            );
+        }
+    }
+
+    #[test]
+    fn zero_matrix_is_certified() {
+        let (m, n) = (150, 100);
+        let buf = vec![0f32; m * n];
+        let w = MatRef::from_row_major_slice(&buf, m, n);
+        for method in [SvdMethod::Truncated, SvdMethod::Exact] {
+            let o = SvdOptions { method, ..opts(8) };
+            let t = svd(w, &o).unwrap();
+            check_invariants(w, &t, &o);
+            assert!(t.converged);
+            assert!(t.s.iter().all(|&s| s == 0.0));
+            assert!(t.residuals.iter().all(|&r| r == 0.0));
+        }
+    }
+
+    #[test]
+    fn flat_gaussian_stops_within_the_pass_bound() {
+        let (m, n) = (300, 200);
+        let buf = gaussian(m, n, 6);
+        let w = MatRef::from_row_major_slice(&buf, m, n);
+        for max_passes in [4, 5, 20] {
+            let o = SvdOptions {
+                max_passes,
+                tol: 1e-9,
+                ..opts(16)
+            };
+            let t = svd(w, &o).unwrap();
+            check_invariants(w, &t, &o);
+            // A flat spectrum cannot be resolved to 1e-9 in so few passes; the result
+            // is still a set of orthonormal Ritz triplets with honest residuals.
+            assert!(!t.converged);
+            assert!(t.residuals.iter().any(|&r| r > o.tol));
+        }
+    }
+
+    #[test]
+    fn deterministic_for_a_seed() {
+        let (m, n) = (260, 130);
+        let buf = spectral(m, n, &power_law(64, 2.0), 1e-3, 7);
+        let w = MatRef::from_row_major_slice(&buf, m, n);
+        let o = opts(16);
+        let a = svd(w, &o).unwrap();
+        let b = svd(w, &o).unwrap();
+        let bits = |r: &Svd| {
+            let mut v: Vec<u64> =
+                r.s.iter()
+                    .chain(&r.residuals)
+                    .map(|x| x.to_bits())
+                    .collect();
+            for j in 0..r.u.ncols() {
+                v.extend(r.u.col(j).iter().map(|x| x.to_bits()));
+                v.extend(r.v.col(j).iter().map(|x| x.to_bits()));
+            }
+            v.push(r.passes as u64);
+            v
+        };
+        assert_eq!(bits(&a), bits(&b));
+        // Another seed gives the same triplets up to the certified tolerance.
+        let c = svd(
+            w,
+            &SvdOptions {
+                seed: 43,
+                ..o.clone()
+            },
+        )
+        .unwrap();
+        for i in 0..16 {
+            assert!((a.s[i] - c.s[i]).abs() <= 2.0 * o.tol * a.s[0]);
+        }
+    }
+
+    #[test]
+    fn small_matrix_uses_the_dense_path() {
+        let (m, n) = (20, 12);
+        let buf = gaussian(m, n, 8);
+        let w = MatRef::from_row_major_slice(&buf, m, n);
+        let o = opts(4);
+        let t = svd(w, &o).unwrap();
+        check_invariants(w, &t, &o);
+        assert!(t.converged);
+        assert_eq!(t.passes, CERTIFICATE_PASSES);
+        // Full rank: k = min(m, n) works too.
+        let t = svd(w, &opts(12)).unwrap();
+        check_invariants(w, &t, &opts(12));
+    }
+
+    #[test]
+    fn rank_above_min_dim_is_an_error() {
+        let buf = vec![1f32; 10 * 6];
+        let w = MatRef::from_row_major_slice(&buf, 10, 6);
+        match svd(w, &opts(7)) {
+            Err(SvdError::RankTooLarge {
+                rank: 7,
+                m: 10,
+                n: 6,
+            }) => {}
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn non_finite_input_is_an_error_with_its_position() {
+        let (m, n) = (150, 100);
+        for (bad, method) in [
+            (f32::NAN, SvdMethod::Truncated),
+            (f32::INFINITY, SvdMethod::Truncated),
+            (f32::NAN, SvdMethod::Exact),
+        ] {
+            let mut buf = gaussian(m, n, 9);
+            buf[17 * n + 33] = bad;
+            let w = MatRef::from_row_major_slice(&buf, m, n);
+            match svd(w, &SvdOptions { method, ..opts(8) }) {
+                Err(SvdError::NonFinite { row: 17, col: 33 }) => {}
+                other => panic!("{other:?}"),
+            }
+            // Same position through a wide (transposed) view.
+            match svd(w.transpose(), &SvdOptions { method, ..opts(8) }) {
+                Err(SvdError::NonFinite { row: 33, col: 17 }) => {}
+                other => panic!("{other:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn invalid_options_are_errors() {
+        let buf = gaussian(150, 100, 10);
+        let w = MatRef::from_row_major_slice(&buf, 150, 100);
+        assert!(matches!(
+            svd(
+                w,
+                &SvdOptions {
+                    max_passes: 3,
+                    ..opts(8)
+                }
+            ),
+            Err(SvdError::TooFewPasses {
+                max_passes: 3,
+                min: 4
+            })
+        ));
+        assert!(matches!(
+            svd(
+                w,
+                &SvdOptions {
+                    tol: f64::NAN,
+                    ..opts(8)
+                }
+            ),
+            Err(SvdError::InvalidTolerance { .. })
+        ));
+        let t = svd(w, &opts(0)).unwrap();
+        assert!(t.s.is_empty() && t.converged && t.u.ncols() == 0);
+    }
+
+    #[test]
+    fn residuals_detect_wrong_factors_in_any_layout() {
+        let (m, n) = (90, 70);
+        let buf = spectral(m, n, &power_law(30, 1.0), 1e-3, 11);
+        let w = MatRef::from_row_major_slice(&buf, m, n);
+        let o = SvdOptions {
+            method: SvdMethod::Exact,
+            ..opts(6)
+        };
+        let e = svd(w, &o).unwrap();
+        let col = w.to_owned();
+        for view in [w, col.as_ref()] {
+            let r = residuals(view, &e.s, e.u.as_ref(), e.v.as_ref());
+            assert!(r.iter().all(|&x| x < 1e-13), "{r:?}");
+            // Wide orientation: (Wᵀ, v, u) has the same residuals.
+            let rt = residuals(view.transpose(), &e.s, e.v.as_ref(), e.u.as_ref());
+            for (a, b) in r.iter().zip(&rt) {
+                assert!((a - b).abs() < 1e-14);
+            }
+        }
+        // A perturbed singular value shows up in its own residual only.
+        let mut s = e.s.clone();
+        s[2] *= 1.0 + 1e-4;
+        let r = residuals(w, &s, e.u.as_ref(), e.v.as_ref());
+        let expect = 1e-4 * e.s[2] / e.s[0];
+        assert!(
+            (r[2] - expect).abs() < 1e-3 * expect,
+            "{} vs {expect}",
+            r[2]
+        );
+        assert!(r[0] < 1e-13 && r[1] < 1e-13);
+        // Zero claimed spectrum of a non-zero matrix is infinitely wrong.
+        let z = vec![0.0; 6];
+        assert!(residuals(w, &z, e.u.as_ref(), e.v.as_ref())
+            .iter()
+            .all(|r| r.is_infinite()));
+    }
+
+    #[test]
+    fn tighter_tolerance_costs_more_passes() {
+        let (m, n) = (300, 160);
+        let buf = spectral(m, n, &power_law(64, 1.0), 1e-3, 12);
+        let w = MatRef::from_row_major_slice(&buf, m, n);
+        let loose = svd(
+            w,
+            &SvdOptions {
+                tol: 1e-3,
+                ..opts(16)
+            },
+        )
+        .unwrap();
+        let tight = svd(
+            w,
+            &SvdOptions {
+                tol: 1e-7,
+                ..opts(16)
+            },
+        )
+        .unwrap();
+        assert!(loose.converged && tight.converged);
+        assert!(loose.passes < tight.passes);
+        assert!(tight.residuals.iter().all(|&r| r <= 1e-7));
     }
 }

@@ -44,20 +44,23 @@ fn absolute(p: &Path) -> PathBuf {
     let mut existing = abs.clone();
     let mut rest = Vec::new();
     while !existing.exists() {
-        match (
-            existing.file_name().map(|s| s.to_os_string()),
-            existing.parent(),
-        ) {
-            (Some(name), Some(parent)) => {
-                rest.push(name);
+        match (existing.components().next_back(), existing.parent()) {
+            (Some(last), Some(parent)) => {
+                rest.push(last.as_os_str().to_os_string());
                 existing = parent.to_path_buf();
             }
             _ => break,
         }
     }
     let mut out = std::fs::canonicalize(&existing).unwrap_or(existing);
+    // The components left are not on disk (no symlinks among them), so `..` is lexical:
+    // `missing/../in/x` must not slip past the overlap check as a path outside `in`.
     for c in rest.into_iter().rev() {
-        out.push(c);
+        if c == ".." {
+            out.pop();
+        } else if c != "." {
+            out.push(c);
+        }
     }
     out
 }
@@ -271,7 +274,14 @@ pub fn header_bytes(
         offset += n;
     }
     let meta = Metadata::new(metadata, infos).map_err(|e| e.to_string())?;
-    let mut header = serde_json::to_vec(&meta).map_err(|e| e.to_string())?;
+    // Through an (insertion-ordered) Value with `__metadata__` sorted: the crate's own
+    // serializer writes that HashMap in a different order on every run, and for an
+    // empty map with no tensors announces 0 entries, so serde_json emits invalid JSON.
+    let mut v = serde_json::to_value(&meta).map_err(|e| e.to_string())?;
+    if let Some(m) = v.get_mut("__metadata__").and_then(|m| m.as_object_mut()) {
+        m.sort_keys();
+    }
+    let mut header = serde_json::to_vec(&v).map_err(|e| e.to_string())?;
     let pad = (8 - header.len() % 8) % 8;
     header.extend(std::iter::repeat_n(b' ', pad));
     Ok(header)
@@ -380,19 +390,32 @@ impl<'a> MirrorWriter<'a> {
         Ok(())
     }
 
+    /// Finishes the open shard and opens shard `s` (none when `s` is past the last),
+    /// writing the shards in between, which hold no tensors, on the way.
+    fn advance_to(&mut self, s: usize) -> Result<()> {
+        let first = match self.current.take() {
+            Some(w) => {
+                self.total += w.finish()?;
+                self.shard + 1
+            }
+            None => 0,
+        };
+        for empty in first..s {
+            self.open_shard(empty)?;
+            if let Some(w) = self.current.take() {
+                self.total += w.finish()?;
+            }
+        }
+        if s < self.ck.shards.len() {
+            self.open_shard(s)?;
+        }
+        Ok(())
+    }
+
     /// Writes the next tensor of storage order (`t` must be it).
     pub fn write(&mut self, t: &crate::checkpoint::TensorInfo, bytes: &[u8]) -> Result<()> {
-        if self.current.is_none() {
-            self.open_shard(t.shard)?;
-        }
-        if self.shard != t.shard {
-            let done = self
-                .current
-                .take()
-                .map(SafetensorsWriter::finish)
-                .transpose()?;
-            self.total += done.unwrap_or(0);
-            self.open_shard(t.shard)?;
+        if self.current.is_none() || self.shard != t.shard {
+            self.advance_to(t.shard)?;
         }
         if let Some(w) = self.current.as_mut() {
             w.write(&t.name, bytes)?;
@@ -405,9 +428,6 @@ impl<'a> MirrorWriter<'a> {
     /// Finishes the last shard, writes the index and copies the non-weight files.
     /// Returns the bytes of tensor data written.
     pub fn finish(mut self) -> Result<u64> {
-        if let Some(w) = self.current.take() {
-            self.total += w.finish()?;
-        }
         if self.weight_map.len() != self.ck.tensors.len() {
             return Err(Error::Usage(format!(
                 "internal: {} of {} tensors written to `{}`",
@@ -416,6 +436,7 @@ impl<'a> MirrorWriter<'a> {
                 self.dir.display()
             )));
         }
+        self.advance_to(self.ck.shards.len())?;
         if self.ck.index.is_some() {
             write_index(
                 &self.dir.join(INDEX_FILE),

@@ -74,6 +74,14 @@ pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
         args.specialized_scaling,
         args.gradient_scale_balancing,
     ) {
+        // Without an SVD there is no spectrum to balance: the no-svd ablation's
+        // specialized scales are the convention's constant ones.
+        (Convention::Paper, _, _) if args.ablation == Some(AblationArg::NoSvd) => {
+            SpecializedScaling::Constant
+        }
+        (Convention::Reference, _, _) if args.ablation == Some(AblationArg::NoSvd) => {
+            SpecializedScaling::Sqrt3EtaNOverR
+        }
         (Convention::Paper, ScalingArg::TraceInverse, _) => SpecializedScaling::TraceInverse,
         (Convention::Paper, ScalingArg::Constant, _) => SpecializedScaling::Constant,
         (Convention::Reference, _, true) => SpecializedScaling::TraceInverse,

@@ -1,8 +1,144 @@
-//! `gse verify` (in progress: replaced by its implementation before landing).
+//! `gse verify`: open the adapter directory, its `base/` and the original checkpoint,
+//! run every check (`crate::verify`), print the report; exit 1 when a check fails.
 
-use super::{Context, Outcome};
+use std::collections::BTreeMap;
+
+use super::{print_json, thousands, Context, Outcome};
+use crate::adapter::{Adapter, BASE_DIR};
+use crate::checkpoint::Checkpoint;
 use crate::cli::VerifyArgs;
+use crate::error::Error;
+use crate::verify::{Failure, Report, VerifyOptions};
 
-pub fn run(_ctx: &Context, _args: VerifyArgs) -> crate::Result<Outcome> {
-    Err(crate::Error::Usage("`gse verify` is being built".into()))
+pub fn run(ctx: &Context, args: VerifyArgs) -> crate::Result<Outcome> {
+    let adapter = Adapter::open(&args.dir)?;
+    let base_dir = args.dir.join(BASE_DIR);
+    if !base_dir.is_dir() {
+        return Err(Error::NotFound { path: base_dir });
+    }
+    let base = Checkpoint::open(&base_dir.to_string_lossy(), None)?;
+    let original = Checkpoint::open(&args.base_model, args.revision.as_deref())?;
+    if adapter.config.base_model != args.base_model {
+        ctx.reporter.debug(&format!(
+            "note: adapter_config.json names `{}` as its base model; checking against `{}`",
+            adapter.config.base_model, args.base_model
+        ));
+    }
+    let report = crate::verify::run(
+        &adapter,
+        &base,
+        &original,
+        &args.base_model,
+        &VerifyOptions {
+            strict: args.strict,
+            threads: ctx.threads,
+        },
+        &ctx.reporter,
+    )?;
+    for w in &report.warnings {
+        ctx.reporter.warn(w);
+    }
+    if ctx.json {
+        print_json(&serde_json::to_value(&report).unwrap_or_default());
+    } else {
+        print_text(&report);
+    }
+    Ok(if report.ok {
+        Outcome::Ok
+    } else {
+        Outcome::CheckFailed
+    })
+}
+
+fn print_text(r: &Report) {
+    // One line per failing target, then one per failure outside any target.
+    let mut by_target: BTreeMap<&str, Vec<&Failure>> = BTreeMap::new();
+    let mut other: Vec<&Failure> = Vec::new();
+    for f in &r.failures {
+        match &f.target {
+            Some(t) => by_target.entry(t).or_default().push(f),
+            None => other.push(f),
+        }
+    }
+    for t in &r.per_target {
+        if let Some(fs) = by_target.remove(t.module.as_str()) {
+            let parts: Vec<String> = fs
+                .iter()
+                .map(|f| format!("{} `{}`: {}", f.check, f.tensor, f.message))
+                .collect();
+            println!("FAIL {}: {}", t.module, parts.join("; "));
+        }
+    }
+    for (t, fs) in by_target {
+        let parts: Vec<String> = fs
+            .iter()
+            .map(|f| format!("{} `{}`: {}", f.check, f.tensor, f.message))
+            .collect();
+        println!("FAIL {t}: {}", parts.join("; "));
+    }
+    for f in other {
+        println!("FAIL {} `{}` ({}): {}", f.check, f.tensor, f.file, f.message);
+    }
+    if let Some(g) = &r.reference_gap {
+        println!(
+            "reference convention: W0 − E[W_eq] = (1 − 1/E)·(1/ρ)·Σ_i U_i Σ_i V_iᵀ (G = 1, ρ = {}), by target kind:",
+            g.rho
+        );
+        let w = g.by_kind.iter().map(|k| k.kind.len()).max().unwrap_or(0);
+        for k in &g.by_kind {
+            println!(
+                "  {:<w$}  ×{:<3}  ‖gap‖_F/‖W0‖_F {:.3e} (max {:.3e})  max |gap| {:.3e}",
+                k.kind, k.targets, k.rel_fro, k.max_rel_fro, k.max_abs
+            );
+        }
+    }
+    let status = if r.ok {
+        "ok".to_string()
+    } else {
+        format!(
+            "FAILED ({} failure{})",
+            r.failures.len(),
+            if r.failures.len() == 1 { "" } else { "s" }
+        )
+    };
+    println!(
+        "verify `{}` against `{}` ({} convention, {}): {} targets, {} tensors: {status}",
+        r.dir,
+        r.base_model,
+        r.convention,
+        if r.at_init { "at init" } else { "trained" },
+        r.targets,
+        r.tensors
+    );
+    if let (Some(rel), Some(abs), Some(ratio)) =
+        (r.max_rel_error, r.max_abs_error, r.max_storage_ratio)
+    {
+        let what = if r.reference_gap.is_some() {
+            "E[W_eq] − W0 (gap included)"
+        } else {
+            "E[W_eq] = W0"
+        };
+        println!(
+            "  {what}: max abs error {abs:.3e}, max relative Frobenius error {rel:.3e} (`{}`); storage rounding within ½ulp(W̃0): worst ratio {ratio:.3}",
+            r.worst_target.as_deref().unwrap_or("")
+        );
+    } else if !r.at_init {
+        println!("  trained adapter: invariant, rounding, scale-rule and SVD certificate checks skipped");
+    }
+    if let (Some(res), Some(b)) = (r.max_svd_residual, r.svd_residual_bound) {
+        println!("  SVD certificate: worst residual {res:.3e} (bound {b:.3e})");
+    }
+    println!(
+        "  parameters: {} in the adapter, {} by `gse budget`; untouched tensors: {}/{} byte-identical",
+        thousands(r.params.counted),
+        r.params.budget.map(thousands).unwrap_or_else(|| "n/a".into()),
+        r.untouched.identical,
+        r.untouched.tensors
+    );
+    println!(
+        "  read {:.1} MB in {:.2} s ({:.0} MB/s)",
+        r.bytes_read as f64 / 1e6,
+        r.seconds,
+        r.read_mb_per_s
+    );
 }
