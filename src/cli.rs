@@ -331,8 +331,8 @@ pub struct MergeArgs {
     /// Routing statistics (JSON: module path → E weights summing to 1) for --routing stats
     #[arg(long, value_name = "FILE")]
     pub stats: Option<PathBuf>,
-    /// Storage dtype of merged weights
-    #[arg(long, value_enum, default_value_t = MergeDtypeArg::Same)]
+    /// Storage dtype of the merged target weights (same: their dtype in DIR/base); other tensors are copied as they are
+    #[arg(long, value_enum, default_value_t = MergeDtypeArg::Same, conflicts_with = "to_lora")]
     pub dtype: MergeDtypeArg,
     /// Export ΔW = W_merged − W0 as a PEFT LoRA adapter of this rank on the original model
     #[arg(long, value_name = "RANK")]
@@ -363,24 +363,59 @@ pub struct ForwardArgs {
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
-    /// Checkpoint to take the MLP blocks from (default: a synthesized tiny Qwen3-VL-4B)
+    /// Checkpoint to take the MLP blocks from (default: a synthesized tiny Qwen3-VL-4B, f32, written to OUT/model)
     #[arg(long, value_name = "MODEL")]
     pub model: Option<String>,
-    /// Output directory: log, plot, trained adapters, routing stats
+    /// Revision of a hub id in the local cache
+    #[arg(long, value_name = "REV")]
+    pub revision: Option<String>,
+    /// Output directory: log, plot, data set, trained adapters, routing stats
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Variants to run (default: all)
+    /// Variants to run (repeatable; default: all but head-only): gse, lora, pissa, lora-moe, no-svd, no-generalized, no-specialized, constant-scaling, alpha-0, head-only (a control without adapters)
     #[arg(long = "variant", value_name = "NAME")]
     pub variants: Vec<String>,
-    /// Number of text MLP blocks in the model
+    /// Number of text MLP blocks in the model (the first K layers)
     #[arg(long, default_value_t = 2, value_name = "K")]
     pub blocks: usize,
+    /// Total rank r per target of GSE (G·r_g + E·d); every variant is matched to its budget
+    #[arg(long, default_value_t = 16, value_name = "R")]
+    pub rank: usize,
+    #[command(flatten)]
+    pub experts: ExpertArgs,
     /// Training steps per variant
     #[arg(long, default_value_t = 300, value_name = "N")]
     pub steps: usize,
-    /// Measure Theorem 1: per-expert gradient norms at init under both scalings
+    /// Samples per training batch
+    #[arg(long, default_value_t = 64, value_name = "B")]
+    pub batch_size: usize,
+    /// Peak learning rate of the adapters and routers (the paper: 1e-5 over a long run)
+    #[arg(long, default_value_t = 1e-3, value_name = "LR")]
+    pub lr_adapter: f64,
+    /// Peak learning rate of the action head (the paper: 1e-4 over a long run)
+    #[arg(long, default_value_t = 1e-3, value_name = "LR")]
+    pub lr_head: f64,
+    /// Weight α of the load-balancing loss Σ L_bal
+    #[arg(long, default_value_t = 0.01, value_name = "A")]
+    pub alpha: f64,
+    /// Evaluate on the held-out split every N steps
+    #[arg(long, default_value_t = 10, value_name = "N")]
+    pub eval_every: usize,
+    /// Skills (input clusters) of the synthetic task
+    #[arg(long, default_value_t = 4, value_name = "C")]
+    pub skills: usize,
+    /// Training samples
+    #[arg(long, default_value_t = 2048, value_name = "N")]
+    pub train_samples: usize,
+    /// Held-out samples
+    #[arg(long, default_value_t = 512, value_name = "N")]
+    pub heldout_samples: usize,
+    /// Measure Theorem 1 instead of training: per-expert gradient norms at init under trace-inverse and constant scaling
     #[arg(long)]
     pub probe_gradients: bool,
+    /// Batches the gradient probe averages over
+    #[arg(long, default_value_t = 16, value_name = "N")]
+    pub probe_batches: usize,
     /// Replace an existing output directory
     #[arg(long)]
     pub force: bool,

@@ -96,6 +96,24 @@ pub struct Cache {
     pub routing: Routing,
 }
 
+/// Batch means of Theorem 1's per-sample terms ([`GseLayer::per_sample_terms`]),
+/// one entry per specialized expert.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SampleTerms {
+    /// `mean_t w_ti² s_i² ‖B_iᵀ ∂y_t‖² ‖x_t‖²`: the mean per-sample `‖g_Aⁱ‖²`.
+    pub routed_a: Vec<f64>,
+    /// `mean_t w_ti² s_i² ‖∂y_t‖² ‖A_i x_t‖²`: the mean per-sample `‖g_Bⁱ‖²`.
+    pub routed_b: Vec<f64>,
+    /// `mean_t s_i² ‖B_iᵀ ∂y_t‖² ‖x_t‖² = s_i Tr(Σ_i U_iᵀ G_L U_i)` at init, with
+    /// `G_L = mean_t ‖x_t‖² ∂y_t ∂y_tᵀ`.
+    pub unrouted_a: Vec<f64>,
+    /// `mean_t s_i² ‖∂y_t‖² ‖A_i x_t‖² = s_i Tr(Σ_i V_iᵀ G_R V_i)` at init, with
+    /// `G_R = mean_t ‖∂y_t‖² x_t x_tᵀ`.
+    pub unrouted_b: Vec<f64>,
+    /// `mean_t w_ti²` (`ρ_w` of the theorem).
+    pub w_sq: Vec<f64>,
+}
+
 /// Gradient of one expert's factors.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ExpertGrad {
@@ -331,6 +349,56 @@ impl GseLayer {
         matmul_acc_dytx(&dz, x, tokens, e, n, &mut grads.router);
         matmul_acc_dyw(&dz, &self.router, tokens, e, n, &mut dx);
         dx
+    }
+
+    /// Theorem 1's per-sample terms for a batch. Token `t`'s weight gradient is
+    /// `g_t = ∂L/∂y_t x_tᵀ`, so expert `i`'s per-sample gradients are
+    /// `g_A = w_ti s_i B_iᵀ g_t` and `g_B = w_ti s_i g_t A_iᵀ`, of squared norms
+    /// `w_ti² s_i² ‖B_iᵀ ∂y_t‖² ‖x_t‖²` and `w_ti² s_i² ‖∂y_t‖² ‖A_i x_t‖²`. Returns the
+    /// batch means of those (routed), of the same without `w_ti²` (all tokens), and of
+    /// `w_ti²`.
+    pub fn per_sample_terms(&self, cache: &Cache, dy: &[f64]) -> SampleTerms {
+        let (m, n, tokens) = (self.m, self.n, cache.tokens);
+        let e = self.specialized.len();
+        let mut out = SampleTerms {
+            routed_a: vec![0.0; e],
+            routed_b: vec![0.0; e],
+            unrouted_a: vec![0.0; e],
+            unrouted_b: vec![0.0; e],
+            w_sq: vec![0.0; e],
+        };
+        let ro = &cache.routing;
+        let inv_t = 1.0 / tokens.max(1) as f64;
+        let mut wt = vec![0.0; e];
+        let mut v = Vec::new();
+        for t in 0..tokens {
+            let g = &dy[t * m..(t + 1) * m];
+            let x = &cache.x[t * n..(t + 1) * n];
+            let (g2, x2) = (dot(g, g), dot(x, x));
+            wt.iter_mut().for_each(|w| *w = 0.0);
+            for q in 0..ro.top_k {
+                wt[ro.topk[t * ro.top_k + q]] = ro.weights[t * ro.top_k + q];
+            }
+            for (i, ex) in self.specialized.iter().enumerate() {
+                let r = ex.rank;
+                v.clear();
+                v.resize(r, 0.0);
+                for (gi, brow) in g.iter().zip(ex.b.chunks_exact(r)) {
+                    axpy(*gi, brow, &mut v);
+                }
+                let u = &cache.spec_u[i][t * r..(t + 1) * r];
+                let s2 = ex.scale * ex.scale;
+                let ta = s2 * dot(&v, &v) * x2;
+                let tb = s2 * g2 * dot(u, u);
+                let w2 = wt[i] * wt[i];
+                out.unrouted_a[i] += ta * inv_t;
+                out.unrouted_b[i] += tb * inv_t;
+                out.routed_a[i] += w2 * ta * inv_t;
+                out.routed_b[i] += w2 * tb * inv_t;
+                out.w_sq[i] += w2 * inv_t;
+            }
+        }
+        out
     }
 
     /// The layer of target `module` of an adapter directory: `W̃0` (and the bias, when
@@ -622,13 +690,19 @@ mod tests {
     }
 
     /// Relative error ‖fd − an‖ / ‖an‖ of the gradient of every trainable tensor and
-    /// of the input, by central differences with step h = 1e-6.
-    fn fd_check(l: &GseLayer, x: &[f64], t: usize, c: &[f64], lam: f64) -> Vec<(String, f64)> {
+    /// of the input, by central differences with step h = 1e-5.
+    fn fd_check(
+        l: &GseLayer,
+        x: &[f64],
+        t: usize,
+        c: &[f64],
+        lam: f64,
+    ) -> Vec<(String, Option<f64>)> {
         let (_, cache) = l.forward(x, t);
         let topk0 = cache.routing.topk.clone();
         let mut grads = l.zero_grads();
         let dx = l.backward(&cache, c, lam, &mut grads);
-        let h = 1e-6;
+        let h = 1e-5;
         let mut out = Vec::new();
         let an_tensors: Vec<Vec<f64>> = grads.tensors().iter().map(|s| s.to_vec()).collect();
         let mut names = Vec::new();
@@ -673,42 +747,56 @@ mod tests {
         out
     }
 
-    fn rel_err(fd: &[f64], an: &[f64]) -> f64 {
+    /// `‖fd − an‖ / ‖an‖`, or `None` when the analytic gradient is exactly zero (then
+    /// the differences must vanish too).
+    fn rel_err(fd: &[f64], an: &[f64]) -> Option<f64> {
         let num: f64 = fd.iter().zip(an).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
         let den: f64 = an.iter().map(|a| a * a).sum::<f64>();
-        assert!(den > 0.0, "zero analytic gradient: the check would be vacuous");
-        (num / den).sqrt()
+        if den == 0.0 {
+            assert!(num.sqrt() < 1e-8, "zero analytic gradient, differences {}", num.sqrt());
+            return None;
+        }
+        Some((num / den).sqrt())
     }
 
     #[test]
     fn gradients_match_central_differences() {
-        let (m, n, t) = (7, 5, 9);
+        let (m, n, t) = (7, 5, 24);
         let l = layer(11, m, n, 2, &[2, 1, 3, 2], 2);
         let mut rng = Rng::new(5);
         let x = gauss(&mut rng, t * n, 1.0);
         let c = gauss(&mut rng, t * m, 1.0);
-        // Task gradient only, load-balancing only, and both: each router path alone.
+        // Task gradient only, then with the load-balancing loss. Every tensor must get
+        // a non-zero gradient (each expert is picked by some token), or the comparison
+        // would be vacuous.
         for lam in [0.0, 0.8] {
             for (name, err) in fd_check(&l, &x, t, &c, lam) {
+                let err = err.unwrap_or_else(|| panic!("λ={lam} {name}: zero gradient"));
+                eprintln!("λ={lam} {name}: relative error {err:.2e}");
                 assert!(err < 1e-6, "λ={lam} {name}: relative error {err:.2e}");
             }
         }
+        // L_bal alone: it reaches the router and the input, and no expert factor.
         let zero = vec![0.0; t * m];
-        let errs = fd_check(&l, &x, t, &zero, 1.3);
-        let router = errs.iter().find(|(n, _)| n == "router").unwrap().1;
-        assert!(router < 1e-6, "L_bal only: router relative error {router:.2e}");
-        let input = errs.iter().find(|(n, _)| n == "input").unwrap().1;
-        assert!(input < 1e-6, "L_bal only: input relative error {input:.2e}");
+        for (name, err) in fd_check(&l, &x, t, &zero, 1.3) {
+            if name == "router" || name == "input" {
+                let err = err.expect("L_bal has a gradient");
+                assert!(err < 1e-6, "L_bal only: {name} relative error {err:.2e}");
+            } else {
+                assert!(err.is_none(), "L_bal only: {name} has a gradient");
+            }
+        }
     }
 
     #[test]
     fn gradients_with_k_one_and_no_generalized() {
         let l = layer(3, 4, 6, 0, &[1, 1, 1], 1);
         let mut rng = Rng::new(9);
-        let (t, n, m) = (6, 6, 4);
+        let (t, n, m) = (20, 6, 4);
         let x = gauss(&mut rng, t * n, 1.0);
         let c = gauss(&mut rng, t * m, 1.0);
         for (name, err) in fd_check(&l, &x, t, &c, 0.5) {
+            let err = err.unwrap_or_else(|| panic!("{name}: zero gradient"));
             assert!(err < 1e-6, "{name}: relative error {err:.2e}");
         }
     }
@@ -747,6 +835,42 @@ mod tests {
                 let got = y[tt * m + i];
                 assert!((got - want).abs() <= 1e-12 * (1.0 + want.abs()), "{got} vs {want}");
             }
+        }
+    }
+
+    #[test]
+    fn per_sample_terms_match_per_token_gradients() {
+        // The per-sample gradient of expert i's A for token t alone is what backward
+        // gives on a batch of that one token: compare ‖·‖² with the closed form.
+        let (m, n, t) = (5, 4, 6);
+        let l = layer(8, m, n, 1, &[2, 1, 2], 2);
+        let mut rng = Rng::new(3);
+        let x = gauss(&mut rng, t * n, 1.0);
+        let dy = gauss(&mut rng, t * m, 1.0);
+        let (_, cache) = l.forward(&x, t);
+        let terms = l.per_sample_terms(&cache, &dy);
+        let e = l.specialized.len();
+        let (mut ra, mut rb, mut w2) = (vec![0.0; e], vec![0.0; e], vec![0.0; e]);
+        for tt in 0..t {
+            let xt = &x[tt * n..(tt + 1) * n];
+            let (_, c1) = l.forward(xt, 1);
+            let mut g = l.zero_grads();
+            l.backward(&c1, &dy[tt * m..(tt + 1) * m], 0.0, &mut g);
+            for i in 0..e {
+                ra[i] += g.specialized[i].a.iter().map(|z| z * z).sum::<f64>() / t as f64;
+                rb[i] += g.specialized[i].b.iter().map(|z| z * z).sum::<f64>() / t as f64;
+            }
+            for q in 0..2 {
+                let i = c1.routing.topk[q];
+                w2[i] += c1.routing.weights[q].powi(2) / t as f64;
+            }
+        }
+        for i in 0..e {
+            assert!((terms.routed_a[i] - ra[i]).abs() <= 1e-12 * ra[i].max(1.0));
+            assert!((terms.routed_b[i] - rb[i]).abs() <= 1e-12 * rb[i].max(1.0));
+            assert!((terms.w_sq[i] - w2[i]).abs() <= 1e-14);
+            // Unrouted ≥ routed: the weights are at most 1.
+            assert!(terms.unrouted_a[i] >= terms.routed_a[i] && terms.unrouted_b[i] >= terms.routed_b[i]);
         }
     }
 

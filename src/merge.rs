@@ -42,6 +42,8 @@ use crate::svd::{SvdMethod, SvdOptions};
 /// Tolerance on `Σ_i p̄_i = 1` in a routing-statistics file.
 pub const STATS_SUM_TOL: f64 = 1e-6;
 
+static EMPTY: serde_json::Value = serde_json::Value::Array(Vec::new());
+
 /// Σ_e coef_e · s_e · B_e A_e of one target, held as the stacked factors
 /// `Aᵀ` (n × r') and `(coef·s·B)ᵀ` (r' × m) of the experts with a non-zero coefficient.
 pub struct ExpertSum {
@@ -185,9 +187,11 @@ impl RoutingStats {
         }
         let mut modules = HashMap::new();
         for m in &cfg.target_modules {
-            let arr = obj
-                .get(m)
-                .ok_or_else(|| bad(format!("module `{m}` is missing")))?
+            // Without specialized experts there is nothing to weight: entries may be absent.
+            let Some(entry) = obj.get(m).or(if e == 0 { Some(&EMPTY) } else { None }) else {
+                return Err(bad(format!("module `{m}` is missing")));
+            };
+            let arr = entry
                 .as_array()
                 .ok_or_else(|| bad(format!("module `{m}`: not an array of numbers")))?;
             if arr.len() != e {
@@ -198,17 +202,16 @@ impl RoutingStats {
             }
             let mut p = Vec::with_capacity(e);
             for (i, x) in arr.iter().enumerate() {
-                let x = x
-                    .as_f64()
-                    .filter(|x| x.is_finite())
-                    .ok_or_else(|| bad(format!("module `{m}`: weight {i} is not a finite number")))?;
+                let x = x.as_f64().filter(|x| x.is_finite()).ok_or_else(|| {
+                    bad(format!("module `{m}`: weight {i} is not a finite number"))
+                })?;
                 if x < 0.0 {
                     return Err(bad(format!("module `{m}`: weight {i} is negative ({x})")));
                 }
                 p.push(x);
             }
             let sum: f64 = p.iter().sum();
-            if (sum - 1.0).abs() > STATS_SUM_TOL {
+            if e > 0 && (sum - 1.0).abs() > STATS_SUM_TOL {
                 return Err(bad(format!(
                     "module `{m}`: weights sum to {sum}, not 1 (tolerance {STATS_SUM_TOL:e})"
                 )));
@@ -251,7 +254,12 @@ pub fn locate_targets(
 }
 
 /// Reads one target's factors and rejects non-finite values, naming the tensor.
-pub fn finite_factors(adapter: &Adapter, module: &str, m: usize, n: usize) -> Result<TargetFactors> {
+pub fn finite_factors(
+    adapter: &Adapter,
+    module: &str,
+    m: usize,
+    n: usize,
+) -> Result<TargetFactors> {
     let f = adapter.factors(module, m, n)?;
     let keys = crate::adapter::Keys::new(module);
     for (key, v) in [
@@ -494,7 +502,11 @@ pub fn export_lora(
     let model_path = out_dir.join("adapter_model.safetensors");
     let mut writer = crate::writer::SafetensorsWriter::create(
         &model_path,
-        Some([("format".to_string(), "pt".to_string())].into_iter().collect()),
+        Some(
+            [("format".to_string(), "pt".to_string())]
+                .into_iter()
+                .collect(),
+        ),
         specs,
     )?;
     let total: u64 = items.iter().map(|(tb, _)| tb.range.len() as u64).sum();
@@ -729,20 +741,28 @@ mod tests {
     #[test]
     fn routing_weights() {
         let c = cfg(1, 4, 1);
-        assert_eq!(Routing::Uniform.weights(&c, "a"), vec![1.0, 0.25, 0.25, 0.25, 0.25]);
+        assert_eq!(
+            Routing::Uniform.weights(&c, "a"),
+            vec![1.0, 0.25, 0.25, 0.25, 0.25]
+        );
         assert_eq!(
             Routing::GeneralizedOnly.weights(&c, "a"),
             vec![1.0, 0.0, 0.0, 0.0, 0.0]
         );
         let stats = RoutingStats {
-            modules: [("a".to_string(), vec![0.1, 0.2, 0.3, 0.4])].into_iter().collect(),
+            modules: [("a".to_string(), vec![0.1, 0.2, 0.3, 0.4])]
+                .into_iter()
+                .collect(),
         };
         assert_eq!(
             Routing::Stats(stats).weights(&c, "a"),
             vec![1.0, 0.1, 0.2, 0.3, 0.4]
         );
         // Two generalized experts are averaged: 1/G each.
-        assert_eq!(Routing::Uniform.weights(&cfg(2, 2, 1), "a"), vec![0.5, 0.5, 0.5, 0.5]);
+        assert_eq!(
+            Routing::Uniform.weights(&cfg(2, 2, 1), "a"),
+            vec![0.5, 0.5, 0.5, 0.5]
+        );
     }
 
     #[test]
@@ -754,10 +774,16 @@ mod tests {
         let cases: &[(&str, &str)] = &[
             (r#"{"a": [0.5, 0.5], "b": [1.0, 0.0]}"#, ""),
             (r#"{"a": [0.5, 0.5]}"#, "module `b` is missing"),
-            (r#"{"a": [0.5, 0.5], "b": [1.0]}"#, "module `b` has 1 weights"),
+            (
+                r#"{"a": [0.5, 0.5], "b": [1.0]}"#,
+                "module `b` has 1 weights",
+            ),
             (r#"{"a": [1.5, -0.5], "b": [1.0, 0.0]}"#, "negative"),
             (r#"{"a": [0.5, 0.5001], "b": [1.0, 0.0]}"#, "sum to"),
-            (r#"{"a": [0.5, 0.5], "b": [1.0, 0.0], "c": [1.0, 0.0]}"#, "module `c` is not a target"),
+            (
+                r#"{"a": [0.5, 0.5], "b": [1.0, 0.0], "c": [1.0, 0.0]}"#,
+                "module `c` is not a target",
+            ),
             (r#"[1, 2]"#, "not a JSON object"),
         ];
         for (text, want) in cases {
@@ -771,6 +797,9 @@ mod tests {
                 }
             }
         }
+        // E = 0: nothing to weight, entries may be absent or empty.
+        std::fs::write(&p, r#"{"a": []}"#).unwrap();
+        assert!(RoutingStats::load(&p, &cfg(1, 0, 1)).is_ok());
         // Within 1e-6 of 1 is accepted.
         std::fs::write(&p, r#"{"a": [0.5, 0.5000005], "b": [1.0, 0.0]}"#).unwrap();
         assert!(RoutingStats::load(&p, &c).is_ok());

@@ -13,22 +13,27 @@
 //! orthonormal bases `U = [U₁ … U_j]` (m × jb) and `V = [V₁ … V_j V_{j+1}]` (n × (j+1)b)
 //! and the projection `H = Uᵀ A V₁..ⱼ` (jb × jb) such that
 //!   `A V₁..ⱼ = U H` and `Aᵀ U = V₁..ⱼ Hᵀ + V_{j+1} L E_jᵀ`,
-//! where `L` (b × b) is the R factor of the last step's remainder. One step costs two
-//! passes over `W` (one f32 GEMM `A·V_pending`, one `Aᵀ·U_j`, b columns each, f64
-//! vectors rounded to f32 for the product); everything else is f64. Orthogonalization
+//! where `L` (b × b) is the R factor of the last V remainder (`R_j` is that of U_j).
+//! One step costs two passes over `W` (one f32 GEMM `A·V_pending`, one `Aᵀ·U_j`, b
+//! columns each, the f64 vectors rounded to f32); everything else is f64. Orthogonalization
 //! subtracts the coupling the recurrence already knows (`Lᵀ` resp. `Rᵀ`), then one
 //! block classical Gram–Schmidt sweep against the whole basis (more while a sweep
 //! removes over half a column, Kahan–Parlett), then CholeskyQR2 (Householder QR when
-//! the block is ill-conditioned). Rayleigh–Ritz on the small `H = X Θ Yᵀ` (dense f64
-//! SVD) gives Ritz triplets `(θᵢ, U xᵢ, V yᵢ)` whose first residual is zero and second
-//! is `‖L x_{i,last}‖`; once those estimates are ≤ 0.8·tol·θ₁ for all k triplets the
-//! certificate is computed, and iteration resumes (with a 10× tighter estimate target)
-//! if it fails. When the basis is full (10 blocks, or n columns) the leading b Ritz
-//! triplets are kept (thick restart) and the pending block continues the recurrence.
+//! the block is ill-conditioned). Rayleigh–Ritz on the rectangular projection
+//! `K = Uᵀ A [V₁..ⱼ V_{j+1}] = [H | E_j Lᵀ]` (dense f64 SVD `K = X Θ Yᵀ`, which uses the
+//! pending block too: half a step better than `H` alone) gives Ritz triplets
+//! `(θᵢ, U xᵢ, V yᵢ)` with `Aᵀ uᵢ = θᵢ vᵢ` and `‖A vᵢ − θᵢ uᵢ‖ = ‖R_{j+1} y_{i,j+1}‖`,
+//! estimated with the last `‖R_j‖₂` (measured 1.1–2× above the truth). Once the
+//! estimates are ≤ tol·θ₁ for all k triplets the certificate is computed, and the
+//! iteration resumes (aiming 10× lower) if it fails. When the basis is full (10
+//! blocks, or n columns) the leading b Ritz triplets of `H` are kept (thick restart:
+//! `A V_r = U_r Θ_r`, `Aᵀ U_r = V_r Θ_r + V_{j+1} L X_{last,r}`) and the pending
+//! block continues the recurrence.
 //! Deficient blocks (exact rank deficiency, `W = 0`) are completed with seeded random
 //! orthonormal columns, so zero singular values come with an orthonormal completion.
-//! Accuracy floor: the f32 products limit residuals to roughly 1e-7·‖W‖_F/σ₁, so a
-//! `tol` much below 1e-6 may be unreachable (the result then says `converged: false`).
+//! Accuracy floor: the f32 products leave residuals of about 1e-7 (relative to σ₁) on
+//! typical weights, more when ‖W‖_F ≫ σ₁, so a `tol` much below 1e-6 may be
+//! unreachable (the result then says `converged: false` after `max_passes`).
 //!
 //! Invariants: total passes ≤ `max_passes` (certificate included, 2 passes, one read
 //! of `W` for both products); single-threaded (`Par::Seq`); same input, options and
@@ -368,28 +373,33 @@ fn normalize_signs(mut u: MatMut<'_, f64>, mut v: MatMut<'_, f64>) {
     }
 }
 
-/// Dense thin SVD in f64 (`Par::Seq`): singular values (non-increasing), U and, when
-/// `with_v`, V.
-fn dense_svd(
-    a: MatRef<'_, f64>,
-    with_v: bool,
-) -> Result<(Vec<f64>, Mat<f64>, Option<Mat<f64>>), SvdError> {
+/// Singular values (non-increasing) and the thin left / right vectors asked for.
+struct DenseSvd {
+    s: Vec<f64>,
+    u: Option<Mat<f64>>,
+    v: Option<Mat<f64>>,
+}
+
+/// Dense thin SVD in f64 (`Par::Seq`).
+fn dense_svd(a: MatRef<'_, f64>, with_u: bool, with_v: bool) -> Result<DenseSvd, SvdError> {
     use faer::linalg::svd::{svd as faer_svd, svd_scratch, ComputeSvdVectors};
     let (m, n) = a.shape();
     let size = m.min(n);
     let mut s = faer::diag::Diag::<f64>::zeros(size);
-    let mut u = Mat::<f64>::zeros(m, size);
+    let mut u = with_u.then(|| Mat::<f64>::zeros(m, size));
     let mut v = with_v.then(|| Mat::<f64>::zeros(n, size));
-    let compute_v = if with_v {
-        ComputeSvdVectors::Thin
-    } else {
-        ComputeSvdVectors::No
+    let compute = |yes: bool| {
+        if yes {
+            ComputeSvdVectors::Thin
+        } else {
+            ComputeSvdVectors::No
+        }
     };
     let req = svd_scratch::<f64>(
         m,
         n,
-        ComputeSvdVectors::Thin,
-        compute_v,
+        compute(with_u),
+        compute(with_v),
         PAR,
         Default::default(),
     );
@@ -397,7 +407,7 @@ fn dense_svd(
     faer_svd(
         a,
         s.as_mut(),
-        Some(u.as_mut()),
+        u.as_mut().map(|u| u.as_mut()),
         v.as_mut().map(|v| v.as_mut()),
         PAR,
         MemStack::new(&mut buf),
@@ -405,7 +415,7 @@ fn dense_svd(
     )
     .map_err(|_| SvdError::NoConvergence)?;
     let s = s.column_vector().iter().copied().collect();
-    Ok((s, u, v))
+    Ok(DenseSvd { s, u, v })
 }
 
 /// The exact engine on the tall orientation `a` (m ≥ n); `w` is the caller's matrix
@@ -413,8 +423,8 @@ fn dense_svd(
 fn exact(a: MatRef<'_, f32>, w: MatRef<'_, f32>, k: usize) -> Result<Svd, SvdError> {
     check_finite(w)?;
     let a64 = Mat::<f64>::from_fn(a.nrows(), a.ncols(), |i, j| a[(i, j)] as f64);
-    let (s, u, v) = dense_svd(a64.as_ref(), true)?;
-    let v = v.expect("right vectors requested");
+    let DenseSvd { s, u, v } = dense_svd(a64.as_ref(), true, true)?;
+    let (u, v) = (u.expect("asked for u"), v.expect("asked for v"));
     drop(a64);
     let s: Vec<f64> = s[..k].to_vec();
     let u = u.subcols(0, k).to_owned();
@@ -454,7 +464,7 @@ fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64>, f64)> {
         let mut i0 = 0;
         while i0 < m {
             let h = CHUNK.min(m - i0);
-            for j in 0..w {
+            for (j, sqj) in sq.iter_mut().enumerate() {
                 let dst = &mut p.col_as_slice_mut(j)[i0..i0 + h];
                 let mut acc = 0.0f64;
                 for (ii, d) in dst.iter_mut().enumerate() {
@@ -463,18 +473,18 @@ fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64>, f64)> {
                     *d = s as f64;
                     acc += *d * *d;
                 }
-                sq[j] += acc;
+                *sqj += acc;
             }
             i0 += h;
         }
     } else {
         let mut p32 = Mat::<f32>::zeros(m, w);
         matmul(p32.as_mut(), Accum::Replace, a, x32.as_ref(), 1.0f32, PAR);
-        for j in 0..w {
+        for (j, sqj) in sq.iter_mut().enumerate() {
             for (d, &s) in p.col_as_slice_mut(j).iter_mut().zip(p32.col_as_slice(j)) {
                 finite &= s.is_finite();
                 *d = s as f64;
-                sq[j] += *d * *d;
+                *sqj += *d * *d;
             }
         }
     }
@@ -540,7 +550,7 @@ fn chol_qr_once(a: MatRef<'_, f64>, min_pivot: f64) -> Option<(Mat<f64>, Mat<f64
         for l in 0..j {
             d -= r[(l, j)] * r[(l, j)];
         }
-        if !(d > min_pivot * gmax) {
+        if d.is_nan() || d <= min_pivot * gmax {
             return None;
         }
         r[(j, j)] = d.sqrt();
@@ -749,13 +759,15 @@ fn project_out_once(basis: MatRef<'_, f64>, mut x: MatMut<'_, f64>) -> Vec<f64> 
     (0..c_len).map(|i| c[(i, 0)]).collect()
 }
 
-/// Ritz decomposition of the current projection `H = X Θ Yᵀ`.
+/// Ritz triplets of a projection `X Θ Yᵀ`: `(θᵢ, U xᵢ, V[:, ..v_cols] yᵢ)`.
 struct Ritz {
     theta: Vec<f64>,
-    x: Mat<f64>,
-    /// Right vectors, computed only when the Ritz vectors are formed.
-    y: Option<Mat<f64>>,
-    /// Residual estimates ‖L x_{i,last}‖ (absolute).
+    /// Left vectors, only when the Ritz vectors are to be formed.
+    x: Option<Mat<f64>>,
+    y: Mat<f64>,
+    /// Columns of V the right vectors refer to.
+    v_cols: usize,
+    /// Estimated residual of each triplet (absolute).
     est: Vec<f64>,
 }
 
@@ -773,8 +785,10 @@ struct Lanczos<'a> {
     cu: usize,
     /// R factor of the last V remainder (b × b): `Aᵀ U_last = … + V_pending L`.
     tail: Mat<f64>,
-    /// Known `Uᵀ A V_pending` (row offset into U, block), from the recurrence.
-    coupling: Option<(usize, Mat<f64>)>,
+    /// `Uᵀ A V_pending` (row offset into U, block), known from the recurrence.
+    coupling: (usize, Mat<f64>),
+    /// ‖R‖₂ of the last U-side step, a proxy for the next one.
+    r_norm: f64,
     passes: usize,
     /// Running estimate of ‖A‖ (largest product column norm seen).
     scale: f64,
@@ -799,7 +813,8 @@ impl<'a> Lanczos<'a> {
             h: Mat::zeros(cap, cap),
             cu: 0,
             tail: Mat::zeros(b, b),
-            coupling: None,
+            coupling: (0, Mat::zeros(0, b)),
+            r_norm: 0.0,
             passes: 0,
             scale: 0.0,
             rng,
@@ -813,8 +828,8 @@ impl<'a> Lanczos<'a> {
         let (mut p, pn) = product(self.a, self.v.as_ref().subcols(cu, b))?;
         self.passes += 1;
         self.scale = self.scale.max(pn);
-        let coupling = self.coupling.take();
-        let known = coupling.as_ref().map(|(off, c)| (*off, c.as_ref()));
+        let (off, ref cpl) = self.coupling;
+        let known = (cpl.nrows() > 0).then(|| (off, cpl.as_ref()));
         let thr = DEFICIENT * self.scale;
         let (coeff, r) = orthonormalize(
             self.u.as_ref().subcols(0, cu),
@@ -830,6 +845,7 @@ impl<'a> Lanczos<'a> {
         self.h.as_mut().submatrix_mut(cu, cu, b, b).copy_from(&r);
         self.u.as_mut().subcols_mut(cu, b).copy_from(&p);
         self.cu = cu + b;
+        self.r_norm = dense_svd(r.as_ref(), false, false).map_or(f64::INFINITY, |d| d.s[0]);
 
         let (mut z, zn) = product(self.a.transpose(), self.u.as_ref().subcols(cu, b))?;
         self.passes += 1;
@@ -845,41 +861,68 @@ impl<'a> Lanczos<'a> {
             &mut self.rng,
         );
         self.v.as_mut().subcols_mut(cu + b, b).copy_from(&z);
-        self.coupling = Some((cu, l.transpose().to_owned()));
+        self.coupling = (cu, l.transpose().to_owned());
         self.tail = l;
         Some(())
     }
 
-    /// Ritz values, left vectors of H and residual estimates; `with_y` adds the right vectors.
-    fn ritz(&self, with_y: bool) -> Result<Ritz, SvdError> {
+    /// Rayleigh–Ritz on the square `H = Uᵀ A V[:, ..cu]`; these triplets satisfy
+    /// `A vᵢ = θᵢ uᵢ`, as a thick restart needs.
+    fn ritz_square(&self) -> Result<Ritz, SvdError> {
         let c = self.cu;
-        let (theta, x, y) = dense_svd(self.h.as_ref().submatrix(0, 0, c, c), with_y)?;
-        let last = x.as_ref().subrows(c - self.b, self.b);
-        let mut lx = Mat::<f64>::zeros(self.b, c);
-        matmul(
-            lx.as_mut(),
-            Accum::Replace,
-            self.tail.as_ref(),
-            last,
-            1.0,
-            PAR,
-        );
-        let est = (0..c).map(|i| lx.col(i).norm_l2()).collect();
-        Ok(Ritz { theta, x, y, est })
+        let d = dense_svd(self.h.as_ref().submatrix(0, 0, c, c), true, true)?;
+        let (theta, x, y) = (d.s, d.u, d.v.expect("asked for v"));
+        Ok(Ritz {
+            theta,
+            x,
+            y,
+            v_cols: c,
+            est: Vec::new(),
+        })
+    }
+
+    /// Rayleigh–Ritz on the rectangular `K = Uᵀ A V = [H | coupling]` (cu × (cu + b)),
+    /// which also uses the pending block: `Aᵀ uᵢ = θᵢ vᵢ` exactly and
+    /// `A vᵢ − θᵢ uᵢ = (I − UUᵀ) A V_pending y_{i,pending}`, estimated by
+    /// `‖R_last‖₂ ‖y_{i,pending}‖` (the next R is not known before the next pass).
+    fn ritz_rect(&self, with_x: bool) -> Result<Ritz, SvdError> {
+        let (b, c) = (self.b, self.cu);
+        let mut k = Mat::<f64>::zeros(c, c + b);
+        k.as_mut()
+            .submatrix_mut(0, 0, c, c)
+            .copy_from(self.h.as_ref().submatrix(0, 0, c, c));
+        let (off, ref cpl) = self.coupling;
+        k.as_mut()
+            .submatrix_mut(off, c, cpl.nrows(), b)
+            .copy_from(cpl);
+        let d = dense_svd(k.as_ref(), with_x, true)?;
+        let (theta, x, y) = (d.s, d.u, d.v.expect("asked for v"));
+        let est = (0..c)
+            .map(|i| self.r_norm * col_norm(y.as_ref().subrows(c, b), i))
+            .collect();
+        Ok(Ritz {
+            theta,
+            x,
+            y,
+            v_cols: c + b,
+            est,
+        })
     }
 
     /// The leading `r` Ritz vectors: (U X_r, V Y_r).
     fn vectors(&self, ritz: &Ritz, r: usize) -> (Mat<f64>, Mat<f64>) {
-        let c = self.cu;
-        let y = ritz.y.as_ref().expect("right Ritz vectors computed");
         let mut u = Mat::<f64>::zeros(self.u.nrows(), r);
         let mut v = Mat::<f64>::zeros(self.v.nrows(), r);
-        let (ub, vb) = (self.u.as_ref().subcols(0, c), self.v.as_ref().subcols(0, c));
+        let ub = self.u.as_ref().subcols(0, self.cu);
+        let vb = self.v.as_ref().subcols(0, ritz.v_cols);
         matmul(
             u.as_mut(),
             Accum::Replace,
             ub,
-            ritz.x.as_ref().subcols(0, r),
+            ritz.x
+                .as_ref()
+                .expect("left Ritz vectors computed")
+                .subcols(0, r),
             1.0,
             PAR,
         );
@@ -887,18 +930,19 @@ impl<'a> Lanczos<'a> {
             v.as_mut(),
             Accum::Replace,
             vb,
-            y.as_ref().subcols(0, r),
+            ritz.y.as_ref().subcols(0, r),
             1.0,
             PAR,
         );
         (u, v)
     }
 
-    /// Thick restart: keep the leading `r` Ritz triplets and the pending block.
+    /// Thick restart: keep the leading `r` square Ritz triplets and the pending block.
     /// Then `A V_r = U_r Θ_r` and `Aᵀ U_r = V_r Θ_r + V_pending L X_{last,r}`.
-    fn restart(&mut self, ritz: &Ritz, r: usize) {
+    fn restart(&mut self, r: usize) -> Result<(), SvdError> {
         let (b, c) = (self.b, self.cu);
-        let (u, v) = self.vectors(ritz, r);
+        let ritz = self.ritz_square()?;
+        let (u, v) = self.vectors(&ritz, r);
         let pending = self.v.as_ref().subcols(c, b).to_owned();
         self.u.as_mut().subcols_mut(0, r).copy_from(&u);
         self.v.as_mut().subcols_mut(0, r).copy_from(&v);
@@ -908,7 +952,8 @@ impl<'a> Lanczos<'a> {
             self.h[(i, i)] = ritz.theta[i];
         }
         let mut lx = Mat::<f64>::zeros(b, r);
-        let last = ritz.x.as_ref().submatrix(c - b, 0, b, r);
+        let x = ritz.x.as_ref().expect("square Ritz has left vectors");
+        let last = x.as_ref().submatrix(c - b, 0, b, r);
         matmul(
             lx.as_mut(),
             Accum::Replace,
@@ -917,28 +962,25 @@ impl<'a> Lanczos<'a> {
             1.0,
             PAR,
         );
-        self.coupling = Some((0, lx.transpose().to_owned()));
+        self.coupling = (0, lx.transpose().to_owned());
         self.cu = r;
+        Ok(())
     }
 
     fn run(&mut self, w: MatRef<'_, f32>, k: usize, opts: &SvdOptions) -> Result<Svd, SvdError> {
         let b = self.b;
-        let keep = b;
-        let mut tol_inner = 0.8 * opts.tol;
+        let mut target = opts.tol;
         loop {
             if self.step().is_none() {
                 return Err(product_failure(w));
             }
-            let mut rz = self.ritz(false)?;
+            let rz = self.ritz_rect(false)?;
             let theta1 = rz.theta[0];
             let est_max = rz.est[..k].iter().copied().fold(0.0f64, f64::max);
             let est_rel = if theta1 > 0.0 { est_max / theta1 } else { 0.0 };
             let can_step = self.passes + STEP_PASSES + CERTIFICATE_PASSES <= opts.max_passes;
-            let full = self.cu + 2 * b > self.cap;
-            if est_rel <= tol_inner || !can_step || full {
-                rz = self.ritz(true)?;
-            }
-            if est_rel <= tol_inner || !can_step {
+            if est_rel <= target || !can_step {
+                let rz = self.ritz_rect(true)?;
                 let (u, v) = self.vectors(&rz, k);
                 let s = rz.theta[..k].to_vec();
                 let res = residuals(self.a, &s, u.as_ref(), v.as_ref());
@@ -955,10 +997,11 @@ impl<'a> Lanczos<'a> {
                         converged: ok,
                     });
                 }
-                tol_inner = tol_inner.min(est_rel) * 0.1;
+                // The estimate was optimistic (or the f32 floor is near): aim lower.
+                target = target.min(est_rel) * 0.1;
             }
-            if full {
-                self.restart(&rz, keep);
+            if self.cu + 2 * b > self.cap {
+                self.restart(b)?;
             }
         }
     }
@@ -1185,6 +1228,27 @@ mod tests {
                 t.s[i]
             );
         }
+    }
+
+    #[test]
+    fn exactly_low_rank_with_zero_columns_matches_exact() {
+        // W = [G 0] with G 220 × 40: rank 40 < the Krylov basis, and W's zero
+        // columns make some products exactly zero (deficient blocks).
+        let (m, n, r) = (220, 150, 40);
+        let g = gaussian(m, r, 13);
+        let mut buf = vec![0f32; m * n];
+        for i in 0..m {
+            buf[i * n..i * n + r].copy_from_slice(&g[i * r..(i + 1) * r]);
+        }
+        let w = MatRef::from_row_major_slice(&buf, m, n);
+        check_against_exact(w, &opts(16));
+    }
+
+    #[test]
+    fn overflowing_products_are_an_error() {
+        let buf = vec![1e38f32; 150 * 100];
+        let w = MatRef::from_row_major_slice(&buf, 150, 100);
+        assert!(matches!(svd(w, &opts(8)), Err(SvdError::Overflow { .. })));
     }
 
     #[test]

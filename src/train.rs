@@ -60,10 +60,12 @@ pub enum Variant {
     NoSpecialized,
     ConstantScaling,
     Alpha0,
+    HeadOnly,
 }
 
 impl Variant {
-    pub const ALL: [Variant; 9] = [
+    /// The variants compared at GSE's budget (what runs by default).
+    pub const DEFAULT: [Variant; 9] = [
         Variant::Gse,
         Variant::Lora,
         Variant::Pissa,
@@ -73,6 +75,20 @@ impl Variant {
         Variant::NoSpecialized,
         Variant::ConstantScaling,
         Variant::Alpha0,
+    ];
+
+    /// Every variant: the compared ones and the `head-only` control.
+    pub const ALL: [Variant; 10] = [
+        Variant::Gse,
+        Variant::Lora,
+        Variant::Pissa,
+        Variant::LoraMoe,
+        Variant::NoSvd,
+        Variant::NoGeneralized,
+        Variant::NoSpecialized,
+        Variant::ConstantScaling,
+        Variant::Alpha0,
+        Variant::HeadOnly,
     ];
 
     pub fn name(self) -> &'static str {
@@ -86,6 +102,7 @@ impl Variant {
             Variant::NoSpecialized => "no-specialized",
             Variant::ConstantScaling => "constant-scaling",
             Variant::Alpha0 => "alpha-0",
+            Variant::HeadOnly => "head-only",
         }
     }
 
@@ -104,6 +121,7 @@ impl Variant {
             Variant::NoSpecialized => "ablation w/o specialized experts: all G+E experts always on, no router (SVD init)",
             Variant::ConstantScaling => "ablation w/o gradient scaling: constant specialized scales s_base",
             Variant::Alpha0 => "ablation α = 0: GSE without the load-balancing loss",
+            Variant::HeadOnly => "control, not budget-matched: no adapters, only the action head trains",
         }
     }
 
@@ -508,6 +526,19 @@ pub fn plan_layers(
                 ),
             )
         }
+        Variant::HeadOnly => (
+            dims.iter()
+                .map(|_| LayerPlan {
+                    gen_ranks: vec![],
+                    spec_ranks: vec![],
+                    top_k: 0,
+                    init: InitRule::LoraZero {
+                        scale: shape.lora_scale,
+                    },
+                })
+                .collect(),
+            "control: no adapter parameters (not matched)".into(),
+        ),
         Variant::NoSpecialized => {
             let ranks = match_ranks(dims, &gse_goal, &zeros, n_all);
             (
@@ -1100,6 +1131,19 @@ impl Model {
     /// Backward pass for `∂L/∂out = dout` and `∂L/∂L_bal = alpha` on every layer;
     /// accumulates into `g`.
     pub fn backward(&self, fw: &Forward, dout: &[f64], alpha: f64, g: &mut ModelGrads) {
+        self.backward_observed(fw, dout, alpha, g, &mut |_, _, _, _| {});
+    }
+
+    /// [`backward`](Self::backward), handing `observe(layer index, layer, cache, ∂L/∂y)`
+    /// every layer's output gradient on the way.
+    pub fn backward_observed(
+        &self,
+        fw: &Forward,
+        dout: &[f64],
+        alpha: f64,
+        g: &mut ModelGrads,
+        observe: &mut dyn FnMut(usize, &GseLayer, &crate::layer::Cache, &[f64]),
+    ) {
         let t = fw.tokens;
         let mut dh = self.head.backward(&fw.head, dout, t, &mut g.head);
         for (bi, b) in self.blocks.iter().enumerate().rev() {
@@ -1107,6 +1151,7 @@ impl Model {
             let d = b.norm.len();
             let (lg, rest) = g.layers[3 * bi..3 * bi + 3].split_at_mut(1);
             let (lu, ld) = rest.split_at_mut(1);
+            observe(3 * bi + 2, &b.proj[2], &c.caches[2], &dh);
             let da = b.proj[2].backward(&c.caches[2], &dh, alpha, &mut ld[0]);
             let mut dgate = vec![0.0; da.len()];
             let mut dup = vec![0.0; da.len()];
@@ -1116,6 +1161,8 @@ impl Model {
                 dup[i] = da[i] * gv * s;
                 dgate[i] = da[i] * uv * s * (1.0 + gv * (1.0 - s));
             }
+            observe(3 * bi, &b.proj[0], &c.caches[0], &dgate);
+            observe(3 * bi + 1, &b.proj[1], &c.caches[1], &dup);
             let mut dn = b.proj[0].backward(&c.caches[0], &dgate, alpha, &mut lg[0]);
             let dn2 = b.proj[1].backward(&c.caches[1], &dup, alpha, &mut lu[0]);
             dn.iter_mut().zip(&dn2).for_each(|(a, b)| *a += b);
@@ -1431,6 +1478,33 @@ pub struct LayerRouting {
     /// The mean renormalized top-k weight `E_x[w_i(x)]` (sums to 1): what folding needs.
     pub w_mean: Vec<f64>,
     pub l_bal: f64,
+    /// Per skill `c`, the share of its top-k picks that go to expert `i` (`[C][E]`).
+    pub skill_utilization: Vec<Vec<f64>>,
+    /// Mutual information (bits) between a sample's skill and the experts it picks:
+    /// `Σ p(c,i) log₂(p(c,i) / (p(c) p(i)))` over top-k picks; 0 when routing ignores
+    /// the skill, at most `log₂ C`.
+    pub skill_mi_bits: f64,
+}
+
+/// Mutual information (bits) of a joint count table `[C][E]`.
+fn mutual_information(joint: &[Vec<f64>]) -> f64 {
+    let total: f64 = joint.iter().flatten().sum();
+    if total <= 0.0 {
+        return 0.0;
+    }
+    let e = joint.first().map_or(0, Vec::len);
+    let pc: Vec<f64> = joint.iter().map(|r| r.iter().sum::<f64>() / total).collect();
+    let pi: Vec<f64> = (0..e).map(|i| joint.iter().map(|r| r[i]).sum::<f64>() / total).collect();
+    let mut mi = 0.0;
+    for (c, row) in joint.iter().enumerate() {
+        for (i, &n) in row.iter().enumerate() {
+            if n > 0.0 {
+                let p = n / total;
+                mi += p * (p / (pc[c] * pi[i])).log2();
+            }
+        }
+    }
+    mi.max(0.0)
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -1446,6 +1520,8 @@ pub fn evaluate(model: &Model, split: &Split, hidden: usize) -> Eval {
     let mut counts: Vec<Vec<f64>> = layers.iter().map(|l| vec![0.0; l.specialized.len()]).collect();
     let mut psum = counts.clone();
     let mut wsum = counts.clone();
+    let skills = split.skill.iter().copied().max().map_or(0, |c| c + 1);
+    let mut joint: Vec<Vec<Vec<f64>>> = counts.iter().map(|c| vec![vec![0.0; c.len()]; skills]).collect();
     let mut l1sum = 0.0;
     let mut s = 0;
     while s < split.len {
@@ -1462,6 +1538,8 @@ pub fn evaluate(model: &Model, split: &Split, hidden: usize) -> Eval {
             }
             for (q, &i) in r.topk.iter().enumerate() {
                 wsum[li][i] += r.weights[q];
+                let sample = s + q / r.top_k.max(1);
+                joint[li][split.skill[sample]][i] += 1.0;
             }
         }
         s = e;
@@ -1484,6 +1562,14 @@ pub fn evaluate(model: &Model, split: &Split, hidden: usize) -> Eval {
                 p_mean: p,
                 w_mean: wsum[li].iter().map(|c| c / nn).collect(),
                 l_bal,
+                skill_mi_bits: mutual_information(&joint[li]),
+                skill_utilization: joint[li]
+                    .iter()
+                    .map(|row| {
+                        let t: f64 = row.iter().sum();
+                        row.iter().map(|x| if t > 0.0 { x / t } else { 0.0 }).collect()
+                    })
+                    .collect(),
             }
         })
         .collect();
@@ -1514,6 +1600,8 @@ pub struct EvalLog {
     pub heldout_aux: f64,
     /// Module → `f_i / k` on the held-out split.
     pub utilization: BTreeMap<String, Vec<f64>>,
+    /// Module → skill/expert mutual information (bits) on the held-out split.
+    pub skill_mi_bits: BTreeMap<String, f64>,
 }
 
 pub struct VariantRun {
@@ -1591,6 +1679,12 @@ fn eval_log(step: usize, e: &Eval) -> EvalLog {
             .iter()
             .filter(|r| !r.utilization.is_empty())
             .map(|r| (r.module.clone(), r.utilization.clone()))
+            .collect(),
+        skill_mi_bits: e
+            .routing
+            .iter()
+            .filter(|r| !r.utilization.is_empty())
+            .map(|r| (r.module.clone(), r.skill_mi_bits))
             .collect(),
     }
 }
@@ -1680,7 +1774,29 @@ pub struct ProbeTarget {
     /// assumptions (balanced routing, isotropic `G_L`, `G_R`).
     pub predicted: Vec<f64>,
     pub predicted_spread: f64,
-    /// Mean over batches of `‖g_Aⁱ‖²_F` and `‖g_Bⁱ‖²_F`.
+    /// Per sample (Theorem 1's setting): the mean over tokens of `‖g_Aⁱ‖²` and
+    /// `‖g_Bⁱ‖²` of each token's own gradient.
+    pub sample_a: Vec<f64>,
+    pub sample_b: Vec<f64>,
+    pub sample_spread_a: Option<f64>,
+    pub sample_spread_b: Option<f64>,
+    /// Theorem 1's formula with its expectations measured instead of assumed:
+    /// `ρ_w,i · s_i Tr(Σ_i U_iᵀ G_L U_i)` (A) and `ρ_w,i · s_i Tr(Σ_i V_iᵀ G_R V_i)` (B)
+    /// with `ρ_w,i = mean_t w_ti²` and `G_L`, `G_R` the measured per-sample second
+    /// moments; it differs from `sample_*` only by the correlation between routing and
+    /// gradients that the theorem neglects.
+    pub theorem_a: Vec<f64>,
+    pub theorem_b: Vec<f64>,
+    pub theorem_spread_a: Option<f64>,
+    pub theorem_spread_b: Option<f64>,
+    /// `ρ_w,i` and its spread (balanced routing makes it 1).
+    pub rho_w: Vec<f64>,
+    pub rho_w_spread: Option<f64>,
+    /// Spread of `Tr(Σ_i U_iᵀ G_L U_i) / Tr(Σ_i)` (and of the `G_R` analogue) over the
+    /// experts: 1 for isotropic gradients, the theorem's other assumption.
+    pub anisotropy_l: Option<f64>,
+    pub anisotropy_r: Option<f64>,
+    /// Mean over batches of `‖g_Aⁱ‖²_F` and `‖g_Bⁱ‖²_F` of the batch gradient.
     pub grad_a_sq: Vec<f64>,
     pub grad_b_sq: Vec<f64>,
     /// max / min over the experts (`None` when an expert got no gradient at all).
@@ -1739,6 +1855,11 @@ pub fn probe_gradients(
     let mut ga: Vec<Vec<f64>> = layers.iter().map(|l| vec![0.0; l.specialized.len()]).collect();
     let mut gb = ga.clone();
     let mut picks = ga.clone();
+    let mut sa = ga.clone();
+    let mut sb = ga.clone();
+    let mut ua = ga.clone();
+    let mut ub = ga.clone();
+    let mut rho = ga.clone();
     let mut grads = model.zero_grads();
     let mut tokens = 0usize;
     for b in 0..batches {
@@ -1747,7 +1868,17 @@ pub fn probe_gradients(
         grads.zero();
         let fw = model.forward(&x, bs);
         let (_, dout) = l1_loss(&fw.out, &a);
-        model.backward(&fw, &dout, 0.0, &mut grads);
+        let nb = batches as f64;
+        model.backward_observed(&fw, &dout, 0.0, &mut grads, &mut |li, layer, cache, dy| {
+            let st = layer.per_sample_terms(cache, dy);
+            for i in 0..st.w_sq.len() {
+                sa[li][i] += st.routed_a[i] / nb;
+                sb[li][i] += st.routed_b[i] / nb;
+                ua[li][i] += st.unrouted_a[i] / nb;
+                ub[li][i] += st.unrouted_b[i] / nb;
+                rho[li][i] += st.w_sq[i] / nb;
+            }
+        });
         for (li, r) in fw.routings().enumerate() {
             for i in 0..r.experts {
                 picks[li][i] += r.f[i] * bs as f64;
@@ -1780,6 +1911,14 @@ pub fn probe_gradients(
         let scales: Vec<f64> = l.specialized.iter().map(|e| e.scale).collect();
         let predicted: Vec<f64> = traces.iter().zip(&scales).map(|(t, s)| t * s).collect();
         let k = l.top_k.max(1) as f64;
+        let th_a: Vec<f64> = rho[li].iter().zip(&ua[li]).map(|(r, t)| r * t).collect();
+        let th_b: Vec<f64> = rho[li].iter().zip(&ub[li]).map(|(r, t)| r * t).collect();
+        // At init the unrouted term is s_i Tr(Σ_i U_iᵀ G_L U_i); dividing by s_i Tr(Σ_i)
+        // leaves G_L's Rayleigh-like quotient on the slice (constant when isotropic).
+        let aniso = |t: &[f64]| -> Option<f64> {
+            spread(&t.iter().zip(&predicted).map(|(t, p)| t / p).collect::<Vec<_>>())
+        };
+        let (anisotropy_l, anisotropy_r) = (aniso(&ua[li]), aniso(&ub[li]));
         targets.push(ProbeTarget {
             module: l.module.clone(),
             shape: [l.m, l.n],
@@ -1791,6 +1930,18 @@ pub fn probe_gradients(
             spread_b: spread(&gb[li]),
             grad_a_sq: ga[li].clone(),
             grad_b_sq: gb[li].clone(),
+            sample_spread_a: spread(&sa[li]),
+            sample_spread_b: spread(&sb[li]),
+            sample_a: sa[li].clone(),
+            sample_b: sb[li].clone(),
+            theorem_spread_a: spread(&th_a),
+            theorem_spread_b: spread(&th_b),
+            theorem_a: th_a,
+            theorem_b: th_b,
+            rho_w_spread: spread(&rho[li]),
+            rho_w: rho[li].clone(),
+            anisotropy_l,
+            anisotropy_r,
             utilization: picks[li].iter().map(|c| c / (tokens as f64 * k)).collect(),
         });
     }
@@ -1943,6 +2094,236 @@ pub fn plot_svg(runs: &[VariantRun], data: &Dataset) -> String {
     )
 }
 
+// ---------------------------------------------------------------------------
+// Files
+
+fn f32_bytes(v: impl IntoIterator<Item = f64>) -> Vec<u8> {
+    v.into_iter().flat_map(|x| (x as f32).to_le_bytes()).collect()
+}
+
+/// Writes one safetensors file from `(name, dtype, shape, bytes)` in the given order.
+fn write_safetensors(
+    path: &std::path::Path,
+    metadata: &[(&str, String)],
+    tensors: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>,
+) -> Result<()> {
+    let specs = tensors
+        .iter()
+        .map(|(name, dtype, shape, _)| crate::plan::TensorMeta {
+            name: name.clone(),
+            dtype: *dtype,
+            shape: shape.clone(),
+        })
+        .collect();
+    let meta = metadata.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+    let mut w = crate::writer::SafetensorsWriter::create(path, Some(meta), specs)?;
+    for (name, _, _, bytes) in &tensors {
+        w.write(name, bytes)?;
+    }
+    w.finish()?;
+    Ok(())
+}
+
+/// `dataset.json` (the definition) and `dataset.safetensors` (the samples, the
+/// skill means and the teacher's hidden changes, rounded to f32; training uses the
+/// f64 values the definition generates).
+pub fn write_dataset(dir: &std::path::Path, data: &Dataset, backbone: &Backbone, model: &str) -> Result<()> {
+    use safetensors::Dtype;
+    let spec = &data.spec;
+    let (hd, outs, q) = (data.hidden, spec.outputs(), spec.teacher_rank);
+    let mut tensors = Vec::new();
+    for (name, split) in [("train", &data.train), ("heldout", &data.heldout)] {
+        tensors.push((format!("{name}.inputs"), Dtype::F32, vec![split.len, hd], f32_bytes(split.x.iter().copied())));
+        tensors.push((format!("{name}.actions"), Dtype::F32, vec![split.len, outs], f32_bytes(split.actions.iter().copied())));
+        tensors.push((
+            format!("{name}.skill"),
+            Dtype::I64,
+            vec![split.len],
+            split.skill.iter().flat_map(|&c| (c as i64).to_le_bytes()).collect(),
+        ));
+    }
+    tensors.push(("skill_means".into(), Dtype::F32, vec![spec.skills, hd], f32_bytes(data.means.iter().copied())));
+    let mut targets = serde_json::Map::new();
+    for (d, t) in data.deltas.iter().zip(backbone.targets()) {
+        tensors.push((
+            format!("teacher.{}.u", d.module),
+            Dtype::F32,
+            vec![spec.skills, t.m, q],
+            f32_bytes(d.u.iter().flatten().copied()),
+        ));
+        tensors.push((
+            format!("teacher.{}.v", d.module),
+            Dtype::F32,
+            vec![spec.skills, t.n, q],
+            f32_bytes(d.v.iter().flatten().copied()),
+        ));
+        targets.insert(
+            d.module.clone(),
+            json!({"shape": [t.m, t.n], "sigma1": d.sigma1, "delta_scale": d.delta_scale}),
+        );
+    }
+    write_safetensors(
+        &dir.join("dataset.safetensors"),
+        &[("format", "gse-dataset".into())],
+        tensors,
+    )?;
+    let def = json!({
+        "schema": 1,
+        "kind": "multi-skill-control",
+        "model": model,
+        "blocks": backbone.blocks.iter().map(|b| b.prefix.clone()).collect::<Vec<_>>(),
+        "hidden_size": hd,
+        "spec": spec,
+        "inputs": {
+            "definition": "x = scale · (μ_c + noise · ξ); skill c uniform over the skills, μ_c and ξ ~ N(0, I_H)",
+            "scale": data.input_scale,
+            "scale_definition": "scale = residual_ratio · RMS(o) / RMS(z) over the training inputs z = μ_c + noise·ξ, o = the first frozen MLP block's output on z (independent of the scale of z: RMSNorm)",
+        },
+        "teacher": {
+            "definition": "a = head₀(h_K) of the frozen model (W0 in every target, the OFT head at its seeded init) with W0 + ΔW_c in every target for a sample of skill c",
+            "delta": "ΔW_c = delta_scale · U_c V_cᵀ, U_c [m, q] ~ N(0, 1/m), V_c [n, q] ~ N(0, 1/n), delta_scale = teacher_strength · σ₁(W0)",
+            "rank": q,
+            "targets": targets,
+        },
+        "actions": {"chunk": spec.chunk, "action_dim": spec.action_dim, "outputs": outs},
+        "reference_l1": {
+            "frozen_model_train": data.frozen_l1.0,
+            "frozen_model_heldout": data.frozen_l1.1,
+            "mean_action_heldout": data.mean_action_l1,
+        },
+        "random_streams": "Rng::for_tensor(seed, NAME, PURPOSE): skill means (`skill_means`, `data`), samples (`train` / `heldout`, `data`), teacher changes (`P.weight`, `teacher`), σ₁ start (`P.weight`, `teacher-svd`), head (`head.*`, `head`), batches (`train`, `batches`)",
+        "tensors": {
+            "file": "dataset.safetensors",
+            "{split}.inputs": "[N, H] F32",
+            "{split}.actions": "[N, chunk·action_dim] F32",
+            "{split}.skill": "[N] I64",
+            "skill_means": "[C, H] F32 (μ_c, before scale)",
+            "teacher.{P}.u": "[C, m, q] F32",
+            "teacher.{P}.v": "[C, n, q] F32",
+        },
+    });
+    crate::writer::write_json(&dir.join("dataset.json"), &def)
+}
+
+/// Writes a trained variant of the gse layout as an adapter directory `dir`:
+/// `adapter_config.json` (`at_init: false`), `adapter_model.safetensors` (the keys
+/// and shapes of `gse init`, F32), `base/model.safetensors` (the frozen `W̃0` of the
+/// trained targets under their names `P.weight`, F32) and `routing_stats.json`
+/// (module → `E_x[w_i(x)]` on the training split, summing to 1).
+pub fn write_adapter(
+    dir: &std::path::Path,
+    run: &VariantRun,
+    cfg: &TrainConfig,
+    base_model: &str,
+) -> Result<()> {
+    use crate::adapter::{AdapterConfig, Convention, Init, Keys, SpecializedScaling, SvdSettings};
+    use safetensors::Dtype;
+    let sh = &cfg.shape;
+    let (g, e) = (sh.generalized, sh.specialized());
+    let d = sh.expert_rank();
+    for l in run.model.layers() {
+        let uniform = l.generalized.len() == g
+            && l.specialized.len() == e
+            && l.generalized.iter().chain(&l.specialized).all(|x| x.rank == d);
+        if !uniform {
+            return Err(Error::Usage(format!(
+                "variant `{}` does not have the gse adapter layout, so it cannot be saved as one",
+                run.variant.name()
+            )));
+        }
+    }
+    std::fs::create_dir_all(dir.join(crate::adapter::BASE_DIR))
+        .map_err(|err| Error::io("create directory", dir, err))?;
+    let mut tensors = Vec::new();
+    let mut base = Vec::new();
+    for (l, sigma) in run.model.layers().zip(&run.sigma) {
+        let keys = Keys::new(&l.module);
+        let cat = |v: &[Expert], f: fn(&Expert) -> &Vec<f64>| f32_bytes(v.iter().flat_map(|x| f(x).iter().copied()));
+        tensors.push((keys.gen_a, Dtype::F32, vec![g, d, l.n], cat(&l.generalized, |x| &x.a)));
+        tensors.push((keys.gen_b, Dtype::F32, vec![g, l.m, d], cat(&l.generalized, |x| &x.b)));
+        tensors.push((keys.spec_a, Dtype::F32, vec![e, d, l.n], cat(&l.specialized, |x| &x.a)));
+        tensors.push((keys.spec_b, Dtype::F32, vec![e, l.m, d], cat(&l.specialized, |x| &x.b)));
+        tensors.push((keys.router, Dtype::F32, vec![e, l.n], f32_bytes(l.router.iter().copied())));
+        tensors.push((
+            keys.scaling,
+            Dtype::F32,
+            vec![g + e],
+            f32_bytes(l.generalized.iter().chain(&l.specialized).map(|x| x.scale)),
+        ));
+        tensors.push((keys.sigma, Dtype::F32, vec![sh.rank], f32_bytes(sigma.iter().copied())));
+        base.push((format!("{}.weight", l.module), Dtype::F32, vec![l.m, l.n], f32_bytes(l.base.iter().copied())));
+    }
+    write_safetensors(
+        &dir.join(crate::adapter::MODEL_FILE),
+        &[
+            ("format", "gse".into()),
+            ("format_version", crate::adapter::FORMAT_VERSION.to_string()),
+        ],
+        tensors,
+    )?;
+    write_safetensors(
+        &dir.join(crate::adapter::BASE_DIR).join(crate::checkpoint::SINGLE_FILE),
+        &[("format", "pt".into())],
+        base,
+    )?;
+    let (init, scaling) = match run.plans.first().map(|p| p.init) {
+        Some(InitRule::NoSvd { .. }) => (Init::NoSvd, SpecializedScaling::Constant),
+        Some(InitRule::Svd {
+            spec: SpecScale::Constant { .. },
+            ..
+        }) => (Init::Svd, SpecializedScaling::Constant),
+        _ => (Init::Svd, SpecializedScaling::TraceInverse),
+    };
+    let config = AdapterConfig {
+        format: crate::adapter::FORMAT.into(),
+        format_version: crate::adapter::FORMAT_VERSION,
+        gse_version: env!("CARGO_PKG_VERSION").into(),
+        convention: Convention::Paper,
+        init,
+        rank: sh.rank,
+        num_experts: sh.experts,
+        num_generalized_experts: g,
+        num_specialized_experts: e,
+        generalized_rank: d,
+        specialized_rank: d,
+        top_k: sh.top_k,
+        s_g: sh.s_g,
+        s_base: sh.s_base,
+        specialized_scaling: scaling,
+        router_std: sh.router_std,
+        router_init: "normal(0, router_std)".into(),
+        adapter_dtype: crate::dtype::FloatDtype::F32,
+        base_dtype: "f32".into(),
+        svd: SvdSettings {
+            method: "truncated".into(),
+            tol: 1e-5,
+            max_passes: 64,
+        },
+        seed: cfg.seed,
+        base_model: base_model.to_string(),
+        target_modules: run.model.layers().map(|l| l.module.clone()).collect(),
+        rho: None,
+        eta: None,
+        init_cof: None,
+        at_init: false,
+    };
+    crate::writer::write_json(
+        &dir.join(crate::adapter::CONFIG_FILE),
+        &serde_json::to_value(&config).unwrap_or_default(),
+    )?;
+    let stats: serde_json::Map<String, Value> = run
+        .final_train
+        .routing
+        .iter()
+        .filter(|r| !r.w_mean.is_empty())
+        .map(|r| (r.module.clone(), json!(r.w_mean)))
+        .collect();
+    crate::writer::write_json(&dir.join(ROUTING_STATS_FILE), &Value::Object(stats))
+}
+
+/// Name of the routing statistics file in a trained adapter directory.
+pub const ROUTING_STATS_FILE: &str = "routing_stats.json";
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -2008,7 +2389,7 @@ mod tests {
             }
         }
         let model = vm.model;
-        let t = 5;
+        let t = 24;
         let x: Vec<f64> = (0..t * 8).map(|_| r.normal()).collect();
         let a: Vec<f64> = (0..t * 6).map(|_| r.normal()).collect();
         let alpha = 0.37;
@@ -2023,7 +2404,7 @@ mod tests {
         model.backward(&fw, &dout, alpha, &mut g);
         let (_, topk0) = loss(&model);
         let an: Vec<Vec<f64>> = g.tensors().iter().map(|s| s.to_vec()).collect();
-        let h = 1e-6;
+        let h = 1e-5;
         let mut worst = 0.0f64;
         for (p, an) in an.iter().enumerate() {
             let mut fd = vec![0.0; an.len()];
@@ -2044,6 +2425,7 @@ mod tests {
             worst = worst.max(rel);
             assert!(rel < 1e-6, "tensor {p}: relative error {rel:.2e}");
         }
+        eprintln!("worst relative error over {} tensors: {worst:.2e}", an.len());
         assert!(worst < 1e-6);
     }
 
@@ -2191,7 +2573,7 @@ mod tests {
         // GSE: Σ r(m+n) + E·n = 4·(16·192 + 7·64) + 2·(16·192 + 7·128) = 22016.
         let gse = 4 * (16 * 192 + 7 * 64) + 2 * (16 * 192 + 7 * 128);
         assert_eq!(gse, 22016);
-        for v in Variant::ALL {
+        for v in Variant::DEFAULT {
             let (plans, _) = plan_layers(v, &sh, &dims).unwrap();
             let p: u64 = plans.iter().zip(&dims).map(|(p, &(m, n))| p.params(m, n)).sum();
             let rel = (p as f64 / gse as f64 - 1.0).abs();
@@ -2204,6 +2586,17 @@ mod tests {
         let (plans, _) = plan_layers(Variant::Lora, &sh, &dims).unwrap();
         let total: usize = plans.iter().map(|p| p.total_rank() * 192).sum();
         assert_eq!(total, 22080);
+    }
+
+    #[test]
+    fn mutual_information_by_hand() {
+        // Independent: p(c,i) = p(c)p(i) → 0 bits.
+        assert!(mutual_information(&[vec![1.0, 3.0], vec![2.0, 6.0]]).abs() < 1e-15);
+        // Each of 2 skills always to its own expert: H(skill) = 1 bit.
+        assert!((mutual_information(&[vec![5.0, 0.0], vec![0.0, 5.0]]) - 1.0).abs() < 1e-15);
+        // 4 skills → 4 experts one to one: 2 bits.
+        let eye: Vec<Vec<f64>> = (0..4).map(|c| (0..4).map(|i| f64::from(u8::from(c == i))).collect()).collect();
+        assert!((mutual_information(&eye) - 2.0).abs() < 1e-15);
     }
 
     #[test]

@@ -38,7 +38,9 @@ use faer::{Mat, MatRef};
 use safetensors::Dtype;
 use serde::Serialize;
 
-use crate::adapter::{Adapter, AdapterConfig, Convention, Init, Keys, SpecializedScaling, TargetFactors};
+use crate::adapter::{
+    Adapter, AdapterConfig, Convention, Init, Keys, SpecializedScaling, TargetFactors,
+};
 use crate::budget::{Budget, ExpertLayout};
 use crate::checkpoint::{Checkpoint, TensorInfo};
 use crate::dtype::FloatDtype;
@@ -238,7 +240,8 @@ fn fail(
 
 /// `adapter_config.json` on its own. Returns whether the expert layout is usable.
 fn config_checks(cfg: &AdapterConfig, file: &str, fails: &mut Vec<Failure>) -> bool {
-    let mut cf = |msg: String| fails.push(fail("config", crate::adapter::CONFIG_FILE, file, None, msg));
+    let mut cf =
+        |msg: String| fails.push(fail("config", crate::adapter::CONFIG_FILE, file, None, msg));
     let (g, e, rg, d) = (
         cfg.num_generalized_experts,
         cfg.num_specialized_experts,
@@ -277,7 +280,11 @@ fn config_checks(cfg: &AdapterConfig, file: &str, fails: &mut Vec<Failure>) -> b
     }
     match cfg.convention {
         Convention::Reference => {
-            for (k, v) in [("rho", cfg.rho), ("eta", cfg.eta), ("init_cof", cfg.init_cof)] {
+            for (k, v) in [
+                ("rho", cfg.rho),
+                ("eta", cfg.eta),
+                ("init_cof", cfg.init_cof),
+            ] {
                 if !v.is_some_and(|x| x.is_finite() && x > 0.0) {
                     cf(format!(
                         "convention `reference` needs a positive `{k}`, got {v:?}"
@@ -287,7 +294,10 @@ fn config_checks(cfg: &AdapterConfig, file: &str, fails: &mut Vec<Failure>) -> b
         }
         Convention::Paper => {
             if cfg.specialized_scaling == SpecializedScaling::Sqrt3EtaNOverR {
-                cf("`specialized_scaling` `sqrt3-eta-n-over-r` belongs to convention `reference`".into());
+                cf(
+                    "`specialized_scaling` `sqrt3-eta-n-over-r` belongs to convention `reference`"
+                        .into(),
+                );
             }
         }
     }
@@ -309,6 +319,14 @@ fn config_checks(cfg: &AdapterConfig, file: &str, fails: &mut Vec<Failure>) -> b
     usable
 }
 
+/// Files named in failures.
+struct Paths {
+    config: String,
+    adapter: String,
+    model: String,
+    base: String,
+}
+
 /// Runs every check; `Err` only for unreadable input (exit 2).
 pub fn run(
     adapter: &Adapter,
@@ -320,278 +338,32 @@ pub fn run(
 ) -> Result<Report> {
     let start = Instant::now();
     let cfg = &adapter.config;
+    let shown = |p: &Path| p.display().to_string();
+    let paths = Paths {
+        config: shown(&adapter.dir.join(crate::adapter::CONFIG_FILE)),
+        adapter: shown(&adapter.dir.join(crate::adapter::MODEL_FILE)),
+        model: shown(&original.display_path()),
+        base: shown(&base.dir),
+    };
     let mut fails: Vec<Failure> = Vec::new();
-    let cfg_file = adapter.dir.join(crate::adapter::CONFIG_FILE).display().to_string();
-    let adapter_file = adapter
-        .dir
-        .join(crate::adapter::MODEL_FILE)
-        .display()
-        .to_string();
-    let model_path = original.display_path().display().to_string();
-    let base_path = base.dir.display().to_string();
-    let layout_usable = config_checks(cfg, &cfg_file, &mut fails);
-    if let Some(meta) = &adapter.tensors.shards[0].metadata {
-        if meta.get("format").is_some_and(|f| f != crate::adapter::FORMAT) {
-            fails.push(fail(
-                "config",
-                "__metadata__",
-                &adapter_file,
-                None,
-                format!(
-                    "header metadata `format` is `{}`, not `{}`",
-                    meta["format"],
-                    crate::adapter::FORMAT
-                ),
-            ));
-        }
-    }
-
-    // Targets, resolved against the original checkpoint, in its storage order.
-    let mut resolved: HashMap<String, Target> = HashMap::new();
-    for module in &cfg.target_modules {
-        let name = format!("{module}.weight");
-        let Some(t) = original.get(&name) else {
-            fails.push(fail(
-                "missing",
-                &name,
-                &model_path,
-                Some(module),
-                format!("target `{module}` of adapter_config.json is not a weight of the base model"),
-            ));
-            continue;
-        };
-        let Some(dtype) = t.float_dtype().filter(|_| t.shape.len() == 2) else {
-            fails.push(fail(
-                "config",
-                &name,
-                &model_path,
-                Some(module),
-                format!(
-                    "target `{module}` is {:?} {}, not a 2-D float weight",
-                    t.shape,
-                    crate::dtype::dtype_name(t.dtype)
-                ),
-            ));
-            continue;
-        };
-        let shape = [t.shape[0], t.shape[1]];
-        if shape[0].min(shape[1]) < cfg.rank {
-            fails.push(fail(
-                "config",
-                &name,
-                &model_path,
-                Some(module),
-                format!("min(out, in) = {} < rank {}", shape[0].min(shape[1]), cfg.rank),
-            ));
-            continue;
-        }
-        resolved.insert(
-            name.clone(),
-            Target {
-                name,
-                module: module.clone(),
-                shape,
-                dtype,
-                kind: module_kind(module),
-                pattern: fold_indices(module),
-            },
-        );
-    }
+    let layout_usable = config_checks(cfg, &paths.config, &mut fails);
+    let resolved = resolve_targets(cfg, original, &paths, &mut fails);
     let targets: Vec<Target> = original
         .tensors
         .iter()
         .filter_map(|t| resolved.get(&t.name).cloned())
         .collect();
-
-    // The adapter's tensors: every key of every target with its shape and dtype.
-    let mut structural_ok: HashSet<String> = HashSet::new();
-    let mut expected: HashSet<String> = HashSet::new();
-    for module in &cfg.target_modules {
-        let k = Keys::new(module);
-        expected.extend([k.gen_a, k.gen_b, k.spec_a, k.spec_b, k.router, k.scaling, k.sigma]);
-    }
-    let factor_dtype = cfg.adapter_dtype.to_safetensors();
-    for t in &targets {
-        let keys = Keys::new(&t.module);
-        let mut ok = layout_usable;
-        for (i, (key, shape)) in keys
-            .with_shapes(cfg, t.shape[0], t.shape[1])
-            .into_iter()
-            .enumerate()
-        {
-            let want_dtype = if i < 5 { factor_dtype } else { Dtype::F32 };
-            match adapter.tensors.get(key) {
-                None => {
-                    ok = false;
-                    fails.push(fail(
-                        "missing",
-                        key,
-                        &adapter_file,
-                        Some(&t.module),
-                        "not in the adapter",
-                    ));
-                }
-                Some(at) => {
-                    if at.shape != shape {
-                        ok = false;
-                        fails.push(fail(
-                            "shape",
-                            key,
-                            &adapter_file,
-                            Some(&t.module),
-                            format!("shape {:?}, expected {shape:?}", at.shape),
-                        ));
-                    }
-                    if at.dtype != want_dtype {
-                        ok = false;
-                        fails.push(fail(
-                            "dtype",
-                            key,
-                            &adapter_file,
-                            Some(&t.module),
-                            format!(
-                                "dtype {}, expected {}",
-                                crate::dtype::dtype_name(at.dtype),
-                                crate::dtype::dtype_name(want_dtype)
-                            ),
-                        ));
-                    }
-                }
-            }
-        }
-        if ok {
-            structural_ok.insert(t.name.clone());
-        }
-    }
-    for t in &adapter.tensors.tensors {
-        if !expected.contains(&t.name) {
-            fails.push(fail(
-                "extra",
-                &t.name,
-                &adapter_file,
-                None,
-                "not a tensor of any target in adapter_config.json",
-            ));
-        }
-    }
-
-    // DIR/base against the original: same tensors, shapes, shard layout, dtypes.
-    let mut compare: Vec<&TensorInfo> = Vec::new();
-    for to in original.shards.iter().flat_map(|s| s.tensors.iter().map(|&i| &original.tensors[i])) {
-        let Some(tb) = base.get(&to.name) else {
-            fails.push(fail(
-                "missing",
-                &to.name,
-                &base_path,
-                resolved.get(&to.name).map(|t| t.module.as_str()),
-                "not in `base/`",
-            ));
-            structural_ok.remove(&to.name);
-            continue;
-        };
-        let target = resolved.get(&to.name).map(|t| t.module.as_str());
-        let mut ok = true;
-        if tb.shape != to.shape {
-            ok = false;
-            fails.push(fail(
-                "shape",
-                &to.name,
-                base.shard_path(tb).display().to_string(),
-                target,
-                format!("shape {:?} in `base/`, {:?} in the base model", tb.shape, to.shape),
-            ));
-        }
-        let (bf, of) = (
-            &base.shards[tb.shard].file_name,
-            &original.shards[to.shard].file_name,
-        );
-        if bf != of {
-            fails.push(fail(
-                "layout",
-                &to.name,
-                base.shard_path(tb).display().to_string(),
-                target,
-                format!("stored in `{bf}`, but in `{of}` in the base model"),
-            ));
-        }
-        let want = match target {
-            Some(_) if cfg.base_dtype == "f32" => Dtype::F32,
-            _ => to.dtype,
-        };
-        if tb.dtype != want {
-            ok = false;
-            fails.push(fail(
-                if target.is_some() { "dtype" } else { "untouched" },
-                &to.name,
-                base.shard_path(tb).display().to_string(),
-                target,
-                format!(
-                    "dtype {} in `base/`, expected {}",
-                    crate::dtype::dtype_name(tb.dtype),
-                    crate::dtype::dtype_name(want)
-                ),
-            ));
-        }
-        if ok {
-            compare.push(to);
-        } else {
-            structural_ok.remove(&to.name);
-        }
-    }
-    for tb in &base.tensors {
-        if original.get(&tb.name).is_none() {
-            fails.push(fail(
-                "extra",
-                &tb.name,
-                base.shard_path(tb).display().to_string(),
-                None,
-                "in `base/` but not in the base model",
-            ));
-        }
-    }
+    let mut structural_ok = adapter_tensors(adapter, &targets, layout_usable, &paths, &mut fails);
+    let compare = base_tensors(
+        cfg,
+        base,
+        original,
+        &resolved,
+        &mut structural_ok,
+        &mut fails,
+    );
     non_weight_files(original, base, &mut fails)?;
-
-    // Parameter count against the budget of the same targets and layout.
-    let counted: u64 = targets
-        .iter()
-        .flat_map(|t| {
-            let k = Keys::new(&t.module);
-            [k.gen_a, k.gen_b, k.spec_a, k.spec_b, k.router]
-        })
-        .filter_map(|k| adapter.tensors.get(&k).map(|t| t.numel() as u64))
-        .sum();
-    let budget = ExpertLayout::new(
-        cfg.rank,
-        cfg.num_experts,
-        cfg.num_generalized_experts,
-        cfg.top_k,
-    )
-    .ok()
-    .map(|layout| {
-        let plan = Plan {
-            targets: targets.clone(),
-            skipped: Vec::new(),
-        };
-        Budget::new(original.total_params(), &plan, layout, None).gse_params
-    });
-    let params = Params {
-        counted,
-        budget,
-        equal: budget == Some(counted),
-    };
-    if let Some(b) = budget {
-        if b != counted {
-            fails.push(fail(
-                "param-count",
-                crate::adapter::MODEL_FILE,
-                &adapter_file,
-                None,
-                format!(
-                    "the adapter holds {counted} parameters, `gse budget` counts {b} for the same targets and layout"
-                ),
-            ));
-        }
-    }
+    let params = param_count(adapter, original, &targets, &paths, &mut fails);
 
     // The streaming pass: numeric checks of targets, byte comparison of the rest.
     let cx = Cx {
@@ -599,7 +371,7 @@ pub fn run(
         adapter,
         base,
         original,
-        adapter_file: adapter_file.clone(),
+        adapter_file: paths.adapter.clone(),
     };
     let bar = rep.bytes_bar(original.total_bytes(), "verify");
     let mut per_target: Vec<TargetCheck> = Vec::new();
@@ -615,17 +387,7 @@ pub fn run(
                     let (tc, f) = check_target(&cx, t, to, tb)?;
                     Ok(Outcome::Target(Box::new(tc), f))
                 }
-                Some(t) => Ok(Outcome::Target(
-                    Box::new(TargetCheck {
-                        module: t.module.clone(),
-                        kind: t.kind.clone(),
-                        shape: t.shape,
-                        base_dtype: crate::dtype::dtype_name(tb.dtype),
-                        ok: false,
-                        ..Default::default()
-                    }),
-                    Vec::new(),
-                )),
+                Some(t) => Ok(Outcome::Target(Box::new(unchecked(t)), Vec::new())),
                 None => Ok(Outcome::Untouched(compare_bytes(&cx, to, tb))),
             }
         },
@@ -650,65 +412,16 @@ pub fn run(
     bar.finish_and_clear();
     // Targets with structural failures that never reached the pool.
     let checked: HashSet<String> = per_target.iter().map(|t| t.module.clone()).collect();
-    for t in &targets {
-        if !checked.contains(&t.module) {
-            per_target.push(TargetCheck {
-                module: t.module.clone(),
-                kind: t.kind.clone(),
-                shape: t.shape,
-                ok: false,
-                ..Default::default()
-            });
-        }
-    }
+    per_target.extend(
+        targets
+            .iter()
+            .filter(|t| !checked.contains(&t.module))
+            .map(unchecked),
+    );
+    routing_stats(adapter, &mut fails);
 
-    let stats = adapter.dir.join(ROUTING_STATS_FILE);
-    if stats.is_file() {
-        if let Err(e) = RoutingStats::load(&stats, cfg) {
-            fails.push(fail(
-                "routing-stats",
-                ROUTING_STATS_FILE,
-                stats.display().to_string(),
-                None,
-                e.to_string(),
-            ));
-        }
-    }
-
-    // The reference convention's gap, per target kind.
     let mut warnings = Vec::new();
-    let with_gap: Vec<&TargetCheck> = per_target.iter().filter(|t| t.gap.is_some()).collect();
-    let reference_gap = (!with_gap.is_empty()).then(|| {
-        let mut kinds: BTreeMap<&str, (usize, f64, f64, f64, f64)> = BTreeMap::new();
-        for t in &with_gap {
-            let g = t.gap.as_ref().expect("filtered");
-            let w0 = if g.rel_fro > 0.0 { g.fro / g.rel_fro } else { 0.0 };
-            let k = kinds.entry(&t.kind).or_default();
-            k.0 += 1;
-            k.1 += g.fro * g.fro;
-            k.2 += w0 * w0;
-            k.3 = k.3.max(g.rel_fro);
-            k.4 = k.4.max(g.max_abs);
-        }
-        let by_kind: Vec<KindGap> = kinds
-            .into_iter()
-            .map(|(kind, (n, gsq, wsq, max_rel, max_abs))| KindGap {
-                kind: kind.to_string(),
-                targets: n,
-                rel_fro: if wsq > 0.0 { (gsq / wsq).sqrt() } else { 0.0 },
-                max_rel_fro: max_rel,
-                max_abs,
-            })
-            .collect();
-        ReferenceGap {
-            formula: "W0 − E[W_eq] = Σ_e (init_cof − w_e)·s_e·B_e·A_e with w_e = 1/G, 1/E; \
-                      = (1 − 1/E)·(1/ρ)·Σ_i U_i Σ_i V_iᵀ for G = 1, init_cof = 1"
-                .into(),
-            rho: cfg.rho.unwrap_or(1.0),
-            max_rel_fro: by_kind.iter().map(|k| k.max_rel_fro).fold(0.0, f64::max),
-            by_kind,
-        }
-    });
+    let reference_gap = reference_gap(cfg, &per_target);
     if let Some(g) = &reference_gap {
         warnings.push(format!(
             "convention `reference`: E[W_eq] ≠ W0 at init; the expected gap reaches {:.3e} of ‖W0‖_F (relative Frobenius){}",
@@ -716,12 +429,12 @@ pub fn run(
             if opts.strict { "; `--strict` makes it a failure" } else { "" }
         ));
         if opts.strict {
-            for t in &with_gap {
-                let gp = t.gap.as_ref().expect("filtered");
+            for t in &per_target {
+                let Some(gp) = &t.gap else { continue };
                 fails.push(fail(
                     "reference-gap",
                     format!("{}.weight", t.module),
-                    base_path.clone(),
+                    &paths.base,
                     Some(&t.module),
                     format!(
                         "E[W_eq] misses W0 by the reference convention's gap: ‖gap‖_F/‖W0‖_F = {:.3e}, max |gap| = {:.3e}",
@@ -751,10 +464,11 @@ pub fn run(
         .iter()
         .filter_map(|t| t.storage.as_ref().map(|s| s.worst_ratio))
         .reduce(f64::max);
-    let certs: Vec<&Certificate> = per_target.iter().filter_map(|t| t.certificate.as_ref()).collect();
-    let bytes_read = original.total_bytes()
-        + base.total_bytes()
-        + adapter.tensors.total_bytes();
+    let certs: Vec<&Certificate> = per_target
+        .iter()
+        .filter_map(|t| t.certificate.as_ref())
+        .collect();
+    let bytes_read = original.total_bytes() + base.total_bytes() + adapter.tensors.total_bytes();
     let seconds = start.elapsed().as_secs_f64();
     Ok(Report {
         schema: SCHEMA,
@@ -795,9 +509,376 @@ pub fn run(
     })
 }
 
+/// A target whose tensors are missing or misshapen: reported, not computed on.
+fn unchecked(t: &Target) -> TargetCheck {
+    TargetCheck {
+        module: t.module.clone(),
+        kind: t.kind.clone(),
+        shape: t.shape,
+        ok: false,
+        ..Default::default()
+    }
+}
+
+/// The targets of `adapter_config.json` located in the original checkpoint, by tensor name.
+fn resolve_targets(
+    cfg: &AdapterConfig,
+    original: &Checkpoint,
+    paths: &Paths,
+    fails: &mut Vec<Failure>,
+) -> HashMap<String, Target> {
+    let mut resolved = HashMap::new();
+    for module in &cfg.target_modules {
+        let name = format!("{module}.weight");
+        let mut bad = |check, msg: String| {
+            fails.push(fail(check, &name, &paths.model, Some(module), msg));
+        };
+        let Some(t) = original.get(&name) else {
+            bad(
+                "missing",
+                format!(
+                    "target `{module}` of adapter_config.json is not a weight of the base model"
+                ),
+            );
+            continue;
+        };
+        let Some(dtype) = t.float_dtype().filter(|_| t.shape.len() == 2) else {
+            bad(
+                "config",
+                format!(
+                    "target `{module}` is {:?} {}, not a 2-D float weight",
+                    t.shape,
+                    crate::dtype::dtype_name(t.dtype)
+                ),
+            );
+            continue;
+        };
+        let shape = [t.shape[0], t.shape[1]];
+        if shape[0].min(shape[1]) < cfg.rank {
+            bad(
+                "config",
+                format!(
+                    "min(out, in) = {} < rank {}",
+                    shape[0].min(shape[1]),
+                    cfg.rank
+                ),
+            );
+            continue;
+        }
+        resolved.insert(
+            name.clone(),
+            Target {
+                name,
+                module: module.clone(),
+                shape,
+                dtype,
+                kind: module_kind(module),
+                pattern: fold_indices(module),
+            },
+        );
+    }
+    resolved
+}
+
+/// The adapter file: every key of every target with its shape and dtype, nothing
+/// else, and `format` metadata. Returns the targets whose tensors are all usable.
+fn adapter_tensors(
+    adapter: &Adapter,
+    targets: &[Target],
+    layout_usable: bool,
+    paths: &Paths,
+    fails: &mut Vec<Failure>,
+) -> HashSet<String> {
+    let cfg = &adapter.config;
+    if let Some(f) = adapter.tensors.shards[0]
+        .metadata
+        .as_ref()
+        .and_then(|m| m.get("format"))
+        .filter(|f| *f != crate::adapter::FORMAT)
+    {
+        fails.push(fail(
+            "config",
+            "__metadata__",
+            &paths.adapter,
+            None,
+            format!(
+                "header metadata `format` is `{f}`, not `{}`",
+                crate::adapter::FORMAT
+            ),
+        ));
+    }
+    let mut expected: HashSet<String> = HashSet::new();
+    for module in &cfg.target_modules {
+        let k = Keys::new(module);
+        expected.extend([
+            k.gen_a, k.gen_b, k.spec_a, k.spec_b, k.router, k.scaling, k.sigma,
+        ]);
+    }
+    let factor_dtype = cfg.adapter_dtype.to_safetensors();
+    let mut usable = HashSet::new();
+    for t in targets {
+        let keys = Keys::new(&t.module);
+        let mut ok = layout_usable;
+        for (i, (key, shape)) in keys
+            .with_shapes(cfg, t.shape[0], t.shape[1])
+            .into_iter()
+            .enumerate()
+        {
+            // Factors and router in the adapter dtype, scaling and σ in f32.
+            let want_dtype = if i < 5 { factor_dtype } else { Dtype::F32 };
+            let mut bad = |check, msg: String| {
+                ok = false;
+                fails.push(fail(check, key, &paths.adapter, Some(&t.module), msg));
+            };
+            match adapter.tensors.get(key) {
+                None => bad("missing", "not in the adapter".into()),
+                Some(at) => {
+                    if at.shape != shape {
+                        bad("shape", format!("shape {:?}, expected {shape:?}", at.shape));
+                    }
+                    if at.dtype != want_dtype {
+                        bad(
+                            "dtype",
+                            format!(
+                                "dtype {}, expected {}",
+                                crate::dtype::dtype_name(at.dtype),
+                                crate::dtype::dtype_name(want_dtype)
+                            ),
+                        );
+                    }
+                }
+            }
+        }
+        if ok {
+            usable.insert(t.name.clone());
+        }
+    }
+    for t in &adapter.tensors.tensors {
+        if !expected.contains(&t.name) {
+            fails.push(fail(
+                "extra",
+                &t.name,
+                &paths.adapter,
+                None,
+                "not a tensor of any target in adapter_config.json",
+            ));
+        }
+    }
+    usable
+}
+
+/// `DIR/base` against the original: same tensors, shapes, shard layout and dtypes
+/// (W̃0 in the configured base dtype). Returns the original's tensors (storage order)
+/// whose `base/` counterpart can be compared; drops unusable targets from `usable`.
+fn base_tensors<'a>(
+    cfg: &AdapterConfig,
+    base: &Checkpoint,
+    original: &'a Checkpoint,
+    resolved: &HashMap<String, Target>,
+    usable: &mut HashSet<String>,
+    fails: &mut Vec<Failure>,
+) -> Vec<&'a TensorInfo> {
+    let mut compare = Vec::new();
+    let order = original
+        .shards
+        .iter()
+        .flat_map(|s| s.tensors.iter().map(|&i| &original.tensors[i]));
+    for to in order {
+        let target = resolved.get(&to.name).map(|t| t.module.as_str());
+        let Some(tb) = base.get(&to.name) else {
+            let dir = base.dir.display().to_string();
+            fails.push(fail("missing", &to.name, dir, target, "not in `base/`"));
+            usable.remove(&to.name);
+            continue;
+        };
+        let file = base.shard_path(tb).display().to_string();
+        let mut ok = true;
+        if tb.shape != to.shape {
+            ok = false;
+            fails.push(fail(
+                "shape",
+                &to.name,
+                &file,
+                target,
+                format!(
+                    "shape {:?} in `base/`, {:?} in the base model",
+                    tb.shape, to.shape
+                ),
+            ));
+        }
+        let (bf, of) = (
+            &base.shards[tb.shard].file_name,
+            &original.shards[to.shard].file_name,
+        );
+        if bf != of {
+            fails.push(fail(
+                "layout",
+                &to.name,
+                &file,
+                target,
+                format!("stored in `{bf}`, but in `{of}` in the base model"),
+            ));
+        }
+        let want = match target {
+            Some(_) if cfg.base_dtype == "f32" => Dtype::F32,
+            _ => to.dtype,
+        };
+        if tb.dtype != want {
+            ok = false;
+            fails.push(fail(
+                if target.is_some() {
+                    "dtype"
+                } else {
+                    "untouched"
+                },
+                &to.name,
+                &file,
+                target,
+                format!(
+                    "dtype {} in `base/`, expected {}",
+                    crate::dtype::dtype_name(tb.dtype),
+                    crate::dtype::dtype_name(want)
+                ),
+            ));
+        }
+        if ok {
+            compare.push(to);
+        } else {
+            usable.remove(&to.name);
+        }
+    }
+    for tb in &base.tensors {
+        if original.get(&tb.name).is_none() {
+            fails.push(fail(
+                "extra",
+                &tb.name,
+                base.shard_path(tb).display().to_string(),
+                None,
+                "in `base/` but not in the base model",
+            ));
+        }
+    }
+    compare
+}
+
+/// Elements of the factor and router tensors against `Budget::gse_params` of the same
+/// targets and layout.
+fn param_count(
+    adapter: &Adapter,
+    original: &Checkpoint,
+    targets: &[Target],
+    paths: &Paths,
+    fails: &mut Vec<Failure>,
+) -> Params {
+    let cfg = &adapter.config;
+    let counted: u64 = targets
+        .iter()
+        .flat_map(|t| {
+            let k = Keys::new(&t.module);
+            [k.gen_a, k.gen_b, k.spec_a, k.spec_b, k.router]
+        })
+        .filter_map(|k| adapter.tensors.get(&k).map(|t| t.numel() as u64))
+        .sum();
+    let layout = ExpertLayout::new(
+        cfg.rank,
+        cfg.num_experts,
+        cfg.num_generalized_experts,
+        cfg.top_k,
+    );
+    let budget = layout.ok().map(|layout| {
+        let plan = Plan {
+            targets: targets.to_vec(),
+            skipped: Vec::new(),
+        };
+        Budget::new(original.total_params(), &plan, layout, None).gse_params
+    });
+    if let Some(b) = budget.filter(|&b| b != counted) {
+        fails.push(fail(
+            "param-count",
+            crate::adapter::MODEL_FILE,
+            &paths.adapter,
+            None,
+            format!(
+                "the adapter holds {counted} parameters, `gse budget` counts {b} for the same targets and layout"
+            ),
+        ));
+    }
+    Params {
+        counted,
+        budget,
+        equal: budget == Some(counted),
+    }
+}
+
+/// `DIR/routing_stats.json`, when present, must be valid for the adapter.
+fn routing_stats(adapter: &Adapter, fails: &mut Vec<Failure>) {
+    let stats = adapter.dir.join(ROUTING_STATS_FILE);
+    if stats.is_file() {
+        if let Err(e) = RoutingStats::load(&stats, &adapter.config) {
+            let file = stats.display().to_string();
+            fails.push(fail(
+                "routing-stats",
+                ROUTING_STATS_FILE,
+                file,
+                None,
+                e.to_string(),
+            ));
+        }
+    }
+}
+
+/// The reference convention's gap aggregated per target kind (`None` without a gap).
+fn reference_gap(cfg: &AdapterConfig, per_target: &[TargetCheck]) -> Option<ReferenceGap> {
+    // kind → (targets, Σ‖gap‖², Σ‖W0‖², max rel, max abs)
+    let mut kinds: BTreeMap<&str, (usize, f64, f64, f64, f64)> = BTreeMap::new();
+    for t in per_target {
+        let Some(g) = &t.gap else { continue };
+        let w0 = if g.rel_fro > 0.0 {
+            g.fro / g.rel_fro
+        } else {
+            0.0
+        };
+        let k = kinds.entry(&t.kind).or_default();
+        k.0 += 1;
+        k.1 += g.fro * g.fro;
+        k.2 += w0 * w0;
+        k.3 = k.3.max(g.rel_fro);
+        k.4 = k.4.max(g.max_abs);
+    }
+    if kinds.is_empty() {
+        return None;
+    }
+    let by_kind: Vec<KindGap> = kinds
+        .into_iter()
+        .map(|(kind, (n, gsq, wsq, max_rel, max_abs))| KindGap {
+            kind: kind.to_string(),
+            targets: n,
+            rel_fro: if wsq > 0.0 { (gsq / wsq).sqrt() } else { 0.0 },
+            max_rel_fro: max_rel,
+            max_abs,
+        })
+        .collect();
+    Some(ReferenceGap {
+        formula: "W0 − E[W_eq] = Σ_e (init_cof − w_e)·s_e·B_e·A_e with w_e = 1/G, 1/E; \
+                  = (1 − 1/E)·(1/ρ)·Σ_i U_i Σ_i V_iᵀ for G = 1, init_cof = 1"
+            .into(),
+        rho: cfg.rho.unwrap_or(1.0),
+        max_rel_fro: by_kind.iter().map(|k| k.max_rel_fro).fold(0.0, f64::max),
+        by_kind,
+    })
+}
+
 /// Non-weight files of the base model must be in `DIR/base`, byte for byte.
-fn non_weight_files(original: &Checkpoint, base: &Checkpoint, fails: &mut Vec<Failure>) -> Result<()> {
-    let name = |p: &Path| p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+fn non_weight_files(
+    original: &Checkpoint,
+    base: &Checkpoint,
+    fails: &mut Vec<Failure>,
+) -> Result<()> {
+    let name = |p: &Path| {
+        p.file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
     let theirs: HashMap<String, std::path::PathBuf> = base
         .non_weight_files()?
         .into_iter()
@@ -920,7 +1001,9 @@ fn check_target(
             ));
         }
     }
-    if let Some(i) = (0..f.sigma.len()).find(|&i| f.sigma[i] < 0.0 || (i > 0 && f.sigma[i] > f.sigma[i - 1])) {
+    if let Some(i) =
+        (0..f.sigma.len()).find(|&i| f.sigma[i] < 0.0 || (i > 0 && f.sigma[i] > f.sigma[i - 1]))
+    {
         fails.push(fail(
             "singular-values",
             keys.sigma.as_str(),
@@ -985,7 +1068,11 @@ fn check_target(
                 keys.sigma.as_str(),
                 &cx.adapter_file,
                 Some(module),
-                format!("init `no-svd` stores zero singular values, σ_{} = {}", i + 1, f.sigma[i]),
+                format!(
+                    "init `no-svd` stores zero singular values, σ_{} = {}",
+                    i + 1,
+                    f.sigma[i]
+                ),
             ));
         }
         sigma_ref = f.sigma.iter().map(|&x| x as f64).collect();
@@ -1023,8 +1110,14 @@ fn certificate(
         let (c0, rk) = slice_of(cfg, e);
         for c in 0..rk {
             let k = c0 + c;
-            let nb = (0..m).map(|i| (b[i * rk + c] as f64).powi(2)).sum::<f64>().sqrt();
-            let na = (0..n).map(|j| (a[c * n + j] as f64).powi(2)).sum::<f64>().sqrt();
+            let nb = (0..m)
+                .map(|i| (b[i * rk + c] as f64).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            let na = (0..n)
+                .map(|j| (a[c * n + j] as f64).powi(2))
+                .sum::<f64>()
+                .sqrt();
             sh[k] = s as f64 * rho * nb * na;
             norms[k] = (na, nb, s as f64, e);
             if nb > 0.0 {
@@ -1077,7 +1170,13 @@ fn certificate(
         );
         let mut blame = |tensor: &str, check: &'static str, why: String| {
             if blamed.insert((tensor.to_string(), e)) {
-                fails.push(fail(check, tensor, &cx.adapter_file, Some(module), format!("{what}: {why}")));
+                fails.push(fail(
+                    check,
+                    tensor,
+                    &cx.adapter_file,
+                    Some(module),
+                    format!("{what}: {why}"),
+                ));
             }
         };
         if r_a > dir_bound || r_b > dir_bound || r_a.is_nan() || r_b.is_nan() {
@@ -1149,6 +1248,19 @@ fn certificate(
     (cert, sh, sigma_ok)
 }
 
+/// `ulp(x)` (spacing from |x| to the next larger value) of a value `x` that is
+/// exactly representable in `dt`: a bit increment for f32 and bf16 (bf16 is the top
+/// half of an f32), [`FloatDtype::ulp`] otherwise.
+fn stored_ulp(dt: FloatDtype, x: f32) -> f64 {
+    let step = match dt {
+        FloatDtype::F32 => 1,
+        FloatDtype::Bf16 => 1 << 16,
+        FloatDtype::F16 => return dt.ulp(x),
+    };
+    let a = x.abs();
+    f32::from_bits(a.to_bits() + step) as f64 - a as f64
+}
+
 /// `‖W Wᵀ x − λ x‖` with `λ = ‖Wᵀ x‖²` (`left`), or `‖Wᵀ W x − λ x‖` with
 /// `λ = ‖W x‖²`: zero iff the unit vector `x` is a singular vector on its own.
 fn direction_residual(w: &[f32], m: usize, n: usize, x: &[f64], left: bool) -> f64 {
@@ -1216,7 +1328,9 @@ fn scale_rule(
         * cfg.specialized_rank as f64;
     let rule = match cfg.convention {
         Convention::Paper => match (cfg.specialized_scaling, cfg.init) {
-            (SpecializedScaling::TraceInverse, Init::Svd) => "s_g, then trace-inverse s_base·C/Tr(Σ_i)",
+            (SpecializedScaling::TraceInverse, Init::Svd) => {
+                "s_g, then trace-inverse s_base·C/Tr(Σ_i)"
+            }
             _ => "s_g, then constant s_base",
         },
         Convention::Reference => match cfg.specialized_scaling {
@@ -1270,7 +1384,9 @@ fn invariant(
     let module = t.module.as_str();
     let experts = cfg.num_experts;
     let c: Vec<f64> = (0..experts).map(|e| residual_weight(cfg, e)).collect();
-    let gapc: Vec<f64> = (0..experts).map(|e| c[e] - expected_weight(cfg, e)).collect();
+    let gapc: Vec<f64> = (0..experts)
+        .map(|e| c[e] - expected_weight(cfg, e))
+        .collect();
     let res_sum = ExpertSum::new(cfg, f, &c);
     let gap_sum = gapc
         .iter()
@@ -1296,42 +1412,57 @@ fn invariant(
         if let Some(g) = &gap_sum {
             g.rows(r0, nr, &mut gap[..nr * n]);
         }
-        for k in 0..nr * n {
-            let idx = r0 * n + k;
-            let wtv = wt[k];
+        let w0b = &w0[r0 * n..(r0 + nr) * n];
+        let gapb: &[f64] = if gap_sum.is_some() {
+            &gap[..nr * n]
+        } else {
+            &[]
+        };
+        for (k, ((&wtv, &w0f), &rk)) in wt.iter().zip(w0b).zip(&res[..nr * n]).enumerate() {
             if !wtv.is_finite() {
-                non_finite.get_or_insert((idx, wtv));
+                non_finite.get_or_insert((r0 * n + k, wtv));
                 continue;
             }
-            let w0v = w0[idx] as f64;
-            let x = w0v - res[k];
+            let w0v = w0f as f64;
+            let x = w0v - rk;
             let es = wtv as f64 - x;
-            let hu = 0.5 * bdt.ulp(wtv);
+            let ea = es.abs();
+            let hu = 0.5 * stored_ulp(bdt, wtv);
             let bound = hu + SLACK * (w0v.abs() + (wtv as f64).abs());
-            let ratio = es.abs() / bound;
-            st.worst_ratio = st.worst_ratio.max(ratio);
-            if es.abs() > bound {
+            if ea > st.worst_ratio * bound {
+                st.worst_ratio = ea / bound;
+            }
+            if ea > bound {
+                let idx = r0 * n + k;
+                let ratio = ea / bound;
                 st.violations += 1;
-                if worst_violation.map_or(true, |(_, r, _)| ratio > r) {
+                if !matches!(worst_violation, Some((_, r, _)) if r >= ratio) {
                     worst_violation = Some((idx, ratio, es));
                 }
+                // Within the bound, |W̃0 − round(x)| ≤ 2|W̃0 − x| ≤ ulp(W̃0) since
+                // round(x) is the nearest value: the rounding check only needs
+                // evaluating where the bound fails.
+                let y = bdt.round_f64(x);
+                if ((wtv - y) as f64).abs() > bdt.ulp(wtv).max(bdt.ulp(y)) {
+                    st.rounding_mismatches += 1;
+                    first_mismatch.get_or_insert((idx, wtv, y));
+                }
             }
-            let y = bdt.round_f64(x);
-            if ((wtv - y) as f64).abs() > bdt.ulp(wtv).max(bdt.ulp(y)) {
-                st.rounding_mismatches += 1;
-                first_mismatch.get_or_insert((idx, wtv, y));
-            }
-            let g = if gap_sum.is_some() { gap[k] } else { 0.0 };
-            let dev = es - g;
-            dev_sq += dev * dev;
-            dev_max = dev_max.max(dev.abs());
             es_sq += es * es;
-            st.max_abs = st.max_abs.max(es.abs());
+            st.max_abs = st.max_abs.max(ea);
             hu_sq += hu * hu;
             st.bound_max_abs = st.bound_max_abs.max(hu);
             w0_sq += w0v * w0v;
-            g_sq += g * g;
-            g_max = g_max.max(g.abs());
+            let dev = match gapb.get(k) {
+                Some(&g) => {
+                    g_sq += g * g;
+                    g_max = g_max.max(g.abs());
+                    es - g
+                }
+                None => es,
+            };
+            dev_sq += dev * dev;
+            dev_max = dev_max.max(dev.abs());
         }
         r0 += nr;
     }
@@ -1399,4 +1530,26 @@ fn invariant(
         ));
     }
     tc.storage = Some(st);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stored_ulp_is_the_spacing_above() {
+        // ulp(1) = 2^-23 (f32), 2^-7 (bf16); at 2^k the spacing above is the binade's.
+        assert_eq!(stored_ulp(FloatDtype::F32, 1.0), 2f64.powi(-23));
+        assert_eq!(stored_ulp(FloatDtype::Bf16, -1.0), 2f64.powi(-7));
+        assert_eq!(stored_ulp(FloatDtype::Bf16, 0.75), 2f64.powi(-8));
+        // 0: the smallest subnormal, 2^-149 (f32) and 2^-133 (bf16).
+        assert_eq!(stored_ulp(FloatDtype::F32, 0.0), 2f64.powi(-149));
+        assert_eq!(stored_ulp(FloatDtype::Bf16, 0.0), 2f64.powi(-133));
+        // It agrees with the general definition on stored values.
+        for x in [3.0f32, -0.015625, 1.5e-3, 7.0e5] {
+            let b = FloatDtype::Bf16.round_f64(x as f64);
+            assert_eq!(stored_ulp(FloatDtype::Bf16, b), FloatDtype::Bf16.ulp(b));
+            assert_eq!(stored_ulp(FloatDtype::F32, x), FloatDtype::F32.ulp(x));
+        }
+    }
 }

@@ -57,7 +57,9 @@ pub fn run(ctx: &Context, args: MergeArgs) -> crate::Result<Outcome> {
     if e > 0 {
         let how = match &routing {
             Routing::Uniform => format!("each specialized expert weighted 1/E = 1/{e}"),
-            Routing::Stats(_) => "specialized experts weighted by the mean routing weights of the stats file".into(),
+            Routing::Stats(_) => {
+                "specialized experts weighted by the mean routing weights of the stats file".into()
+            }
             Routing::GeneralizedOnly => "specialized experts dropped".into(),
         };
         ctx.reporter.info(&format!(
@@ -77,7 +79,10 @@ pub fn run(ctx: &Context, args: MergeArgs) -> crate::Result<Outcome> {
         if rank == 0 {
             return Err(Error::Usage("`--to-lora` RANK must be at least 1".into()));
         }
-        let spec = args.base_model.clone().unwrap_or_else(|| cfg.base_model.clone());
+        let spec = args
+            .base_model
+            .clone()
+            .unwrap_or_else(|| cfg.base_model.clone());
         let original = Checkpoint::open(&spec, None)?;
         let orig_path = original.display_path();
         let staging = Staging::new(

@@ -1,8 +1,377 @@
-//! `gse train` (in progress: replaced by its implementation before landing).
+//! `gse train`: resolve the flags into a training configuration, build the model
+//! from a checkpoint (or a synthesized tiny Qwen3-VL), generate the task, run the
+//! variants (or the gradient probe) on the worker pool, write the outputs
+//! (`formats/train-log.md`) into a staging directory and commit it.
 
-use super::{Context, Outcome};
+use serde_json::json;
+
+use super::{print_json, thousands, Context, Outcome};
+use crate::budget::ExpertLayout;
+use crate::checkpoint::Checkpoint;
 use crate::cli::TrainArgs;
+use crate::error::Error;
+use crate::optim::GroupSettings;
+use crate::train::{
+    log_csv, log_json, plot_svg, probe_gradients, train_variant, write_adapter, write_dataset,
+    Backbone, DataSpec, Dataset, GseShape, Head, ProbeRun, TrainConfig, Variant, VariantRun,
+};
+use crate::writer::{write_file, write_json, Staging};
 
-pub fn run(_ctx: &Context, _args: TrainArgs) -> crate::Result<Outcome> {
-    Err(crate::Error::Usage("`gse train` is being built".into()))
+/// The task's fixed definition (see `crate::train`, `docs/training.md`).
+const NOISE: f64 = 0.5;
+const RESIDUAL_RATIO: f64 = 1.0;
+const TEACHER_RANK: usize = 2;
+const TEACHER_STRENGTH: f64 = 1.0;
+const CHUNK: usize = 4;
+const ACTION_DIM: usize = 7;
+const CLIP_NORM: f64 = 1.0;
+const WEIGHT_DECAY_HEAD: f64 = 0.01;
+const LORA_SCALE: f64 = 2.0;
+
+fn positive(flag: &str, v: f64) -> crate::Result<()> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(Error::Usage(format!("`{flag}` {v} must be a positive number")))
+    }
+}
+
+fn at_least_one(flag: &str, v: usize) -> crate::Result<()> {
+    if v >= 1 {
+        Ok(())
+    } else {
+        Err(Error::Usage(format!("`{flag}` must be at least 1")))
+    }
+}
+
+pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
+    positive("--lr-adapter", args.lr_adapter)?;
+    positive("--lr-head", args.lr_head)?;
+    if !(args.alpha.is_finite() && args.alpha >= 0.0) {
+        return Err(Error::Usage(format!(
+            "`--alpha` {} must be a finite non-negative number",
+            args.alpha
+        )));
+    }
+    for (flag, v) in [
+        ("--steps", args.steps),
+        ("--batch-size", args.batch_size),
+        ("--eval-every", args.eval_every),
+        ("--skills", args.skills),
+        ("--train-samples", args.train_samples),
+        ("--heldout-samples", args.heldout_samples),
+        ("--probe-batches", args.probe_batches),
+    ] {
+        at_least_one(flag, v)?;
+    }
+    let mut variants: Vec<Variant> = Vec::new();
+    for name in &args.variants {
+        let v = Variant::parse(name).ok_or_else(|| {
+            Error::Usage(format!(
+                "unknown variant `{name}` (known: {})",
+                Variant::ALL.map(Variant::name).join(", ")
+            ))
+        })?;
+        if !variants.contains(&v) {
+            variants.push(v);
+        }
+    }
+    if variants.is_empty() {
+        variants = Variant::DEFAULT.to_vec();
+    }
+    let layout = ExpertLayout::new(
+        args.rank,
+        args.experts.experts,
+        args.experts.generalized,
+        args.experts.top_k,
+    )?;
+
+    let inputs: Vec<std::path::PathBuf> = args.model.iter().map(Into::into).collect();
+    let input_refs: Vec<&std::path::Path> = inputs.iter().map(|p| p.as_path()).collect();
+    let staging = Staging::new(&args.out, &input_refs, args.force)?;
+    let dir = staging.path().to_path_buf();
+    let (ck, model_spec) = match &args.model {
+        Some(m) => (Checkpoint::open(m, args.revision.as_deref())?, m.clone()),
+        None => {
+            let cfg: serde_json::Value = serde_json::from_str(
+                crate::qwen3vl::builtin_config("qwen3-vl-4b").unwrap_or("{}"),
+            )
+            .map_err(|e| Error::Usage(format!("internal: built-in config: {e}")))?;
+            let plan = crate::synth::SynthPlan::new(
+                &cfg,
+                crate::synth::Scale::Tiny,
+                crate::dtype::FloatDtype::F32,
+                1,
+                ctx.seed,
+            )
+            .map_err(Error::Usage)?;
+            let quiet = crate::progress::Reporter {
+                show_progress: false,
+                ..ctx.reporter
+            };
+            crate::synth::write(&plan, &dir.join("model"), ctx.threads, false, &quiet)?;
+            let spec = staging.final_path().join("model").to_string_lossy().into_owned();
+            (Checkpoint::open(&dir.join("model").to_string_lossy(), None)?, spec)
+        }
+    };
+    let router_std = ck
+        .config()?
+        .as_ref()
+        .and_then(crate::qwen3vl::initializer_range)
+        .unwrap_or(0.02);
+    let backbone = Backbone::from_checkpoint(&ck, args.blocks)?;
+    if let Some(t) = backbone.targets().find(|t| t.m.min(t.n) < args.rank) {
+        return Err(Error::Usage(format!(
+            "`{}.weight` of shape [{}, {}] cannot hold `--rank` {}",
+            t.module, t.m, t.n, args.rank
+        )));
+    }
+    let (train, heldout) = if args.probe_gradients {
+        (args.probe_batches * args.batch_size, args.batch_size)
+    } else {
+        (args.train_samples, args.heldout_samples)
+    };
+    let data_spec = DataSpec {
+        seed: ctx.seed,
+        skills: args.skills,
+        train,
+        heldout,
+        noise: std::env::var("XN").ok().and_then(|v| v.parse().ok()).unwrap_or(NOISE),
+        residual_ratio: std::env::var("XR").ok().and_then(|v| v.parse().ok()).unwrap_or(RESIDUAL_RATIO),
+        teacher_rank: TEACHER_RANK.min(backbone.hidden),
+        teacher_strength: std::env::var("XS").ok().and_then(|v| v.parse().ok()).unwrap_or(TEACHER_STRENGTH),
+        chunk: CHUNK,
+        action_dim: ACTION_DIM,
+    };
+    let cfg = TrainConfig {
+        seed: ctx.seed,
+        steps: args.steps,
+        batch_size: args.batch_size,
+        warmup_steps: (args.steps / 20).max(1),
+        adapter: GroupSettings {
+            lr: args.lr_adapter,
+            weight_decay: 0.0,
+        },
+        head: GroupSettings {
+            lr: args.lr_head,
+            weight_decay: WEIGHT_DECAY_HEAD,
+        },
+        clip_norm: CLIP_NORM,
+        alpha: args.alpha,
+        eval_every: args.eval_every,
+        shape: GseShape {
+            rank: layout.rank,
+            experts: layout.num_experts,
+            generalized: layout.num_generalized,
+            top_k: layout.top_k,
+            s_g: 2.0,
+            s_base: 2.0,
+            router_std,
+            lora_scale: LORA_SCALE,
+        },
+        data: data_spec,
+    };
+    let head = Head::init(backbone.hidden, data_spec.outputs(), ctx.seed);
+    let t0 = std::time::Instant::now();
+    let data = Dataset::generate(&backbone, &head, data_spec)?;
+    ctx.reporter.debug(&format!(
+        "data set: {} + {} samples, {} skills, input scale {:.4e}, in {:.1} s",
+        train,
+        heldout,
+        args.skills,
+        data.input_scale,
+        t0.elapsed().as_secs_f64()
+    ));
+    write_dataset(&dir, &data, &backbone, &model_spec)?;
+
+    if args.probe_gradients {
+        let runs = run_probe(ctx, &backbone, &data, &cfg, &head, args.probe_batches)?;
+        write_json(
+            &dir.join("gradient_probe.json"),
+            &json!({
+                "schema": 1,
+                "model": model_spec,
+                "blocks": args.blocks,
+                "config": cfg,
+                "loss": "task L1 only (α = 0), at init, GSE layout with paper convention",
+                "runs": runs,
+            }),
+        )?;
+        let out = staging.commit()?;
+        report_probe(ctx, &runs, &out);
+        return Ok(Outcome::Ok);
+    }
+
+    let mut runs: Vec<VariantRun> = Vec::new();
+    crate::pipeline::ordered_map(
+        &variants,
+        ctx.threads,
+        ctx.threads,
+        |_, &v| train_variant(&backbone, &data, &cfg, v, &head),
+        |_, _, run| {
+            ctx.reporter.info(&format!(
+                "{:<17} held-out L1 {:.5} → {:.5} (best {:.5}) in {:.1} s",
+                run.variant.name(),
+                run.evals.first().map_or(f64::NAN, |e| e.heldout_l1),
+                run.final_heldout(),
+                run.best_heldout(),
+                run.seconds
+            ));
+            runs.push(run);
+            Ok(())
+        },
+    )?;
+    write_json(&dir.join("train_log.json"), &log_json(&cfg, &model_spec, &data, &runs))?;
+    write_file(&dir.join("train_log.csv"), log_csv(&runs).as_bytes())?;
+    write_file(&dir.join("curves.svg"), plot_svg(&runs, &data).as_bytes())?;
+    let mut saved = Vec::new();
+    for r in runs.iter().filter(|r| r.variant.gse_format()) {
+        let d = dir.join("adapters").join(r.variant.name());
+        write_adapter(&d, r, &cfg, &model_spec)?;
+        saved.push(r.variant.name());
+    }
+    let out = staging.commit()?;
+    report_runs(ctx, &runs, &data, &out, &saved);
+    Ok(Outcome::Ok)
+}
+
+fn run_probe(
+    ctx: &Context,
+    backbone: &Backbone,
+    data: &Dataset,
+    cfg: &TrainConfig,
+    head: &Head,
+    batches: usize,
+) -> crate::Result<Vec<ProbeRun>> {
+    let mut runs = Vec::new();
+    crate::pipeline::ordered_map(
+        &[false, true],
+        ctx.threads,
+        ctx.threads,
+        |_, &constant| probe_gradients(backbone, data, cfg, head, constant, batches),
+        |_, _, r| {
+            runs.push(r);
+            Ok(())
+        },
+    )?;
+    Ok(runs)
+}
+
+fn opt(x: Option<f64>) -> String {
+    x.map_or("n/a".into(), |v| format!("{v:.3}"))
+}
+
+fn report_probe(ctx: &Context, runs: &[ProbeRun], out: &std::path::Path) {
+    if ctx.json {
+        print_json(&json!({"schema": 1, "out": out, "runs": runs}));
+        return;
+    }
+    let mut t = format!(
+        "gradient probe at init ({} batches of {}); every column is a spread, max/min over the specialized experts of one target:\n\
+         batch: mean ‖g‖²_F of the batch gradient; sample: mean per-sample ‖g‖²_F; theorem: Theorem 1's ρ_w·s·Tr(Σ Uᵀ G U) with ρ_w, G measured;\n\
+         isotropic: s·Tr(Σ), the theorem with isotropic G and balanced routing; ρ_w: routing term; aniso: Tr(Σ Uᵀ G U)/Tr(Σ) (1 if G is isotropic)\n",
+        runs.first().map_or(0, |r| r.batches),
+        runs.first().map_or(0, |r| r.batch_size)
+    );
+    t += &format!(
+        "{:<24} {:<13} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>9} {:>7} {:>7} {:>7}\n",
+        "target", "scaling", "batch A", "batch B", "smpl A", "smpl B", "thm A", "thm B", "isotropic", "ρ_w", "aniso L", "aniso R"
+    );
+    if let Some(first) = runs.first() {
+        for (ti, tg) in first.targets.iter().enumerate() {
+            for r in runs {
+                let x = &r.targets[ti];
+                let name = tg.module.strip_prefix("model.language_model.").unwrap_or(&tg.module);
+                t += &format!(
+                    "{:<24} {:<13} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>9.3} {:>7} {:>7} {:>7}\n",
+                    name.strip_prefix("layers.").unwrap_or(name),
+                    r.scaling,
+                    opt(x.spread_a),
+                    opt(x.spread_b),
+                    opt(x.sample_spread_a),
+                    opt(x.sample_spread_b),
+                    opt(x.theorem_spread_a),
+                    opt(x.theorem_spread_b),
+                    x.predicted_spread,
+                    opt(x.rho_w_spread),
+                    opt(x.anisotropy_l),
+                    opt(x.anisotropy_r)
+                );
+            }
+        }
+    }
+    for r in runs {
+        t += &format!(
+            "all targets, {:<13} batch spread A {} B {} (geometric mean over targets; max A {}, max B {})\n",
+            r.scaling,
+            opt(r.geomean_spread_a),
+            opt(r.geomean_spread_b),
+            opt(r.max_spread_a),
+            opt(r.max_spread_b)
+        );
+    }
+    print!("{t}");
+    ctx.reporter.info(&format!("wrote `{}`", out.join("gradient_probe.json").display()));
+}
+
+fn report_runs(ctx: &Context, runs: &[VariantRun], data: &Dataset, out: &std::path::Path, saved: &[&str]) {
+    if ctx.json {
+        print_json(&json!({
+            "schema": 1,
+            "out": out,
+            "frozen_model_heldout_l1": data.frozen_l1.1,
+            "variants": runs.iter().map(|r| json!({
+                "name": r.variant.name(),
+                "budget": r.budget,
+                "initial_heldout_l1": r.evals.first().map(|e| e.heldout_l1),
+                "final_heldout_l1": r.final_heldout(),
+                "best_heldout_l1": r.best_heldout(),
+            })).collect::<Vec<_>>(),
+            "adapters": saved,
+        }));
+        return;
+    }
+    let head = runs.first().map_or(0, |r| r.budget.head);
+    let mut table = format!(
+        "trainable parameters (the action head, {} parameters, is the same for every variant):\n",
+        thousands(head)
+    );
+    table += &format!(
+        "{:<17} {:>9} {:>8}  {:>9} {:>9} {:>9} {:>9}\n",
+        "variant", "adapters", "vs gse", "init L1", "final L1", "best L1", "skill MI"
+    );
+    for r in runs {
+        let mi = r.evals.last().map(|e| &e.skill_mi_bits).filter(|m| !m.is_empty());
+        let mi = mi.map_or("-".into(), |m| {
+            format!("{:.3}", m.values().sum::<f64>() / m.len() as f64)
+        });
+        table += &format!(
+            "{:<17} {:>9} {:>+7.2}%  {:>9.5} {:>9.5} {:>9.5} {:>9}\n",
+            r.variant.name(),
+            thousands(r.budget.adapter + r.budget.router),
+            r.budget.vs_gse_percent,
+            r.evals.first().map_or(f64::NAN, |e| e.heldout_l1),
+            r.final_heldout(),
+            r.best_heldout(),
+            mi
+        );
+    }
+    table += &format!(
+        "held-out L1 of the frozen model (no adaptation): {:.5}; of the mean action: {:.5}\n\
+         skill MI: mutual information (bits, mean over layers, held-out, at the end) between a sample's skill and its routed experts; at most log2({}) = {:.3}\n",
+        data.frozen_l1.1,
+        data.mean_action_l1,
+        data.spec.skills,
+        (data.spec.skills as f64).log2()
+    );
+    print!("{table}");
+    ctx.reporter.info(&format!(
+        "wrote `{}`: train_log.json, train_log.csv, curves.svg, dataset.json{}",
+        out.display(),
+        if saved.is_empty() {
+            String::new()
+        } else {
+            format!(", adapters/{{{}}}", saved.join(","))
+        }
+    ));
 }

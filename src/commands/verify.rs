@@ -77,7 +77,10 @@ fn print_text(r: &Report) {
         println!("FAIL {t}: {}", parts.join("; "));
     }
     for f in other {
-        println!("FAIL {} `{}` ({}): {}", f.check, f.tensor, f.file, f.message);
+        println!(
+            "FAIL {} `{}` ({}): {}",
+            f.check, f.tensor, f.file, f.message
+        );
     }
     if let Some(g) = &r.reference_gap {
         println!(
@@ -123,7 +126,9 @@ fn print_text(r: &Report) {
             r.worst_target.as_deref().unwrap_or("")
         );
     } else if !r.at_init {
-        println!("  trained adapter: invariant, rounding, scale-rule and SVD certificate checks skipped");
+        println!(
+            "  trained adapter: invariant, rounding, scale-rule and SVD certificate checks skipped"
+        );
     }
     if let (Some(res), Some(b)) = (r.max_svd_residual, r.svd_residual_bound) {
         println!("  SVD certificate: worst residual {res:.3e} (bound {b:.3e})");

@@ -421,7 +421,11 @@ def main():
     plan = planned_targets(ck, r, args.target)
     c.check(report.get("schema") == 1, "init_report.json: schema != 1")
     rep = {t["name"]: t for t in report.get("targets", [])}
-    c.check([t["name"] for t in report.get("targets", [])] == plan, f"init_report.json targets {list(rep)} != planned {plan}")
+    names = [t["name"] for t in report.get("targets", [])]
+    if names != plan:
+        first = next((i for i, (a, b) in enumerate(zip(names, plan)) if a != b), min(len(names), len(plan)))
+        c.fail(f"init_report.json has {len(names)} targets, the plan {len(plan)}; first difference at #{first}: "
+               f"{names[first] if first < len(names) else None!r} vs planned {plan[first] if first < len(plan) else None!r}")
     skipped = [n for n in plan if rep.get(n, {}).get("skipped") is not None]
     kept = [n for n in plan if n not in skipped]
     c.check(cfg["target_modules"] == [n[: -len(".weight")] for n in kept], "target_modules != the non-skipped planned targets in storage order")
@@ -442,6 +446,8 @@ def main():
     n_elems = n_exact = n_tie = 0
     routers_seen = {}
     for name in plan:
+        if name not in rep:
+            continue  # already a violation: the report lacks it
         t = rep[name]
         W0 = ck.array(name)
         m, n = W0.shape
@@ -457,6 +463,8 @@ def main():
         module = name[: -len(".weight")]
         K = dict(zip(["ga", "gb", "sa", "sb", "router", "scaling", "sigma"], keys_of(module)))
         shapes = {"ga": [G, rg, n], "gb": [G, m, rg], "sa": [E, d, n], "sb": [E, m, d], "router": [E, n], "scaling": [G + E], "sigma": [r]}
+        if not c.check(all(key in ad for key in K.values()), f"`{name}`: adapter tensors missing"):
+            continue
         T = {}
         for k, key in K.items():
             dt, shape, raw = ad[key]

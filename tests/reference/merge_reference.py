@@ -102,7 +102,7 @@ def experts(cfg):
 
 def weights(cfg, routing, stats, module):
     g, e, _, _ = experts(cfg)
-    w = [1.0 / g] * g + [1.0 / e if e else 0.0] * e
+    w = [1.0 / g if g else 0.0] * g + [1.0 / e if e else 0.0] * e
     if routing == "generalized-only":
         w[g:] = [0.0] * e
     elif routing == "stats":

@@ -57,7 +57,7 @@ def invariant(original, adapter):
     base = load_dir(os.path.join(adapter, "base"))
     g, e = cfg["num_generalized_experts"], cfg["num_specialized_experts"]
     c = (cfg.get("init_cof") or 1.0) if cfg["convention"] == "reference" else None
-    expected = [1.0 / g] * g + [1.0 / e] * e
+    expected = [1.0 / g if g else 0.0] * g + [1.0 / e if e else 0.0] * e
     init_w = expected if c is None else [c] * (g + e)
     out = {}
     for module in cfg["target_modules"]:

@@ -1,0 +1,581 @@
+//! `gse merge` from the outside: `init` → `merge` gives back W0 up to the two
+//! roundings it cannot avoid (docs/merge.md derives the bound tested here), for bf16
+//! and f32 checkpoints and for an f32 backbone; every routing folds what it says;
+//! the merged checkpoint mirrors the original's layout; `--to-lora` reloads as
+//! W0 + (α/r)·B·A; inputs are never overwritten.
+//!
+//! The reference is tests/reference/merge_reference.py: numpy reads the safetensors by
+//! hand, refolds W̃0 + Σ ω_e s_e B_e A_e in f64 and measures ulps from bit patterns.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use common::*;
+use serde_json::{json, Value};
+
+/// Targets of every shape class (see tests/verify.rs): 64×64, 16×64, 64×128, 96×32,
+/// and 128×128 (truncated SVD engine).
+const TARGETS: &[&str] = &[
+    r"layers\.0\.self_attn\.(q|k)_proj$",
+    r"layers\.0\.mlp\.down_proj$",
+    r"blocks\.0\.attn\.qkv$",
+    r"visual\.merger\.linear_fc1$",
+];
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("temporary paths are UTF-8")
+}
+
+fn init(model: &Path, out: &Path, extra: &[&str]) {
+    let mut args: Vec<String> = vec![
+        "-q".into(),
+        "init".into(),
+        s(model).into(),
+        "--out".into(),
+        s(out).into(),
+    ];
+    for t in TARGETS {
+        args.push("--target".into());
+        args.push(t.to_string());
+    }
+    args.extend(extra.iter().map(|a| a.to_string()));
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    gse(out.parent().unwrap(), &refs).ok();
+}
+
+/// bf16 model in 2 shards and its paper-convention init, once per test binary.
+fn fixture() -> &'static (PathBuf, PathBuf) {
+    static F: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    F.get_or_init(|| {
+        let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("merge-fixture");
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).unwrap();
+        let model = root.join("model");
+        synth(&model, "bf16", 2, 11, 2);
+        let adapter = root.join("adapter");
+        init(&model, &adapter, &[]);
+        (model, adapter)
+    })
+}
+
+fn merge(adapter: &Path, out: &Path, extra: &[&str]) -> Run {
+    let mut args = vec!["merge", s(adapter), "--out", s(out)];
+    args.extend_from_slice(extra);
+    gse(out.parent().unwrap(), &args)
+}
+
+fn reference(args: &[&str]) -> Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/reference/merge_reference.py");
+    let out = std::process::Command::new("python3")
+        .arg(script)
+        .args(args)
+        .output()
+        .expect("python3 with numpy is needed (`pip install numpy`)");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn check_merge(adapter: &Path, merged: &Path, model: &Path, routing: &[&str]) -> Value {
+    let mut a = vec!["check-merge", s(adapter), s(merged), s(model)];
+    a.extend_from_slice(routing);
+    reference(&a)
+}
+
+fn targets(r: &Value) -> Vec<(&String, &Value)> {
+    r["targets"].as_object().unwrap().iter().collect()
+}
+
+fn f(v: &Value, k: &str) -> f64 {
+    v[k].as_f64()
+        .unwrap_or_else(|| panic!("`{k}` missing in {v}"))
+}
+
+/// The merged checkpoint is a complete mirror: same tensors, order, shards, index,
+/// non-target bytes and non-weight files.
+fn assert_mirror(r: &Value, model: &Path, merged: &Path) {
+    assert_eq!(r["non_target_mismatches"], json!([]), "{r}");
+    assert_eq!(r["layout_mismatches"], json!([]), "{r}");
+    if r.get("index_weight_map_equal").is_some() {
+        assert_eq!(r["index_weight_map_equal"], true);
+        assert_eq!(r["index_total_size"], r["data_bytes"]);
+    }
+    let listing = |d: &Path| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(listing(model), listing(merged));
+    for name in listing(model)
+        .iter()
+        .filter(|n| n.ends_with(".json") && !n.contains("index"))
+    {
+        assert_eq!(
+            std::fs::read(model.join(name)).unwrap(),
+            std::fs::read(merged.join(name)).unwrap(),
+            "{name}"
+        );
+    }
+}
+
+#[test]
+fn bf16_round_trip_within_the_two_roundings() {
+    let (model, adapter) = fixture();
+    let t = tmp();
+    let out = t.path().join("merged");
+    let r = merge(adapter, &out, &[]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(
+        r.stderr
+            .contains("merging routed experts is exact only in expectation"),
+        "{}",
+        r.stderr
+    );
+    let rep = check_merge(adapter, &out, model, &["uniform"]);
+    assert_mirror(&rep, model, &out);
+    let (mut changed, mut over_out) = (0, 0);
+    for (m, v) in targets(&rep) {
+        assert_eq!(v["out_dtype"], "BF16", "{m}");
+        // One rounding of the merge itself.
+        assert!(f(v, "single") <= 1.0, "{m}: {v}");
+        // |W_merged − W0| ≤ ½ulp(W̃0) + ½ulp(W_merged)…
+        assert!(f(v, "roundtrip") <= 1.0, "{m}: {v}");
+        // … and ≤ ulp(W̃0), since W0 is a bf16 value (nearest rounding).
+        assert!(f(v, "nearest") <= 1.0, "{m}: {v}");
+        changed += v["changed"].as_u64().unwrap();
+        over_out += v["over_half_ulp_out"].as_u64().unwrap();
+    }
+    // Not vacuous: W̃0's rounding does move elements, by more than the output's ½ulp
+    // alone, so both terms of the bound are needed.
+    assert!(changed > 0 && over_out > 0, "{changed} {over_out}");
+    assert!(partial_leftovers(t.path()).is_empty());
+}
+
+#[test]
+fn f32_round_trip_and_f32_backbone_round_trip_to_f32_rounding() {
+    let t = tmp();
+    // An f32 checkpoint (single file): both roundings are f32's.
+    let m32 = t.path().join("m32");
+    synth(&m32, "f32", 1, 5, 2);
+    let a32 = t.path().join("a32");
+    init(&m32, &a32, &[]);
+    let o32 = t.path().join("o32");
+    merge(&a32, &o32, &[]).ok();
+    let rep = check_merge(&a32, &o32, &m32, &["uniform"]);
+    assert_mirror(&rep, &m32, &o32);
+    for (m, v) in targets(&rep) {
+        assert_eq!(v["out_dtype"], "F32");
+        assert!(
+            f(v, "single") <= 1.0 && f(v, "roundtrip") <= 1.0 && f(v, "nearest") <= 1.0,
+            "{m}: {v}"
+        );
+        assert!(f(v, "rel_fro_to_w0") < 1e-6, "{m}: {v}");
+    }
+    // A bf16 checkpoint whose W̃0 init stored in f32: `same` writes f32 targets and the
+    // round trip is exact to f32 rounding.
+    let (model, _) = fixture();
+    let a = t.path().join("f32-base");
+    init(model, &a, &["--base-dtype", "f32"]);
+    let o = t.path().join("o-same");
+    merge(&a, &o, &[]).ok();
+    let rep = check_merge(&a, &o, model, &["uniform"]);
+    for (m, v) in targets(&rep) {
+        assert_eq!(
+            (v["base_dtype"].as_str(), v["out_dtype"].as_str()),
+            (Some("F32"), Some("F32"))
+        );
+        assert!(
+            f(v, "roundtrip") <= 1.0 && f(v, "nearest") <= 1.0,
+            "{m}: {v}"
+        );
+        assert!(f(v, "rel_fro_to_w0") < 1e-6, "{m}: {v}");
+    }
+    // `--dtype bf16` rounds once to bf16: the bound has ½ulp_f32(W̃0) + ½ulp_bf16(y).
+    let ob = t.path().join("o-bf16");
+    merge(&a, &ob, &["--dtype", "bf16"]).ok();
+    let rep = check_merge(&a, &ob, model, &["uniform"]);
+    assert_mirror(&rep, model, &ob);
+    for (m, v) in targets(&rep) {
+        assert_eq!(v["out_dtype"], "BF16");
+        assert!(
+            f(v, "single") <= 1.0 && f(v, "roundtrip") <= 1.0 && f(v, "nearest") <= 1.0,
+            "{m}: {v}"
+        );
+    }
+}
+
+#[test]
+fn stats_and_generalized_only_routing_fold_what_they_say() {
+    let (model, adapter) = fixture();
+    let t = tmp();
+    let cfg: Value = serde_json::from_str(
+        &std::fs::read_to_string(adapter.join("adapter_config.json")).unwrap(),
+    )
+    .unwrap();
+    let modules: Vec<&str> = cfg["target_modules"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m.as_str().unwrap())
+        .collect();
+    // A different distribution per module (sums are exact in binary: multiples of 1/64).
+    let mut stats = serde_json::Map::new();
+    for (i, m) in modules.iter().enumerate() {
+        let mut p = vec![4.0 / 64.0; 7];
+        p[i % 7] = 40.0 / 64.0;
+        stats.insert(m.to_string(), json!(p));
+    }
+    let sf = t.path().join("stats.json");
+    std::fs::write(&sf, Value::Object(stats).to_string()).unwrap();
+    let o = t.path().join("stats-merged");
+    let r = merge(adapter, &o, &["--routing", "stats", "--stats", s(&sf)]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let rep = check_merge(adapter, &o, model, &["stats", s(&sf)]);
+    assert_mirror(&rep, model, &o);
+    let uni = check_merge(adapter, &o, model, &["uniform"]);
+    for ((m, v), (_, u)) in targets(&rep).into_iter().zip(targets(&uni)) {
+        assert!(f(v, "single") <= 1.0, "{m}: {v}");
+        // It is not the uniform fold: measured against 1/E it is far off.
+        assert!(f(u, "single") > 100.0, "{m}: {u}");
+    }
+    let o = t.path().join("gen-only");
+    merge(adapter, &o, &["--routing", "generalized-only"]).ok();
+    let rep = check_merge(adapter, &o, model, &["generalized-only"]);
+    for (m, v) in targets(&rep) {
+        assert!(f(v, "single") <= 1.0, "{m}: {v}");
+        // W̃0 + W_g misses W0 by (1/E)ΣW_i: percents, not ulps.
+        assert!(f(v, "rel_fro_to_w0") > 1e-2, "{m}: {v}");
+    }
+}
+
+#[test]
+fn invalid_stats_files_are_rejected_naming_file_and_module() {
+    let (_, adapter) = fixture();
+    let t = tmp();
+    let cfg: Value = serde_json::from_str(
+        &std::fs::read_to_string(adapter.join("adapter_config.json")).unwrap(),
+    )
+    .unwrap();
+    let modules: Vec<String> = cfg["target_modules"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m.as_str().unwrap().to_string())
+        .collect();
+    let good = || -> serde_json::Map<String, Value> {
+        modules
+            .iter()
+            .map(|m| (m.clone(), json!(vec![1.0 / 7.0; 7])))
+            .collect()
+    };
+    let m0 = modules[0].clone();
+    let mut missing = good();
+    missing.remove(&m0);
+    let mut short = good();
+    short.insert(m0.clone(), json!([0.5, 0.5]));
+    let mut negative = good();
+    negative.insert(m0.clone(), json!([1.2, -0.2, 0.0, 0.0, 0.0, 0.0, 0.0]));
+    let mut sum = good();
+    sum.insert(m0.clone(), json!([0.2, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1]));
+    for (i, (stats, want)) in [
+        (missing, format!("module `{m0}` is missing")),
+        (
+            short,
+            format!("module `{m0}` has 2 weights, expected E = 7"),
+        ),
+        (negative, format!("module `{m0}`: weight 1 is negative")),
+        (sum, format!("module `{m0}`: weights sum to")),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let sf = t.path().join(format!("bad-{i}.json"));
+        std::fs::write(&sf, Value::Object(stats).to_string()).unwrap();
+        let out = t.path().join(format!("out-{i}"));
+        let e = merge(adapter, &out, &["--routing", "stats", "--stats", s(&sf)]).fails();
+        assert!(
+            e.contains(&want) && e.contains(&format!("bad-{i}.json")),
+            "{e}"
+        );
+        assert!(!out.exists());
+    }
+}
+
+#[test]
+fn reference_convention_merges_the_expected_weight() {
+    let (model, _) = fixture();
+    let t = tmp();
+    let a = t.path().join("reference");
+    init(model, &a, &["--convention", "reference"]);
+    let o = t.path().join("merged");
+    let r = merge(&a, &o, &[]);
+    assert!(r.stderr.contains("convention `reference`"), "{}", r.stderr);
+    let rep = check_merge(&a, &o, model, &["uniform"]);
+    // verify's gap is what the merged checkpoint misses W0 by.
+    let v = gse(
+        t.path(),
+        &[
+            "verify",
+            s(&a),
+            "--base-model",
+            s(model),
+            "--output-format",
+            "json",
+        ],
+    );
+    let v: Value = serde_json::from_str(&v.stdout).unwrap();
+    for pt in v["per_target"].as_array().unwrap() {
+        let m = pt["module"].as_str().unwrap();
+        let x = &rep["targets"][m];
+        assert!(f(x, "single") <= 1.0, "{m}: {x}");
+        let (got, gap) = (f(x, "rel_fro_to_w0"), f(&pt["gap"], "rel_fro"));
+        assert!(
+            (got - gap).abs() < 0.02 * gap,
+            "{m}: merged misses W0 by {got}, gap {gap}"
+        );
+    }
+}
+
+#[test]
+fn to_lora_reloads_as_w0_plus_scaled_ba() {
+    let (model, adapter) = fixture();
+    let t = tmp();
+    // Rank 128 ≥ min(m, n) ≥ rank(ΔW) for every target: exact to f32 rounding.
+    let o = t.path().join("lora128");
+    let r = gse(
+        t.path(),
+        &[
+            "merge",
+            s(adapter),
+            "--to-lora",
+            "128",
+            "--out",
+            s(&o),
+            "--output-format",
+            "json",
+        ],
+    );
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let ours: Value = serde_json::from_str(&r.stdout).unwrap();
+    let rep = reference(&["check-lora", s(&o), s(adapter), s(model), "uniform"]);
+    let cfg = &rep["config"];
+    assert_eq!(cfg["peft_type"], "LORA");
+    assert_eq!(
+        (cfg["r"].as_u64(), cfg["lora_alpha"].as_u64()),
+        (Some(128), Some(128))
+    );
+    assert_eq!(cfg["bias"], "none");
+    assert_eq!(cfg["task_type"], "CAUSAL_LM");
+    assert_eq!(cfg["base_model_name_or_path"], s(model));
+    let acfg: Value = serde_json::from_str(
+        &std::fs::read_to_string(adapter.join("adapter_config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(cfg["target_modules"], acfg["target_modules"]);
+    assert_eq!(rep["metadata"]["format"], "pt");
+    assert_eq!(rep["keys"].as_array().unwrap().len(), 10);
+    for (m, v) in targets(&rep) {
+        let want_a = format!("base_model.model.{m}.lora_A.weight");
+        assert!(rep["keys"].as_array().unwrap().contains(&json!(want_a)));
+        let a = &v["a"];
+        assert_eq!(a[0], "F32");
+        assert_eq!(a[1][0], 128);
+        assert_eq!(v["b"][1][1], 128);
+        assert!(f(v, "rel_error") < 1e-6, "{m}: {v}");
+        let mine = ours["summary"]["targets"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|x| x["module"] == json!(m))
+            .unwrap();
+        assert!(
+            (f(mine, "rel_error") - f(v, "rel_error")).abs() <= 1e-3 * f(v, "rel_error") + 1e-12,
+            "{m}: {mine} vs {v}"
+        );
+    }
+    // Rank 4 on the generalized-only change: as good as the best rank-4 approximation
+    // (Eckart–Young from numpy's SVD), and the reported error is the measured one.
+    let o = t.path().join("lora4");
+    let r = gse(
+        t.path(),
+        &[
+            "merge",
+            s(adapter),
+            "--to-lora",
+            "4",
+            "--routing",
+            "generalized-only",
+            "--out",
+            s(&o),
+            "--output-format",
+            "json",
+        ],
+    );
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let ours: Value = serde_json::from_str(&r.stdout).unwrap();
+    let rep = reference(&[
+        "check-lora",
+        s(&o),
+        s(adapter),
+        s(model),
+        "generalized-only",
+    ]);
+    for (m, v) in targets(&rep) {
+        let (got, best) = (f(v, "rel_error"), f(v, "eckart_young"));
+        assert!(
+            got >= best * (1.0 - 1e-6) && got <= best * (1.0 + 1e-4) + 1e-7,
+            "{m}: {got} vs optimum {best}"
+        );
+        assert!(
+            best > 0.1,
+            "{m}: rank 4 < rank(ΔW) = 14 must lose something: {best}"
+        );
+        let mine = ours["summary"]["targets"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|x| x["module"] == json!(m))
+            .unwrap();
+        assert!((f(mine, "rel_error") - got).abs() <= 1e-6 * got, "{m}");
+    }
+    // Rank 14 = rank of (1/E)·ΣW_i on an f32 backbone: exact up to f32 noise.
+    let a = t.path().join("f32-base");
+    init(model, &a, &["--base-dtype", "f32"]);
+    let o = t.path().join("lora14");
+    gse(
+        t.path(),
+        &[
+            "merge",
+            s(&a),
+            "--to-lora",
+            "14",
+            "--routing",
+            "generalized-only",
+            "--out",
+            s(&o),
+        ],
+    )
+    .ok();
+    let rep = reference(&["check-lora", s(&o), s(&a), s(model), "generalized-only"]);
+    for (m, v) in targets(&rep) {
+        assert!(f(v, "rel_error") < 1e-5, "{m}: {v}");
+    }
+}
+
+#[test]
+fn never_overwrites_inputs_and_writes_atomically() {
+    let (model, adapter) = fixture();
+    let before_a = dir_contents(adapter);
+    let before_m = dir_contents(model);
+    let t = tmp();
+    for out in [
+        adapter.clone(),
+        adapter.join("base"),
+        adapter.join("base/sub"),
+    ] {
+        let e = merge(adapter, &out, &["--force"]).fails();
+        assert!(e.contains("refusing to write"), "{e}");
+    }
+    let e = gse(
+        t.path(),
+        &[
+            "merge",
+            s(adapter),
+            "--to-lora",
+            "4",
+            "--out",
+            s(model),
+            "--force",
+        ],
+    )
+    .fails();
+    assert!(e.contains("refusing to write"), "{e}");
+    assert!(dir_contents(adapter) == before_a && dir_contents(model) == before_m);
+    // An existing non-empty output needs --force, and is then replaced whole.
+    let out = t.path().join("out");
+    write(&out.join("old.txt"), "old");
+    let e = merge(adapter, &out, &[]).fails();
+    assert!(e.contains("--force"), "{e}");
+    merge(adapter, &out, &["--force"]).ok();
+    assert!(!out.join("old.txt").exists() && out.join("config.json").exists());
+    assert!(partial_leftovers(t.path()).is_empty());
+}
+
+#[test]
+fn usage_errors_exit_2() {
+    let (_, adapter) = fixture();
+    let t = tmp();
+    let out = t.path().join("o");
+    let e = merge(adapter, &out, &["--routing", "stats"]).fails();
+    assert!(e.contains("needs `--stats FILE`"), "{e}");
+    let e = merge(adapter, &out, &["--stats", "x.json"]).fails();
+    assert!(e.contains("only read with `--routing stats`"), "{e}");
+    let e = merge(adapter, &out, &["--to-lora", "0"]).fails();
+    assert!(e.contains("at least 1"), "{e}");
+    let e = merge(adapter, &out, &["--to-lora", "4", "--dtype", "bf16"]).fails();
+    assert!(e.contains("cannot be used with"), "{e}");
+    let e = merge(adapter, &out, &["--base-model", "x"]).fails();
+    assert!(e.contains("only used by `--to-lora`"), "{e}");
+    let e = merge(&t.path().join("none"), &out, &[]).fails();
+    assert!(e.contains("none"), "{e}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn ablations_verify_and_round_trip() {
+    let (model, _) = fixture();
+    let t = tmp();
+    for (i, flags) in [
+        &["--ablation", "no-svd"][..],
+        &["--ablation", "no-generalized"],
+        &["--ablation", "no-specialized"],
+        &["--specialized-scaling", "constant"],
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let a = t.path().join(format!("a{i}"));
+        let mut args = vec!["-q", "init", s(model), "--out", s(&a)];
+        args.extend([
+            r"--target",
+            r"layers\.0\.self_attn\.q_proj$",
+            "--target",
+            r"blocks\.0\.attn\.qkv$",
+        ]);
+        args.extend_from_slice(flags);
+        gse(t.path(), &args).ok();
+        let v = gse(
+            t.path(),
+            &[
+                "verify",
+                s(&a),
+                "--base-model",
+                s(model),
+                "--output-format",
+                "json",
+            ],
+        );
+        assert_eq!(v.code, 0, "{flags:?}: {}", v.stdout);
+        let o = t.path().join(format!("o{i}"));
+        merge(&a, &o, &[]).ok();
+        let rep = check_merge(&a, &o, model, &["uniform"]);
+        for (m, x) in targets(&rep) {
+            assert!(
+                f(x, "single") <= 1.0 && f(x, "roundtrip") <= 1.0,
+                "{flags:?} {m}: {x}"
+            );
+            if i == 0 {
+                // No SVD: B Gaussian, A zero, W̃0 = W0: the merge is the identity.
+                assert_eq!(x["changed"], 0, "{m}");
+            }
+        }
+    }
+}
