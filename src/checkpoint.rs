@@ -255,6 +255,9 @@ impl Checkpoint {
         // writers refuse output paths inside the input directory. A concurrent external
         // truncation of the file is outside what any mmap-based reader can defend against.
         let mmap = unsafe { Mmap::map(&file) }.at("memory-map", &path)?;
+        // Tensors are read front to back: let the kernel read ahead.
+        #[cfg(unix)]
+        let _ = mmap.advise(memmap2::Advice::Sequential);
         if mmap.starts_with(LFS_MAGIC) {
             return Err(Error::LfsPointer { path });
         }
@@ -338,6 +341,34 @@ impl Checkpoint {
     /// The raw little-endian bytes of a tensor, straight from the map.
     pub fn bytes(&self, t: &TensorInfo) -> &[u8] {
         &self.shards[t.shard].mmap[t.range.clone()]
+    }
+
+    /// Tells the kernel that the pages wholly inside this tensor's bytes are no longer
+    /// needed, so the resident set of a streaming pass stays at the tensors in flight
+    /// instead of growing to the whole file. Purely advisory: the map is a private
+    /// read-only file mapping, so a later read faults the same bytes back in from disk.
+    pub fn release(&self, t: &TensorInfo) {
+        #[cfg(unix)]
+        {
+            const PAGE: usize = 4096;
+            let start = t.range.start.div_ceil(PAGE) * PAGE;
+            let end = t.range.end / PAGE * PAGE;
+            if end > start {
+                let mmap = &self.shards[t.shard].mmap;
+                // SAFETY: MADV_DONTNEED on a read-only, file-backed private mapping only
+                // drops clean page-cache mappings; contents read afterwards are unchanged
+                // (gse never writes to its inputs).
+                let _ = unsafe {
+                    mmap.unchecked_advise_range(
+                        memmap2::UncheckedAdvice::DontNeed,
+                        start,
+                        end - start,
+                    )
+                };
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = t;
     }
 
     /// Checks that the tensor is BF16, F16 or F32 and returns that dtype.

@@ -384,7 +384,7 @@ pub struct TrainArgs {
     #[command(flatten)]
     pub experts: ExpertArgs,
     /// Training steps per variant
-    #[arg(long, default_value_t = 300, value_name = "N")]
+    #[arg(long, default_value_t = 2000, value_name = "N")]
     pub steps: usize,
     /// Samples per training batch
     #[arg(long, default_value_t = 64, value_name = "B")]
@@ -399,16 +399,16 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0.01, value_name = "A")]
     pub alpha: f64,
     /// Evaluate on the held-out split every N steps
-    #[arg(long, default_value_t = 10, value_name = "N")]
+    #[arg(long, default_value_t = 25, value_name = "N")]
     pub eval_every: usize,
     /// Skills (input clusters) of the synthetic task
     #[arg(long, default_value_t = 4, value_name = "C")]
     pub skills: usize,
     /// Training samples
-    #[arg(long, default_value_t = 2048, value_name = "N")]
+    #[arg(long, default_value_t = 16384, value_name = "N")]
     pub train_samples: usize,
     /// Held-out samples
-    #[arg(long, default_value_t = 512, value_name = "N")]
+    #[arg(long, default_value_t = 1024, value_name = "N")]
     pub heldout_samples: usize,
     /// Measure Theorem 1 instead of training: per-expert gradient norms at init under trace-inverse and constant scaling
     #[arg(long)]

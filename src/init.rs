@@ -554,6 +554,7 @@ pub fn run(
                     reports.push(r);
                 }
             }
+            ck.release(t);
             write_s += tw.elapsed().as_secs_f64();
             bar.inc(t.range.len() as u64);
             Ok(())

@@ -28,6 +28,9 @@
 //! `∂W_z += ∂Zᵀ X` and `∂X += ∂Z W_z`. `W̃0` and the bias are frozen. Every sum runs
 //! in a fixed order, so results do not depend on threads.
 
+// Index loops below mirror the formulas (several arrays share one index).
+#![allow(clippy::needless_range_loop)]
+
 use crate::adapter::Adapter;
 use crate::checkpoint::Checkpoint;
 use crate::error::{Error, Result};
@@ -212,7 +215,12 @@ impl GseLayer {
     /// Forward pass of a batch `x` `[T, n]`; returns `y` `[T, m]` and the cache.
     pub fn forward(&self, x: &[f64], tokens: usize) -> (Vec<f64>, Cache) {
         let (m, n) = (self.m, self.n);
-        assert_eq!(x.len(), tokens * n, "input of `{}` is not [T, n]", self.module);
+        assert_eq!(
+            x.len(),
+            tokens * n,
+            "input of `{}` is not [T, n]",
+            self.module
+        );
         let mut y = vec![0.0; tokens * m];
         matmul_xwt(x, &self.base, tokens, n, m, &mut y);
         if let Some(b) = &self.bias {
@@ -226,7 +234,12 @@ impl GseLayer {
             let u = expert_in(x, ex, tokens, n);
             let w = ex.scale / g as f64;
             for t in 0..tokens {
-                add_bu(&mut y[t * m..(t + 1) * m], ex, &u[t * ex.rank..(t + 1) * ex.rank], w);
+                add_bu(
+                    &mut y[t * m..(t + 1) * m],
+                    ex,
+                    &u[t * ex.rank..(t + 1) * ex.rank],
+                    w,
+                );
             }
             gen_u.push(u);
         }
@@ -268,7 +281,12 @@ impl GseLayer {
         grads: &mut LayerGrads,
     ) -> Vec<f64> {
         let (m, n, tokens) = (self.m, self.n, cache.tokens);
-        assert_eq!(dy.len(), tokens * m, "gradient of `{}` is not [T, m]", self.module);
+        assert_eq!(
+            dy.len(),
+            tokens * m,
+            "gradient of `{}` is not [T, m]",
+            self.module
+        );
         let x = &cache.x;
         let mut dx = vec![0.0; tokens * n];
         matmul_acc_dyw(dy, &self.base, tokens, m, n, &mut dx);
@@ -567,7 +585,11 @@ pub fn route_logits(logits: &[f64], tokens: usize, e: usize, k: usize) -> Routin
         f.iter_mut().for_each(|x| *x /= tokens as f64);
         p_mean.iter_mut().for_each(|x| *x /= tokens as f64);
     }
-    let l_bal = e as f64 * f.iter().zip(&p_mean).map(|(a, b)| a * b).sum::<f64>();
+    let l_bal = if e == 0 {
+        0.0
+    } else {
+        e as f64 * f.iter().zip(&p_mean).map(|(a, b)| a * b).sum::<f64>()
+    };
     Routing {
         tokens,
         experts: e,
@@ -616,7 +638,10 @@ pub fn matmul_xwt(x: &[f64], w: &[f64], tokens: usize, n: usize, m: usize, out: 
     debug_assert_eq!(w.len(), m * n);
     for t in 0..tokens {
         let xt = &x[t * n..(t + 1) * n];
-        for (o, wi) in out[t * m..(t + 1) * m].iter_mut().zip(w.chunks_exact(n.max(1))) {
+        for (o, wi) in out[t * m..(t + 1) * m]
+            .iter_mut()
+            .zip(w.chunks_exact(n.max(1)))
+        {
             *o = dot(xt, wi);
         }
     }
@@ -658,7 +683,7 @@ mod tests {
     /// A layer with random everything; specialized ranks differ to exercise that case.
     fn layer(seed: u64, m: usize, n: usize, g: usize, spec_ranks: &[usize], k: usize) -> GseLayer {
         let mut rng = Rng::new(seed);
-        let mut ex = |rank: usize, rng: &mut Rng| Expert {
+        let ex = |rank: usize, rng: &mut Rng| Expert {
             rank,
             a: gauss(rng, rank * n, 0.5),
             b: gauss(rng, m * rank, 0.5),
@@ -753,7 +778,11 @@ mod tests {
         let num: f64 = fd.iter().zip(an).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
         let den: f64 = an.iter().map(|a| a * a).sum::<f64>();
         if den == 0.0 {
-            assert!(num.sqrt() < 1e-8, "zero analytic gradient, differences {}", num.sqrt());
+            assert!(
+                num.sqrt() < 1e-8,
+                "zero analytic gradient, differences {}",
+                num.sqrt()
+            );
             return None;
         }
         Some((num / den).sqrt())
@@ -833,7 +862,10 @@ mod tests {
                     want += w[i * n + j] * x[tt * n + j];
                 }
                 let got = y[tt * m + i];
-                assert!((got - want).abs() <= 1e-12 * (1.0 + want.abs()), "{got} vs {want}");
+                assert!(
+                    (got - want).abs() <= 1e-12 * (1.0 + want.abs()),
+                    "{got} vs {want}"
+                );
             }
         }
     }
@@ -870,7 +902,10 @@ mod tests {
             assert!((terms.routed_b[i] - rb[i]).abs() <= 1e-12 * rb[i].max(1.0));
             assert!((terms.w_sq[i] - w2[i]).abs() <= 1e-14);
             // Unrouted ≥ routed: the weights are at most 1.
-            assert!(terms.unrouted_a[i] >= terms.routed_a[i] && terms.unrouted_b[i] >= terms.routed_b[i]);
+            assert!(
+                terms.unrouted_a[i] >= terms.routed_a[i]
+                    && terms.unrouted_b[i] >= terms.routed_b[i]
+            );
         }
     }
 

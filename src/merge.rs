@@ -396,6 +396,7 @@ pub fn merge_checkpoint(
                 Some(b) => mirror.write(t, &b)?,
                 None => mirror.write(t, base.bytes(t))?,
             }
+            base.release(t);
             bar.inc(t.range.len() as u64);
             Ok(())
         },
@@ -517,7 +518,9 @@ pub fn export_lora(
         threads,
         2 * threads,
         |_, &(tb, to)| lora_target(adapter, base, original, set, tb, to, &targets),
-        |_, &(tb, _), (a, b, report)| {
+        |_, &(tb, to), (a, b, report)| {
+            base.release(tb);
+            original.release(to);
             let module = &targets[&tb.name].0;
             writer.write(&peft_key(module, "lora_A"), &FloatDtype::F32.encode(&a))?;
             writer.write(&peft_key(module, "lora_B"), &FloatDtype::F32.encode(&b))?;

@@ -203,13 +203,21 @@ pub fn render(title: &str, panels: &[Panel]) -> String {
                 fmt_tick(t)
             );
         }
-        let yticks: Vec<(f64, String)> = if p.log_y {
-            let decades: Vec<f64> = ((dy0.ceil() as i64)..=(dy1.floor() as i64))
-                .map(|k| k as f64)
-                .collect();
+        let yticks: Vec<(f64, String)> = if p.log_y && dy1 - dy0 < 1.0 {
+            // Less than a decade: linear nice values, placed on the log axis.
+            nice_ticks(10f64.powf(dy0), 10f64.powf(dy1), 5)
+                .into_iter()
+                .filter(|v| *v > 0.0)
+                .map(|v| (v.log10(), fmt_tick(v)))
+                .collect()
+        } else if p.log_y {
+            let mults: &[f64] = if dy1 - dy0 >= 3.0 {
+                &[1.0]
+            } else {
+                &[1.0, 2.0, 5.0]
+            };
             let mut v: Vec<(f64, String)> = Vec::new();
             for k in (dy0.floor() as i64)..=(dy1.ceil() as i64) {
-                let mults: &[f64] = if decades.len() >= 3 { &[1.0] } else { &[1.0, 2.0, 5.0] };
                 for &mlt in mults {
                     let val = mlt * 10f64.powi(k as i32);
                     let l = val.log10();
@@ -281,12 +289,18 @@ mod tests {
 
     #[test]
     fn ticks_are_nice() {
-        assert_eq!(nice_ticks(0.0, 10.0, 5), vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]);
+        assert_eq!(
+            nice_ticks(0.0, 10.0, 5),
+            vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]
+        );
         // Range 0.13..0.47, raw step 0.068 → 0.1: ticks 0.2, 0.3, 0.4.
         let t = nice_ticks(0.13, 0.47, 5);
         assert_eq!(t.len(), 3);
         assert!((t[0] - 0.2).abs() < 1e-12 && (t[2] - 0.4).abs() < 1e-12);
-        assert_eq!(nice_ticks(0.0, 300.0, 6), vec![0.0, 50.0, 100.0, 150.0, 200.0, 250.0, 300.0]);
+        assert_eq!(
+            nice_ticks(0.0, 300.0, 6),
+            vec![0.0, 50.0, 100.0, 150.0, 200.0, 250.0, 300.0]
+        );
     }
 
     fn panel(log_y: bool, series: Vec<Series>) -> Panel {
@@ -309,24 +323,55 @@ mod tests {
             name: "lora & co".into(),
             points: vec![(0.0, 2.0), (3.0, 0.1)],
         };
-        let svg = render("curves", &[panel(true, vec![a.clone(), b.clone()]), panel(false, vec![b, a])]);
+        let svg = render(
+            "curves",
+            &[
+                panel(true, vec![a.clone(), b.clone()]),
+                panel(false, vec![b, a]),
+            ],
+        );
         assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
         // Panel 1: gse splits at the NaN into 2 runs, lora 1 run; panel 2 the same.
         assert_eq!(svg.matches("<polyline").count(), 6);
         assert!(svg.contains("held-out &lt;L1&gt;") && svg.contains("lora &amp; co"));
         // Every point lies in a plot area: x in [70, 500] (+520 for panel 2), y in [70, 340].
         for line in svg.lines().filter(|l| l.starts_with("<polyline")) {
-            let pts = line.split("points=\"").nth(1).unwrap().split('"').next().unwrap();
+            let pts = line
+                .split("points=\"")
+                .nth(1)
+                .unwrap()
+                .split('"')
+                .next()
+                .unwrap();
             for p in pts.split(' ') {
                 let (x, y) = p.split_once(',').unwrap();
                 let (x, y): (f64, f64) = (x.parse().unwrap(), y.parse().unwrap());
                 let xl = if x < 520.0 { x } else { x - 520.0 };
-                assert!((70.0..=500.0).contains(&xl) && (70.0..=340.0).contains(&y), "{x},{y}");
+                assert!(
+                    (70.0..=500.0).contains(&xl) && (70.0..=340.0).contains(&y),
+                    "{x},{y}"
+                );
             }
         }
         // Same colour for the same name in both panels: gse is first seen, so palette[0].
-        let gse_lines: Vec<&str> = svg.lines().filter(|l| l.contains("<title>gse</title>")).collect();
+        let gse_lines: Vec<&str> = svg
+            .lines()
+            .filter(|l| l.contains("<title>gse</title>"))
+            .collect();
         assert!(gse_lines.iter().all(|l| l.contains(PALETTE[0])));
+    }
+
+    #[test]
+    fn narrow_log_axis_gets_linear_ticks() {
+        // 0.12 … 0.34 is under a decade: ticks 0.15, 0.2, 0.25, 0.3 (step 0.05).
+        let s = Series {
+            name: "a".into(),
+            points: vec![(0.0, 0.12), (1.0, 0.34)],
+        };
+        let svg = render("t", &[panel(true, vec![s])]);
+        for label in [">0.15<", ">0.2<", ">0.25<", ">0.3<"] {
+            assert!(svg.contains(label), "missing tick {label}");
+        }
     }
 
     #[test]

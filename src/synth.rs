@@ -126,18 +126,42 @@ fn fast_normal(rng: &mut Rng) -> f32 {
 
 /// The values of one tensor, row-major, in f32.
 pub fn tensor_values(t: &TensorMeta, seed: u64) -> Vec<f32> {
+    let mut out = Vec::new();
+    generate(t, seed, &mut |chunk| out.extend_from_slice(chunk));
+    out
+}
+
+/// The stored bytes of one tensor in `dtype`.
+pub fn tensor_bytes(t: &TensorMeta, seed: u64, dtype: FloatDtype) -> Vec<u8> {
+    let mut out = Vec::with_capacity(t.numel() as usize * dtype.size());
+    generate(t, seed, &mut |chunk| dtype.encode_into(chunk, &mut out));
+    out
+}
+
+/// Generates a tensor's values in order, handing them over in chunks so that
+/// element-wise tensors (embeddings: 389M values at full 4B size) never exist in f32
+/// all at once. Linear weights need their whole f32 matrix for the product anyway.
+fn generate(t: &TensorMeta, seed: u64, sink: &mut dyn FnMut(&[f32])) {
     let mut rng = Rng::for_tensor(seed, &t.name, "synth");
-    let numel = t.numel() as usize;
-    let leaf = t.name.rsplit('.').nth(1).unwrap_or("");
     if is_linear_weight(t) {
-        return spectral_matrix(t.shape[0], t.shape[1], &mut rng);
+        sink(&spectral_matrix(t.shape[0], t.shape[1], &mut rng));
+        return;
     }
-    let is_norm = t.name.ends_with(".weight") && t.shape.len() == 1 && (leaf.contains("norm"));
-    let mut v: Vec<f32> = (0..numel).map(|_| 0.02 * fast_normal(&mut rng)).collect();
-    if is_norm {
-        v.iter_mut().for_each(|x| *x += 1.0);
+    let leaf = t.name.rsplit('.').nth(1).unwrap_or("");
+    let offset = if t.name.ends_with(".weight") && t.shape.len() == 1 && leaf.contains("norm") {
+        1.0
+    } else {
+        0.0
+    };
+    let mut left = t.numel() as usize;
+    let mut chunk = Vec::with_capacity(left.min(1 << 16));
+    while left > 0 {
+        let n = left.min(1 << 16);
+        chunk.clear();
+        chunk.extend((0..n).map(|_| offset + 0.02 * fast_normal(&mut rng)));
+        sink(&chunk);
+        left -= n;
     }
-    v
 }
 
 /// `[m, n]` row-major: decaying low-rank part plus noise floor (see module docs).
@@ -199,7 +223,7 @@ pub fn write(
             &specs,
             threads,
             2 * threads,
-            |_, t| Ok(plan.dtype.encode(&tensor_values(t, plan.seed))),
+            |_, t| Ok(tensor_bytes(t, plan.seed, plan.dtype)),
             |_, t, bytes| {
                 w.write(&t.name, &bytes)?;
                 bar.inc(bytes.len() as u64);

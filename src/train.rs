@@ -26,6 +26,9 @@
 //! [`Rng::for_tensor`] with the run's seed, and every reduction runs in a fixed order,
 //! so results depend on the seed only, never on threads.
 
+// Index loops below mirror the formulas (several arrays share one index).
+#![allow(clippy::needless_range_loop)]
+
 use std::collections::BTreeMap;
 
 use faer::MatRef;
@@ -34,7 +37,9 @@ use serde_json::{json, Value};
 
 use crate::checkpoint::Checkpoint;
 use crate::error::{Error, Result};
-use crate::layer::{axpy, matmul_acc_dytx, matmul_acc_dyw, matmul_xwt, Expert, GseLayer, LayerGrads, Routing};
+use crate::layer::{
+    axpy, matmul_acc_dytx, matmul_acc_dyw, matmul_xwt, Expert, GseLayer, LayerGrads, Routing,
+};
 use crate::optim::{clip_factor, global_norm, AdamW, GroupSettings, Schedule};
 use crate::rng::Rng;
 use crate::svd::{SvdMethod, SvdOptions};
@@ -331,8 +336,12 @@ pub enum InitRule {
 #[serde(tag = "rule", rename_all = "kebab-case")]
 pub enum SpecScale {
     /// `s_i = s_base · C / Tr(Σ_i)`, `C` the mean trace (Theorem 1).
-    TraceInverse { s_base: f64 },
-    Constant { s_base: f64 },
+    TraceInverse {
+        s_base: f64,
+    },
+    Constant {
+        s_base: f64,
+    },
 }
 
 /// The experts of one target.
@@ -486,7 +495,8 @@ pub fn plan_layers(
         Variant::LoraMoe => {
             if e == 0 {
                 return Err(Error::Usage(
-                    "variant `lora-moe` needs specialized experts (`--generalized` < `--experts`)".into(),
+                    "variant `lora-moe` needs specialized experts (`--generalized` < `--experts`)"
+                        .into(),
                 ));
             }
             let init = InitRule::LoraZero {
@@ -571,10 +581,20 @@ pub struct InitLayer {
 /// Initializes the layer of target `t` by `plan` (the maths of `crate::init`, with
 /// per-expert ranks): the same random streams as `gse init` (`svd`, `router`,
 /// `no-svd-B` of `P.weight`), factors and `W̃0` in f64.
-pub fn init_layer(t: &TargetWeight, plan: &LayerPlan, router_std: f64, seed: u64) -> Result<InitLayer> {
+pub fn init_layer(
+    t: &TargetWeight,
+    plan: &LayerPlan,
+    router_std: f64,
+    seed: u64,
+) -> Result<InitLayer> {
     let (m, n) = (t.m, t.n);
     let name = format!("{}.weight", t.module);
-    let ranks: Vec<usize> = plan.gen_ranks.iter().chain(&plan.spec_ranks).copied().collect();
+    let ranks: Vec<usize> = plan
+        .gen_ranks
+        .iter()
+        .chain(&plan.spec_ranks)
+        .copied()
+        .collect();
     let (g, e) = (plan.gen_ranks.len(), plan.spec_ranks.len());
     let r: usize = ranks.iter().sum();
     if r > m.min(n) || ranks.contains(&0) {
@@ -608,7 +628,11 @@ pub fn init_layer(t: &TargetWeight, plan: &LayerPlan, router_std: f64, seed: u64
                     Some(o)
                 })
                 .collect();
-            let trace = |ei: usize| sigma[offsets[ei]..offsets[ei] + ranks[ei]].iter().sum::<f64>();
+            let trace = |ei: usize| {
+                sigma[offsets[ei]..offsets[ei] + ranks[ei]]
+                    .iter()
+                    .sum::<f64>()
+            };
             let mut scales = vec![s_g; g];
             match spec {
                 SpecScale::Constant { s_base } => scales.extend(std::iter::repeat_n(s_base, e)),
@@ -647,7 +671,11 @@ pub fn init_layer(t: &TargetWeight, plan: &LayerPlan, router_std: f64, seed: u64
                     }
                 }
                 // W̃0 −= ω s B A with ω = 1/G (generalized) or 1/E (specialized).
-                let omega = if ei < g { 1.0 / g as f64 } else { 1.0 / e as f64 };
+                let omega = if ei < g {
+                    1.0 / g as f64
+                } else {
+                    1.0 / e as f64
+                };
                 for i in 0..m {
                     let row = &mut base[i * n..(i + 1) * n];
                     for c in 0..rk {
@@ -678,7 +706,9 @@ pub fn init_layer(t: &TargetWeight, plan: &LayerPlan, router_std: f64, seed: u64
             let mut arng = Rng::for_tensor(seed, &name, "lora-A");
             let bound = 1.0 / (n as f64).sqrt();
             for &rk in &ranks {
-                let a: Vec<f64> = (0..rk * n).map(|_| arng.uniform_in(-bound, bound)).collect();
+                let a: Vec<f64> = (0..rk * n)
+                    .map(|_| arng.uniform_in(-bound, bound))
+                    .collect();
                 experts.push(Expert {
                     rank: rk,
                     a,
@@ -772,14 +802,16 @@ impl Linear {
         Linear {
             inp,
             out,
-            w: (0..inp * out).map(|_| rw.uniform_in(-bound, bound)).collect(),
+            w: (0..inp * out)
+                .map(|_| rw.uniform_in(-bound, bound))
+                .collect(),
             b: (0..out).map(|_| rb.uniform_in(-bound, bound)).collect(),
         }
     }
 }
 
 /// Row-wise LayerNorm forward: returns `(y, x̂, 1/σ)`.
-fn ln_forward(ln: &LayerNorm, x: &[f64], t: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+fn ln_forward(ln: &LayerNorm, x: &[f64], t: usize) -> LnCache {
     let d = ln.gamma.len();
     let mut y = vec![0.0; t * d];
     let mut xhat = vec![0.0; t * d];
@@ -800,7 +832,14 @@ fn ln_forward(ln: &LayerNorm, x: &[f64], t: usize) -> (Vec<f64>, Vec<f64>, Vec<f
 }
 
 /// LayerNorm backward: accumulates `∂γ`, `∂β` into `g`, returns `∂x`.
-fn ln_backward(ln: &LayerNorm, g: &mut LayerNorm, xhat: &[f64], inv: &[f64], dy: &[f64], t: usize) -> Vec<f64> {
+fn ln_backward(
+    ln: &LayerNorm,
+    g: &mut LayerNorm,
+    xhat: &[f64],
+    inv: &[f64],
+    dy: &[f64],
+    t: usize,
+) -> Vec<f64> {
     let d = ln.gamma.len();
     let mut dx = vec![0.0; t * d];
     let mut dxh = vec![0.0; d];
@@ -839,12 +878,19 @@ fn linear_backward(l: &Linear, g: &mut Linear, x: &[f64], dy: &[f64], t: usize) 
     dx
 }
 
+/// A LayerNorm's forward: `(y, x̂, 1/σ)`.
+type LnCache = (Vec<f64>, Vec<f64>, Vec<f64>);
+
 struct HeadCache {
-    ln_in: (Vec<f64>, Vec<f64>, Vec<f64>),
+    ln_in: LnCache,
     z1: Vec<f64>,
-    blocks: Vec<((Vec<f64>, Vec<f64>, Vec<f64>), Vec<f64>)>,
-    ln_out: (Vec<f64>, Vec<f64>, Vec<f64>),
+    /// Per residual block: its LayerNorm and the pre-ReLU output of its Linear.
+    blocks: Vec<(LnCache, Vec<f64>)>,
+    ln_out: LnCache,
 }
+
+/// What [`Model::backward_observed`] hands over per layer: index, layer, cache, `∂L/∂y`.
+pub type LayerObserver<'a> = dyn FnMut(usize, &GseLayer, &crate::layer::Cache, &[f64]) + 'a;
 
 impl Head {
     /// The head on hidden size `hidden` (`h = 2·hidden`), `outputs` actions, seeded.
@@ -875,11 +921,21 @@ impl Head {
     }
 
     pub fn tensors(&self) -> Vec<&[f64]> {
-        let mut v: Vec<&[f64]> = vec![&self.ln_in.gamma, &self.ln_in.beta, &self.fc_in.w, &self.fc_in.b];
+        let mut v: Vec<&[f64]> = vec![
+            &self.ln_in.gamma,
+            &self.ln_in.beta,
+            &self.fc_in.w,
+            &self.fc_in.b,
+        ];
         for (ln, fc) in &self.blocks {
             v.extend([&ln.gamma[..], &ln.beta, &fc.w, &fc.b]);
         }
-        v.extend([&self.ln_out.gamma[..], &self.ln_out.beta, &self.fc_out.w, &self.fc_out.b]);
+        v.extend([
+            &self.ln_out.gamma[..],
+            &self.ln_out.beta,
+            &self.fc_out.w,
+            &self.fc_out.b,
+        ]);
         v
     }
 
@@ -934,16 +990,31 @@ impl Head {
 
     fn backward(&self, c: &HeadCache, dout: &[f64], t: usize, g: &mut Head) -> Vec<f64> {
         let dno = linear_backward(&self.fc_out, &mut g.fc_out, &c.ln_out.0, dout, t);
-        let mut dr = ln_backward(&self.ln_out, &mut g.ln_out, &c.ln_out.1, &c.ln_out.2, &dno, t);
+        let mut dr = ln_backward(
+            &self.ln_out,
+            &mut g.ln_out,
+            &c.ln_out.1,
+            &c.ln_out.2,
+            &dno,
+            t,
+        );
         for (bi, (ln, fc)) in self.blocks.iter().enumerate().rev() {
             let ((ly, lxh, linv), z) = &c.blocks[bi];
-            let dz: Vec<f64> = dr.iter().zip(z).map(|(d, z)| if *z > 0.0 { *d } else { 0.0 }).collect();
+            let dz: Vec<f64> = dr
+                .iter()
+                .zip(z)
+                .map(|(d, z)| if *z > 0.0 { *d } else { 0.0 })
+                .collect();
             let (gln, gfc) = &mut g.blocks[bi];
             let dly = linear_backward(fc, gfc, ly, &dz, t);
             let dx = ln_backward(ln, gln, lxh, linv, &dly, t);
             dr.iter_mut().zip(&dx).for_each(|(a, b)| *a += b);
         }
-        let dz1: Vec<f64> = dr.iter().zip(&c.z1).map(|(d, z)| if *z > 0.0 { *d } else { 0.0 }).collect();
+        let dz1: Vec<f64> = dr
+            .iter()
+            .zip(&c.z1)
+            .map(|(d, z)| if *z > 0.0 { *d } else { 0.0 })
+            .collect();
         let da0 = linear_backward(&self.fc_in, &mut g.fc_in, &c.ln_in.0, &dz1, t);
         ln_backward(&self.ln_in, &mut g.ln_in, &c.ln_in.1, &c.ln_in.2, &da0, t)
     }
@@ -1006,11 +1077,13 @@ pub struct Forward {
 impl Forward {
     /// The routing of every layer (block order, gate/up/down).
     pub fn routings(&self) -> impl Iterator<Item = &Routing> {
-        self.blocks.iter().flat_map(|b| b.caches.iter().map(|c| &c.routing))
+        self.blocks
+            .iter()
+            .flat_map(|b| b.caches.iter().map(|c| &c.routing))
     }
     /// `Σ_layers L_bal`.
     pub fn aux(&self) -> f64 {
-        self.routings().map(|r| r.l_bal).sum()
+        self.routings().fold(0.0, |a, r| a + r.l_bal)
     }
 }
 
@@ -1103,7 +1176,11 @@ impl Model {
             }
             let (gate, cg) = b.proj[0].forward(&nrm, t);
             let (up, cu) = b.proj[1].forward(&nrm, t);
-            let act: Vec<f64> = gate.iter().zip(&up).map(|(g, u)| g * sigmoid(*g) * u).collect();
+            let act: Vec<f64> = gate
+                .iter()
+                .zip(&up)
+                .map(|(g, u)| g * sigmoid(*g) * u)
+                .collect();
             let (o, cd) = b.proj[2].forward(&act, t);
             let next: Vec<f64> = h.iter().zip(&o).map(|(a, b)| a + b).collect();
             caches.push(BlockCache {
@@ -1142,7 +1219,7 @@ impl Model {
         dout: &[f64],
         alpha: f64,
         g: &mut ModelGrads,
-        observe: &mut dyn FnMut(usize, &GseLayer, &crate::layer::Cache, &[f64]),
+        observe: &mut LayerObserver<'_>,
     ) {
         let t = fw.tokens;
         let mut dh = self.head.backward(&fw.head, dout, t, &mut g.head);
@@ -1326,7 +1403,8 @@ impl Dataset {
         let hd = backbone.hidden;
         if spec.skills == 0 || spec.train == 0 || spec.heldout == 0 {
             return Err(Error::Usage(
-                "the data set needs at least one skill, one training and one held-out sample".into(),
+                "the data set needs at least one skill, one training and one held-out sample"
+                    .into(),
             ));
         }
         let mut mr = Rng::for_tensor(spec.seed, "skill_means", "data");
@@ -1348,20 +1426,37 @@ impl Dataset {
         let (mut zho, sho) = draw("heldout", spec.heldout);
 
         let mut model = Model::frozen(backbone, head.clone());
-        // scale: RMS(x) = residual_ratio · RMS(first block's MLP output), which does not
-        // depend on the scale of its input (RMSNorm), so one pass on z fixes it.
+        // scale: RMS(x) = residual_ratio · RMS(o(x)) with o(x) the first frozen block's
+        // MLP output on x = scale · z. RMSNorm's ε makes o depend on the scale when
+        // mean(x²) is not ≫ ε, so the scale is the fixed point of
+        // s ← residual_ratio · RMS(o(s·z)) / RMS(z), reached by iteration (o grows
+        // with s slower than s does, so the map contracts).
         let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt();
         let first = Model {
             blocks: vec![model.blocks[0].clone()],
             head: head.clone(),
         };
-        let (h1, _) = first.backbone_forward(&ztr, spec.train);
-        let o: Vec<f64> = h1.iter().zip(&ztr).map(|(a, b)| a - b).collect();
-        let input_scale = spec.residual_ratio * rms(&o) / rms(&ztr);
+        let rz = rms(&ztr);
+        let step = |s: f64| -> f64 {
+            let x: Vec<f64> = ztr.iter().map(|v| v * s).collect();
+            let (h1, _) = first.backbone_forward(&x, spec.train);
+            let o: Vec<f64> = h1.iter().zip(&x).map(|(a, b)| a - b).collect();
+            spec.residual_ratio * rms(&o) / rz
+        };
+        let mut input_scale = step(1.0);
+        for _ in 0..100 {
+            let next = step(input_scale);
+            let done = (next - input_scale).abs() <= 1e-12 * input_scale;
+            input_scale = next;
+            if done || !input_scale.is_finite() {
+                break;
+            }
+        }
         if !(input_scale.is_finite() && input_scale > 0.0) {
             return Err(Error::Numeric {
                 tensor: backbone.blocks[0].proj[2].module.clone(),
-                reason: "the first MLP block's output is zero, so the input scale is undefined".into(),
+                reason: "the first MLP block's output is zero, so the input scale is undefined"
+                    .into(),
             });
         }
         ztr.iter_mut().for_each(|v| *v *= input_scale);
@@ -1419,10 +1514,14 @@ impl Dataset {
                     debug_assert_eq!(d.u[c].len(), m * q);
                 }
                 let idx: Vec<usize> = (0..len).filter(|&i| skill[i] == c).collect();
-                let xs: Vec<f64> = idx.iter().flat_map(|&i| z[i * hd..(i + 1) * hd].iter().copied()).collect();
+                let xs: Vec<f64> = idx
+                    .iter()
+                    .flat_map(|&i| z[i * hd..(i + 1) * hd].iter().copied())
+                    .collect();
                 let pred = predict(model, &xs, idx.len(), hd);
                 for (k, &i) in idx.iter().enumerate() {
-                    actions[i * outputs..(i + 1) * outputs].copy_from_slice(&pred[k * outputs..(k + 1) * outputs]);
+                    actions[i * outputs..(i + 1) * outputs]
+                        .copy_from_slice(&pred[k * outputs..(k + 1) * outputs]);
                 }
             }
             for layer in model.layers_mut() {
@@ -1438,7 +1537,9 @@ impl Dataset {
         for row in atr.chunks_exact(outputs) {
             axpy(1.0 / spec.train as f64, row, &mut mean);
         }
-        let mean_pred: Vec<f64> = (0..spec.heldout).flat_map(|_| mean.iter().copied()).collect();
+        let mean_pred: Vec<f64> = (0..spec.heldout)
+            .flat_map(|_| mean.iter().copied())
+            .collect();
         let mean_action_l1 = l1_loss(&mean_pred, &aho).0;
         Ok(Dataset {
             spec,
@@ -1493,8 +1594,13 @@ fn mutual_information(joint: &[Vec<f64>]) -> f64 {
         return 0.0;
     }
     let e = joint.first().map_or(0, Vec::len);
-    let pc: Vec<f64> = joint.iter().map(|r| r.iter().sum::<f64>() / total).collect();
-    let pi: Vec<f64> = (0..e).map(|i| joint.iter().map(|r| r[i]).sum::<f64>() / total).collect();
+    let pc: Vec<f64> = joint
+        .iter()
+        .map(|r| r.iter().sum::<f64>() / total)
+        .collect();
+    let pi: Vec<f64> = (0..e)
+        .map(|i| joint.iter().map(|r| r[i]).sum::<f64>() / total)
+        .collect();
     let mut mi = 0.0;
     for (c, row) in joint.iter().enumerate() {
         for (i, &n) in row.iter().enumerate() {
@@ -1517,11 +1623,17 @@ pub struct Eval {
 
 pub fn evaluate(model: &Model, split: &Split, hidden: usize) -> Eval {
     let layers: Vec<&GseLayer> = model.layers().collect();
-    let mut counts: Vec<Vec<f64>> = layers.iter().map(|l| vec![0.0; l.specialized.len()]).collect();
+    let mut counts: Vec<Vec<f64>> = layers
+        .iter()
+        .map(|l| vec![0.0; l.specialized.len()])
+        .collect();
     let mut psum = counts.clone();
     let mut wsum = counts.clone();
     let skills = split.skill.iter().copied().max().map_or(0, |c| c + 1);
-    let mut joint: Vec<Vec<Vec<f64>>> = counts.iter().map(|c| vec![vec![0.0; c.len()]; skills]).collect();
+    let mut joint: Vec<Vec<Vec<f64>>> = counts
+        .iter()
+        .map(|c| vec![vec![0.0; c.len()]; skills])
+        .collect();
     let mut l1sum = 0.0;
     let mut s = 0;
     while s < split.len {
@@ -1554,7 +1666,11 @@ pub fn evaluate(model: &Model, split: &Split, hidden: usize) -> Eval {
             let k = l.top_k.max(1) as f64;
             let f: Vec<f64> = counts[li].iter().map(|c| c / nn).collect();
             let p: Vec<f64> = psum[li].iter().map(|c| c / nn).collect();
-            let l_bal = ne as f64 * f.iter().zip(&p).map(|(a, b)| a * b).sum::<f64>();
+            let l_bal = if ne == 0 {
+                0.0
+            } else {
+                ne as f64 * f.iter().zip(&p).map(|(a, b)| a * b).sum::<f64>()
+            };
             aux += l_bal;
             LayerRouting {
                 module: l.module.clone(),
@@ -1565,9 +1681,12 @@ pub fn evaluate(model: &Model, split: &Split, hidden: usize) -> Eval {
                 skill_mi_bits: mutual_information(&joint[li]),
                 skill_utilization: joint[li]
                     .iter()
+                    .filter(|_| ne > 0)
                     .map(|row| {
                         let t: f64 = row.iter().sum();
-                        row.iter().map(|x| if t > 0.0 { x / t } else { 0.0 }).collect()
+                        row.iter()
+                            .map(|x| if t > 0.0 { x / t } else { 0.0 })
+                            .collect()
                     })
                     .collect(),
             }
@@ -1623,7 +1742,10 @@ impl VariantRun {
         self.evals.last().map_or(f64::NAN, |e| e.heldout_l1)
     }
     pub fn best_heldout(&self) -> f64 {
-        self.evals.iter().map(|e| e.heldout_l1).fold(f64::INFINITY, f64::min)
+        self.evals
+            .iter()
+            .map(|e| e.heldout_l1)
+            .fold(f64::INFINITY, f64::min)
     }
 }
 
@@ -1701,7 +1823,11 @@ pub fn train_variant(
     let start = std::time::Instant::now();
     let vm = build_variant(backbone, variant, &cfg.shape, head, cfg.seed)?;
     let mut model = vm.model;
-    let alpha = if variant == Variant::Alpha0 { 0.0 } else { cfg.alpha };
+    let alpha = if variant == Variant::Alpha0 {
+        0.0
+    } else {
+        cfg.alpha
+    };
     let (hd, outs) = (data.hidden, data.spec.outputs());
     let mut opt = AdamW::new(vec![cfg.adapter, cfg.head]);
     let sched = Schedule {
@@ -1727,12 +1853,20 @@ pub fn train_variant(
         if !(norm.is_finite() && l1.is_finite()) {
             return Err(Error::Numeric {
                 tensor: format!("variant `{}`", variant.name()),
-                reason: format!("training diverged at step {step} (loss {l1}, gradient norm {norm})"),
+                reason: format!(
+                    "training diverged at step {step} (loss {l1}, gradient norm {norm})"
+                ),
             });
         }
         let factor = sched.factor(step);
         let (mut params, groups) = model.params_mut();
-        opt.step(&mut params, &groups, &gt, factor, clip_factor(norm, cfg.clip_norm));
+        opt.step(
+            &mut params,
+            &groups,
+            &gt,
+            factor,
+            clip_factor(norm, cfg.clip_norm),
+        );
         steps.push(StepLog {
             step,
             lr_adapter: cfg.adapter.lr * factor,
@@ -1852,7 +1986,10 @@ pub fn probe_gradients(
     let (hd, outs) = (data.hidden, data.spec.outputs());
     let bs = cfg.batch_size.min(data.train.len).max(1);
     let layers: Vec<&GseLayer> = model.layers().collect();
-    let mut ga: Vec<Vec<f64>> = layers.iter().map(|l| vec![0.0; l.specialized.len()]).collect();
+    let mut ga: Vec<Vec<f64>> = layers
+        .iter()
+        .map(|l| vec![0.0; l.specialized.len()])
+        .collect();
     let mut gb = ga.clone();
     let mut picks = ga.clone();
     let mut sa = ga.clone();
@@ -1916,7 +2053,12 @@ pub fn probe_gradients(
         // At init the unrouted term is s_i Tr(Σ_i U_iᵀ G_L U_i); dividing by s_i Tr(Σ_i)
         // leaves G_L's Rayleigh-like quotient on the slice (constant when isotropic).
         let aniso = |t: &[f64]| -> Option<f64> {
-            spread(&t.iter().zip(&predicted).map(|(t, p)| t / p).collect::<Vec<_>>())
+            spread(
+                &t.iter()
+                    .zip(&predicted)
+                    .map(|(t, p)| t / p)
+                    .collect::<Vec<_>>(),
+            )
         };
         let (anisotropy_l, anisotropy_r) = (aniso(&ua[li]), aniso(&ub[li]));
         targets.push(ProbeTarget {
@@ -1952,7 +2094,12 @@ pub fn probe_gradients(
         xs.map(|x| x.into_iter().fold(f64::NEG_INFINITY, f64::max))
     };
     Ok(ProbeRun {
-        scaling: if constant { "constant" } else { "trace-inverse" }.into(),
+        scaling: if constant {
+            "constant"
+        } else {
+            "trace-inverse"
+        }
+        .into(),
         batches,
         batch_size: bs,
         geomean_spread_a: geomean(&sa),
@@ -2016,7 +2163,8 @@ fn num(x: f64) -> String {
 /// `train_log.csv`: `variant,step,lr_adapter,lr_head,train_l1,aux_loss,grad_norm,heldout_l1`;
 /// step 0 carries only the held-out L1 at init, held-out cells are empty between evaluations.
 pub fn log_csv(runs: &[VariantRun]) -> String {
-    let mut s = String::from("variant,step,lr_adapter,lr_head,train_l1,aux_loss,grad_norm,heldout_l1\n");
+    let mut s =
+        String::from("variant,step,lr_adapter,lr_head,train_l1,aux_loss,grad_norm,heldout_l1\n");
     for r in runs {
         let ho: BTreeMap<usize, f64> = r.evals.iter().map(|e| (e.step, e.heldout_l1)).collect();
         if let Some(h) = ho.get(&0) {
@@ -2064,7 +2212,11 @@ pub fn plot_svg(runs: &[VariantRun], data: &Dataset) -> String {
         .iter()
         .map(|r| Series {
             name: r.variant.name().into(),
-            points: r.evals.iter().map(|e| (e.step as f64, e.heldout_l1)).collect(),
+            points: r
+                .evals
+                .iter()
+                .map(|e| (e.step as f64, e.heldout_l1))
+                .collect(),
         })
         .collect();
     if let Some(last) = runs.iter().map(|r| r.steps.len()).max() {
@@ -2098,7 +2250,9 @@ pub fn plot_svg(runs: &[VariantRun], data: &Dataset) -> String {
 // Files
 
 fn f32_bytes(v: impl IntoIterator<Item = f64>) -> Vec<u8> {
-    v.into_iter().flat_map(|x| (x as f32).to_le_bytes()).collect()
+    v.into_iter()
+        .flat_map(|x| (x as f32).to_le_bytes())
+        .collect()
 }
 
 /// Writes one safetensors file from `(name, dtype, shape, bytes)` in the given order.
@@ -2115,7 +2269,10 @@ fn write_safetensors(
             shape: shape.clone(),
         })
         .collect();
-    let meta = metadata.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+    let meta = metadata
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.clone()))
+        .collect();
     let mut w = crate::writer::SafetensorsWriter::create(path, Some(meta), specs)?;
     for (name, _, _, bytes) in &tensors {
         w.write(name, bytes)?;
@@ -2127,22 +2284,46 @@ fn write_safetensors(
 /// `dataset.json` (the definition) and `dataset.safetensors` (the samples, the
 /// skill means and the teacher's hidden changes, rounded to f32; training uses the
 /// f64 values the definition generates).
-pub fn write_dataset(dir: &std::path::Path, data: &Dataset, backbone: &Backbone, model: &str) -> Result<()> {
+pub fn write_dataset(
+    dir: &std::path::Path,
+    data: &Dataset,
+    backbone: &Backbone,
+    model: &str,
+) -> Result<()> {
     use safetensors::Dtype;
     let spec = &data.spec;
     let (hd, outs, q) = (data.hidden, spec.outputs(), spec.teacher_rank);
     let mut tensors = Vec::new();
     for (name, split) in [("train", &data.train), ("heldout", &data.heldout)] {
-        tensors.push((format!("{name}.inputs"), Dtype::F32, vec![split.len, hd], f32_bytes(split.x.iter().copied())));
-        tensors.push((format!("{name}.actions"), Dtype::F32, vec![split.len, outs], f32_bytes(split.actions.iter().copied())));
+        tensors.push((
+            format!("{name}.inputs"),
+            Dtype::F32,
+            vec![split.len, hd],
+            f32_bytes(split.x.iter().copied()),
+        ));
+        tensors.push((
+            format!("{name}.actions"),
+            Dtype::F32,
+            vec![split.len, outs],
+            f32_bytes(split.actions.iter().copied()),
+        ));
         tensors.push((
             format!("{name}.skill"),
             Dtype::I64,
             vec![split.len],
-            split.skill.iter().flat_map(|&c| (c as i64).to_le_bytes()).collect(),
+            split
+                .skill
+                .iter()
+                .flat_map(|&c| (c as i64).to_le_bytes())
+                .collect(),
         ));
     }
-    tensors.push(("skill_means".into(), Dtype::F32, vec![spec.skills, hd], f32_bytes(data.means.iter().copied())));
+    tensors.push((
+        "skill_means".into(),
+        Dtype::F32,
+        vec![spec.skills, hd],
+        f32_bytes(data.means.iter().copied()),
+    ));
     let mut targets = serde_json::Map::new();
     for (d, t) in data.deltas.iter().zip(backbone.targets()) {
         tensors.push((
@@ -2177,7 +2358,7 @@ pub fn write_dataset(dir: &std::path::Path, data: &Dataset, backbone: &Backbone,
         "inputs": {
             "definition": "x = scale · (μ_c + noise · ξ); skill c uniform over the skills, μ_c and ξ ~ N(0, I_H)",
             "scale": data.input_scale,
-            "scale_definition": "scale = residual_ratio · RMS(o) / RMS(z) over the training inputs z = μ_c + noise·ξ, o = the first frozen MLP block's output on z (independent of the scale of z: RMSNorm)",
+            "scale_definition": "the fixed point of scale = residual_ratio · RMS(o(scale·z)) / RMS(z) over the training inputs z = μ_c + noise·ξ, o(x) = the first frozen MLP block's output on x (RMS(x) = residual_ratio · RMS(o(x)))",
         },
         "teacher": {
             "definition": "a = head₀(h_K) of the frozen model (W0 in every target, the OFT head at its seeded init) with W0 + ΔW_c in every target for a sample of skill c",
@@ -2205,15 +2386,19 @@ pub fn write_dataset(dir: &std::path::Path, data: &Dataset, backbone: &Backbone,
     crate::writer::write_json(&dir.join("dataset.json"), &def)
 }
 
-/// Writes a trained variant of the gse layout as an adapter directory `dir`:
-/// `adapter_config.json` (`at_init: false`), `adapter_model.safetensors` (the keys
-/// and shapes of `gse init`, F32), `base/model.safetensors` (the frozen `W̃0` of the
-/// trained targets under their names `P.weight`, F32) and `routing_stats.json`
-/// (module → `E_x[w_i(x)]` on the training split, summing to 1).
+/// Writes a trained variant of the gse layout as an adapter directory `dir`
+/// (`formats/routing-stats.md`, "A trained adapter directory"):
+/// `adapter_config.json` (`at_init: false`, `base_dtype` `f32`),
+/// `adapter_model.safetensors` (the keys and shapes of `gse init`, F32), `base/` (a
+/// mirror of `ck`, the checkpoint the model was built from, with the frozen `W̃0` of
+/// the trained targets in F32 under their names `P.weight` and every other tensor
+/// and file unchanged) and `routing_stats.json` (module → `E_x[w_i(x)]` on the
+/// training split, summing to 1).
 pub fn write_adapter(
     dir: &std::path::Path,
     run: &VariantRun,
     cfg: &TrainConfig,
+    ck: &Checkpoint,
     base_model: &str,
 ) -> Result<()> {
     use crate::adapter::{AdapterConfig, Convention, Init, Keys, SpecializedScaling, SvdSettings};
@@ -2224,7 +2409,10 @@ pub fn write_adapter(
     for l in run.model.layers() {
         let uniform = l.generalized.len() == g
             && l.specialized.len() == e
-            && l.generalized.iter().chain(&l.specialized).all(|x| x.rank == d);
+            && l.generalized
+                .iter()
+                .chain(&l.specialized)
+                .all(|x| x.rank == d);
         if !uniform {
             return Err(Error::Usage(format!(
                 "variant `{}` does not have the gse adapter layout, so it cannot be saved as one",
@@ -2235,23 +2423,58 @@ pub fn write_adapter(
     std::fs::create_dir_all(dir.join(crate::adapter::BASE_DIR))
         .map_err(|err| Error::io("create directory", dir, err))?;
     let mut tensors = Vec::new();
-    let mut base = Vec::new();
+    let mut base: std::collections::HashMap<String, Vec<u8>> = std::collections::HashMap::new();
     for (l, sigma) in run.model.layers().zip(&run.sigma) {
         let keys = Keys::new(&l.module);
-        let cat = |v: &[Expert], f: fn(&Expert) -> &Vec<f64>| f32_bytes(v.iter().flat_map(|x| f(x).iter().copied()));
-        tensors.push((keys.gen_a, Dtype::F32, vec![g, d, l.n], cat(&l.generalized, |x| &x.a)));
-        tensors.push((keys.gen_b, Dtype::F32, vec![g, l.m, d], cat(&l.generalized, |x| &x.b)));
-        tensors.push((keys.spec_a, Dtype::F32, vec![e, d, l.n], cat(&l.specialized, |x| &x.a)));
-        tensors.push((keys.spec_b, Dtype::F32, vec![e, l.m, d], cat(&l.specialized, |x| &x.b)));
-        tensors.push((keys.router, Dtype::F32, vec![e, l.n], f32_bytes(l.router.iter().copied())));
+        let cat = |v: &[Expert], f: fn(&Expert) -> &Vec<f64>| {
+            f32_bytes(v.iter().flat_map(|x| f(x).iter().copied()))
+        };
+        tensors.push((
+            keys.gen_a,
+            Dtype::F32,
+            vec![g, d, l.n],
+            cat(&l.generalized, |x| &x.a),
+        ));
+        tensors.push((
+            keys.gen_b,
+            Dtype::F32,
+            vec![g, l.m, d],
+            cat(&l.generalized, |x| &x.b),
+        ));
+        tensors.push((
+            keys.spec_a,
+            Dtype::F32,
+            vec![e, d, l.n],
+            cat(&l.specialized, |x| &x.a),
+        ));
+        tensors.push((
+            keys.spec_b,
+            Dtype::F32,
+            vec![e, l.m, d],
+            cat(&l.specialized, |x| &x.b),
+        ));
+        tensors.push((
+            keys.router,
+            Dtype::F32,
+            vec![e, l.n],
+            f32_bytes(l.router.iter().copied()),
+        ));
         tensors.push((
             keys.scaling,
             Dtype::F32,
             vec![g + e],
             f32_bytes(l.generalized.iter().chain(&l.specialized).map(|x| x.scale)),
         ));
-        tensors.push((keys.sigma, Dtype::F32, vec![sh.rank], f32_bytes(sigma.iter().copied())));
-        base.push((format!("{}.weight", l.module), Dtype::F32, vec![l.m, l.n], f32_bytes(l.base.iter().copied())));
+        tensors.push((
+            keys.sigma,
+            Dtype::F32,
+            vec![sh.rank],
+            f32_bytes(sigma.iter().copied()),
+        ));
+        base.insert(
+            format!("{}.weight", l.module),
+            f32_bytes(l.base.iter().copied()),
+        );
     }
     write_safetensors(
         &dir.join(crate::adapter::MODEL_FILE),
@@ -2261,10 +2484,22 @@ pub fn write_adapter(
         ],
         tensors,
     )?;
-    write_safetensors(
-        &dir.join(crate::adapter::BASE_DIR).join(crate::checkpoint::SINGLE_FILE),
-        &[("format", "pt".into())],
-        base,
+    crate::writer::write_mirror(
+        ck,
+        &dir.join(crate::adapter::BASE_DIR),
+        |t| {
+            if base.contains_key(&t.name) {
+                Dtype::F32
+            } else {
+                t.dtype
+            }
+        },
+        |t| {
+            Ok(match base.get(&t.name) {
+                Some(b) => std::borrow::Cow::Owned(b.clone()),
+                None => std::borrow::Cow::Borrowed(ck.bytes(t)),
+            })
+        },
     )?;
     let (init, scaling) = match run.plans.first().map(|p| p.init) {
         Some(InitRule::NoSvd { .. }) => (Init::NoSvd, SpecializedScaling::Constant),
@@ -2318,11 +2553,11 @@ pub fn write_adapter(
         .filter(|r| !r.w_mean.is_empty())
         .map(|r| (r.module.clone(), json!(r.w_mean)))
         .collect();
-    crate::writer::write_json(&dir.join(ROUTING_STATS_FILE), &Value::Object(stats))
+    crate::writer::write_json(
+        &dir.join(crate::verify::ROUTING_STATS_FILE),
+        &Value::Object(stats),
+    )
 }
-
-/// Name of the routing statistics file in a trained adapter directory.
-pub const ROUTING_STATS_FILE: &str = "routing_stats.json";
 
 #[cfg(test)]
 mod tests {
@@ -2420,12 +2655,18 @@ mod tests {
             }
             let num: f64 = fd.iter().zip(an).map(|(a, b)| (a - b).powi(2)).sum();
             let den: f64 = an.iter().map(|a| a * a).sum();
-            assert!(den > 0.0, "tensor {p} has a zero gradient: the check would be vacuous");
+            assert!(
+                den > 0.0,
+                "tensor {p} has a zero gradient: the check would be vacuous"
+            );
             let rel = (num / den).sqrt();
             worst = worst.max(rel);
             assert!(rel < 1e-6, "tensor {p}: relative error {rel:.2e}");
         }
-        eprintln!("worst relative error over {} tensors: {worst:.2e}", an.len());
+        eprintln!(
+            "worst relative error over {} tensors: {worst:.2e}",
+            an.len()
+        );
         assert!(worst < 1e-6);
     }
 
@@ -2436,11 +2677,20 @@ mod tests {
         use crate::adapter::{AdapterConfig, Convention, Init, SpecializedScaling, SvdSettings};
         use crate::init::{init_target, svd_options, InitSettings};
         for (init, rule) in [
-            (Init::Svd, InitRule::Svd {
-                s_g: 2.0,
-                spec: SpecScale::TraceInverse { s_base: 2.0 },
-            }),
-            (Init::NoSvd, InitRule::NoSvd { s_g: 2.0, s_base: 2.0 }),
+            (
+                Init::Svd,
+                InitRule::Svd {
+                    s_g: 2.0,
+                    spec: SpecScale::TraceInverse { s_base: 2.0 },
+                },
+            ),
+            (
+                Init::NoSvd,
+                InitRule::NoSvd {
+                    s_g: 2.0,
+                    s_base: 2.0,
+                },
+            ),
         ] {
             let t = tw("m.mlp.up_proj", 40, 24, 8);
             let cfg = AdapterConfig {
@@ -2499,28 +2749,60 @@ mod tests {
             let mine = init_layer(&t, &plan, 0.02, 3).unwrap().layer;
             let dec = |name: &str| -> Vec<f64> {
                 let ot = out.adapter.iter().find(|o| o.name.ends_with(name)).unwrap();
-                crate::dtype::FloatDtype::F32.decode(&ot.bytes).iter().map(|&x| x as f64).collect()
+                crate::dtype::FloatDtype::F32
+                    .decode(&ot.bytes)
+                    .iter()
+                    .map(|&x| x as f64)
+                    .collect()
             };
             let close = |a: &[f64], b: &[f64], what: &str| {
                 let scale = b.iter().fold(0f64, |m, x| m.max(x.abs())).max(1e-30);
                 for (x, y) in a.iter().zip(b) {
                     // f32 rounding of init's stored values: half an ulp, relative 2^-24.
-                    assert!((x - y).abs() <= 4.0 * 2f64.powi(-24) * scale, "{what}: {x} vs {y}");
+                    assert!(
+                        (x - y).abs() <= 4.0 * 2f64.powi(-24) * scale,
+                        "{what}: {x} vs {y}"
+                    );
                 }
                 assert_eq!(a.len(), b.len(), "{what}");
             };
             let cat = |v: &[Expert], f: fn(&Expert) -> &Vec<f64>| -> Vec<f64> {
                 v.iter().flat_map(|e| f(e).iter().copied()).collect()
             };
-            close(&cat(&mine.generalized, |e| &e.a), &dec("generalized.lora_A"), "gen A");
-            close(&cat(&mine.generalized, |e| &e.b), &dec("generalized.lora_B"), "gen B");
-            close(&cat(&mine.specialized, |e| &e.a), &dec("specialized.lora_A"), "spec A");
-            close(&cat(&mine.specialized, |e| &e.b), &dec("specialized.lora_B"), "spec B");
+            close(
+                &cat(&mine.generalized, |e| &e.a),
+                &dec("generalized.lora_A"),
+                "gen A",
+            );
+            close(
+                &cat(&mine.generalized, |e| &e.b),
+                &dec("generalized.lora_B"),
+                "gen B",
+            );
+            close(
+                &cat(&mine.specialized, |e| &e.a),
+                &dec("specialized.lora_A"),
+                "spec A",
+            );
+            close(
+                &cat(&mine.specialized, |e| &e.b),
+                &dec("specialized.lora_B"),
+                "spec B",
+            );
             close(&mine.router, &dec("router.weight"), "router");
-            let scales: Vec<f64> = mine.generalized.iter().chain(&mine.specialized).map(|e| e.scale).collect();
+            let scales: Vec<f64> = mine
+                .generalized
+                .iter()
+                .chain(&mine.specialized)
+                .map(|e| e.scale)
+                .collect();
             close(&scales, &dec("gse.scaling"), "scales");
             let base: Vec<f64> = match &out.base {
-                Some(b) => crate::dtype::FloatDtype::F32.decode(b).iter().map(|&x| x as f64).collect(),
+                Some(b) => crate::dtype::FloatDtype::F32
+                    .decode(b)
+                    .iter()
+                    .map(|&x| x as f64)
+                    .collect(),
                 None => t.w0.iter().map(|&x| x as f64).collect(),
             };
             close(&mine.base, &base, "W̃0");
@@ -2548,14 +2830,19 @@ mod tests {
                     for i in 0..m {
                         for j in 0..n {
                             for q in 0..ex.rank {
-                                w[i * n + j] += c * ex.scale * ex.b[i * ex.rank + q] * ex.a[q * n + j];
+                                w[i * n + j] +=
+                                    c * ex.scale * ex.b[i * ex.rank + q] * ex.a[q * n + j];
                             }
                         }
                     }
                 }
                 let wmax = tgt.w0.iter().fold(0f64, |a, b| a.max(b.abs() as f64));
                 for (x, y) in w.iter().zip(&tgt.w0) {
-                    assert!((x - *y as f64).abs() <= 1e-12 * wmax, "{}: {x} vs {y}", v.name());
+                    assert!(
+                        (x - *y as f64).abs() <= 1e-12 * wmax,
+                        "{}: {x} vs {y}",
+                        v.name()
+                    );
                 }
             }
         }
@@ -2564,7 +2851,14 @@ mod tests {
     #[test]
     fn budgets_match_within_one_percent() {
         // The default tiny Qwen3-VL MLP: gate/up [128, 64], down [64, 128], 2 blocks.
-        let dims = [(128, 64), (128, 64), (64, 128), (128, 64), (128, 64), (64, 128)];
+        let dims = [
+            (128, 64),
+            (128, 64),
+            (64, 128),
+            (128, 64),
+            (128, 64),
+            (64, 128),
+        ];
         let sh = GseShape {
             rank: 16,
             experts: 8,
@@ -2575,7 +2869,11 @@ mod tests {
         assert_eq!(gse, 22016);
         for v in Variant::DEFAULT {
             let (plans, _) = plan_layers(v, &sh, &dims).unwrap();
-            let p: u64 = plans.iter().zip(&dims).map(|(p, &(m, n))| p.params(m, n)).sum();
+            let p: u64 = plans
+                .iter()
+                .zip(&dims)
+                .map(|(p, &(m, n))| p.params(m, n))
+                .sum();
             let rel = (p as f64 / gse as f64 - 1.0).abs();
             assert!(rel <= 0.01, "{}: {p} vs {gse}", v.name());
         }
@@ -2595,7 +2893,9 @@ mod tests {
         // Each of 2 skills always to its own expert: H(skill) = 1 bit.
         assert!((mutual_information(&[vec![5.0, 0.0], vec![0.0, 5.0]]) - 1.0).abs() < 1e-15);
         // 4 skills → 4 experts one to one: 2 bits.
-        let eye: Vec<Vec<f64>> = (0..4).map(|c| (0..4).map(|i| f64::from(u8::from(c == i))).collect()).collect();
+        let eye: Vec<Vec<f64>> = (0..4)
+            .map(|c| (0..4).map(|i| f64::from(u8::from(c == i))).collect())
+            .collect();
         assert!((mutual_information(&eye) - 2.0).abs() < 1e-15);
     }
 
@@ -2652,7 +2952,11 @@ mod tests {
         assert_eq!(a.steps, b.steps);
         assert_eq!(a.evals, b.evals);
         let first = a.evals.first().unwrap().heldout_l1;
-        assert!(a.final_heldout() < first, "{} !< {first}", a.final_heldout());
+        assert!(
+            a.final_heldout() < first,
+            "{} !< {first}",
+            a.final_heldout()
+        );
         // Routing statistics over a split: each sums to 1.
         for r in &a.final_train.routing {
             for v in [&r.utilization, &r.p_mean, &r.w_mean] {

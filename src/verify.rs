@@ -405,6 +405,11 @@ pub fn run(
                     per_target.push(*tc);
                 }
             }
+            // Keep the resident set at the tensors in flight, not the two checkpoints.
+            original.release(to);
+            if let Some(tb) = base.get(&to.name) {
+                base.release(tb);
+            }
             bar.inc(to.range.len() as u64);
             Ok(())
         },

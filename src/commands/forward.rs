@@ -38,7 +38,10 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
     if input.tensors.len() != 1 {
         return Err(Error::bad_safetensors(
             &args.input,
-            format!("holds {} tensors; `gse forward` reads exactly one, [T, n]", input.tensors.len()),
+            format!(
+                "holds {} tensors; `gse forward` reads exactly one, [T, n]",
+                input.tensors.len()
+            ),
         ));
     }
     let xt = &input.tensors[0];
@@ -51,22 +54,35 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
         });
     }
     let tokens = xt.shape[0];
-    let x: Vec<f64> = input.read_f32_finite(xt)?.iter().map(|&v| v as f64).collect();
+    let x: Vec<f64> = input
+        .read_f32_finite(xt)?
+        .iter()
+        .map(|&v| v as f64)
+        .collect();
 
     refuse_overwrite(&args.out, &[&args.input, &args.dir])?;
     let (y, cache) = layer.forward(&x, tokens);
     let r = &cache.routing;
     let (e, k) = (r.experts, r.top_k);
-    let f32s = |v: &[f64]| -> Vec<u8> { v.iter().flat_map(|x| (*x as f32).to_le_bytes()).collect() };
+    let f32s =
+        |v: &[f64]| -> Vec<u8> { v.iter().flat_map(|x| (*x as f32).to_le_bytes()).collect() };
     let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
         ("y", Dtype::F32, vec![tokens, layer.m], f32s(&y)),
         (
             "topk_indices",
             Dtype::I64,
             vec![tokens, k],
-            r.topk.iter().flat_map(|&i| (i as i64).to_le_bytes()).collect(),
+            r.topk
+                .iter()
+                .flat_map(|&i| (i as i64).to_le_bytes())
+                .collect(),
         ),
-        ("topk_weights", Dtype::F32, vec![tokens, k], f32s(&r.weights)),
+        (
+            "topk_weights",
+            Dtype::F32,
+            vec![tokens, k],
+            f32s(&r.weights),
+        ),
         ("f", Dtype::F32, vec![e], f32s(&r.f)),
         ("P", Dtype::F32, vec![e], f32s(&r.p_mean)),
         ("l_bal", Dtype::F32, vec![1], f32s(&[r.l_bal])),
@@ -74,7 +90,10 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
     let metadata = [
         ("format", "gse-forward".to_string()),
         ("module", args.module.clone()),
-        ("convention", format!("{:?}", adapter.config.convention).to_lowercase()),
+        (
+            "convention",
+            format!("{:?}", adapter.config.convention).to_lowercase(),
+        ),
         ("top_k", k.to_string()),
         ("bias", layer.bias.is_some().to_string()),
     ]
@@ -114,7 +133,10 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
 
 fn absolute(p: &Path) -> PathBuf {
     std::fs::canonicalize(p).unwrap_or_else(|_| {
-        let parent = p.parent().filter(|q| !q.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let parent = p
+            .parent()
+            .filter(|q| !q.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
         std::fs::canonicalize(parent)
             .unwrap_or_else(|_| parent.to_path_buf())
             .join(p.file_name().unwrap_or_default())
@@ -142,7 +164,10 @@ fn refuse_overwrite(out: &Path, inputs: &[&Path]) -> crate::Result<()> {
         }
     }
     if o.is_dir() {
-        return Err(Error::Usage(format!("output `{}` is a directory", out.display())));
+        return Err(Error::Usage(format!(
+            "output `{}` is a directory",
+            out.display()
+        )));
     }
     Ok(())
 }

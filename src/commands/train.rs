@@ -17,11 +17,13 @@ use crate::train::{
 };
 use crate::writer::{write_file, write_json, Staging};
 
-/// The task's fixed definition (see `crate::train`, `docs/training.md`).
-const NOISE: f64 = 0.5;
+/// The task's fixed definition (see `crate::train`, `docs/training.md`): within-skill
+/// variation as strong as the skill identity (noise 1), block outputs as strong as
+/// the residual stream, a rank-2 hidden change per skill and target of half W0's σ₁.
+const NOISE: f64 = 1.0;
 const RESIDUAL_RATIO: f64 = 1.0;
 const TEACHER_RANK: usize = 2;
-const TEACHER_STRENGTH: f64 = 1.0;
+const TEACHER_STRENGTH: f64 = 0.5;
 const CHUNK: usize = 4;
 const ACTION_DIM: usize = 7;
 const CLIP_NORM: f64 = 1.0;
@@ -32,7 +34,9 @@ fn positive(flag: &str, v: f64) -> crate::Result<()> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
-        Err(Error::Usage(format!("`{flag}` {v} must be a positive number")))
+        Err(Error::Usage(format!(
+            "`{flag}` {v} must be a positive number"
+        )))
     }
 }
 
@@ -93,10 +97,9 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
     let (ck, model_spec) = match &args.model {
         Some(m) => (Checkpoint::open(m, args.revision.as_deref())?, m.clone()),
         None => {
-            let cfg: serde_json::Value = serde_json::from_str(
-                crate::qwen3vl::builtin_config("qwen3-vl-4b").unwrap_or("{}"),
-            )
-            .map_err(|e| Error::Usage(format!("internal: built-in config: {e}")))?;
+            let cfg: serde_json::Value =
+                serde_json::from_str(crate::qwen3vl::builtin_config("qwen3-vl-4b").unwrap_or("{}"))
+                    .map_err(|e| Error::Usage(format!("internal: built-in config: {e}")))?;
             let plan = crate::synth::SynthPlan::new(
                 &cfg,
                 crate::synth::Scale::Tiny,
@@ -110,8 +113,15 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
                 ..ctx.reporter
             };
             crate::synth::write(&plan, &dir.join("model"), ctx.threads, false, &quiet)?;
-            let spec = staging.final_path().join("model").to_string_lossy().into_owned();
-            (Checkpoint::open(&dir.join("model").to_string_lossy(), None)?, spec)
+            let spec = staging
+                .final_path()
+                .join("model")
+                .to_string_lossy()
+                .into_owned();
+            (
+                Checkpoint::open(&dir.join("model").to_string_lossy(), None)?,
+                spec,
+            )
         }
     };
     let router_std = ck
@@ -136,10 +146,10 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
         skills: args.skills,
         train,
         heldout,
-        noise: std::env::var("XN").ok().and_then(|v| v.parse().ok()).unwrap_or(NOISE),
-        residual_ratio: std::env::var("XR").ok().and_then(|v| v.parse().ok()).unwrap_or(RESIDUAL_RATIO),
+        noise: NOISE,
+        residual_ratio: RESIDUAL_RATIO,
         teacher_rank: TEACHER_RANK.min(backbone.hidden),
-        teacher_strength: std::env::var("XS").ok().and_then(|v| v.parse().ok()).unwrap_or(TEACHER_STRENGTH),
+        teacher_strength: TEACHER_STRENGTH,
         chunk: CHUNK,
         action_dim: ACTION_DIM,
     };
@@ -206,7 +216,7 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
     crate::pipeline::ordered_map(
         &variants,
         ctx.threads,
-        ctx.threads,
+        2 * ctx.threads,
         |_, &v| train_variant(&backbone, &data, &cfg, v, &head),
         |_, _, run| {
             ctx.reporter.info(&format!(
@@ -221,13 +231,16 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
             Ok(())
         },
     )?;
-    write_json(&dir.join("train_log.json"), &log_json(&cfg, &model_spec, &data, &runs))?;
+    write_json(
+        &dir.join("train_log.json"),
+        &log_json(&cfg, &model_spec, &data, &runs),
+    )?;
     write_file(&dir.join("train_log.csv"), log_csv(&runs).as_bytes())?;
     write_file(&dir.join("curves.svg"), plot_svg(&runs, &data).as_bytes())?;
     let mut saved = Vec::new();
     for r in runs.iter().filter(|r| r.variant.gse_format()) {
         let d = dir.join("adapters").join(r.variant.name());
-        write_adapter(&d, r, &cfg, &model_spec)?;
+        write_adapter(&d, r, &cfg, &ck, &model_spec)?;
         saved.push(r.variant.name());
     }
     let out = staging.commit()?;
@@ -275,13 +288,27 @@ fn report_probe(ctx: &Context, runs: &[ProbeRun], out: &std::path::Path) {
     );
     t += &format!(
         "{:<24} {:<13} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>9} {:>7} {:>7} {:>7}\n",
-        "target", "scaling", "batch A", "batch B", "smpl A", "smpl B", "thm A", "thm B", "isotropic", "ρ_w", "aniso L", "aniso R"
+        "target",
+        "scaling",
+        "batch A",
+        "batch B",
+        "smpl A",
+        "smpl B",
+        "thm A",
+        "thm B",
+        "isotropic",
+        "ρ_w",
+        "aniso L",
+        "aniso R"
     );
     if let Some(first) = runs.first() {
         for (ti, tg) in first.targets.iter().enumerate() {
             for r in runs {
                 let x = &r.targets[ti];
-                let name = tg.module.strip_prefix("model.language_model.").unwrap_or(&tg.module);
+                let name = tg
+                    .module
+                    .strip_prefix("model.language_model.")
+                    .unwrap_or(&tg.module);
                 t += &format!(
                     "{:<24} {:<13} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>9.3} {:>7} {:>7} {:>7}\n",
                     name.strip_prefix("layers.").unwrap_or(name),
@@ -311,10 +338,19 @@ fn report_probe(ctx: &Context, runs: &[ProbeRun], out: &std::path::Path) {
         );
     }
     print!("{t}");
-    ctx.reporter.info(&format!("wrote `{}`", out.join("gradient_probe.json").display()));
+    ctx.reporter.info(&format!(
+        "wrote `{}`",
+        out.join("gradient_probe.json").display()
+    ));
 }
 
-fn report_runs(ctx: &Context, runs: &[VariantRun], data: &Dataset, out: &std::path::Path, saved: &[&str]) {
+fn report_runs(
+    ctx: &Context,
+    runs: &[VariantRun],
+    data: &Dataset,
+    out: &std::path::Path,
+    saved: &[&str],
+) {
     if ctx.json {
         print_json(&json!({
             "schema": 1,
@@ -341,7 +377,11 @@ fn report_runs(ctx: &Context, runs: &[VariantRun], data: &Dataset, out: &std::pa
         "variant", "adapters", "vs gse", "init L1", "final L1", "best L1", "skill MI"
     );
     for r in runs {
-        let mi = r.evals.last().map(|e| &e.skill_mi_bits).filter(|m| !m.is_empty());
+        let mi = r
+            .evals
+            .last()
+            .map(|e| &e.skill_mi_bits)
+            .filter(|m| !m.is_empty());
         let mi = mi.map_or("-".into(), |m| {
             format!("{:.3}", m.values().sum::<f64>() / m.len() as f64)
         });

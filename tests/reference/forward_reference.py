@@ -98,8 +98,9 @@ def reference(adapter_dir, module, x):
     f = np.zeros(e)
     for i in order.ravel():
         f[i] += 1.0
-    f /= t
-    pm = prob.mean(axis=0)
+    # An empty batch has f = P = 0 (and L_bal = 0) by definition.
+    f /= max(t, 1)
+    pm = prob.sum(axis=0) / max(t, 1)
     return y, bound, order, wts, f, pm, float(e * (f * pm).sum())
 
 
