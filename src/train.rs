@@ -1375,6 +1375,9 @@ pub struct Dataset {
     pub spec: DataSpec,
     pub hidden: usize,
     pub input_scale: f64,
+    /// `RMS(x) / RMS(o(x))` on the training inputs at `input_scale` (RMSNorm's ε makes
+    /// it differ from `residual_ratio` when `mean(x²)` is not ≫ ε).
+    pub actual_ratio: f64,
     /// `μ_c` `[C, H]` (before `scale`).
     pub means: Vec<f64>,
     pub deltas: Vec<TeacherDelta>,
@@ -1426,32 +1429,20 @@ impl Dataset {
         let (mut zho, sho) = draw("heldout", spec.heldout);
 
         let mut model = Model::frozen(backbone, head.clone());
-        // scale: RMS(x) = residual_ratio · RMS(o(x)) with o(x) the first frozen block's
-        // MLP output on x = scale · z. RMSNorm's ε makes o depend on the scale when
-        // mean(x²) is not ≫ ε, so the scale is the fixed point of
-        // s ← residual_ratio · RMS(o(s·z)) / RMS(z), reached by iteration (o grows
-        // with s slower than s does, so the map contracts).
+        // scale = residual_ratio · RMS(o(z)) / RMS(z), o the first frozen block's MLP
+        // output, evaluated on the unscaled z (mean z² ≈ 1 + noise² ≫ ε, where RMSNorm
+        // makes o independent of the input's scale). At the resulting scale ε may not be
+        // negligible, so the actual ratio RMS(x) / RMS(o(x)) is measured and reported.
         let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt();
         let first = Model {
             blocks: vec![model.blocks[0].clone()],
             head: head.clone(),
         };
-        let rz = rms(&ztr);
-        let step = |s: f64| -> f64 {
-            let x: Vec<f64> = ztr.iter().map(|v| v * s).collect();
-            let (h1, _) = first.backbone_forward(&x, spec.train);
-            let o: Vec<f64> = h1.iter().zip(&x).map(|(a, b)| a - b).collect();
-            spec.residual_ratio * rms(&o) / rz
+        let block_out = |x: &[f64]| -> Vec<f64> {
+            let (h1, _) = first.backbone_forward(x, x.len() / hd);
+            h1.iter().zip(x).map(|(a, b)| a - b).collect()
         };
-        let mut input_scale = step(1.0);
-        for _ in 0..100 {
-            let next = step(input_scale);
-            let done = (next - input_scale).abs() <= 1e-12 * input_scale;
-            input_scale = next;
-            if done || !input_scale.is_finite() {
-                break;
-            }
-        }
+        let input_scale = spec.residual_ratio * rms(&block_out(&ztr)) / rms(&ztr);
         if !(input_scale.is_finite() && input_scale > 0.0) {
             return Err(Error::Numeric {
                 tensor: backbone.blocks[0].proj[2].module.clone(),
@@ -1461,6 +1452,7 @@ impl Dataset {
         }
         ztr.iter_mut().for_each(|v| *v *= input_scale);
         zho.iter_mut().for_each(|v| *v *= input_scale);
+        let actual_ratio = rms(&ztr) / rms(&block_out(&ztr));
 
         // Teacher changes.
         let q = spec.teacher_rank;
@@ -1545,6 +1537,7 @@ impl Dataset {
             spec,
             hidden: hd,
             input_scale,
+            actual_ratio,
             means,
             deltas,
             train: Split {
@@ -2358,7 +2351,9 @@ pub fn write_dataset(
         "inputs": {
             "definition": "x = scale · (μ_c + noise · ξ); skill c uniform over the skills, μ_c and ξ ~ N(0, I_H)",
             "scale": data.input_scale,
-            "scale_definition": "the fixed point of scale = residual_ratio · RMS(o(scale·z)) / RMS(z) over the training inputs z = μ_c + noise·ξ, o(x) = the first frozen MLP block's output on x (RMS(x) = residual_ratio · RMS(o(x)))",
+            "scale_definition": "scale = residual_ratio · RMS(o(z)) / RMS(z) over the training inputs z = μ_c + noise·ξ, o = the first frozen MLP block's output (on z, where RMSNorm's ε is negligible)",
+            "actual_ratio": data.actual_ratio,
+            "actual_ratio_definition": "RMS(x) / RMS(o(x)) on the training inputs x: differs from residual_ratio where mean(x²) is comparable to RMSNorm's ε",
         },
         "teacher": {
             "definition": "a = head₀(h_K) of the frozen model (W0 in every target, the OFT head at its seeded init) with W0 + ΔW_c in every target for a sample of skill c",
@@ -2897,6 +2892,41 @@ mod tests {
             .map(|c| (0..4).map(|i| f64::from(u8::from(c == i))).collect())
             .collect();
         assert!((mutual_information(&eye) - 2.0).abs() < 1e-15);
+    }
+
+    /// The inputs satisfy their definition: scale = residual_ratio · RMS(o(z)) / RMS(z)
+    /// on the unscaled z = x / scale, and the reported actual ratio is RMS(x)/RMS(o(x)).
+    #[test]
+    fn input_scale_follows_its_definition() {
+        let bb = tiny_backbone(16, 24, 2);
+        let head = Head::init(16, 6, 9);
+        let spec = DataSpec {
+            seed: 1,
+            skills: 3,
+            train: 64,
+            heldout: 8,
+            noise: 1.0,
+            residual_ratio: 0.7,
+            teacher_rank: 2,
+            teacher_strength: 0.5,
+            chunk: 2,
+            action_dim: 3,
+        };
+        let data = Dataset::generate(&bb, &head, spec).unwrap();
+        let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+        let first = Model {
+            blocks: vec![Model::frozen(&bb, head.clone()).blocks[0].clone()],
+            head,
+        };
+        let out = |x: &[f64]| -> Vec<f64> {
+            let (h1, _) = first.backbone_forward(x, 64);
+            h1.iter().zip(x).map(|(a, b)| a - b).collect()
+        };
+        let z: Vec<f64> = data.train.x.iter().map(|v| v / data.input_scale).collect();
+        let want = 0.7 * rms(&out(&z)) / rms(&z);
+        assert!((data.input_scale - want).abs() <= 1e-9 * want);
+        let actual = rms(&data.train.x) / rms(&out(&data.train.x));
+        assert!((data.actual_ratio - actual).abs() <= 1e-9 * actual);
     }
 
     #[test]

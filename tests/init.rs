@@ -1,6 +1,6 @@
 //! `gse init` driven through the built binary and checked by an independent numpy
 //! reference (`tests/reference/init_reference.py`, written from
-//! /work/shared/docs/gse-math.md, not from the Rust code): singular values against an
+//! docs/gse-math.md, not from the Rust code): singular values against an
 //! exact float64 SVD, every expert's effective weight against its exact spectrum slice,
 //! the scales, the router's distribution, W̃0 element by element against a correct
 //! rounding of `W0 − W_res` computed from the stored factors, the base/ mirror and the

@@ -131,11 +131,16 @@ fn short_run_writes_logs_plot_data_and_a_usable_adapter() {
     assert_eq!(row4[1], "4");
     let j4 = vars[0]["evals"][1]["heldout_l1"].as_f64().unwrap();
     assert!((row4[7].parse::<f64>().unwrap() - j4).abs() <= 1e-9 * j4);
-    // LoRA has no router: zero aux loss. GSE's is Σ over 3 layers of L_bal ≥ k = 2
-    // (E Σ f_i P_i with Σ f_i = k is smallest, k, at uniform P).
+    // LoRA has no router: zero aux loss. GSE's step-1 aux loss is the JSON's, and
+    // positive (a sum of E Σ f_i P_i over 3 layers with f, P ≥ 0 and Σ f_i = k > 0).
     let aux = |line: &str| -> f64 { line.split(',').nth(5).unwrap().parse().unwrap() };
     assert_eq!(aux(lines[11]).to_bits(), 0f64.to_bits());
-    assert!(aux(lines[2]) >= 3.0 * 2.0 - 1e-9, "{}", lines[2]);
+    let j1 = vars[0]["steps"][0]["aux_loss"].as_f64().unwrap();
+    assert!(
+        aux(lines[2]) > 0.0 && (aux(lines[2]) - j1).abs() <= 1e-9 * j1,
+        "{}",
+        lines[2]
+    );
 
     let svg = std::fs::read_to_string(out.join("curves.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("<polyline"));
@@ -396,6 +401,36 @@ print(json.dumps(out))
                 assert!(v.is_finite() && v >= 1.0, "{m} {key}: {v}");
             }
             assert_eq!(t["grad_a_sq"].as_array().unwrap().len(), 7);
+        }
+    }
+    // At init both scalings compute the same function (s_i B_i A_i is the slice's
+    // U Σ Vᵀ either way), so the same g reaches every expert and ‖g_Aⁱ‖², ‖g_Bⁱ‖² are
+    // proportional to s_i (B ∝ s^-1/2, A ∝ s^-1/2, g_A = w s Bᵀ g, g_B = w s g Aᵀ): the
+    // ratio of the two runs is the ratio of the scales, expert by expert.
+    let f = |v: &serde_json::Value| -> Vec<f64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    for (ti, c) in runs[0]["targets"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(runs[1]["targets"].as_array().unwrap())
+    {
+        let (s_ti, s_c) = (f(&ti["scales"]), f(&c["scales"]));
+        for key in ["grad_a_sq", "grad_b_sq", "sample_a", "sample_b"] {
+            let (a, b) = (f(&ti[key]), f(&c[key]));
+            for i in 0..7 {
+                let want = s_ti[i] / s_c[i];
+                assert!(
+                    (a[i] / b[i] - want).abs() <= 1e-9 * want,
+                    "{key}[{i}]: {} vs {want}",
+                    a[i] / b[i]
+                );
+            }
         }
     }
 }

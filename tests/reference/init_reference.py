@@ -6,7 +6,7 @@ Reads the input checkpoint MODEL and the output directory OUT of
 (safetensors files are parsed here from the format's definition: an 8-byte
 little-endian header length N, N bytes of JSON, then raw little-endian data; bf16 is
 decoded by shifting its 16 bits into the top of an f32), recomputes every quantity
-from the mathematics of /work/shared/docs/gse-math.md with an exact float64
+from the mathematics of docs/gse-math.md with an exact float64
 `numpy.linalg.svd` of each decoded W0, and checks:
 
   structure  adapter_config.json fields, the key scheme / shapes / dtypes /
