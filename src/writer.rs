@@ -65,31 +65,70 @@ fn absolute(p: &Path) -> PathBuf {
     out
 }
 
+/// Refuses an output path that is one of `inputs`, lies inside one, or contains one
+/// (symlinks and `..` resolved through the longest existing ancestor).
+pub fn refuse_overlap(out: &Path, inputs: &[&Path]) -> Result<()> {
+    let out_abs = absolute(out);
+    for input in inputs {
+        let in_abs = absolute(input);
+        let relation = if out_abs == in_abs {
+            Some("the same path as")
+        } else if out_abs.starts_with(&in_abs) {
+            Some("inside")
+        } else if in_abs.starts_with(&out_abs) {
+            Some("a parent of")
+        } else {
+            None
+        };
+        if let Some(relation) = relation {
+            return Err(Error::OutputOverlapsInput {
+                out: out.to_path_buf(),
+                input: input.to_path_buf(),
+                relation,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Writes one small safetensors file (all tensors in memory) beside its final name
+/// as `.NAME.gse-partial` and renames it into place; a failure removes the partial file.
+pub fn write_safetensors_atomically(
+    out: &Path,
+    metadata: Option<HashMap<String, String>>,
+    tensors: Vec<(TensorMeta, Vec<u8>)>,
+) -> Result<()> {
+    let name = out
+        .file_name()
+        .ok_or_else(|| Error::Usage(format!("`{}` is not a file name", out.display())))?
+        .to_string_lossy()
+        .into_owned();
+    let tmp = out.with_file_name(format!(".{name}.gse-partial"));
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).at("create directory", parent)?;
+    }
+    let specs = tensors.iter().map(|(m, _)| m.clone()).collect();
+    let result = (|| {
+        let mut w = SafetensorsWriter::create(&tmp, metadata, specs)?;
+        for (m, bytes) in &tensors {
+            w.write(&m.name, bytes)?;
+        }
+        w.finish()?;
+        std::fs::rename(&tmp, out).at("rename into place", out)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
 impl Staging {
     /// Prepares to build `out`. `inputs` are the paths (files or directories) this
     /// run reads; `out` may not be one of them, lie inside one, or contain one.
     /// An existing non-empty `out` is replaced only with `force`.
     pub fn new(out: &Path, inputs: &[&Path], force: bool) -> Result<Self> {
+        refuse_overlap(out, inputs)?;
         let out_abs = absolute(out);
-        for input in inputs {
-            let in_abs = absolute(input);
-            let relation = if out_abs == in_abs {
-                Some("the same path as")
-            } else if out_abs.starts_with(&in_abs) {
-                Some("inside")
-            } else if in_abs.starts_with(&out_abs) {
-                Some("a parent of")
-            } else {
-                None
-            };
-            if let Some(relation) = relation {
-                return Err(Error::OutputOverlapsInput {
-                    out: out.to_path_buf(),
-                    input: input.to_path_buf(),
-                    relation,
-                });
-            }
-        }
         if out_abs.is_file() {
             return Err(Error::Usage(format!(
                 "output `{}` exists and is a file, not a directory",

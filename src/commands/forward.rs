@@ -1,8 +1,6 @@
 //! `gse forward`: run one target's GSE layer (`crate::layer`) of an adapter
 //! directory on a batch of inputs and write golden vectors (`formats/forward-io.md`).
 
-use std::path::{Path, PathBuf};
-
 use safetensors::Dtype;
 use serde_json::json;
 
@@ -10,10 +8,9 @@ use super::{print_json, Context, Outcome};
 use crate::adapter::{Adapter, BASE_DIR};
 use crate::checkpoint::Checkpoint;
 use crate::cli::ForwardArgs;
-use crate::error::{Error, IoContext};
+use crate::error::Error;
 use crate::layer::GseLayer;
 use crate::plan::TensorMeta;
-use crate::writer::SafetensorsWriter;
 
 pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
     let adapter = Adapter::open(&args.dir)?;
@@ -60,7 +57,13 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
         .map(|&v| v as f64)
         .collect();
 
-    refuse_overwrite(&args.out, &[&args.input, &args.dir])?;
+    crate::writer::refuse_overlap(&args.out, &[&args.input, &args.dir])?;
+    if args.out.is_dir() {
+        return Err(Error::Usage(format!(
+            "output `{}` is a directory",
+            args.out.display()
+        )));
+    }
     let (y, cache) = layer.forward(&x, tokens);
     let r = &cache.routing;
     let (e, k) = (r.experts, r.top_k);
@@ -100,7 +103,20 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
     .into_iter()
     .map(|(a, b)| (a.to_string(), b))
     .collect();
-    write_atomically(&args.out, metadata, tensors)?;
+    let tensors = tensors
+        .into_iter()
+        .map(|(name, dtype, shape, bytes)| {
+            (
+                TensorMeta {
+                    name: name.to_string(),
+                    dtype,
+                    shape,
+                },
+                bytes,
+            )
+        })
+        .collect();
+    crate::writer::write_safetensors_atomically(&args.out, Some(metadata), tensors)?;
 
     if ctx.json {
         print_json(&json!({
@@ -129,82 +145,4 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
         ));
     }
     Ok(Outcome::Ok)
-}
-
-fn absolute(p: &Path) -> PathBuf {
-    std::fs::canonicalize(p).unwrap_or_else(|_| {
-        let parent = p
-            .parent()
-            .filter(|q| !q.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
-        std::fs::canonicalize(parent)
-            .unwrap_or_else(|_| parent.to_path_buf())
-            .join(p.file_name().unwrap_or_default())
-    })
-}
-
-/// The output may be neither the input file nor a file inside the adapter directory.
-fn refuse_overwrite(out: &Path, inputs: &[&Path]) -> crate::Result<()> {
-    let o = absolute(out);
-    for input in inputs {
-        let i = absolute(input);
-        let relation = if o == i {
-            Some("the same path as")
-        } else if o.starts_with(&i) {
-            Some("inside")
-        } else {
-            None
-        };
-        if let Some(relation) = relation {
-            return Err(Error::OutputOverlapsInput {
-                out: out.to_path_buf(),
-                input: input.to_path_buf(),
-                relation,
-            });
-        }
-    }
-    if o.is_dir() {
-        return Err(Error::Usage(format!(
-            "output `{}` is a directory",
-            out.display()
-        )));
-    }
-    Ok(())
-}
-
-/// Writes the file beside its final name and renames it into place.
-fn write_atomically(
-    out: &Path,
-    metadata: std::collections::HashMap<String, String>,
-    tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)>,
-) -> crate::Result<()> {
-    let name = out
-        .file_name()
-        .ok_or_else(|| Error::Usage(format!("`{}` is not a file name", out.display())))?
-        .to_string_lossy()
-        .into_owned();
-    let tmp = out.with_file_name(format!(".{name}.gse-partial"));
-    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).at("create directory", parent)?;
-    }
-    let specs = tensors
-        .iter()
-        .map(|(n, d, s, _)| TensorMeta {
-            name: n.to_string(),
-            dtype: *d,
-            shape: s.clone(),
-        })
-        .collect();
-    let result = (|| {
-        let mut w = SafetensorsWriter::create(&tmp, Some(metadata), specs)?;
-        for (n, _, _, bytes) in &tensors {
-            w.write(n, bytes)?;
-        }
-        w.finish()?;
-        std::fs::rename(&tmp, out).at("rename into place", out)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
 }

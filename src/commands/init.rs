@@ -47,7 +47,7 @@ pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
     let config_json = ck.config()?;
     let initializer_range = config_json
         .as_ref()
-        .and_then(|c| crate::qwen3vl::initializer_range(c));
+        .and_then(crate::qwen3vl::initializer_range);
     let router_std = args.router_std.or(initializer_range).unwrap_or(0.02);
     if !(router_std.is_finite() && router_std >= 0.0) {
         return Err(Error::Usage(format!(
