@@ -552,6 +552,7 @@ pub fn run(
                         ));
                     }
                     reports.push(r);
+                    bar.set_message(format!("init {}/{}", reports.len(), plan.targets.len()));
                 }
             }
             ck.release(t);

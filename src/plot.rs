@@ -248,7 +248,11 @@ pub fn render(title: &str, panels: &[Panel]) -> String {
             let mut runs: Vec<Vec<(f64, f64)>> = vec![Vec::new()];
             for &(x, y) in &s.points {
                 match ty(p, y) {
-                    Some(yv) if x.is_finite() => runs.last_mut().unwrap().push((sx(x), sy(yv))),
+                    Some(yv) if x.is_finite() => {
+                        if let Some(run) = runs.last_mut() {
+                            run.push((sx(x), sy(yv)));
+                        }
+                    }
                     _ => runs.push(Vec::new()),
                 }
             }
