@@ -160,7 +160,51 @@ pub struct TargetFactors {
     pub sigma: Vec<f32>,
 }
 
+/// `__metadata__` of `adapter_model.safetensors`.
+pub fn file_metadata() -> std::collections::HashMap<String, String> {
+    [
+        ("format".to_string(), FORMAT.to_string()),
+        ("format_version".to_string(), FORMAT_VERSION.to_string()),
+    ]
+    .into_iter()
+    .collect()
+}
+
 impl TargetFactors {
+    /// The target's seven tensors in the format's key order, encoded for
+    /// `adapter_model.safetensors`: factors and router in the adapter dtype (rounded
+    /// once), scaling and singular values in F32.
+    pub fn encode(&self, cfg: &AdapterConfig) -> Vec<(crate::plan::TensorMeta, Vec<u8>)> {
+        let values = [
+            &self.gen_a,
+            &self.gen_b,
+            &self.spec_a,
+            &self.spec_b,
+            &self.router,
+            &self.scaling,
+            &self.sigma,
+        ];
+        let keys = Keys::new(&self.module);
+        keys.with_shapes(cfg, self.m, self.n)
+            .into_iter()
+            .zip(values)
+            .enumerate()
+            .map(|(i, ((key, shape), v))| {
+                let dt = if i < 5 {
+                    cfg.adapter_dtype
+                } else {
+                    FloatDtype::F32
+                };
+                let meta = crate::plan::TensorMeta {
+                    name: key.to_string(),
+                    dtype: dt.to_safetensors(),
+                    shape,
+                };
+                (meta, dt.encode(v))
+            })
+            .collect()
+    }
+
     /// `(A [rank, n], B [m, rank], s)` of expert `e` (generalized first, then specialized).
     pub fn expert(&self, cfg: &AdapterConfig, e: usize) -> (&[f32], &[f32], f32) {
         let g = cfg.num_generalized_experts;

@@ -22,23 +22,14 @@
 use std::time::Instant;
 
 use faer::{Accum, Mat, MatMut, MatRef, Par};
-use safetensors::Dtype;
 use serde::Serialize;
 
-use crate::adapter::{AdapterConfig, Convention, Init, Keys, SpecializedScaling};
+use crate::adapter::{AdapterConfig, Convention, Init, SpecializedScaling};
 use crate::dtype::FloatDtype;
 use crate::error::{Error, Result};
 use crate::plan::Target;
 use crate::rng::Rng;
 use crate::svd::{SvdMethod, SvdOptions};
-
-/// One tensor for `adapter_model.safetensors`.
-pub struct OutTensor {
-    pub name: String,
-    pub dtype: Dtype,
-    pub shape: Vec<usize>,
-    pub bytes: Vec<u8>,
-}
 
 /// Time spent per stage on one target (seconds of one worker).
 #[derive(Clone, Copy, Debug, Default, Serialize)]
@@ -67,7 +58,7 @@ pub struct TargetReport {
 
 /// The result of one target: its adapter tensors, W̃0 bytes, and report.
 pub struct TargetOutcome {
-    pub adapter: Vec<OutTensor>,
+    pub adapter: Vec<(crate::plan::TensorMeta, Vec<u8>)>,
     /// W̃0 in the base dtype; `None` when skipped (W0 is then kept as it is).
     pub base: Option<Vec<u8>>,
     pub report: TargetReport,
@@ -310,61 +301,20 @@ pub fn init_target(
     timing.backbone = t2.elapsed().as_secs_f64();
     report.seconds = timing;
 
-    // 4. Adapter tensors, in the key order of the format.
-    let keys = Keys::new(&t.module);
-    let (rg, d) = (cfg.generalized_rank, cfg.specialized_rank);
-    let cat = |parts: &[Vec<f32>]| -> Vec<u8> {
-        let mut out = Vec::new();
-        for p in parts {
-            adt.encode_into(p, &mut out);
-        }
-        out
+    // 4. Adapter tensors, in the key order of the format (values already rounded).
+    let factors = crate::adapter::TargetFactors {
+        module: t.module.clone(),
+        m,
+        n,
+        gen_a: a_all[..g].concat(),
+        gen_b: b_all[..g].concat(),
+        spec_a: a_all[g..].concat(),
+        spec_b: b_all[g..].concat(),
+        router,
+        scaling: s.iter().map(|&x| x as f32).collect(),
+        sigma: sigma.iter().map(|&x| x as f32).collect(),
     };
-    let sd = adt.to_safetensors();
-    let adapter = vec![
-        OutTensor {
-            name: keys.gen_a,
-            dtype: sd,
-            shape: vec![g, rg, n],
-            bytes: cat(&a_all[..g]),
-        },
-        OutTensor {
-            name: keys.gen_b,
-            dtype: sd,
-            shape: vec![g, m, rg],
-            bytes: cat(&b_all[..g]),
-        },
-        OutTensor {
-            name: keys.spec_a,
-            dtype: sd,
-            shape: vec![e, d, n],
-            bytes: cat(&a_all[g..]),
-        },
-        OutTensor {
-            name: keys.spec_b,
-            dtype: sd,
-            shape: vec![e, m, d],
-            bytes: cat(&b_all[g..]),
-        },
-        OutTensor {
-            name: keys.router,
-            dtype: sd,
-            shape: vec![e, n],
-            bytes: adt.encode(&router),
-        },
-        OutTensor {
-            name: keys.scaling,
-            dtype: Dtype::F32,
-            shape: vec![g + e],
-            bytes: FloatDtype::F32.encode(&s.iter().map(|&x| x as f32).collect::<Vec<_>>()),
-        },
-        OutTensor {
-            name: keys.sigma,
-            dtype: Dtype::F32,
-            shape: vec![cfg.rank],
-            bytes: FloatDtype::F32.encode(&sigma.iter().map(|&x| x as f32).collect::<Vec<_>>()),
-        },
-    ];
+    let adapter = factors.encode(cfg);
     Ok(TargetOutcome {
         adapter,
         base,
@@ -536,8 +486,8 @@ pub fn run(
                             }
                         }
                     }
-                    for ot in &o.adapter {
-                        adapter.write(&ot.name, ot.dtype, &ot.shape, &ot.bytes)?;
+                    for (meta, bytes) in &o.adapter {
+                        adapter.write(&meta.name, meta.dtype, &meta.shape, bytes)?;
                     }
                     let r = o.report;
                     if let Some(why) = &r.skipped {
@@ -563,17 +513,7 @@ pub fn run(
     )?;
     let tw = Instant::now();
     let base_bytes = mirror.finish()?;
-    let adapter_bytes = adapter.finish(Some(
-        [
-            ("format".to_string(), "gse".to_string()),
-            (
-                "format_version".to_string(),
-                crate::adapter::FORMAT_VERSION.to_string(),
-            ),
-        ]
-        .into_iter()
-        .collect(),
-    ))?;
+    let adapter_bytes = adapter.finish(Some(crate::adapter::file_metadata()))?;
     write_s += tw.elapsed().as_secs_f64();
     bar.finish_and_clear();
 

@@ -2248,32 +2248,6 @@ fn f32_bytes(v: impl IntoIterator<Item = f64>) -> Vec<u8> {
         .collect()
 }
 
-/// Writes one safetensors file from `(name, dtype, shape, bytes)` in the given order.
-fn write_safetensors(
-    path: &std::path::Path,
-    metadata: &[(&str, String)],
-    tensors: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>,
-) -> Result<()> {
-    let specs = tensors
-        .iter()
-        .map(|(name, dtype, shape, _)| crate::plan::TensorMeta {
-            name: name.clone(),
-            dtype: *dtype,
-            shape: shape.clone(),
-        })
-        .collect();
-    let meta = metadata
-        .iter()
-        .map(|(k, v)| (k.to_string(), v.clone()))
-        .collect();
-    let mut w = crate::writer::SafetensorsWriter::create(path, Some(meta), specs)?;
-    for (name, _, _, bytes) in &tensors {
-        w.write(name, bytes)?;
-    }
-    w.finish()?;
-    Ok(())
-}
-
 /// `dataset.json` (the definition) and `dataset.safetensors` (the samples, the
 /// skill means and the teacher's hidden changes, rounded to f32; training uses the
 /// f64 values the definition generates).
@@ -2336,10 +2310,18 @@ pub fn write_dataset(
             json!({"shape": [t.m, t.n], "sigma1": d.sigma1, "delta_scale": d.delta_scale}),
         );
     }
-    write_safetensors(
+    let tensors: Vec<_> = tensors
+        .into_iter()
+        .map(|(name, dtype, shape, bytes)| (crate::plan::TensorMeta { name, dtype, shape }, bytes))
+        .collect();
+    crate::writer::write_safetensors(
         &dir.join("dataset.safetensors"),
-        &[("format", "gse-dataset".into())],
-        tensors,
+        Some(
+            [("format".to_string(), "gse-dataset".to_string())]
+                .into_iter()
+                .collect(),
+        ),
+        &tensors,
     )?;
     let def = json!({
         "schema": 1,
@@ -2396,7 +2378,7 @@ pub fn write_adapter(
     ck: &Checkpoint,
     base_model: &str,
 ) -> Result<()> {
-    use crate::adapter::{AdapterConfig, Convention, Init, Keys, SpecializedScaling, SvdSettings};
+    use crate::adapter::{AdapterConfig, Convention, Init, SpecializedScaling, SvdSettings};
     use safetensors::Dtype;
     let sh = &cfg.shape;
     let (g, e) = (sh.generalized, sh.specialized());
@@ -2417,85 +2399,6 @@ pub fn write_adapter(
     }
     std::fs::create_dir_all(dir.join(crate::adapter::BASE_DIR))
         .map_err(|err| Error::io("create directory", dir, err))?;
-    let mut tensors = Vec::new();
-    let mut base: std::collections::HashMap<String, Vec<u8>> = std::collections::HashMap::new();
-    for (l, sigma) in run.model.layers().zip(&run.sigma) {
-        let keys = Keys::new(&l.module);
-        let cat = |v: &[Expert], f: fn(&Expert) -> &Vec<f64>| {
-            f32_bytes(v.iter().flat_map(|x| f(x).iter().copied()))
-        };
-        tensors.push((
-            keys.gen_a,
-            Dtype::F32,
-            vec![g, d, l.n],
-            cat(&l.generalized, |x| &x.a),
-        ));
-        tensors.push((
-            keys.gen_b,
-            Dtype::F32,
-            vec![g, l.m, d],
-            cat(&l.generalized, |x| &x.b),
-        ));
-        tensors.push((
-            keys.spec_a,
-            Dtype::F32,
-            vec![e, d, l.n],
-            cat(&l.specialized, |x| &x.a),
-        ));
-        tensors.push((
-            keys.spec_b,
-            Dtype::F32,
-            vec![e, l.m, d],
-            cat(&l.specialized, |x| &x.b),
-        ));
-        tensors.push((
-            keys.router,
-            Dtype::F32,
-            vec![e, l.n],
-            f32_bytes(l.router.iter().copied()),
-        ));
-        tensors.push((
-            keys.scaling,
-            Dtype::F32,
-            vec![g + e],
-            f32_bytes(l.generalized.iter().chain(&l.specialized).map(|x| x.scale)),
-        ));
-        tensors.push((
-            keys.sigma,
-            Dtype::F32,
-            vec![sh.rank],
-            f32_bytes(sigma.iter().copied()),
-        ));
-        base.insert(
-            format!("{}.weight", l.module),
-            f32_bytes(l.base.iter().copied()),
-        );
-    }
-    write_safetensors(
-        &dir.join(crate::adapter::MODEL_FILE),
-        &[
-            ("format", "gse".into()),
-            ("format_version", crate::adapter::FORMAT_VERSION.to_string()),
-        ],
-        tensors,
-    )?;
-    crate::writer::write_mirror(
-        ck,
-        &dir.join(crate::adapter::BASE_DIR),
-        |t| {
-            if base.contains_key(&t.name) {
-                Dtype::F32
-            } else {
-                t.dtype
-            }
-        },
-        |t| {
-            Ok(match base.get(&t.name) {
-                Some(b) => std::borrow::Cow::Owned(b.clone()),
-                None => std::borrow::Cow::Borrowed(ck.bytes(t)),
-            })
-        },
-    )?;
     let (init, scaling) = match run.plans.first().map(|p| p.init) {
         Some(InitRule::NoSvd { .. }) => (Init::NoSvd, SpecializedScaling::Constant),
         Some(InitRule::Svd {
@@ -2537,6 +2440,50 @@ pub fn write_adapter(
         init_cof: None,
         at_init: false,
     };
+    let mut tensors = Vec::new();
+    let mut base: std::collections::HashMap<String, Vec<u8>> = std::collections::HashMap::new();
+    let f32s = |v: &mut dyn Iterator<Item = f64>| -> Vec<f32> { v.map(|x| x as f32).collect() };
+    for (l, sigma) in run.model.layers().zip(&run.sigma) {
+        let factors = crate::adapter::TargetFactors {
+            module: l.module.clone(),
+            m: l.m,
+            n: l.n,
+            gen_a: f32s(&mut l.generalized.iter().flat_map(|x| x.a.iter().copied())),
+            gen_b: f32s(&mut l.generalized.iter().flat_map(|x| x.b.iter().copied())),
+            spec_a: f32s(&mut l.specialized.iter().flat_map(|x| x.a.iter().copied())),
+            spec_b: f32s(&mut l.specialized.iter().flat_map(|x| x.b.iter().copied())),
+            router: f32s(&mut l.router.iter().copied()),
+            scaling: f32s(&mut l.generalized.iter().chain(&l.specialized).map(|x| x.scale)),
+            sigma: f32s(&mut sigma.iter().copied()),
+        };
+        tensors.extend(factors.encode(&config));
+        base.insert(
+            format!("{}.weight", l.module),
+            f32_bytes(l.base.iter().copied()),
+        );
+    }
+    crate::writer::write_safetensors(
+        &dir.join(crate::adapter::MODEL_FILE),
+        Some(crate::adapter::file_metadata()),
+        &tensors,
+    )?;
+    crate::writer::write_mirror(
+        ck,
+        &dir.join(crate::adapter::BASE_DIR),
+        |t| {
+            if base.contains_key(&t.name) {
+                Dtype::F32
+            } else {
+                t.dtype
+            }
+        },
+        |t| {
+            Ok(match base.get(&t.name) {
+                Some(b) => std::borrow::Cow::Owned(b.clone()),
+                None => std::borrow::Cow::Borrowed(ck.bytes(t)),
+            })
+        },
+    )?;
     crate::writer::write_json(
         &dir.join(crate::adapter::CONFIG_FILE),
         &serde_json::to_value(&config).unwrap_or_default(),
@@ -2743,9 +2690,13 @@ mod tests {
             };
             let mine = init_layer(&t, &plan, 0.02, 3).unwrap().layer;
             let dec = |name: &str| -> Vec<f64> {
-                let ot = out.adapter.iter().find(|o| o.name.ends_with(name)).unwrap();
+                let (_, bytes) = out
+                    .adapter
+                    .iter()
+                    .find(|(m, _)| m.name.ends_with(name))
+                    .unwrap();
                 crate::dtype::FloatDtype::F32
-                    .decode(&ot.bytes)
+                    .decode(bytes)
                     .iter()
                     .map(|&x| x as f64)
                     .collect()

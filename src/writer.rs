@@ -91,12 +91,26 @@ pub fn refuse_overlap(out: &Path, inputs: &[&Path]) -> Result<()> {
     Ok(())
 }
 
-/// Writes one small safetensors file (all tensors in memory) beside its final name
-/// as `.NAME.gse-partial` and renames it into place; a failure removes the partial file.
+/// Writes one small safetensors file whose tensors are all in memory.
+pub fn write_safetensors(
+    path: &Path,
+    metadata: Option<HashMap<String, String>>,
+    tensors: &[(TensorMeta, Vec<u8>)],
+) -> Result<u64> {
+    let specs = tensors.iter().map(|(m, _)| m.clone()).collect();
+    let mut w = SafetensorsWriter::create(path, metadata, specs)?;
+    for (m, bytes) in tensors {
+        w.write(&m.name, bytes)?;
+    }
+    w.finish()
+}
+
+/// [`write_safetensors`] beside the final name as `.NAME.gse-partial`, renamed into
+/// place when complete; a failure removes the partial file.
 pub fn write_safetensors_atomically(
     out: &Path,
     metadata: Option<HashMap<String, String>>,
-    tensors: Vec<(TensorMeta, Vec<u8>)>,
+    tensors: &[(TensorMeta, Vec<u8>)],
 ) -> Result<()> {
     let name = out
         .file_name()
@@ -107,15 +121,8 @@ pub fn write_safetensors_atomically(
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).at("create directory", parent)?;
     }
-    let specs = tensors.iter().map(|(m, _)| m.clone()).collect();
-    let result = (|| {
-        let mut w = SafetensorsWriter::create(&tmp, metadata, specs)?;
-        for (m, bytes) in &tensors {
-            w.write(&m.name, bytes)?;
-        }
-        w.finish()?;
-        std::fs::rename(&tmp, out).at("rename into place", out)
-    })();
+    let result = write_safetensors(&tmp, metadata, tensors)
+        .and_then(|_| std::fs::rename(&tmp, out).at("rename into place", out));
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }

@@ -103,7 +103,7 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
     .into_iter()
     .map(|(a, b)| (a.to_string(), b))
     .collect();
-    let tensors = tensors
+    let tensors: Vec<_> = tensors
         .into_iter()
         .map(|(name, dtype, shape, bytes)| {
             (
@@ -116,7 +116,7 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
             )
         })
         .collect();
-    crate::writer::write_safetensors_atomically(&args.out, Some(metadata), tensors)?;
+    crate::writer::write_safetensors_atomically(&args.out, Some(metadata), &tensors)?;
 
     if ctx.json {
         print_json(&json!({
