@@ -15,49 +15,15 @@ use std::sync::OnceLock;
 use common::*;
 use serde_json::{json, Value};
 
-/// Targets of every shape class (see tests/verify.rs): 64×64, 16×64, 64×128, 96×32,
-/// and 128×128 (truncated SVD engine).
-const TARGETS: &[&str] = &[
-    r"layers\.0\.self_attn\.(q|k)_proj$",
-    r"layers\.0\.mlp\.down_proj$",
-    r"blocks\.0\.attn\.qkv$",
-    r"visual\.merger\.linear_fc1$",
-];
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("temporary paths are UTF-8")
+/// The shared fixture (tests/common): bf16 model in 2 shards and its paper-convention
+/// init on `FIXTURE_TARGETS`, once per test binary.
+fn fixture() -> &'static (PathBuf, PathBuf) {
+    static F: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    F.get_or_init(|| model_and_init("merge-fixture", 11))
 }
 
 fn init(model: &Path, out: &Path, extra: &[&str]) {
-    let mut args: Vec<String> = vec![
-        "-q".into(),
-        "init".into(),
-        s(model).into(),
-        "--out".into(),
-        s(out).into(),
-    ];
-    for t in TARGETS {
-        args.push("--target".into());
-        args.push(t.to_string());
-    }
-    args.extend(extra.iter().map(|a| a.to_string()));
-    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
-    gse(out.parent().unwrap(), &refs).ok();
-}
-
-/// bf16 model in 2 shards and its paper-convention init, once per test binary.
-fn fixture() -> &'static (PathBuf, PathBuf) {
-    static F: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
-    F.get_or_init(|| {
-        let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("merge-fixture");
-        let _ = std::fs::remove_dir_all(&root);
-        std::fs::create_dir_all(&root).unwrap();
-        let model = root.join("model");
-        synth(&model, "bf16", 2, 11, 2);
-        let adapter = root.join("adapter");
-        init(&model, &adapter, &[]);
-        (model, adapter)
-    })
+    init_fixture_targets(model, out, extra)
 }
 
 fn merge(adapter: &Path, out: &Path, extra: &[&str]) -> Run {

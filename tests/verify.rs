@@ -16,57 +16,17 @@ use std::sync::OnceLock;
 use common::*;
 use serde_json::Value;
 
-/// A few targets of every shape class: square (q_proj 64×64), wide with min = rank
-/// (k_proj 16×64), wide (down_proj 64×128), tall (qkv 96×32), and a 128×128 one that
-/// the truncated (Lanczos) SVD engine handles.
-const TARGETS: &[&str] = &[
-    r"layers\.0\.self_attn\.(q|k)_proj$",
-    r"layers\.0\.mlp\.down_proj$",
-    r"blocks\.0\.attn\.qkv$",
-    r"visual\.merger\.linear_fc1$",
-];
 const Q: &str = "model.language_model.layers.0.self_attn.q_proj";
 
-fn s(p: &Path) -> &str {
-    p.to_str().expect("temporary paths are UTF-8")
-}
-
-fn target_args() -> Vec<String> {
-    TARGETS
-        .iter()
-        .flat_map(|t| ["--target".to_string(), t.to_string()])
-        .collect()
-}
-
-/// `gse init MODEL --out OUT` on the fixture targets, with extra flags.
-fn init(model: &Path, out: &Path, extra: &[&str]) {
-    let mut args: Vec<String> = vec![
-        "-q".into(),
-        "init".into(),
-        s(model).into(),
-        "--out".into(),
-        s(out).into(),
-    ];
-    args.extend(target_args());
-    args.extend(extra.iter().map(|a| a.to_string()));
-    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
-    gse(out.parent().unwrap(), &refs).ok();
-}
-
-/// The synthesized bf16 model (2 shards) and its paper-convention init, built once per
-/// test binary under the target directory (deterministic: fixed seed).
+/// The shared fixture (tests/common): bf16 model in 2 shards and its paper-convention
+/// init on `FIXTURE_TARGETS`, once per test binary.
 fn fixture() -> &'static (PathBuf, PathBuf) {
     static F: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
-    F.get_or_init(|| {
-        let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("verify-fixture");
-        let _ = std::fs::remove_dir_all(&root);
-        std::fs::create_dir_all(&root).unwrap();
-        let model = root.join("model");
-        synth(&model, "bf16", 2, 7, 2);
-        let adapter = root.join("adapter");
-        init(&model, &adapter, &[]);
-        (model, adapter)
-    })
+    F.get_or_init(|| model_and_init("verify-fixture", 7))
+}
+
+fn init(model: &Path, out: &Path, extra: &[&str]) {
+    init_fixture_targets(model, out, extra)
 }
 
 /// A private copy of the fixture adapter directory to corrupt.

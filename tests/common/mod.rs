@@ -254,3 +254,54 @@ pub fn partial_leftovers(dir: &Path) -> Vec<String> {
         .filter(|n| n.contains(".gse-partial") || n.contains(".gse-old"))
         .collect()
 }
+
+/// A few targets of every shape class of the tiny Qwen3-VL-4B: square (q_proj 64×64),
+/// wide with min = rank (k_proj 16×64), wide (down_proj 64×128), tall (qkv 96×32),
+/// and a 128×128 one that the truncated (Lanczos) SVD engine handles.
+pub const FIXTURE_TARGETS: &[&str] = &[
+    r"layers\.0\.self_attn\.(q|k)_proj$",
+    r"layers\.0\.mlp\.down_proj$",
+    r"blocks\.0\.attn\.qkv$",
+    r"visual\.merger\.linear_fc1$",
+];
+
+/// A temporary path as `&str` (test paths are UTF-8).
+pub fn s(p: &Path) -> &str {
+    p.to_str().expect("temporary paths are UTF-8")
+}
+
+/// `--target RE` for each of [`FIXTURE_TARGETS`].
+pub fn target_args() -> Vec<String> {
+    FIXTURE_TARGETS
+        .iter()
+        .flat_map(|t| ["--target".to_string(), t.to_string()])
+        .collect()
+}
+
+/// `gse init MODEL --out OUT` on the fixture targets, with extra flags; must succeed.
+pub fn init_fixture_targets(model: &Path, out: &Path, extra: &[&str]) {
+    let mut args: Vec<String> = vec![
+        "-q".into(),
+        "init".into(),
+        s(model).into(),
+        "--out".into(),
+        s(out).into(),
+    ];
+    args.extend(target_args());
+    args.extend(extra.iter().map(|a| a.to_string()));
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    gse(out.parent().expect("output has a parent"), &refs).ok();
+}
+
+/// A synthesized bf16 tiny model (2 shards, `seed`) and its paper-convention init on
+/// the fixture targets, built under the target directory in `name/`.
+pub fn model_and_init(name: &str, seed: u64) -> (PathBuf, PathBuf) {
+    let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).expect("create fixture directory");
+    let model = root.join("model");
+    synth(&model, "bf16", 2, seed, 2);
+    let adapter = root.join("adapter");
+    init_fixture_targets(&model, &adapter, &[]);
+    (model, adapter)
+}
