@@ -1,26 +1,35 @@
 //! gse: offline, verified VLA-GSE initialization and checkpoint surgery.
-pub mod budget;
-pub mod checkpoint;
-pub mod dtype;
+//!
+//! The modules are layers; each uses only the ones listed before it
+//! (`docs/ARCHITECTURE.md`, kept so by `tests/it/layers.rs`):
+//!
+//! - [`error`], [`util`]: the error type, seeded random streams, the ordered worker
+//!   pool, progress reporting;
+//! - [`io`]: dtypes, checkpoint reading (mmap, shards, hub cache), safetensors writing
+//!   and staged output directories;
+//! - [`model`]: what a model family looks like (the Qwen3-VL layout from a config,
+//!   module kinds), the target plan, synthesized checkpoints;
+//! - [`svd`]: the certified truncated SVD;
+//! - [`gse`]: the method itself: expert layout, scales, factors, the expected weight,
+//!   the layer's forward/backward, the adapter format, the init run, budgets;
+//! - [`verify`], [`export`], [`lab`]: checking an adapter, writing it in other formats
+//!   (dense merge, PEFT LoRA), the reference training run;
+//! - [`cli`], [`commands`]: what the user typed, resolved into settings, and one
+//!   orchestration module per verb.
 pub mod error;
-pub mod hub;
-pub mod plan;
-pub mod qwen3vl;
-pub mod rng;
+pub mod util;
+
+pub mod io;
+pub mod model;
 pub mod svd;
 
-pub use error::{Error, Result};
-pub mod adapter;
+pub mod gse;
+
+pub mod export;
+pub mod lab;
+pub mod verify;
+
 pub mod cli;
 pub mod commands;
-pub mod init;
-pub mod layer;
-pub mod merge;
-pub mod optim;
-pub mod pipeline;
-pub mod plot;
-pub mod progress;
-pub mod synth;
-pub mod train;
-pub mod verify;
-pub mod writer;
+
+pub use error::{Error, Result};

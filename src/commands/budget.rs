@@ -8,12 +8,13 @@ use std::path::Path;
 use serde_json::{json, Value};
 
 use super::{print_json, thousands, Context, Outcome};
-use crate::budget::{Budget, ExpertLayout, OftActionHead};
-use crate::checkpoint::Checkpoint;
 use crate::cli::{ActionHeadArg, BudgetArgs};
 use crate::error::{Error, Result};
-use crate::plan::{Plan, TargetRule, TensorMeta};
-use crate::qwen3vl::Dims;
+use crate::gse::budget::{Budget, ExpertLayout, OftActionHead};
+use crate::io::checkpoint::Checkpoint;
+use crate::io::TensorMeta;
+use crate::model::plan::{Plan, TargetRule};
+use crate::model::qwen3_vl::Dims;
 
 /// What the shapes were read from.
 enum Source {
@@ -46,7 +47,7 @@ fn load(args: &BudgetArgs, want_hidden: bool) -> Result<Loaded> {
                 path.display()
             )));
         }
-        let cfg = crate::synth::read_config(path)?;
+        let cfg = crate::model::synth::read_config(path)?;
         let dims = Dims::from_config(&cfg).map_err(|reason| Error::BadConfig {
             path: path.to_path_buf(),
             reason: format!(
@@ -85,7 +86,7 @@ fn load(args: &BudgetArgs, want_hidden: bool) -> Result<Loaded> {
 fn checkpoint_hidden_size(ck: &Checkpoint) -> Result<usize> {
     let Some(cfg) = ck.config()? else {
         let why = match ck.source {
-            crate::checkpoint::Source::File(_) => {
+            crate::io::checkpoint::Source::File(_) => {
                 "is a bare safetensors file (pass the model directory that holds its config.json)"
             }
             _ => "has no config.json",

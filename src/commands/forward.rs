@@ -1,16 +1,16 @@
-//! `gse forward`: run one target's GSE layer (`crate::layer`) of an adapter
+//! `gse forward`: run one target's GSE layer (`crate::gse::layer`) of an adapter
 //! directory on a batch of inputs and write golden vectors (`formats/forward-io.md`).
 
 use safetensors::Dtype;
 use serde_json::json;
 
 use super::{print_json, Context, Outcome};
-use crate::adapter::{Adapter, BASE_DIR};
-use crate::checkpoint::Checkpoint;
 use crate::cli::ForwardArgs;
 use crate::error::Error;
-use crate::layer::GseLayer;
-use crate::plan::TensorMeta;
+use crate::gse::adapter::{Adapter, BASE_DIR};
+use crate::gse::layer::GseLayer;
+use crate::io::checkpoint::Checkpoint;
+use crate::io::TensorMeta;
 
 pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
     let adapter = Adapter::open(&args.dir)?;
@@ -57,7 +57,7 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
         .map(|&v| v as f64)
         .collect();
 
-    crate::writer::refuse_overlap(&args.out, &[&args.input, &args.dir])?;
+    crate::io::writer::refuse_overlap(&args.out, &[&args.input, &args.dir])?;
     if args.out.is_dir() {
         return Err(Error::Usage(format!(
             "output `{}` is a directory",
@@ -116,7 +116,7 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
             )
         })
         .collect();
-    crate::writer::write_safetensors_atomically(&args.out, Some(metadata), &tensors)?;
+    crate::io::writer::write_safetensors_atomically(&args.out, Some(metadata), &tensors)?;
 
     if ctx.json {
         print_json(&json!({

@@ -4,18 +4,18 @@
 use serde_json::json;
 
 use super::{human_bytes, print_json, Context, Outcome};
-use crate::adapter::{AdapterConfig, Convention, Init, SpecializedScaling, SvdSettings};
-use crate::budget::ExpertLayout;
-use crate::checkpoint::Checkpoint;
 use crate::cli::{
     AblationArg, AdapterDtypeArg, BaseDtypeArg, ConventionArg, InitArgs, ScalingArg, SvdArg,
 };
-use crate::dtype::FloatDtype;
 use crate::error::Error;
-use crate::init::{svd_options, InitSettings};
-use crate::plan::{Plan, TargetRule};
+use crate::gse::adapter::{AdapterConfig, Convention, Init, SpecializedScaling, SvdSettings};
+use crate::gse::budget::ExpertLayout;
+use crate::gse::init::{svd_options, InitSettings};
+use crate::io::checkpoint::Checkpoint;
+use crate::io::dtype::FloatDtype;
+use crate::io::writer::Staging;
+use crate::model::plan::{Plan, TargetRule};
 use crate::svd::SvdMethod;
-use crate::writer::Staging;
 
 /// The public PyTorch code's constants (gse-math.md, convention `reference`).
 const REFERENCE_RHO: f64 = 10.0;
@@ -47,7 +47,7 @@ pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
     let config_json = ck.config()?;
     let initializer_range = config_json
         .as_ref()
-        .and_then(crate::qwen3vl::initializer_range);
+        .and_then(crate::model::qwen3_vl::initializer_range);
     let router_std = args.router_std.or(initializer_range).unwrap_or(0.02);
     if !(router_std.is_finite() && router_std >= 0.0) {
         return Err(Error::Usage(format!(
@@ -94,8 +94,8 @@ pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
     let svd = svd_options(method, args.svd_tol);
     let reference = convention == Convention::Reference;
     let config = AdapterConfig {
-        format: crate::adapter::FORMAT.into(),
-        format_version: crate::adapter::FORMAT_VERSION,
+        format: crate::gse::adapter::FORMAT.into(),
+        format_version: crate::gse::adapter::FORMAT_VERSION,
         gse_version: env!("CARGO_PKG_VERSION").into(),
         convention,
         init: if args.ablation == Some(AblationArg::NoSvd) {
@@ -156,7 +156,7 @@ pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
         ctx.threads,
         staging.path().display()
     ));
-    let summary = crate::init::run(
+    let summary = crate::gse::init::run(
         &ck,
         &plan,
         &mut settings,

@@ -5,10 +5,10 @@ use std::collections::BTreeMap;
 use serde_json::json;
 
 use super::{human_bytes, print_json, thousands, Context, Outcome};
-use crate::checkpoint::Checkpoint;
 use crate::cli::InspectArgs;
-use crate::dtype::dtype_name;
-use crate::plan::{fold_indices, Plan, TargetRule};
+use crate::io::checkpoint::Checkpoint;
+use crate::io::dtype::dtype_name;
+use crate::model::plan::{fold_indices, Plan, TargetRule};
 
 impl From<&crate::cli::TargetArgs> for TargetRule {
     fn from(a: &crate::cli::TargetArgs) -> Self {

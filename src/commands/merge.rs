@@ -1,17 +1,17 @@
 //! `gse merge`: resolve the routing and output dtype, then fold the experts into a
-//! mirror of `DIR/base` (`crate::merge::merge_checkpoint`) or export the change as a
-//! PEFT LoRA adapter (`crate::merge::export_lora`), staged and committed atomically.
+//! mirror of `DIR/base` (`crate::export::merge_checkpoint`) or export the change as a
+//! PEFT LoRA adapter (`crate::export::export_lora`), staged and committed atomically.
 
 use serde_json::json;
 
 use super::{human_bytes, print_json, Context, Outcome};
-use crate::adapter::{Adapter, Convention, BASE_DIR};
-use crate::checkpoint::Checkpoint;
 use crate::cli::{MergeArgs, MergeDtypeArg, RoutingArg};
-use crate::dtype::FloatDtype;
 use crate::error::Error;
-use crate::merge::{LoraSettings, MergeSettings, Routing, RoutingStats};
-use crate::writer::Staging;
+use crate::export::{LoraSettings, MergeSettings, Routing, RoutingStats};
+use crate::gse::adapter::{Adapter, Convention, BASE_DIR};
+use crate::io::checkpoint::Checkpoint;
+use crate::io::dtype::FloatDtype;
+use crate::io::writer::Staging;
 
 /// Certificate tolerance of the SVD of ΔW in a LoRA export.
 const LORA_SVD_TOL: f64 = 1e-5;
@@ -97,7 +97,7 @@ pub fn run(ctx: &Context, args: MergeArgs) -> crate::Result<Outcome> {
             base_model_name: &spec,
             svd_tol: LORA_SVD_TOL,
         };
-        let summary = crate::merge::export_lora(
+        let summary = crate::export::export_lora(
             &adapter,
             &base,
             &original,
@@ -148,7 +148,7 @@ pub fn run(ctx: &Context, args: MergeArgs) -> crate::Result<Outcome> {
     };
     let staging = Staging::new(&args.out, &[&args.dir, &base_dir], args.force)?;
     let set = MergeSettings { routing, dtype };
-    let summary = crate::merge::merge_checkpoint(
+    let summary = crate::export::merge_checkpoint(
         &adapter,
         &base,
         &set,

@@ -2,7 +2,7 @@
 //! into a plan, run the library, print the report.
 
 use crate::cli::{Cli, Command, GlobalArgs, OutputFormat};
-use crate::progress::Reporter;
+use crate::util::progress::Reporter;
 
 pub mod budget;
 pub mod forward;

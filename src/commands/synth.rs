@@ -5,8 +5,8 @@ use serde_json::json;
 use super::{human_bytes, print_json, Context, Outcome};
 use crate::cli::{ScaleArg, SynthArgs};
 use crate::error::Error;
-use crate::qwen3vl::builtin_config;
-use crate::synth::{read_config, Scale, SynthPlan};
+use crate::model::qwen3_vl::builtin_config;
+use crate::model::synth::{read_config, Scale, SynthPlan};
 
 pub fn run(ctx: &Context, args: SynthArgs) -> crate::Result<Outcome> {
     let (config, source) = match &args.config {
@@ -16,7 +16,7 @@ pub fn run(ctx: &Context, args: SynthArgs) -> crate::Result<Outcome> {
                 Error::Usage(format!(
                     "unknown built-in model `{}` (known: {})",
                     args.model,
-                    crate::qwen3vl::BUILTIN_CONFIGS
+                    crate::model::qwen3_vl::BUILTIN_CONFIGS
                         .iter()
                         .map(|c| c.0)
                         .collect::<Vec<_>>()
@@ -40,7 +40,8 @@ pub fn run(ctx: &Context, args: SynthArgs) -> crate::Result<Outcome> {
         },
     )?;
     let start = std::time::Instant::now();
-    let bytes = crate::synth::write(&plan, &args.out, ctx.threads, args.force, &ctx.reporter)?;
+    let bytes =
+        crate::model::synth::write(&plan, &args.out, ctx.threads, args.force, &ctx.reporter)?;
     let params: u64 = plan.layout.iter().map(|t| t.numel()).sum();
     if ctx.json {
         print_json(&json!({

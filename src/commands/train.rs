@@ -6,18 +6,18 @@
 use serde_json::json;
 
 use super::{print_json, thousands, Context, Outcome};
-use crate::budget::ExpertLayout;
-use crate::checkpoint::Checkpoint;
 use crate::cli::TrainArgs;
 use crate::error::Error;
-use crate::optim::GroupSettings;
-use crate::train::{
+use crate::gse::budget::ExpertLayout;
+use crate::io::checkpoint::Checkpoint;
+use crate::io::writer::{write_file, write_json, Staging};
+use crate::lab::optim::GroupSettings;
+use crate::lab::{
     log_csv, log_json, plot_svg, probe_gradients, train_variant, write_adapter, write_dataset,
     Backbone, DataSpec, Dataset, GseShape, Head, ProbeRun, TrainConfig, Variant, VariantRun,
 };
-use crate::writer::{write_file, write_json, Staging};
 
-/// The task's fixed definition (see `crate::train`, `docs/training.md`): within-skill
+/// The task's fixed definition (see `crate::lab`, `docs/training.md`): within-skill
 /// variation as strong as the skill identity (noise 1), block outputs as strong as
 /// the residual stream, a rank-2 hidden change per skill and target of half W0's σ₁.
 const NOISE: f64 = 1.0;
@@ -97,22 +97,23 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
     let (ck, model_spec) = match &args.model {
         Some(m) => (Checkpoint::open(m, args.revision.as_deref())?, m.clone()),
         None => {
-            let cfg: serde_json::Value =
-                serde_json::from_str(crate::qwen3vl::builtin_config("qwen3-vl-4b").unwrap_or("{}"))
-                    .map_err(|e| Error::Usage(format!("internal: built-in config: {e}")))?;
-            let plan = crate::synth::SynthPlan::new(
+            let cfg: serde_json::Value = serde_json::from_str(
+                crate::model::qwen3_vl::builtin_config("qwen3-vl-4b").unwrap_or("{}"),
+            )
+            .map_err(|e| Error::Usage(format!("internal: built-in config: {e}")))?;
+            let plan = crate::model::synth::SynthPlan::new(
                 &cfg,
-                crate::synth::Scale::Tiny,
-                crate::dtype::FloatDtype::F32,
+                crate::model::synth::Scale::Tiny,
+                crate::io::dtype::FloatDtype::F32,
                 1,
                 ctx.seed,
             )
             .map_err(Error::Usage)?;
-            let quiet = crate::progress::Reporter {
+            let quiet = crate::util::progress::Reporter {
                 show_progress: false,
                 ..ctx.reporter
             };
-            crate::synth::write(&plan, &dir.join("model"), ctx.threads, false, &quiet)?;
+            crate::model::synth::write(&plan, &dir.join("model"), ctx.threads, false, &quiet)?;
             let spec = staging
                 .final_path()
                 .join("model")
@@ -127,7 +128,7 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
     let router_std = ck
         .config()?
         .as_ref()
-        .and_then(crate::qwen3vl::initializer_range)
+        .and_then(crate::model::qwen3_vl::initializer_range)
         .unwrap_or(0.02);
     let backbone = Backbone::from_checkpoint(&ck, args.blocks)?;
     if let Some(t) = backbone.targets().find(|t| t.m.min(t.n) < args.rank) {
@@ -213,7 +214,7 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
     }
 
     let mut runs: Vec<VariantRun> = Vec::new();
-    crate::pipeline::ordered_map(
+    crate::util::pipeline::ordered_map(
         &variants,
         ctx.threads,
         2 * ctx.threads,
@@ -257,7 +258,7 @@ fn run_probe(
     batches: usize,
 ) -> crate::Result<Vec<ProbeRun>> {
     let mut runs = Vec::new();
-    crate::pipeline::ordered_map(
+    crate::util::pipeline::ordered_map(
         &[false, true],
         ctx.threads,
         ctx.threads,

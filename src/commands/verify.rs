@@ -4,10 +4,10 @@
 use std::collections::BTreeMap;
 
 use super::{print_json, thousands, Context, Outcome};
-use crate::adapter::{Adapter, BASE_DIR};
-use crate::checkpoint::Checkpoint;
 use crate::cli::VerifyArgs;
 use crate::error::Error;
+use crate::gse::adapter::{Adapter, BASE_DIR};
+use crate::io::checkpoint::Checkpoint;
 use crate::verify::{Failure, Report, VerifyOptions};
 
 pub fn run(ctx: &Context, args: VerifyArgs) -> crate::Result<Outcome> {

@@ -4,15 +4,13 @@
 
 #![allow(clippy::needless_range_loop)]
 
-mod common;
-
 use std::path::{Path, PathBuf};
 
-use common::{f32_bytes, gse, python, raw, st_file, synth, tmp, write};
-use gse::checkpoint::Checkpoint;
-use gse::rng::Rng;
+use crate::common::{f32_bytes, gse, python, raw, st_file, synth, tmp, write};
+use gse::io::checkpoint::Checkpoint;
+use gse::util::rng::Rng;
 
-const REFERENCE: &str = include_str!("reference/forward_reference.py");
+const REFERENCE: &str = include_str!("../reference/forward_reference.py");
 
 const GATE: &str = "model.language_model.layers.0.mlp.gate_proj";
 const DOWN: &str = "model.language_model.layers.0.mlp.down_proj";
@@ -194,7 +192,7 @@ fn expectation_statistic(
     pairs: usize,
 ) -> (f64, usize, f64) {
     let (m, n) = (128, 64);
-    let ad = gse::adapter::Adapter::open(adapter).unwrap();
+    let ad = gse::gse::adapter::Adapter::open(adapter).unwrap();
     let fac = ad.factors(GATE, m, n).unwrap();
     let e = ad.config.num_specialized_experts;
     let wz: Vec<Vec<f64>> = (0..e)

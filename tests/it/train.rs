@@ -2,14 +2,12 @@
 //! the saved adapter read back by `gse forward` and checked against numpy, budget
 //! matching, determinism across thread counts, and the gradient probe.
 
-mod common;
-
 use std::path::Path;
 
-use common::{f32_bytes, gse, python, raw, st_file, tmp, write};
-use gse::checkpoint::Checkpoint;
+use crate::common::{f32_bytes, gse, python, raw, st_file, tmp, write};
+use gse::io::checkpoint::Checkpoint;
 
-const REFERENCE: &str = include_str!("reference/forward_reference.py");
+const REFERENCE: &str = include_str!("../reference/forward_reference.py");
 
 const SHORT: &[&str] = &[
     "--variant",
@@ -257,7 +255,7 @@ fn short_run_writes_logs_plot_data_and_a_usable_adapter() {
     }
 
     // `gse forward` reads the trained adapter, and numpy agrees with it.
-    let mut r = gse::rng::Rng::new(2);
+    let mut r = gse::util::rng::Rng::new(2);
     let x: Vec<f32> = (0..24 * 64).map(|_| r.normal() as f32).collect();
     let xf = root.join("x.safetensors");
     write(

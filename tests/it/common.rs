@@ -305,3 +305,20 @@ pub fn model_and_init(name: &str, seed: u64) -> (PathBuf, PathBuf) {
     init_fixture_targets(&model, &adapter, &[]);
     (model, adapter)
 }
+
+/// Rows of `fixtures/configs/Qwen3-VL-4B-Instruct/tensors.tsv` (name, shape, kind): the
+/// tensor list of the real Qwen3-VL-4B-Instruct checkpoint, the independent reference
+/// of every layout test.
+pub fn tsv_rows() -> Vec<(String, Vec<usize>, String)> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("fixtures/configs/Qwen3-VL-4B-Instruct/tensors.tsv");
+    let text = std::fs::read_to_string(&path).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split('\t').collect();
+            let shape = f[1].split('x').map(|d| d.parse().unwrap()).collect();
+            (f[0].to_string(), shape, f[3].to_string())
+        })
+        .collect()
+}

@@ -2,7 +2,7 @@
 //! LoRA adapter.
 //!
 //! Shapes: a target `P.weight` is `[m, n]` (out × in). Expert e stores `A_e`
-//! `[rank_e, n]`, `B_e` `[m, rank_e]` and a scale `s_e` (see [`crate::adapter`]). A
+//! `[rank_e, n]`, `B_e` `[m, rank_e]` and a scale `s_e` (see [`crate::gse::adapter`]). A
 //! merge folds, per target, with expert weights `ω_e`:
 //!
 //! `W = W̃0 + Σ_e ω_e · s_e · B_e A_e`,
@@ -29,15 +29,15 @@ use faer::{Accum, Mat, MatMut, MatRef, Par};
 use safetensors::Dtype;
 use serde::Serialize;
 
-use crate::adapter::{Adapter, AdapterConfig, TargetFactors};
-use crate::checkpoint::{Checkpoint, TensorInfo};
-use crate::dtype::FloatDtype;
 use crate::error::{Error, IoContext, Result};
-use crate::init::slice_of;
-use crate::plan::TensorMeta;
-use crate::progress::Reporter;
-use crate::rng::Rng;
+use crate::gse::adapter::{Adapter, AdapterConfig, TargetFactors};
+use crate::gse::init::slice_of;
+use crate::io::checkpoint::{Checkpoint, TensorInfo};
+use crate::io::dtype::FloatDtype;
+use crate::io::TensorMeta;
 use crate::svd::{SvdMethod, SvdOptions};
+use crate::util::progress::Reporter;
+use crate::util::rng::Rng;
 
 /// Tolerance on `Σ_i p̄_i = 1` in a routing-statistics file.
 pub const STATS_SUM_TOL: f64 = 1e-6;
@@ -261,7 +261,7 @@ pub fn finite_factors(
     n: usize,
 ) -> Result<TargetFactors> {
     let f = adapter.factors(module, m, n)?;
-    let keys = crate::adapter::Keys::new(module);
+    let keys = crate::gse::adapter::Keys::new(module);
     for (key, v) in [
         (&keys.gen_a, &f.gen_a),
         (&keys.gen_b, &f.gen_b),
@@ -351,14 +351,14 @@ pub fn merge_checkpoint(
             _ => t.dtype,
         }
     };
-    let mut mirror = crate::writer::MirrorWriter::new(base, out_dir, out_dtype);
+    let mut mirror = crate::io::writer::MirrorWriter::new(base, out_dir, out_dtype);
     let items: Vec<usize> = base
         .shards
         .iter()
         .flat_map(|s| s.tensors.iter().copied())
         .collect();
     let bar = rep.bytes_bar(base.total_bytes(), "merge");
-    crate::pipeline::ordered_map(
+    crate::util::pipeline::ordered_map(
         &items,
         threads,
         2 * threads,
@@ -501,7 +501,7 @@ pub fn export_lora(
         });
     }
     let model_path = out_dir.join("adapter_model.safetensors");
-    let mut writer = crate::writer::SafetensorsWriter::create(
+    let mut writer = crate::io::writer::SafetensorsWriter::create(
         &model_path,
         Some(
             [("format".to_string(), "pt".to_string())]
@@ -513,7 +513,7 @@ pub fn export_lora(
     let total: u64 = items.iter().map(|(tb, _)| tb.range.len() as u64).sum();
     let bar = rep.bytes_bar(total, "to-lora");
     let mut reports = Vec::with_capacity(items.len());
-    crate::pipeline::ordered_map(
+    crate::util::pipeline::ordered_map(
         &items,
         threads,
         2 * threads,
@@ -560,7 +560,7 @@ pub fn export_lora(
         "alpha_pattern": {},
         "exported_by": format!("gse {} merge --to-lora {r} --routing {}", env!("CARGO_PKG_VERSION"), set.routing.name()),
     });
-    crate::writer::write_json(&out_dir.join("adapter_config.json"), &config)?;
+    crate::io::writer::write_json(&out_dir.join("adapter_config.json"), &config)?;
     let max_rel_error = reports.iter().map(|t| t.rel_error).fold(0.0, f64::max);
     Ok(LoraSummary {
         rank: r,
@@ -670,7 +670,7 @@ fn lora_target(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::adapter::{Convention, Init, SpecializedScaling, SvdSettings};
+    use crate::gse::adapter::{Convention, Init, SpecializedScaling, SvdSettings};
 
     fn cfg(g: usize, e: usize, d: usize) -> AdapterConfig {
         AdapterConfig {

@@ -48,7 +48,7 @@ use faer::linalg::matmul::matmul;
 use faer::reborrow::{Reborrow, ReborrowMut};
 use faer::{Accum, Conj, Mat, MatMut, MatRef, Par};
 
-use crate::rng::Rng;
+use crate::util::rng::Rng;
 
 const PAR: Par = Par::Seq;
 /// Block width is `rank + OVERSAMPLE`.

@@ -7,12 +7,11 @@
 //! to rewrite them from the current output (then review the diff: every figure in
 //! them must match the hand-derived numbers below).
 
+use crate::common;
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
 use serde_json::Value;
-
-mod common;
 
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 
@@ -516,25 +515,8 @@ fn full_size_4b_header_gives_the_paper_numbers() {
     // The real 4B checkpoint's tensor list (fixtures/configs/Qwen3-VL-4B-Instruct/
     // tensors.tsv, checked against the published totals), as one header over an
     // 8.9 GB sparse data section: only the header is ever read.
-    let tsv = std::fs::read_to_string(
-        PathBuf::from(ROOT).join("fixtures/configs/Qwen3-VL-4B-Instruct/tensors.tsv"),
-    )
-    .unwrap();
-    let tensors: Vec<(String, Vec<usize>)> = tsv
-        .lines()
-        .skip(1)
-        .map(|l| {
-            let mut f = l.split('\t');
-            let name = f.next().unwrap().to_string();
-            let shape = f
-                .next()
-                .unwrap()
-                .split('x')
-                .map(|d| d.parse().unwrap())
-                .collect();
-            (name, shape)
-        })
-        .collect();
+    let tensors: Vec<(String, Vec<usize>)> =
+        common::tsv_rows().into_iter().map(|r| (r.0, r.1)).collect();
     let dir = common::tmp();
     let data = write_sparse_safetensors(&dir.path().join("model.safetensors"), &tensors);
     assert_eq!(data, 2 * BASE_4B);

@@ -17,14 +17,15 @@ use faer::{Accum, MatMut, MatRef, Par};
 use safetensors::Dtype;
 use serde_json::Value;
 
-use crate::dtype::FloatDtype;
 use crate::error::{Error, Result};
-use crate::pipeline::ordered_map;
-use crate::plan::{is_linear_weight, TensorMeta};
-use crate::progress::Reporter;
-use crate::qwen3vl::Dims;
-use crate::rng::Rng;
-use crate::writer::{write_index, write_json, SafetensorsWriter, Staging};
+use crate::io::dtype::FloatDtype;
+use crate::io::writer::{write_index, write_json, SafetensorsWriter, Staging};
+use crate::io::TensorMeta;
+use crate::model::plan::is_linear_weight;
+use crate::model::qwen3_vl::Dims;
+use crate::util::pipeline::ordered_map;
+use crate::util::progress::Reporter;
+use crate::util::rng::Rng;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Scale {
@@ -77,7 +78,7 @@ impl SynthPlan {
     pub fn shard_groups(&self) -> Vec<(String, std::ops::Range<usize>)> {
         if self.shards == 1 {
             return vec![(
-                crate::checkpoint::SINGLE_FILE.to_string(),
+                crate::io::checkpoint::SINGLE_FILE.to_string(),
                 0..self.layout.len(),
             )];
         }
@@ -236,7 +237,7 @@ pub fn write(
     bar.finish_and_clear();
     if groups.len() > 1 {
         write_index(
-            &dir.join(crate::checkpoint::INDEX_FILE),
+            &dir.join(crate::io::checkpoint::INDEX_FILE),
             Default::default(),
             written,
             &weight_map,

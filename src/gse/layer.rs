@@ -15,7 +15,7 @@
 //!
 //! No dense per-expert weight is ever formed: `A` is applied first (`[T, r]`), then
 //! `B`. Ranks may differ between experts (the budget-matched baselines of
-//! `crate::train` need that); a layer read from a gse adapter has the format's
+//! `crate::lab` need that); a layer read from a gse adapter has the format's
 //! uniform ranks. Selection compares logits, which orders the experts exactly as
 //! the probabilities do (softmax is strictly increasing).
 //!
@@ -31,9 +31,9 @@
 // Index loops below mirror the formulas (several arrays share one index).
 #![allow(clippy::needless_range_loop)]
 
-use crate::adapter::Adapter;
-use crate::checkpoint::Checkpoint;
 use crate::error::{Error, Result};
+use crate::gse::adapter::Adapter;
+use crate::io::checkpoint::Checkpoint;
 
 /// One low-rank expert: `s · B · A`.
 #[derive(Clone, Debug, PartialEq)]
@@ -674,7 +674,7 @@ pub fn matmul_acc_dytx(dy: &[f64], x: &[f64], tokens: usize, m: usize, n: usize,
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::Rng;
+    use crate::util::rng::Rng;
 
     fn gauss(rng: &mut Rng, len: usize, std: f64) -> Vec<f64> {
         (0..len).map(|_| std * rng.normal()).collect()

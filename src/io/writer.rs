@@ -21,9 +21,9 @@ use std::path::{Path, PathBuf};
 use safetensors::tensor::{Metadata, TensorInfo as StInfo};
 use safetensors::Dtype;
 
-use crate::checkpoint::{Checkpoint, INDEX_FILE};
 use crate::error::{Error, IoContext, Result};
-use crate::plan::TensorMeta;
+use crate::io::checkpoint::{Checkpoint, INDEX_FILE};
+use crate::io::TensorMeta;
 
 /// A directory being built under a temporary name.
 #[derive(Debug)]
@@ -399,7 +399,7 @@ impl<'a> MirrorWriter<'a> {
     pub fn new(
         ck: &'a Checkpoint,
         dir: &Path,
-        dtype_of: impl Fn(&crate::checkpoint::TensorInfo) -> Dtype,
+        dtype_of: impl Fn(&crate::io::checkpoint::TensorInfo) -> Dtype,
     ) -> Self {
         MirrorWriter {
             ck,
@@ -459,7 +459,7 @@ impl<'a> MirrorWriter<'a> {
     }
 
     /// Writes the next tensor of storage order (`t` must be it).
-    pub fn write(&mut self, t: &crate::checkpoint::TensorInfo, bytes: &[u8]) -> Result<()> {
+    pub fn write(&mut self, t: &crate::io::checkpoint::TensorInfo, bytes: &[u8]) -> Result<()> {
         if self.current.is_none() || self.shard != t.shard {
             self.advance_to(t.shard)?;
         }
@@ -500,8 +500,8 @@ impl<'a> MirrorWriter<'a> {
 pub fn write_mirror<'a>(
     ck: &'a Checkpoint,
     dir: &Path,
-    dtype_of: impl Fn(&crate::checkpoint::TensorInfo) -> Dtype,
-    mut produce: impl FnMut(&'a crate::checkpoint::TensorInfo) -> Result<std::borrow::Cow<'a, [u8]>>,
+    dtype_of: impl Fn(&crate::io::checkpoint::TensorInfo) -> Dtype,
+    mut produce: impl FnMut(&'a crate::io::checkpoint::TensorInfo) -> Result<std::borrow::Cow<'a, [u8]>>,
 ) -> Result<u64> {
     let mut w = MirrorWriter::new(ck, dir, dtype_of);
     for shard in &ck.shards {

@@ -2,7 +2,7 @@
 //! add to a model, counted from shapes alone.
 //!
 //! A target is a linear weight `W0` of shape `[m, n]` = `[out, in]` (see
-//! [`crate::plan`]). Its total rank `r` is split by an [`ExpertLayout`] into `G`
+//! [`crate::model::plan`]). Its total rank `r` is split by an [`ExpertLayout`] into `G`
 //! generalized experts of rank `r_g` and `E` specialized experts of rank `d`, with
 //! `r = G·r_g + E·d` and `r_g = d = r / (G + E)`. Each expert of rank `q` holds
 //! `B [m, q]` and `A [q, n]`, so one target spends
@@ -24,7 +24,7 @@
 use std::ops::Range;
 
 use crate::error::{Error, Result};
-use crate::plan::Plan;
+use crate::model::plan::Plan;
 
 /// How one target's rank `r` is split into experts: `G` generalized experts of rank
 /// `r_g` (always on) and `E` specialized experts of rank `d` (routed, top-`k`), with
@@ -167,7 +167,7 @@ impl OftActionHead {
 /// The targets of one module kind and shape.
 #[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
 pub struct KindRow {
-    /// Module kind ([`crate::plan::Target::kind`]), e.g. `text.mlp.down_proj`.
+    /// Module kind ([`crate::model::plan::Target::kind`]), e.g. `text.mlp.down_proj`.
     pub kind: String,
     /// `[m, n]` = `[out, in]`.
     pub shape: [usize; 2],
@@ -330,7 +330,8 @@ impl Budget {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::plan::{Target, TargetRule, TensorMeta};
+    use crate::io::TensorMeta;
+    use crate::model::plan::{Target, TargetRule};
 
     #[test]
     fn paper_split() {
@@ -406,7 +407,7 @@ mod tests {
             name: format!("{kind}.weight"),
             module: kind.to_string(),
             shape,
-            dtype: crate::dtype::FloatDtype::Bf16,
+            dtype: crate::io::dtype::FloatDtype::Bf16,
             kind: kind.to_string(),
             pattern: kind.to_string(),
         }

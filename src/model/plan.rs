@@ -12,25 +12,10 @@
 //! names, shapes, dtypes and module kinds, and tests inspect it directly.
 
 use regex::Regex;
-use safetensors::Dtype;
 
-use crate::dtype::FloatDtype;
 use crate::error::{Error, Result};
-
-/// The tensors a plan is made from: name, dtype, shape. Checkpoints and
-/// config-derived layouts both provide it.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct TensorMeta {
-    pub name: String,
-    pub dtype: Dtype,
-    pub shape: Vec<usize>,
-}
-
-impl TensorMeta {
-    pub fn numel(&self) -> u64 {
-        self.shape.iter().map(|&d| d as u64).product()
-    }
-}
+use crate::io::dtype::FloatDtype;
+use crate::io::TensorMeta;
 
 /// What the user asked for, before resolution.
 #[derive(Clone, Debug, Default)]
@@ -204,6 +189,7 @@ pub fn module_kind(module: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use safetensors::Dtype;
 
     fn t(name: &str, shape: &[usize]) -> TensorMeta {
         TensorMeta {

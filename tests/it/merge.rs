@@ -7,12 +7,10 @@
 //! The reference is tests/reference/merge_reference.py: numpy reads the safetensors by
 //! hand, refolds W̃0 + Σ ω_e s_e B_e A_e in f64 and measures ulps from bit patterns.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use common::*;
+use crate::common::*;
 use serde_json::{json, Value};
 
 /// The shared fixture (tests/common): bf16 model in 2 shards and its paper-convention

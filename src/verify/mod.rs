@@ -38,17 +38,17 @@ use faer::{Mat, MatRef};
 use safetensors::Dtype;
 use serde::Serialize;
 
-use crate::adapter::{
+use crate::error::Result;
+use crate::export::{expected_weight, rows_per_block, ExpertSum, RoutingStats};
+use crate::gse::adapter::{
     Adapter, AdapterConfig, Convention, Init, Keys, SpecializedScaling, TargetFactors,
 };
-use crate::budget::{Budget, ExpertLayout};
-use crate::checkpoint::{Checkpoint, TensorInfo};
-use crate::dtype::FloatDtype;
-use crate::error::Result;
-use crate::init::{residual_weight, scales, slice_of};
-use crate::merge::{expected_weight, rows_per_block, ExpertSum, RoutingStats};
-use crate::plan::{fold_indices, module_kind, Plan, Target};
-use crate::progress::Reporter;
+use crate::gse::budget::{Budget, ExpertLayout};
+use crate::gse::init::{residual_weight, scales, slice_of};
+use crate::io::checkpoint::{Checkpoint, TensorInfo};
+use crate::io::dtype::FloatDtype;
+use crate::model::plan::{fold_indices, module_kind, Plan, Target};
+use crate::util::progress::Reporter;
 
 /// Version of the JSON report.
 pub const SCHEMA: u32 = 1;
@@ -240,8 +240,15 @@ fn fail(
 
 /// `adapter_config.json` on its own. Returns whether the expert layout is usable.
 fn config_checks(cfg: &AdapterConfig, file: &str, fails: &mut Vec<Failure>) -> bool {
-    let mut cf =
-        |msg: String| fails.push(fail("config", crate::adapter::CONFIG_FILE, file, None, msg));
+    let mut cf = |msg: String| {
+        fails.push(fail(
+            "config",
+            crate::gse::adapter::CONFIG_FILE,
+            file,
+            None,
+            msg,
+        ))
+    };
     let (g, e, rg, d) = (
         cfg.num_generalized_experts,
         cfg.num_specialized_experts,
@@ -340,8 +347,8 @@ pub fn run(
     let cfg = &adapter.config;
     let shown = |p: &Path| p.display().to_string();
     let paths = Paths {
-        config: shown(&adapter.dir.join(crate::adapter::CONFIG_FILE)),
-        adapter: shown(&adapter.dir.join(crate::adapter::MODEL_FILE)),
+        config: shown(&adapter.dir.join(crate::gse::adapter::CONFIG_FILE)),
+        adapter: shown(&adapter.dir.join(crate::gse::adapter::MODEL_FILE)),
         model: shown(&original.display_path()),
         base: shown(&base.dir),
     };
@@ -376,7 +383,7 @@ pub fn run(
     let bar = rep.bytes_bar(original.total_bytes(), "verify");
     let mut per_target: Vec<TargetCheck> = Vec::new();
     let mut untouched = Untouched::default();
-    crate::pipeline::ordered_map(
+    crate::util::pipeline::ordered_map(
         &compare,
         opts.threads,
         2 * opts.threads,
@@ -553,7 +560,7 @@ fn resolve_targets(
                 format!(
                     "target `{module}` is {:?} {}, not a 2-D float weight",
                     t.shape,
-                    crate::dtype::dtype_name(t.dtype)
+                    crate::io::dtype::dtype_name(t.dtype)
                 ),
             );
             continue;
@@ -599,7 +606,7 @@ fn adapter_tensors(
         .metadata
         .as_ref()
         .and_then(|m| m.get("format"))
-        .filter(|f| *f != crate::adapter::FORMAT)
+        .filter(|f| *f != crate::gse::adapter::FORMAT)
     {
         fails.push(fail(
             "config",
@@ -608,7 +615,7 @@ fn adapter_tensors(
             None,
             format!(
                 "header metadata `format` is `{f}`, not `{}`",
-                crate::adapter::FORMAT
+                crate::gse::adapter::FORMAT
             ),
         ));
     }
@@ -646,8 +653,8 @@ fn adapter_tensors(
                             "dtype",
                             format!(
                                 "dtype {}, expected {}",
-                                crate::dtype::dtype_name(at.dtype),
-                                crate::dtype::dtype_name(want_dtype)
+                                crate::io::dtype::dtype_name(at.dtype),
+                                crate::io::dtype::dtype_name(want_dtype)
                             ),
                         );
                     }
@@ -741,8 +748,8 @@ fn base_tensors<'a>(
                 target,
                 format!(
                     "dtype {} in `base/`, expected {}",
-                    crate::dtype::dtype_name(tb.dtype),
-                    crate::dtype::dtype_name(want)
+                    crate::io::dtype::dtype_name(tb.dtype),
+                    crate::io::dtype::dtype_name(want)
                 ),
             ));
         }
@@ -800,7 +807,7 @@ fn param_count(
     if let Some(b) = budget.filter(|&b| b != counted) {
         fails.push(fail(
             "param-count",
-            crate::adapter::MODEL_FILE,
+            crate::gse::adapter::MODEL_FILE,
             &paths.adapter,
             None,
             format!(
@@ -937,7 +944,7 @@ fn compare_bytes(cx: &Cx, to: &TensorInfo, tb: &TensorInfo) -> Option<Failure> {
         return None;
     }
     let at = a.iter().zip(b).position(|(x, y)| x != y).unwrap_or(0);
-    let size = crate::dtype::dtype_bytes(to.dtype).unwrap_or(1).max(1);
+    let size = crate::io::dtype::dtype_bytes(to.dtype).unwrap_or(1).max(1);
     Some(fail(
         "untouched",
         &to.name,
@@ -980,7 +987,7 @@ fn check_target(
         module: module.to_string(),
         kind: t.kind.clone(),
         shape: t.shape,
-        base_dtype: crate::dtype::dtype_name(tb.dtype),
+        base_dtype: crate::io::dtype::dtype_name(tb.dtype),
         ok: true,
         ..Default::default()
     };

@@ -5,7 +5,7 @@
 //! Model (f64 throughout, batch `[T, H]` row-major): `K` text MLP blocks of a
 //! checkpoint, each `h ← h + down(silu(gate(n)) ⊙ up(n))` with
 //! `n = RMSNorm(h) ⊙ w_norm` (`post_attention_layernorm`, frozen, `rms_norm_eps` of
-//! the config), every projection a [`GseLayer`](crate::layer::GseLayer); then an
+//! the config), every projection a [`GseLayer`](crate::gse::layer::GseLayer); then an
 //! OpenVLA-OFT MLP action head on `H` (`h = 2H`): `LayerNorm → Linear(H, h) → ReLU →
 //! 2 × [LayerNorm → Linear(h, h) → ReLU → +residual] → LayerNorm → Linear(h, A)`
 //! with `A = chunk · action_dim`, LayerNorm ε = 1e-5, PyTorch's default init
@@ -29,20 +29,23 @@
 // Index loops below mirror the formulas (several arrays share one index).
 #![allow(clippy::needless_range_loop)]
 
+pub mod optim;
+pub mod plot;
+
 use std::collections::BTreeMap;
 
 use faer::MatRef;
 use serde::Serialize;
 use serde_json::{json, Value};
 
-use crate::checkpoint::Checkpoint;
 use crate::error::{Error, Result};
-use crate::layer::{
+use crate::gse::layer::{
     axpy, matmul_acc_dytx, matmul_acc_dyw, matmul_xwt, Expert, GseLayer, LayerGrads, Routing,
 };
-use crate::optim::{clip_factor, global_norm, AdamW, GroupSettings, Schedule};
-use crate::rng::Rng;
+use crate::io::checkpoint::Checkpoint;
+use crate::lab::optim::{clip_factor, global_norm, AdamW, GroupSettings, Schedule};
 use crate::svd::{SvdMethod, SvdOptions};
+use crate::util::rng::Rng;
 
 /// LayerNorm ε of the head (PyTorch's default).
 pub const LN_EPS: f64 = 1e-5;
@@ -578,7 +581,7 @@ pub struct InitLayer {
     pub sigma: Vec<f64>,
 }
 
-/// Initializes the layer of target `t` by `plan` (the maths of `crate::init`, with
+/// Initializes the layer of target `t` by `plan` (the maths of `crate::gse::init`, with
 /// per-expert ranks): the same random streams as `gse init` (`svd`, `router`,
 /// `no-svd-B` of `P.weight`), factors and `W̃0` in f64.
 pub fn init_layer(
@@ -890,7 +893,7 @@ struct HeadCache {
 }
 
 /// What [`Model::backward_observed`] hands over per layer: index, layer, cache, `∂L/∂y`.
-pub type LayerObserver<'a> = dyn FnMut(usize, &GseLayer, &crate::layer::Cache, &[f64]) + 'a;
+pub type LayerObserver<'a> = dyn FnMut(usize, &GseLayer, &crate::gse::layer::Cache, &[f64]) + 'a;
 
 impl Head {
     /// The head on hidden size `hidden` (`h = 2·hidden`), `outputs` actions, seeded.
@@ -1063,7 +1066,7 @@ struct BlockCache {
     inv_rms: Vec<f64>,
     gate: Vec<f64>,
     up: Vec<f64>,
-    caches: [crate::layer::Cache; 3],
+    caches: [crate::gse::layer::Cache; 3],
 }
 
 /// A forward pass: predictions and what the backward pass needs.
@@ -2182,7 +2185,7 @@ pub fn log_csv(runs: &[VariantRun]) -> String {
 
 /// `curves.svg`: training L1 (mean over each evaluation interval) and held-out L1.
 pub fn plot_svg(runs: &[VariantRun], data: &Dataset) -> String {
-    use crate::plot::{render, Panel, Series};
+    use crate::lab::plot::{render, Panel, Series};
     let train = runs
         .iter()
         .map(|r| {
@@ -2312,9 +2315,9 @@ pub fn write_dataset(
     }
     let tensors: Vec<_> = tensors
         .into_iter()
-        .map(|(name, dtype, shape, bytes)| (crate::plan::TensorMeta { name, dtype, shape }, bytes))
+        .map(|(name, dtype, shape, bytes)| (crate::io::TensorMeta { name, dtype, shape }, bytes))
         .collect();
-    crate::writer::write_safetensors(
+    crate::io::writer::write_safetensors(
         &dir.join("dataset.safetensors"),
         Some(
             [("format".to_string(), "gse-dataset".to_string())]
@@ -2360,7 +2363,7 @@ pub fn write_dataset(
             "teacher.{P}.v": "[C, n, q] F32",
         },
     });
-    crate::writer::write_json(&dir.join("dataset.json"), &def)
+    crate::io::writer::write_json(&dir.join("dataset.json"), &def)
 }
 
 /// Writes a trained variant of the gse layout as an adapter directory `dir`
@@ -2378,7 +2381,7 @@ pub fn write_adapter(
     ck: &Checkpoint,
     base_model: &str,
 ) -> Result<()> {
-    use crate::adapter::{AdapterConfig, Convention, Init, SpecializedScaling, SvdSettings};
+    use crate::gse::adapter::{AdapterConfig, Convention, Init, SpecializedScaling, SvdSettings};
     use safetensors::Dtype;
     let sh = &cfg.shape;
     let (g, e) = (sh.generalized, sh.specialized());
@@ -2397,7 +2400,7 @@ pub fn write_adapter(
             )));
         }
     }
-    std::fs::create_dir_all(dir.join(crate::adapter::BASE_DIR))
+    std::fs::create_dir_all(dir.join(crate::gse::adapter::BASE_DIR))
         .map_err(|err| Error::io("create directory", dir, err))?;
     let (init, scaling) = match run.plans.first().map(|p| p.init) {
         Some(InitRule::NoSvd { .. }) => (Init::NoSvd, SpecializedScaling::Constant),
@@ -2408,8 +2411,8 @@ pub fn write_adapter(
         _ => (Init::Svd, SpecializedScaling::TraceInverse),
     };
     let config = AdapterConfig {
-        format: crate::adapter::FORMAT.into(),
-        format_version: crate::adapter::FORMAT_VERSION,
+        format: crate::gse::adapter::FORMAT.into(),
+        format_version: crate::gse::adapter::FORMAT_VERSION,
         gse_version: env!("CARGO_PKG_VERSION").into(),
         convention: Convention::Paper,
         init,
@@ -2425,7 +2428,7 @@ pub fn write_adapter(
         specialized_scaling: scaling,
         router_std: sh.router_std,
         router_init: "normal(0, router_std)".into(),
-        adapter_dtype: crate::dtype::FloatDtype::F32,
+        adapter_dtype: crate::io::dtype::FloatDtype::F32,
         base_dtype: "f32".into(),
         svd: SvdSettings {
             method: "truncated".into(),
@@ -2444,7 +2447,7 @@ pub fn write_adapter(
     let mut base: std::collections::HashMap<String, Vec<u8>> = std::collections::HashMap::new();
     let f32s = |v: &mut dyn Iterator<Item = f64>| -> Vec<f32> { v.map(|x| x as f32).collect() };
     for (l, sigma) in run.model.layers().zip(&run.sigma) {
-        let factors = crate::adapter::TargetFactors {
+        let factors = crate::gse::adapter::TargetFactors {
             module: l.module.clone(),
             m: l.m,
             n: l.n,
@@ -2462,14 +2465,14 @@ pub fn write_adapter(
             f32_bytes(l.base.iter().copied()),
         );
     }
-    crate::writer::write_safetensors(
-        &dir.join(crate::adapter::MODEL_FILE),
-        Some(crate::adapter::file_metadata()),
+    crate::io::writer::write_safetensors(
+        &dir.join(crate::gse::adapter::MODEL_FILE),
+        Some(crate::gse::adapter::file_metadata()),
         &tensors,
     )?;
-    crate::writer::write_mirror(
+    crate::io::writer::write_mirror(
         ck,
-        &dir.join(crate::adapter::BASE_DIR),
+        &dir.join(crate::gse::adapter::BASE_DIR),
         |t| {
             if base.contains_key(&t.name) {
                 Dtype::F32
@@ -2484,8 +2487,8 @@ pub fn write_adapter(
             })
         },
     )?;
-    crate::writer::write_json(
-        &dir.join(crate::adapter::CONFIG_FILE),
+    crate::io::writer::write_json(
+        &dir.join(crate::gse::adapter::CONFIG_FILE),
         &serde_json::to_value(&config).unwrap_or_default(),
     )?;
     let stats: serde_json::Map<String, Value> = run
@@ -2495,7 +2498,7 @@ pub fn write_adapter(
         .filter(|r| !r.w_mean.is_empty())
         .map(|r| (r.module.clone(), json!(r.w_mean)))
         .collect();
-    crate::writer::write_json(
+    crate::io::writer::write_json(
         &dir.join(crate::verify::ROUTING_STATS_FILE),
         &Value::Object(stats),
     )
@@ -2511,7 +2514,7 @@ mod tests {
             module: module.into(),
             m,
             n,
-            w0: crate::synth::spectral_matrix(m, n, &mut r),
+            w0: crate::model::synth::spectral_matrix(m, n, &mut r),
         }
     }
 
@@ -2616,8 +2619,10 @@ mod tests {
     /// same factors and W̃0 up to init's f32 rounding.
     #[test]
     fn init_layer_matches_init_target() {
-        use crate::adapter::{AdapterConfig, Convention, Init, SpecializedScaling, SvdSettings};
-        use crate::init::{init_target, svd_options, InitSettings};
+        use crate::gse::adapter::{
+            AdapterConfig, Convention, Init, SpecializedScaling, SvdSettings,
+        };
+        use crate::gse::init::{init_target, svd_options, InitSettings};
         for (init, rule) in [
             (
                 Init::Svd,
@@ -2653,7 +2658,7 @@ mod tests {
                 specialized_scaling: SpecializedScaling::TraceInverse,
                 router_std: 0.02,
                 router_init: "normal(0, router_std)".into(),
-                adapter_dtype: crate::dtype::FloatDtype::F32,
+                adapter_dtype: crate::io::dtype::FloatDtype::F32,
                 base_dtype: "f32".into(),
                 svd: SvdSettings {
                     method: "truncated".into(),
@@ -2671,13 +2676,13 @@ mod tests {
             let set = InitSettings {
                 config: cfg,
                 svd: svd_options(SvdMethod::Truncated, 1e-5),
-                base_dtype: Some(crate::dtype::FloatDtype::F32),
+                base_dtype: Some(crate::io::dtype::FloatDtype::F32),
             };
-            let target = crate::plan::Target {
+            let target = crate::model::plan::Target {
                 name: "m.mlp.up_proj.weight".into(),
                 module: "m.mlp.up_proj".into(),
                 shape: [40, 24],
-                dtype: crate::dtype::FloatDtype::F32,
+                dtype: crate::io::dtype::FloatDtype::F32,
                 kind: "k".into(),
                 pattern: "p".into(),
             };
@@ -2695,7 +2700,7 @@ mod tests {
                     .iter()
                     .find(|(m, _)| m.name.ends_with(name))
                     .unwrap();
-                crate::dtype::FloatDtype::F32
+                crate::io::dtype::FloatDtype::F32
                     .decode(bytes)
                     .iter()
                     .map(|&x| x as f64)
@@ -2744,7 +2749,7 @@ mod tests {
                 .collect();
             close(&scales, &dec("gse.scaling"), "scales");
             let base: Vec<f64> = match &out.base {
-                Some(b) => crate::dtype::FloatDtype::F32
+                Some(b) => crate::io::dtype::FloatDtype::F32
                     .decode(b)
                     .iter()
                     .map(|&x| x as f64)

@@ -24,12 +24,12 @@ use std::time::Instant;
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use serde::Serialize;
 
-use crate::adapter::{AdapterConfig, Convention, Init, SpecializedScaling};
-use crate::dtype::FloatDtype;
 use crate::error::{Error, Result};
-use crate::plan::Target;
-use crate::rng::Rng;
+use crate::gse::adapter::{AdapterConfig, Convention, Init, SpecializedScaling};
+use crate::io::dtype::FloatDtype;
+use crate::model::plan::Target;
 use crate::svd::{SvdMethod, SvdOptions};
+use crate::util::rng::Rng;
 
 /// Time spent per stage on one target (seconds of one worker).
 #[derive(Clone, Copy, Debug, Default, Serialize)]
@@ -58,7 +58,7 @@ pub struct TargetReport {
 
 /// The result of one target: its adapter tensors, W̃0 bytes, and report.
 pub struct TargetOutcome {
-    pub adapter: Vec<(crate::plan::TensorMeta, Vec<u8>)>,
+    pub adapter: Vec<(crate::io::TensorMeta, Vec<u8>)>,
     /// W̃0 in the base dtype; `None` when skipped (W0 is then kept as it is).
     pub base: Option<Vec<u8>>,
     pub report: TargetReport,
@@ -302,7 +302,7 @@ pub fn init_target(
     report.seconds = timing;
 
     // 4. Adapter tensors, in the key order of the format (values already rounded).
-    let factors = crate::adapter::TargetFactors {
+    let factors = crate::gse::adapter::TargetFactors {
         module: t.module.clone(),
         m,
         n,
@@ -422,16 +422,16 @@ pub struct StageSeconds {
 /// `dir/adapter_config.json` and `dir/init_report.json`. `dir` is a staging
 /// directory; the caller commits it.
 pub fn run(
-    ck: &crate::checkpoint::Checkpoint,
-    plan: &crate::plan::Plan,
+    ck: &crate::io::checkpoint::Checkpoint,
+    plan: &crate::model::plan::Plan,
     set: &mut InitSettings,
     dir: &std::path::Path,
     threads: usize,
-    rep: &crate::progress::Reporter,
+    rep: &crate::util::progress::Reporter,
 ) -> Result<RunSummary> {
-    use crate::writer::{DeferredSafetensorsWriter, MirrorWriter};
+    use crate::io::writer::{DeferredSafetensorsWriter, MirrorWriter};
     let start = Instant::now();
-    let base_dir = dir.join(crate::adapter::BASE_DIR);
+    let base_dir = dir.join(crate::gse::adapter::BASE_DIR);
     std::fs::create_dir(&base_dir).map_err(|e| Error::io("create directory", &base_dir, e))?;
     let target_of: std::collections::HashMap<&str, &Target> =
         plan.targets.iter().map(|t| (t.name.as_str(), t)).collect();
@@ -442,7 +442,8 @@ pub fn run(
             _ => t.dtype,
         }
     });
-    let mut adapter = DeferredSafetensorsWriter::create(&dir.join(crate::adapter::MODEL_FILE))?;
+    let mut adapter =
+        DeferredSafetensorsWriter::create(&dir.join(crate::gse::adapter::MODEL_FILE))?;
     let total_bytes = ck.total_bytes();
     let bar = rep.bytes_bar(total_bytes, "init");
     let mut reports: Vec<TargetReport> = Vec::new();
@@ -454,7 +455,7 @@ pub fn run(
         .collect();
     let settings: &InitSettings = set;
     let mut write_s = 0f64;
-    crate::pipeline::ordered_map(
+    crate::util::pipeline::ordered_map(
         &items,
         threads,
         2 * threads,
@@ -513,7 +514,7 @@ pub fn run(
     )?;
     let tw = Instant::now();
     let base_bytes = mirror.finish()?;
-    let adapter_bytes = adapter.finish(Some(crate::adapter::file_metadata()))?;
+    let adapter_bytes = adapter.finish(Some(crate::gse::adapter::file_metadata()))?;
     write_s += tw.elapsed().as_secs_f64();
     bar.finish_and_clear();
 
@@ -549,12 +550,12 @@ pub fn run(
     summary.bytes_written = base_bytes + adapter_bytes;
     summary.wall_seconds = start.elapsed().as_secs_f64();
 
-    crate::writer::write_json(
-        &dir.join(crate::adapter::CONFIG_FILE),
+    crate::io::writer::write_json(
+        &dir.join(crate::gse::adapter::CONFIG_FILE),
         &serde_json::to_value(&set.config).unwrap_or_default(),
     )?;
-    crate::writer::write_json(
-        &dir.join(crate::adapter::REPORT_FILE),
+    crate::io::writer::write_json(
+        &dir.join(crate::gse::adapter::REPORT_FILE),
         &serde_json::json!({ "schema": 1, "summary": summary, "targets": reports }),
     )?;
     Ok(summary)

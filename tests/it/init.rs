@@ -12,12 +12,10 @@
 //! (square, tall, wide, `min(m, n) = rank`, and a 128×128 one that takes the
 //! truncated Krylov engine); one run covers all 356 targets of the tiny model.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::*;
+use crate::common::*;
 use serde_json::{json, Value};
 
 /// Six targets of the tiny Qwen3-VL-4B: q_proj [64, 64], k_proj [16, 64] (min = rank

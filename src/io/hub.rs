@@ -52,8 +52,8 @@ pub fn resolve(id: &str, revision: &str) -> Result<PathBuf> {
     // or one of the weight files.
     for probe in [
         "config.json",
-        crate::checkpoint::INDEX_FILE,
-        crate::checkpoint::SINGLE_FILE,
+        crate::io::checkpoint::INDEX_FILE,
+        crate::io::checkpoint::SINGLE_FILE,
     ] {
         if let Some(p) = cache.get(probe) {
             if let Some(dir) = p.parent() {

@@ -126,12 +126,12 @@ pub enum FloatDtypeArg {
     F32,
 }
 
-impl From<FloatDtypeArg> for crate::dtype::FloatDtype {
+impl From<FloatDtypeArg> for crate::io::dtype::FloatDtype {
     fn from(d: FloatDtypeArg) -> Self {
         match d {
-            FloatDtypeArg::Bf16 => crate::dtype::FloatDtype::Bf16,
-            FloatDtypeArg::F16 => crate::dtype::FloatDtype::F16,
-            FloatDtypeArg::F32 => crate::dtype::FloatDtype::F32,
+            FloatDtypeArg::Bf16 => crate::io::dtype::FloatDtype::Bf16,
+            FloatDtypeArg::F16 => crate::io::dtype::FloatDtype::F16,
+            FloatDtypeArg::F32 => crate::io::dtype::FloatDtype::F32,
         }
     }
 }

@@ -20,9 +20,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::Checkpoint;
-use crate::dtype::FloatDtype;
 use crate::error::{Error, IoContext, Result};
+use crate::io::checkpoint::Checkpoint;
+use crate::io::dtype::FloatDtype;
 
 pub const FORMAT: &str = "gse";
 pub const FORMAT_VERSION: u32 = 1;
@@ -174,7 +174,7 @@ impl TargetFactors {
     /// The target's seven tensors in the format's key order, encoded for
     /// `adapter_model.safetensors`: factors and router in the adapter dtype (rounded
     /// once), scaling and singular values in F32.
-    pub fn encode(&self, cfg: &AdapterConfig) -> Vec<(crate::plan::TensorMeta, Vec<u8>)> {
+    pub fn encode(&self, cfg: &AdapterConfig) -> Vec<(crate::io::TensorMeta, Vec<u8>)> {
         let values = [
             &self.gen_a,
             &self.gen_b,
@@ -195,7 +195,7 @@ impl TargetFactors {
                 } else {
                     FloatDtype::F32
                 };
-                let meta = crate::plan::TensorMeta {
+                let meta = crate::io::TensorMeta {
                     name: key.to_string(),
                     dtype: dt.to_safetensors(),
                     shape,

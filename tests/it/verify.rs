@@ -7,13 +7,11 @@
 //! Corruptions rewrite file bytes located from the safetensors header (parsed here,
 //! independently of gse). The reference is tests/reference/verify_reference.py.
 
-mod common;
-
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use common::*;
+use crate::common::*;
 use serde_json::Value;
 
 const Q: &str = "model.language_model.layers.0.self_attn.q_proj";

@@ -7,17 +7,17 @@
 //! raw bytes and the header, bad files are built byte by byte (tests/common), and the
 //! tensor list of the real Qwen3-VL-4B checkpoint is fixtures/configs/…/tensors.tsv.
 
-mod common;
-
+use crate::common;
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
-use common::*;
-use gse::checkpoint::{Checkpoint, Source};
-use gse::plan::{Plan, TargetRule, TensorMeta};
-use gse::qwen3vl::Dims;
-use gse::writer::{write_mirror, SafetensorsWriter, Staging};
+use crate::common::*;
+use gse::io::checkpoint::{Checkpoint, Source};
+use gse::io::writer::{write_mirror, SafetensorsWriter, Staging};
+use gse::io::TensorMeta;
+use gse::model::plan::{Plan, TargetRule};
+use gse::model::qwen3_vl::Dims;
 use proptest::prelude::*;
 use safetensors::{Dtype, SafeTensors};
 use serde_json::{json, Value};
@@ -32,22 +32,6 @@ fn s(p: &Path) -> &str {
 
 // ---------------------------------------------------------------------------------
 // The independent reference lists.
-
-/// Rows of tensors.tsv (name, shape, kind): the real Qwen3-VL-4B-Instruct checkpoint.
-fn tsv_rows() -> Vec<(String, Vec<usize>, String)> {
-    let text = std::fs::read_to_string(manifest(
-        "fixtures/configs/Qwen3-VL-4B-Instruct/tensors.tsv",
-    ))
-    .unwrap();
-    text.lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split('\t').collect();
-            let shape = f[1].split('x').map(|d| d.parse().unwrap()).collect();
-            (f[0].to_string(), shape, f[3].to_string())
-        })
-        .collect()
-}
 
 /// (kind, name prefix, name suffix, count, real shape, tiny shape).
 type Kind = (
@@ -179,7 +163,7 @@ fn reads_single_and_sharded_checkpoints_in_every_float_dtype() {
             for ((t, row), want) in ck.tensors.iter().zip(&np.rows).zip(&tsv) {
                 assert_eq!(t.name, want.0, "{ctx}");
                 assert_eq!(row["name"], t.name.as_str(), "{ctx}");
-                assert_eq!(row["dtype"], gse::dtype::dtype_name(t.dtype), "{ctx}");
+                assert_eq!(row["dtype"], gse::io::dtype::dtype_name(t.dtype), "{ctx}");
                 assert_eq!(row["dtype"], dtype, "{ctx}");
                 assert_eq!(row["shape"], json!(t.shape), "{ctx}");
                 assert_eq!(row["file"], ck.shards[t.shard].file_name.as_str(), "{ctx}");
@@ -653,7 +637,7 @@ fn non_float_tensors_are_refused_for_computation_and_carried_through() {
     for (a, want) in back.tensors.iter().zip(&tensors) {
         assert_eq!(a.name, want.name);
         assert_eq!(
-            gse::dtype::dtype_name(a.dtype),
+            gse::io::dtype::dtype_name(a.dtype),
             want.dtype.to_ascii_lowercase()
         );
         assert_eq!(
@@ -986,7 +970,7 @@ fn write_mirror_round_trips_a_sharded_checkpoint() {
 
     let mirror = |out: &Path, upcast: bool| -> u64 {
         let staging = Staging::new(out, &[&input], false).unwrap();
-        let to_f32 = |t: &gse::checkpoint::TensorInfo| upcast && t.float_dtype().is_some();
+        let to_f32 = |t: &gse::io::checkpoint::TensorInfo| upcast && t.float_dtype().is_some();
         let total = write_mirror(
             &ck,
             staging.path(),
@@ -1342,7 +1326,7 @@ fn full_size_qwen3_vl_4b_plan_has_356_targets() {
         false,
     );
     for t in &plan.targets {
-        assert_eq!(t.dtype, gse::dtype::FloatDtype::Bf16);
+        assert_eq!(t.dtype, gse::io::dtype::FloatDtype::Bf16);
         assert_eq!(format!("{}.weight", t.module), t.name);
         assert_eq!(
             t.pattern,
@@ -1664,4 +1648,20 @@ fn cli_snapshots() {
     );
     // `gse --help` lists every verb: refresh it when a verb is added.
     snapshot("gse-help.txt", &gse(t, &["--help"]).ok());
+}
+
+/// The 4B layout derived from the config must equal the checked list of the real
+/// checkpoint's tensors, and its published parameter total (configs/README.md).
+#[test]
+fn layout_4b_matches_tensors_tsv() {
+    let cfg: Value =
+        serde_json::from_str(gse::model::qwen3_vl::builtin_config("qwen3-vl-4b").unwrap()).unwrap();
+    let layout = Dims::from_config(&cfg).unwrap().layout(Dtype::BF16);
+    let got: Vec<(String, Vec<usize>)> = layout
+        .iter()
+        .map(|t| (t.name.clone(), t.shape.clone()))
+        .collect();
+    let want: Vec<(String, Vec<usize>)> = tsv_rows().into_iter().map(|r| (r.0, r.1)).collect();
+    assert_eq!(got, want);
+    assert_eq!(layout.iter().map(|t| t.numel()).sum::<u64>(), 4_437_815_808);
 }

@@ -18,9 +18,9 @@ use std::path::{Path, PathBuf};
 use memmap2::Mmap;
 use safetensors::{Dtype, SafeTensors};
 
-use crate::dtype::FloatDtype;
 use crate::error::{Error, IoContext, Result};
-use crate::hub;
+use crate::io::dtype::FloatDtype;
+use crate::io::hub;
 
 pub const INDEX_FILE: &str = "model.safetensors.index.json";
 pub const SINGLE_FILE: &str = "model.safetensors";
@@ -376,7 +376,7 @@ impl Checkpoint {
         t.float_dtype().ok_or_else(|| Error::UnsupportedDtype {
             tensor: t.name.clone(),
             path: self.shard_path(t).to_path_buf(),
-            dtype: crate::dtype::dtype_name(t.dtype),
+            dtype: crate::io::dtype::dtype_name(t.dtype),
             expected: "bf16, f16 or f32",
         })
     }
@@ -402,10 +402,10 @@ impl Checkpoint {
     }
 
     /// Name, dtype and shape of every tensor in storage order: what plans are made from.
-    pub fn metas(&self) -> Vec<crate::plan::TensorMeta> {
+    pub fn metas(&self) -> Vec<crate::io::TensorMeta> {
         self.tensors
             .iter()
-            .map(|t| crate::plan::TensorMeta {
+            .map(|t| crate::io::TensorMeta {
                 name: t.name.clone(),
                 dtype: t.dtype,
                 shape: t.shape.clone(),

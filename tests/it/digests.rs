@@ -1,0 +1,276 @@
+//! Output pins: every file that `synth`, `init`, `merge` (dense and LoRA), `forward`
+//! and `train` write on tiny inputs, by SHA-256. These digests were taken from the
+//! gse that existed before the layering refactor (issue 9), which had to leave every
+//! output byte-identical; a change that moves one of them on purpose updates the
+//! table and says why in CHANGELOG.md. `init_report.json` is left out (it holds
+//! timings); JSON files that record their own directory are hashed with that
+//! directory replaced by `<tmp>`.
+//!
+//! Digests are of one CPU type: faer picks SIMD kernels at run time, so the SVD's
+//! last bits may differ on another (docs/ARCHITECTURE.md, "What is reproducible").
+
+use std::path::Path;
+use std::process::Command;
+
+use crate::common::{f32_bytes, gse, raw, st_file, tmp, write};
+
+fn sha256(bytes: &[u8]) -> String {
+    let mut child = Command::new("sha256sum")
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("sha256sum (coreutils) runs");
+    use std::io::Write;
+    child.stdin.take().unwrap().write_all(bytes).unwrap();
+    let out = child.wait_with_output().unwrap();
+    String::from_utf8(out.stdout).unwrap()[..16].to_string()
+}
+
+fn files(root: &Path, dir: &Path, out: &mut Vec<(String, Vec<u8>)>) {
+    let mut entries: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    entries.sort();
+    for p in entries {
+        if p.is_dir() {
+            files(root, &p, out);
+        } else {
+            let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
+            out.push((rel, std::fs::read(&p).unwrap()));
+        }
+    }
+}
+
+#[test]
+fn outputs_are_pinned() {
+    let dir = tmp();
+    let d = dir.path();
+    let run = |args: &[&str]| {
+        let mut a = vec!["--no-progress", "-q"];
+        a.extend_from_slice(args);
+        gse(d, &a).ok();
+    };
+    run(&["synth", "--model", "qwen3-vl-4b", "--out", "m4"]);
+    run(&[
+        "synth",
+        "--model",
+        "qwen3-vl-4b",
+        "--dtype",
+        "f32",
+        "--shards",
+        "2",
+        "--out",
+        "m4f",
+    ]);
+    run(&["synth", "--model", "qwen3-vl-30b-a3b", "--out", "moe"]);
+    run(&["init", "m4", "--out", "a"]);
+    run(&[
+        "init",
+        "m4f",
+        "--out",
+        "af",
+        "--convention",
+        "reference",
+        "--adapter-dtype",
+        "bf16",
+    ]);
+    run(&[
+        "init",
+        "m4",
+        "--out",
+        "ab",
+        "--base-dtype",
+        "f32",
+        "--ablation",
+        "no-svd",
+    ]);
+    run(&[
+        "init",
+        "moe",
+        "--out",
+        "amoe",
+        "--specialized-scaling",
+        "constant",
+    ]);
+    run(&["merge", "a", "--out", "ma"]);
+    run(&["merge", "af", "--out", "maf", "--dtype", "f32"]);
+    run(&["merge", "a", "--to-lora", "8", "--out", "la"]);
+    run(&[
+        "merge",
+        "amoe",
+        "--out",
+        "mmoe",
+        "--routing",
+        "generalized-only",
+    ]);
+    // 5 tokens of a q_proj input (n = 64): a fixed, hand-written sequence.
+    let x: Vec<f32> = (0..5 * 64)
+        .map(|i| ((i * 37 % 101) as f32 - 50.0) / 25.0)
+        .collect();
+    write(
+        &d.join("x.safetensors"),
+        st_file(&[raw("x", "F32", &[5, 64], f32_bytes(&x))], None),
+    );
+    let q = "model.language_model.layers.0.self_attn.q_proj";
+    run(&[
+        "forward",
+        "a",
+        "--module",
+        q,
+        "--input",
+        "x.safetensors",
+        "--out",
+        "y.safetensors",
+    ]);
+    let small = [
+        "--train-samples",
+        "512",
+        "--heldout-samples",
+        "64",
+        "--batch-size",
+        "16",
+    ];
+    let mut probe = vec![
+        "--threads",
+        "2",
+        "train",
+        "--out",
+        "t",
+        "--steps",
+        "6",
+        "--eval-every",
+        "3",
+    ];
+    probe.extend_from_slice(&small);
+    probe.extend_from_slice(&["--probe-gradients", "--probe-batches", "2"]);
+    run(&probe);
+    let mut train = vec![
+        "--threads",
+        "2",
+        "train",
+        "--out",
+        "t2",
+        "--steps",
+        "8",
+        "--eval-every",
+        "4",
+    ];
+    train.extend_from_slice(&small);
+    run(&train);
+
+    let mut all = Vec::new();
+    files(d, d, &mut all);
+    let prefix = d.to_string_lossy().into_owned();
+    let got: Vec<String> = all
+        .iter()
+        .filter(|(rel, _)| !rel.ends_with("init_report.json") && rel != "x.safetensors")
+        .map(|(rel, bytes)| {
+            let bytes = if rel.ends_with(".json") {
+                String::from_utf8(bytes.clone())
+                    .unwrap()
+                    .replace(&prefix, "<tmp>")
+                    .into_bytes()
+            } else {
+                bytes.clone()
+            };
+            format!("{} {rel}", sha256(&bytes))
+        })
+        .collect();
+    let want: Vec<&str> = PINNED
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
+    if got != want {
+        panic!("output digests changed; now:\n{}", got.join("\n"));
+    }
+}
+
+const PINNED: &str = "
+38c6b5f68d3a2983 a/adapter_config.json
+d1a4c9685c2bdb86 a/adapter_model.safetensors
+247eae1143e93126 a/base/config.json
+99f67b543c7d1c18 a/base/generation_config.json
+3e6ec6ae946c7331 a/base/model.safetensors
+557689e9f4208aeb ab/adapter_config.json
+313004412e6f5839 ab/adapter_model.safetensors
+247eae1143e93126 ab/base/config.json
+99f67b543c7d1c18 ab/base/generation_config.json
+86468ede5a811310 ab/base/model.safetensors
+86392f04ddcb5acc af/adapter_config.json
+56301133c88325ed af/adapter_model.safetensors
+e9b190341b13176d af/base/config.json
+99f67b543c7d1c18 af/base/generation_config.json
+2f228f9a1665d563 af/base/model-00001-of-00002.safetensors
+e3f374b8445de460 af/base/model-00002-of-00002.safetensors
+3d6da6d1764920bd af/base/model.safetensors.index.json
+48fa91c12f98bfe2 amoe/adapter_config.json
+370c2bdfc8659956 amoe/adapter_model.safetensors
+505fc36f6575231a amoe/base/config.json
+99f67b543c7d1c18 amoe/base/generation_config.json
+0e1aa6a2030d38c3 amoe/base/model.safetensors
+3ac5baa845dd3b57 la/adapter_config.json
+874b3644837b1d73 la/adapter_model.safetensors
+247eae1143e93126 m4/config.json
+99f67b543c7d1c18 m4/generation_config.json
+ca44ec32183abd80 m4/model.safetensors
+e9b190341b13176d m4f/config.json
+99f67b543c7d1c18 m4f/generation_config.json
+6d17b583911e2408 m4f/model-00001-of-00002.safetensors
+daaedfd439e69c68 m4f/model-00002-of-00002.safetensors
+3d6da6d1764920bd m4f/model.safetensors.index.json
+247eae1143e93126 ma/config.json
+99f67b543c7d1c18 ma/generation_config.json
+4df5d00f30353978 ma/model.safetensors
+e9b190341b13176d maf/config.json
+99f67b543c7d1c18 maf/generation_config.json
+60269b595d9e1017 maf/model-00001-of-00002.safetensors
+a0c26f9d7f143223 maf/model-00002-of-00002.safetensors
+3d6da6d1764920bd maf/model.safetensors.index.json
+505fc36f6575231a mmoe/config.json
+99f67b543c7d1c18 mmoe/generation_config.json
+bed3e4972f356171 mmoe/model.safetensors
+505fc36f6575231a moe/config.json
+99f67b543c7d1c18 moe/generation_config.json
+cc47eda4d8ff6b54 moe/model.safetensors
+d081d39dc76632e3 t/dataset.json
+1371a57dbb2a9e88 t/dataset.safetensors
+e2445c6501e6f29a t/gradient_probe.json
+e9b190341b13176d t/model/config.json
+99f67b543c7d1c18 t/model/generation_config.json
+1366ce908f1ee4e2 t/model/model.safetensors
+ab16f6ac8340221c t2/adapters/alpha-0/adapter_config.json
+648e4539271009d2 t2/adapters/alpha-0/adapter_model.safetensors
+e9b190341b13176d t2/adapters/alpha-0/base/config.json
+99f67b543c7d1c18 t2/adapters/alpha-0/base/generation_config.json
+7ea65c4017eb07f6 t2/adapters/alpha-0/base/model.safetensors
+565e24e5ee36d79b t2/adapters/alpha-0/routing_stats.json
+000984d6e8c2405d t2/adapters/constant-scaling/adapter_config.json
+4690ae2e7065fd58 t2/adapters/constant-scaling/adapter_model.safetensors
+e9b190341b13176d t2/adapters/constant-scaling/base/config.json
+99f67b543c7d1c18 t2/adapters/constant-scaling/base/generation_config.json
+7ea65c4017eb07f6 t2/adapters/constant-scaling/base/model.safetensors
+0a1d4400d3998b38 t2/adapters/constant-scaling/routing_stats.json
+ab16f6ac8340221c t2/adapters/gse/adapter_config.json
+385458cc3c78b39d t2/adapters/gse/adapter_model.safetensors
+e9b190341b13176d t2/adapters/gse/base/config.json
+99f67b543c7d1c18 t2/adapters/gse/base/generation_config.json
+7ea65c4017eb07f6 t2/adapters/gse/base/model.safetensors
+87be665f94ba54f6 t2/adapters/gse/routing_stats.json
+5ceaf500c5252d8c t2/adapters/no-svd/adapter_config.json
+0331d2e6c3b116cd t2/adapters/no-svd/adapter_model.safetensors
+e9b190341b13176d t2/adapters/no-svd/base/config.json
+99f67b543c7d1c18 t2/adapters/no-svd/base/generation_config.json
+1366ce908f1ee4e2 t2/adapters/no-svd/base/model.safetensors
+e8c6d5ec1fbcf54c t2/adapters/no-svd/routing_stats.json
+5b717a68cc825e38 t2/curves.svg
+a46e525e62645808 t2/dataset.json
+5faf8e6fd688275b t2/dataset.safetensors
+e9b190341b13176d t2/model/config.json
+99f67b543c7d1c18 t2/model/generation_config.json
+1366ce908f1ee4e2 t2/model/model.safetensors
+11552addb8bdf671 t2/train_log.csv
+80b95ada035d99a4 t2/train_log.json
+309c9e8c5461d3a1 y.safetensors
+";
