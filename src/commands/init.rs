@@ -8,19 +8,14 @@ use crate::cli::{
     AblationArg, AdapterDtypeArg, BaseDtypeArg, ConventionArg, InitArgs, ScalingArg, SvdArg,
 };
 use crate::error::Error;
-use crate::gse::adapter::{AdapterConfig, Convention, Init, SpecializedScaling, SvdSettings};
-use crate::gse::budget::ExpertLayout;
-use crate::gse::init::{svd_options, InitSettings};
+use crate::gse::adapter::{AdapterSpec, Convention, Init, SpecializedScaling};
+use crate::gse::init::InitSettings;
+use crate::gse::layout::ExpertLayout;
 use crate::io::checkpoint::Checkpoint;
 use crate::io::dtype::FloatDtype;
 use crate::io::writer::Staging;
 use crate::model::plan::{Plan, TargetRule};
-use crate::svd::SvdMethod;
-
-/// The public PyTorch code's constants (gse-math.md, convention `reference`).
-const REFERENCE_RHO: f64 = 10.0;
-const REFERENCE_ETA: f64 = 1.0;
-const REFERENCE_INIT_COF: f64 = 1.0;
+use crate::svd::{SvdMethod, SvdOptions};
 
 pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
     let ck = Checkpoint::open(&args.model.model, args.model.revision.as_deref())?;
@@ -91,63 +86,32 @@ pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
         SvdArg::Truncated => SvdMethod::Truncated,
         SvdArg::Exact => SvdMethod::Exact,
     };
-    let svd = svd_options(method, args.svd_tol);
-    let reference = convention == Convention::Reference;
-    let config = AdapterConfig {
-        format: crate::gse::adapter::FORMAT.into(),
-        format_version: crate::gse::adapter::FORMAT_VERSION,
-        gse_version: env!("CARGO_PKG_VERSION").into(),
+    let spec = AdapterSpec {
         convention,
         init: if args.ablation == Some(AblationArg::NoSvd) {
             Init::NoSvd
         } else {
             Init::Svd
         },
-        rank: layout.rank,
-        num_experts: layout.num_experts,
-        num_generalized_experts: layout.num_generalized,
-        num_specialized_experts: layout.num_specialized,
-        generalized_rank: layout.generalized_rank,
-        specialized_rank: layout.specialized_rank,
-        top_k: layout.top_k,
+        layout,
         s_g: args.s_g,
         s_base: args.s_base,
         specialized_scaling,
         router_std,
-        router_init: if reference {
-            "uniform(-1/sqrt(n), 1/sqrt(n))".into()
-        } else {
-            "normal(0, router_std)".into()
-        },
         adapter_dtype: match args.adapter_dtype {
             AdapterDtypeArg::F32 => FloatDtype::F32,
             AdapterDtypeArg::Bf16 => FloatDtype::Bf16,
         },
-        base_dtype: match args.base_dtype {
-            BaseDtypeArg::Same => "same".into(),
-            BaseDtypeArg::F32 => "f32".into(),
-        },
-        svd: SvdSettings {
-            method: match method {
-                SvdMethod::Truncated => "truncated".into(),
-                SvdMethod::Exact => "exact".into(),
-            },
-            tol: svd.tol,
-            max_passes: svd.max_passes,
+        base_dtype: (args.base_dtype == BaseDtypeArg::F32).then_some(FloatDtype::F32),
+        svd: SvdOptions {
+            method,
+            tol: args.svd_tol,
+            ..SvdOptions::default()
         },
         seed: ctx.seed,
         base_model: args.model.model.clone(),
-        target_modules: Vec::new(),
-        rho: reference.then_some(REFERENCE_RHO),
-        eta: reference.then_some(REFERENCE_ETA),
-        init_cof: reference.then_some(REFERENCE_INIT_COF),
-        at_init: true,
     };
-    let mut settings = InitSettings {
-        config,
-        svd,
-        base_dtype: (args.base_dtype == BaseDtypeArg::F32).then_some(FloatDtype::F32),
-    };
+    let settings = InitSettings::new(&spec);
     let input_path = ck.display_path();
     let staging = Staging::new(&args.out, &[&input_path, &ck.dir], args.force)?;
     ctx.reporter.debug(&format!(
@@ -156,10 +120,10 @@ pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
         ctx.threads,
         staging.path().display()
     ));
-    let summary = crate::gse::init::run(
+    let (summary, config) = crate::gse::init::run(
         &ck,
         &plan,
-        &mut settings,
+        &settings,
         staging.path(),
         ctx.threads,
         &ctx.reporter,
@@ -169,7 +133,7 @@ pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
         print_json(&json!({
             "schema": 1,
             "out": out,
-            "convention": settings.config.convention,
+            "convention": config.convention,
             "summary": summary,
         }));
     } else {

@@ -1,14 +1,16 @@
 //! `gse merge`: resolve the routing and output dtype, then fold the experts into a
-//! mirror of `DIR/base` (`crate::export::merge_checkpoint`) or export the change as a
-//! PEFT LoRA adapter (`crate::export::export_lora`), staged and committed atomically.
+//! mirror of `DIR/base` (`crate::export::dense::merge_checkpoint`) or export the change as a
+//! PEFT LoRA adapter (`crate::export::peft_lora::export_lora`), staged and committed atomically.
 
 use serde_json::json;
 
 use super::{human_bytes, print_json, Context, Outcome};
 use crate::cli::{MergeArgs, MergeDtypeArg, RoutingArg};
 use crate::error::Error;
-use crate::export::{LoraSettings, MergeSettings, Routing, RoutingStats};
+use crate::export::dense::MergeSettings;
+use crate::export::peft_lora::LoraSettings;
 use crate::gse::adapter::{Adapter, Convention, BASE_DIR};
+use crate::gse::routing::{Routing, RoutingStats};
 use crate::io::checkpoint::Checkpoint;
 use crate::io::dtype::FloatDtype;
 use crate::io::writer::Staging;
@@ -97,7 +99,7 @@ pub fn run(ctx: &Context, args: MergeArgs) -> crate::Result<Outcome> {
             base_model_name: &spec,
             svd_tol: LORA_SVD_TOL,
         };
-        let summary = crate::export::export_lora(
+        let summary = crate::export::peft_lora::export_lora(
             &adapter,
             &base,
             &original,
@@ -148,7 +150,7 @@ pub fn run(ctx: &Context, args: MergeArgs) -> crate::Result<Outcome> {
     };
     let staging = Staging::new(&args.out, &[&args.dir, &base_dir], args.force)?;
     let set = MergeSettings { routing, dtype };
-    let summary = crate::export::merge_checkpoint(
+    let summary = crate::export::dense::merge_checkpoint(
         &adapter,
         &base,
         &set,

@@ -8,7 +8,7 @@ use serde_json::json;
 use super::{print_json, thousands, Context, Outcome};
 use crate::cli::TrainArgs;
 use crate::error::Error;
-use crate::gse::budget::ExpertLayout;
+use crate::gse::layout::ExpertLayout;
 use crate::io::checkpoint::Checkpoint;
 use crate::io::writer::{write_file, write_json, Staging};
 use crate::lab::optim::GroupSettings;

@@ -21,8 +21,10 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, IoContext, Result};
+use crate::gse::layout::ExpertLayout;
 use crate::io::checkpoint::Checkpoint;
 use crate::io::dtype::FloatDtype;
+use crate::svd::{SvdMethod, SvdOptions};
 
 pub const FORMAT: &str = "gse";
 pub const FORMAT_VERSION: u32 = 1;
@@ -30,6 +32,11 @@ pub const CONFIG_FILE: &str = "adapter_config.json";
 pub const MODEL_FILE: &str = "adapter_model.safetensors";
 pub const BASE_DIR: &str = "base";
 pub const REPORT_FILE: &str = "init_report.json";
+
+/// The public PyTorch code's constants (docs/gse-math.md, convention `reference`).
+pub const REFERENCE_RHO: f64 = 10.0;
+pub const REFERENCE_ETA: f64 = 1.0;
+pub const REFERENCE_INIT_COF: f64 = 1.0;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -105,6 +112,96 @@ fn yes() -> bool {
     true
 }
 
+/// What defines an adapter before its targets are known: the method's choices.
+/// [`AdapterConfig::new`] derives every other field from it, so `gse init` and the
+/// reference lab write configs by one rule.
+#[derive(Clone, Debug)]
+pub struct AdapterSpec {
+    pub convention: Convention,
+    pub init: Init,
+    pub layout: ExpertLayout,
+    pub s_g: f64,
+    pub s_base: f64,
+    pub specialized_scaling: SpecializedScaling,
+    pub router_std: f64,
+    pub adapter_dtype: FloatDtype,
+    /// `None`: each `W̃0` keeps its input dtype (`"same"`); else that dtype (`"f32"`).
+    pub base_dtype: Option<FloatDtype>,
+    pub svd: SvdOptions,
+    pub seed: u64,
+    pub base_model: String,
+}
+
+impl AdapterConfig {
+    /// The config of an adapter made by `spec` over `target_modules` (storage order).
+    pub fn new(spec: &AdapterSpec, target_modules: Vec<String>, at_init: bool) -> AdapterConfig {
+        let l = &spec.layout;
+        let reference = spec.convention == Convention::Reference;
+        AdapterConfig {
+            format: FORMAT.into(),
+            format_version: FORMAT_VERSION,
+            gse_version: env!("CARGO_PKG_VERSION").into(),
+            convention: spec.convention,
+            init: spec.init,
+            rank: l.rank,
+            num_experts: l.num_experts,
+            num_generalized_experts: l.num_generalized,
+            num_specialized_experts: l.num_specialized,
+            generalized_rank: l.generalized_rank,
+            specialized_rank: l.specialized_rank,
+            top_k: l.top_k,
+            s_g: spec.s_g,
+            s_base: spec.s_base,
+            specialized_scaling: spec.specialized_scaling,
+            router_std: spec.router_std,
+            router_init: if reference {
+                "uniform(-1/sqrt(n), 1/sqrt(n))".into()
+            } else {
+                "normal(0, router_std)".into()
+            },
+            adapter_dtype: spec.adapter_dtype,
+            base_dtype: match spec.base_dtype {
+                None => "same".into(),
+                Some(dt) => dt.to_string(),
+            },
+            svd: SvdSettings {
+                method: match spec.svd.method {
+                    SvdMethod::Truncated => "truncated".into(),
+                    SvdMethod::Exact => "exact".into(),
+                },
+                tol: spec.svd.tol,
+                max_passes: spec.svd.max_passes,
+            },
+            seed: spec.seed,
+            base_model: spec.base_model.clone(),
+            target_modules,
+            rho: reference.then_some(REFERENCE_RHO),
+            eta: reference.then_some(REFERENCE_ETA),
+            init_cof: reference.then_some(REFERENCE_INIT_COF),
+            at_init,
+        }
+    }
+
+    /// The expert layout the config's fields describe (not validated: see
+    /// [`ExpertLayout::new`] for the rules a usable layout follows).
+    pub fn layout(&self) -> ExpertLayout {
+        ExpertLayout {
+            rank: self.rank,
+            num_experts: self.num_experts,
+            num_generalized: self.num_generalized_experts,
+            num_specialized: self.num_specialized_experts,
+            generalized_rank: self.generalized_rank,
+            specialized_rank: self.specialized_rank,
+            top_k: self.top_k,
+        }
+    }
+
+    /// ρ of the reference convention, 1 for the paper's.
+    pub fn rho(&self) -> f64 {
+        self.rho.unwrap_or(1.0)
+    }
+}
+
 /// The keys of one target's tensors.
 pub struct Keys {
     pub gen_a: String,
@@ -175,15 +272,7 @@ impl TargetFactors {
     /// `adapter_model.safetensors`: factors and router in the adapter dtype (rounded
     /// once), scaling and singular values in F32.
     pub fn encode(&self, cfg: &AdapterConfig) -> Vec<(crate::io::TensorMeta, Vec<u8>)> {
-        let values = [
-            &self.gen_a,
-            &self.gen_b,
-            &self.spec_a,
-            &self.spec_b,
-            &self.router,
-            &self.scaling,
-            &self.sigma,
-        ];
+        let values = self.values();
         let keys = Keys::new(&self.module);
         keys.with_shapes(cfg, self.m, self.n)
             .into_iter()
@@ -201,6 +290,43 @@ impl TargetFactors {
                     shape,
                 };
                 (meta, dt.encode(v))
+            })
+            .collect()
+    }
+
+    /// The seven tensors' values in the format's key order.
+    pub fn values(&self) -> [&Vec<f32>; 7] {
+        [
+            &self.gen_a,
+            &self.gen_b,
+            &self.spec_a,
+            &self.spec_b,
+            &self.router,
+            &self.scaling,
+            &self.sigma,
+        ]
+    }
+
+    /// The first non-finite element of each tensor that has one: `(key, index, value)`.
+    pub fn non_finite(&self) -> Vec<(String, usize, f32)> {
+        let keys = Keys::new(&self.module);
+        let names = [
+            &keys.gen_a,
+            &keys.gen_b,
+            &keys.spec_a,
+            &keys.spec_b,
+            &keys.router,
+            &keys.scaling,
+            &keys.sigma,
+        ];
+        names
+            .into_iter()
+            .zip(self.values())
+            .filter_map(|(key, v)| {
+                v.iter()
+                    .enumerate()
+                    .find(|(_, x)| !x.is_finite())
+                    .map(|(i, x)| (key.clone(), i, *x))
             })
             .collect()
     }
@@ -290,4 +416,50 @@ impl Adapter {
             sigma: next(),
         })
     }
+}
+
+impl Adapter {
+    /// [`Adapter::factors`], rejecting the first non-finite value, naming its tensor.
+    pub fn finite_factors(&self, module: &str, m: usize, n: usize) -> Result<TargetFactors> {
+        let f = self.factors(module, m, n)?;
+        if let Some((key, index, value)) = f.non_finite().into_iter().next() {
+            let t = self.tensors.require(&key)?;
+            return Err(Error::NonFinite {
+                path: self.tensors.shard_path(t).to_path_buf(),
+                tensor: key,
+                index,
+                value,
+            });
+        }
+        Ok(f)
+    }
+}
+
+/// A paper-convention config with `g` generalized and `e` specialized experts of rank
+/// `d`, top-1, F32 factors, targets `a` and `b`: the fixture of unit tests.
+#[cfg(test)]
+pub(crate) fn test_config(g: usize, e: usize, d: usize) -> AdapterConfig {
+    let spec = AdapterSpec {
+        convention: Convention::Paper,
+        init: Init::Svd,
+        layout: ExpertLayout {
+            rank: (g + e) * d,
+            num_experts: g + e,
+            num_generalized: g,
+            num_specialized: e,
+            generalized_rank: d,
+            specialized_rank: d,
+            top_k: 1,
+        },
+        s_g: 2.0,
+        s_base: 2.0,
+        specialized_scaling: SpecializedScaling::TraceInverse,
+        router_std: 0.02,
+        adapter_dtype: FloatDtype::F32,
+        base_dtype: None,
+        svd: SvdOptions::default(),
+        seed: 0,
+        base_model: String::new(),
+    };
+    AdapterConfig::new(&spec, vec!["a".into(), "b".into()], true)
 }

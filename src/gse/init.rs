@@ -21,14 +21,18 @@
 
 use std::time::Instant;
 
-use faer::{Accum, Mat, MatMut, MatRef, Par};
+use faer::{Mat, MatRef};
 use serde::Serialize;
 
 use crate::error::{Error, Result};
-use crate::gse::adapter::{AdapterConfig, Convention, Init, SpecializedScaling};
+use crate::gse::adapter::{AdapterConfig, AdapterSpec, Init, TargetFactors};
+use crate::gse::factors::{self, Rounding, Spectrum, STREAM_NO_SVD_B, STREAM_ROUTER, STREAM_SVD};
+use crate::gse::fold::{backbone, ExpertSum};
+use crate::gse::layer::Expert;
+use crate::gse::scales::{noise_floor_per_rank, residual_weight, scales};
 use crate::io::dtype::FloatDtype;
 use crate::model::plan::Target;
-use crate::svd::{SvdMethod, SvdOptions};
+use crate::svd::SvdOptions;
 use crate::util::rng::Rng;
 
 /// Time spent per stage on one target (seconds of one worker).
@@ -74,90 +78,18 @@ pub struct InitSettings {
 }
 
 impl InitSettings {
+    /// The settings of an init by `spec` (the config's `target_modules` stay empty:
+    /// [`run`] returns the config with the targets it initialized).
+    pub fn new(spec: &AdapterSpec) -> InitSettings {
+        InitSettings {
+            config: AdapterConfig::new(spec, Vec::new(), true),
+            svd: spec.svd.clone(),
+            base_dtype: spec.base_dtype,
+        }
+    }
+
     pub fn base_dtype_of(&self, input: FloatDtype) -> FloatDtype {
         self.base_dtype.unwrap_or(input)
-    }
-}
-
-/// Scales of all experts (generalized, then specialized) from the kept singular values.
-/// Returns an error message when a trace-inverse scale would divide by a zero trace.
-pub fn scales(
-    cfg: &AdapterConfig,
-    sigma: &[f64],
-    n: usize,
-    noise_floor: f64,
-) -> std::result::Result<Vec<f64>, String> {
-    let (g, e) = (cfg.num_generalized_experts, cfg.num_specialized_experts);
-    let (rg, d) = (cfg.generalized_rank, cfg.specialized_rank);
-    let traces: Vec<f64> = (0..e)
-        .map(|i| sigma[g * rg + i * d..g * rg + (i + 1) * d].iter().sum())
-        .collect();
-    let trace_inverse = |out: &mut Vec<f64>| -> std::result::Result<(), String> {
-        let c = traces.iter().sum::<f64>() / e as f64;
-        for (i, t) in traces.iter().enumerate() {
-            if *t <= noise_floor {
-                return Err(format!(
-                    "rank-deficient: Tr(Σ_{}) = {t:.3e} is at the noise floor {noise_floor:.3e}, so the trace-inverse scale is undefined",
-                    i + 1
-                ));
-            }
-            out.push(cfg.s_base * c / t);
-        }
-        Ok(())
-    };
-    let mut s = Vec::with_capacity(g + e);
-    match cfg.convention {
-        Convention::Paper => {
-            s.extend(std::iter::repeat_n(cfg.s_g, g));
-            match cfg.specialized_scaling {
-                SpecializedScaling::TraceInverse if cfg.init == Init::Svd => trace_inverse(&mut s)?,
-                _ => s.extend(std::iter::repeat_n(cfg.s_base, e)),
-            }
-        }
-        Convention::Reference => {
-            let eta = cfg.eta.unwrap_or(1.0);
-            s.extend(std::iter::repeat_n(
-                (3.0 * eta * n as f64 / rg as f64).sqrt(),
-                g,
-            ));
-            match cfg.specialized_scaling {
-                SpecializedScaling::TraceInverse => trace_inverse(&mut s)?,
-                _ => s.extend(std::iter::repeat_n(
-                    (3.0 * eta * n as f64 / d as f64).sqrt(),
-                    e,
-                )),
-            }
-        }
-    }
-    Ok(s)
-}
-
-/// Weight of expert e in the residual `W_res` (and in the expected equivalent weight).
-pub fn residual_weight(cfg: &AdapterConfig, e: usize) -> f64 {
-    let (g, ne) = (cfg.num_generalized_experts, cfg.num_specialized_experts);
-    match cfg.convention {
-        Convention::Paper => {
-            if e < g {
-                1.0 / g as f64
-            } else {
-                1.0 / ne as f64
-            }
-        }
-        Convention::Reference => cfg.init_cof.unwrap_or(1.0),
-    }
-}
-
-/// (first component, rank) of expert e's spectrum slice.
-pub fn slice_of(cfg: &AdapterConfig, e: usize) -> (usize, usize) {
-    let (g, rg, d) = (
-        cfg.num_generalized_experts,
-        cfg.generalized_rank,
-        cfg.specialized_rank,
-    );
-    if e < g {
-        (e * rg, rg)
-    } else {
-        (g * rg + (e - g) * d, d)
     }
 }
 
@@ -169,10 +101,10 @@ pub fn init_target(
     decode_s: f64,
 ) -> Result<TargetOutcome> {
     let cfg = &set.config;
+    let layout = cfg.layout();
     let (m, n) = (t.shape[0], t.shape[1]);
-    let (g, e) = (cfg.num_generalized_experts, cfg.num_specialized_experts);
-    let experts = g + e;
-    let adt = cfg.adapter_dtype;
+    let (g, e) = (layout.num_generalized, layout.num_specialized);
+    let rounding = Rounding::To(cfg.adapter_dtype);
     let mut timing = Timing {
         decode: decode_s,
         ..Default::default()
@@ -184,7 +116,7 @@ pub fn init_target(
     let (sigma, u, v, residuals, passes, converged) = if cfg.init == Init::Svd {
         let mut opts = set.svd.clone();
         opts.rank = cfg.rank;
-        opts.seed = Rng::for_tensor(seed, &t.name, "svd").next_u64();
+        opts.seed = Rng::for_tensor(seed, &t.name, STREAM_SVD).next_u64();
         let w = MatRef::from_row_major_slice(w0, m, n);
         let svd = crate::svd::svd(w, &opts).map_err(|e| Error::Svd {
             tensor: t.name.clone(),
@@ -211,10 +143,7 @@ pub fn init_target(
     timing.svd = t0.elapsed().as_secs_f64();
 
     let t1 = Instant::now();
-    let noise_floor = (m.max(n) as f64)
-        * f64::from(f32::EPSILON)
-        * sigma.first().copied().unwrap_or(0.0)
-        * cfg.specialized_rank as f64;
+    let floor = noise_floor_per_rank(m, n, sigma.first().copied().unwrap_or(0.0));
     let mut report = TargetReport {
         name: t.name.clone(),
         shape: t.shape,
@@ -230,7 +159,7 @@ pub fn init_target(
     };
     // Scales are stored as f32: round them once here so the factors and W̃0 are built
     // from the stored values (otherwise W̃0 + Σ s_stored·B·A misses W0 by ~2⁻²⁴·|W_res|).
-    let s = match scales(cfg, &sigma, n, noise_floor) {
+    let s = match scales(cfg, &sigma, n, floor) {
         Ok(s) => s.into_iter().map(|x| x as f32 as f64).collect::<Vec<f64>>(),
         Err(reason) => {
             report.skipped = Some(reason);
@@ -244,55 +173,48 @@ pub fn init_target(
     };
     report.scaling = s.clone();
 
-    // 2. Factors in f64, rounded once to the adapter dtype. Stored layout: A_e
-    //    [rank, n] row-major, B_e [m, rank] row-major.
-    let rho = cfg.rho.unwrap_or(1.0);
-    let mut a_all: Vec<Vec<f32>> = Vec::with_capacity(experts);
-    let mut b_all: Vec<Vec<f32>> = Vec::with_capacity(experts);
-    let mut brng = Rng::for_tensor(seed, &t.name, "no-svd-B");
-    for (ei, &se) in s.iter().enumerate() {
-        let (c0, rk) = slice_of(cfg, ei);
-        let mut a = vec![0f64; rk * n];
-        let mut b = vec![0f64; m * rk];
-        if cfg.init == Init::Svd {
-            for c in 0..rk {
-                let sig = sigma[c0 + c].max(0.0);
-                let f = match cfg.convention {
-                    Convention::Paper => (sig / se).sqrt(),
-                    Convention::Reference => (sig / (se * rho)).sqrt(),
-                };
-                for j in 0..n {
-                    a[c * n + j] = f * v[(j, c0 + c)];
-                }
-                for i in 0..m {
-                    b[i * rk + c] = f * u[(i, c0 + c)];
-                }
-            }
-        } else {
-            b.iter_mut()
-                .for_each(|x| *x = cfg.router_std * brng.normal());
-        }
-        a_all.push(round_all(adt, &a));
-        b_all.push(round_all(adt, &b));
-    }
-    let router: Vec<f32> = {
-        let mut rng = Rng::for_tensor(seed, &t.name, "router");
-        let bound = 1.0 / (n as f64).sqrt();
-        let raw: Vec<f64> = (0..e * n)
-            .map(|_| match cfg.convention {
-                Convention::Paper => cfg.router_std * rng.normal(),
-                Convention::Reference => rng.uniform_in(-bound, bound),
-            })
-            .collect();
-        round_all(adt, &raw)
+    // 2. Factors in f64, rounded once to the adapter dtype.
+    let slices = layout.slices();
+    let experts = if cfg.init == Init::Svd {
+        let spectrum = Spectrum {
+            sigma: &sigma,
+            u: u.as_ref(),
+            v: v.as_ref(),
+        };
+        factors::svd_experts(&spectrum, &slices, &s, cfg.rho(), rounding)
+    } else {
+        let ranks: Vec<usize> = slices.iter().map(|&(_, rk)| rk).collect();
+        let mut brng = Rng::for_tensor(seed, &t.name, STREAM_NO_SVD_B);
+        factors::no_svd_experts(m, n, &ranks, &s, cfg.router_std, &mut brng, rounding)
+    };
+    let mut rng = Rng::for_tensor(seed, &t.name, STREAM_ROUTER);
+    let router = factors::router(e, n, cfg.convention, cfg.router_std, &mut rng, rounding);
+    let f32s = |v: &[f64]| -> Vec<f32> { v.iter().map(|&x| x as f32).collect() };
+    let stack = |ex: &[Expert], a: bool| -> Vec<f32> {
+        ex.iter()
+            .flat_map(|x| f32s(if a { &x.a } else { &x.b }))
+            .collect()
+    };
+    let factors = TargetFactors {
+        module: t.module.clone(),
+        m,
+        n,
+        gen_a: stack(&experts[..g], true),
+        gen_b: stack(&experts[..g], false),
+        spec_a: stack(&experts[g..], true),
+        spec_b: stack(&experts[g..], false),
+        router: f32s(&router),
+        scaling: s.iter().map(|&x| x as f32).collect(),
+        sigma: sigma.iter().map(|&x| x as f32).collect(),
     };
     timing.factors = t1.elapsed().as_secs_f64();
 
-    // 3. W̃0 = W0 − Σ_e w_e s_e B̂_e Â_e in f64 from the stored factors, rounded once.
+    // 3. W̃0 = W0 − Σ_e c_e s_e B̂_e Â_e in f64 from the stored factors, rounded once.
     let t2 = Instant::now();
     let base_dt = set.base_dtype_of(t.dtype);
     let base = if cfg.init == Init::Svd {
-        Some(backbone(cfg, w0, m, n, &s, &a_all, &b_all, base_dt))
+        let coef: Vec<f64> = (0..g + e).map(|x| residual_weight(cfg, x)).collect();
+        Some(backbone(w0, &ExpertSum::new(cfg, &factors, &coef), base_dt))
     } else if base_dt == t.dtype {
         None
     } else {
@@ -302,94 +224,11 @@ pub fn init_target(
     report.seconds = timing;
 
     // 4. Adapter tensors, in the key order of the format (values already rounded).
-    let factors = crate::gse::adapter::TargetFactors {
-        module: t.module.clone(),
-        m,
-        n,
-        gen_a: a_all[..g].concat(),
-        gen_b: b_all[..g].concat(),
-        spec_a: a_all[g..].concat(),
-        spec_b: b_all[g..].concat(),
-        router,
-        scaling: s.iter().map(|&x| x as f32).collect(),
-        sigma: sigma.iter().map(|&x| x as f32).collect(),
-    };
-    let adapter = factors.encode(cfg);
     Ok(TargetOutcome {
-        adapter,
+        adapter: factors.encode(cfg),
         base,
         report,
     })
-}
-
-fn round_all(dt: FloatDtype, v: &[f64]) -> Vec<f32> {
-    v.iter().map(|&x| dt.round_f64(x)).collect()
-}
-
-/// W̃0 bytes: `round(W0 − Σ_e w_e s_e B̂_e Â_e)`, the product in f64 over blocks of
-/// rows so the f64 workspace stays about 8 MB whatever the weight's size.
-#[allow(clippy::too_many_arguments)]
-fn backbone(
-    cfg: &AdapterConfig,
-    w0: &[f32],
-    m: usize,
-    n: usize,
-    s: &[f64],
-    a_all: &[Vec<f32>],
-    b_all: &[Vec<f32>],
-    dt: FloatDtype,
-) -> Vec<u8> {
-    let r: usize = (0..s.len()).map(|e| slice_of(cfg, e).1).sum();
-    // Âᵀ as n × r (column c = row c of the stacked A), and (w·s·B̂)ᵀ as r × m.
-    let mut at = Mat::<f64>::zeros(n, r);
-    let mut bwt = Mat::<f64>::zeros(r, m);
-    let mut col = 0;
-    for (e, &se) in s.iter().enumerate() {
-        let rk = slice_of(cfg, e).1;
-        let w = residual_weight(cfg, e) * se;
-        for c in 0..rk {
-            for j in 0..n {
-                at[(j, col)] = a_all[e][c * n + j] as f64;
-            }
-            for i in 0..m {
-                bwt[(col, i)] = w * b_all[e][i * rk + c] as f64;
-            }
-            col += 1;
-        }
-    }
-    let rows = (1usize << 20).div_ceil(n).clamp(1, m.max(1));
-    let mut buf = vec![0f64; rows * n];
-    let mut out = Vec::with_capacity(m * n * dt.size());
-    let mut r0 = 0;
-    while r0 < m {
-        let nr = rows.min(m - r0);
-        let blk = &mut buf[..nr * n];
-        // Column-major n × nr = row-major nr × n: W_res rows r0..r0+nr.
-        let dst = MatMut::from_column_major_slice_mut(blk, n, nr);
-        faer::linalg::matmul::matmul(
-            dst,
-            Accum::Replace,
-            at.as_ref(),
-            bwt.as_ref().subcols(r0, nr),
-            1.0,
-            Par::Seq,
-        );
-        for (x, w) in blk.iter_mut().zip(&w0[r0 * n..(r0 + nr) * n]) {
-            *x = *w as f64 - *x;
-        }
-        dt.encode_f64_into(blk, &mut out);
-        r0 += nr;
-    }
-    out
-}
-
-/// The SVD options a run starts from (rank and seed are set per target).
-pub fn svd_options(method: SvdMethod, tol: f64) -> SvdOptions {
-    SvdOptions {
-        method,
-        tol,
-        ..SvdOptions::default()
-    }
 }
 
 /// Totals of a run, for the summary line and `init_report.json`.
@@ -424,18 +263,18 @@ pub struct StageSeconds {
 pub fn run(
     ck: &crate::io::checkpoint::Checkpoint,
     plan: &crate::model::plan::Plan,
-    set: &mut InitSettings,
+    settings: &InitSettings,
     dir: &std::path::Path,
     threads: usize,
     rep: &crate::util::progress::Reporter,
-) -> Result<RunSummary> {
+) -> Result<(RunSummary, AdapterConfig)> {
     use crate::io::writer::{DeferredSafetensorsWriter, MirrorWriter};
     let start = Instant::now();
     let base_dir = dir.join(crate::gse::adapter::BASE_DIR);
     std::fs::create_dir(&base_dir).map_err(|e| Error::io("create directory", &base_dir, e))?;
     let target_of: std::collections::HashMap<&str, &Target> =
         plan.targets.iter().map(|t| (t.name.as_str(), t)).collect();
-    let base_dtype = set.base_dtype;
+    let base_dtype = settings.base_dtype;
     let mut mirror = MirrorWriter::new(ck, &base_dir, |t| {
         match (target_of.get(t.name.as_str()), base_dtype) {
             (Some(_), Some(dt)) => dt.to_safetensors(),
@@ -453,7 +292,6 @@ pub fn run(
         .iter()
         .flat_map(|s| s.tensors.iter().copied())
         .collect();
-    let settings: &InitSettings = set;
     let mut write_s = 0f64;
     crate::util::pipeline::ordered_map(
         &items,
@@ -518,7 +356,8 @@ pub fn run(
     write_s += tw.elapsed().as_secs_f64();
     bar.finish_and_clear();
 
-    set.config.target_modules = reports
+    let mut config = settings.config.clone();
+    config.target_modules = reports
         .iter()
         .filter(|r| r.skipped.is_none())
         .map(|r| {
@@ -528,7 +367,7 @@ pub fn run(
                 .to_string()
         })
         .collect();
-    summary.targets = set.config.target_modules.len();
+    summary.targets = config.target_modules.len();
     summary.skipped = reports.iter().filter(|r| r.skipped.is_some()).count();
     summary.not_converged = reports
         .iter()
@@ -552,11 +391,11 @@ pub fn run(
 
     crate::io::writer::write_json(
         &dir.join(crate::gse::adapter::CONFIG_FILE),
-        &serde_json::to_value(&set.config).unwrap_or_default(),
+        &serde_json::to_value(&config).unwrap_or_default(),
     )?;
     crate::io::writer::write_json(
         &dir.join(crate::gse::adapter::REPORT_FILE),
         &serde_json::json!({ "schema": 1, "summary": summary, "targets": reports }),
     )?;
-    Ok(summary)
+    Ok((summary, config))
 }

@@ -1,6 +1,22 @@
-//! The GSE method itself, shared by every verb: the adapter format, the per-target
-//! initialization, parameter budgets and the layer's forward/backward pass.
+//! The GSE method itself, shared by every verb. From the bottom up:
+//!
+//! - [`layout`]: how a rank splits into generalized and specialized experts, and the
+//!   spectrum slice each expert owns;
+//! - [`scales`]: the expert scales and the weights of experts in `W_res` and `E[W_eq]`;
+//! - [`adapter`]: the adapter format (`adapter_config.json`, the key scheme), its reader;
+//! - [`factors`]: one target's experts from its SVD, with the storage rounding as a
+//!   parameter (init rounds, the lab keeps f64);
+//! - [`fold`]: `Σ_e c_e s_e B_e A_e`, the backbone `W̃0` init writes and the folded
+//!   weight merge and verify compute, in one product order;
+//! - [`routing`]: expert weights of a fold, `routing_stats.json`;
+//! - [`layer`]: the GSE layer's forward and backward pass;
+//! - [`init`]: the streaming init over a checkpoint; [`budget`]: parameter counts.
 pub mod adapter;
 pub mod budget;
+pub mod factors;
+pub mod fold;
 pub mod init;
 pub mod layer;
+pub mod layout;
+pub mod routing;
+pub mod scales;

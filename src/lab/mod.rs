@@ -39,12 +39,19 @@ use serde::Serialize;
 use serde_json::{json, Value};
 
 use crate::error::{Error, Result};
+use crate::gse::adapter::Convention;
+use crate::gse::factors::{
+    no_svd_experts, router, svd_experts, Rounding, Spectrum, STREAM_NO_SVD_B, STREAM_ROUTER,
+    STREAM_SVD,
+};
 use crate::gse::layer::{
     axpy, matmul_acc_dytx, matmul_acc_dyw, matmul_xwt, Expert, GseLayer, LayerGrads, Routing,
 };
+use crate::gse::layout::ExpertLayout;
+use crate::gse::scales::{noise_floor_per_rank, trace_inverse};
 use crate::io::checkpoint::Checkpoint;
 use crate::lab::optim::{clip_factor, global_norm, AdamW, GroupSettings, Schedule};
-use crate::svd::{SvdMethod, SvdOptions};
+use crate::svd::SvdOptions;
 use crate::util::rng::Rng;
 
 /// LayerNorm ε of the head (PyTorch's default).
@@ -161,11 +168,24 @@ pub struct GseShape {
 }
 
 impl GseShape {
+    /// The expert layout of `gse init` this shape describes (checked by the verb with
+    /// [`ExpertLayout::new`]).
+    pub fn layout(&self) -> ExpertLayout {
+        ExpertLayout {
+            rank: self.rank,
+            num_experts: self.experts,
+            num_generalized: self.generalized,
+            num_specialized: self.experts - self.generalized,
+            generalized_rank: self.rank / self.experts,
+            specialized_rank: self.rank / self.experts,
+            top_k: self.top_k,
+        }
+    }
     pub fn specialized(&self) -> usize {
-        self.experts - self.generalized
+        self.layout().num_specialized
     }
     pub fn expert_rank(&self) -> usize {
-        self.rank / self.experts
+        self.layout().specialized_rank
     }
 }
 
@@ -608,14 +628,20 @@ pub fn init_layer(
     let mut base: Vec<f64> = t.w0.iter().map(|&x| x as f64).collect();
     let mut sigma = vec![0.0; r];
     let mut experts: Vec<Expert> = Vec::with_capacity(g + e);
+    let slices: Vec<(usize, usize)> = ranks
+        .iter()
+        .scan(0, |acc, &rk| {
+            let o = *acc;
+            *acc += rk;
+            Some((o, rk))
+        })
+        .collect();
     match plan.init {
         InitRule::Svd { s_g, spec } => {
             let opts = SvdOptions {
                 rank: r,
-                tol: 1e-5,
-                max_passes: 64,
-                seed: Rng::for_tensor(seed, &name, "svd").next_u64(),
-                method: SvdMethod::Truncated,
+                seed: Rng::for_tensor(seed, &name, STREAM_SVD).next_u64(),
+                ..SvdOptions::default()
             };
             let w = MatRef::from_row_major_slice(&t.w0, m, n);
             let svd = crate::svd::svd(w, &opts).map_err(|err| Error::Svd {
@@ -623,87 +649,62 @@ pub fn init_layer(
                 reason: err.to_string(),
             })?;
             sigma = svd.s.clone();
-            let offsets: Vec<usize> = ranks
-                .iter()
-                .scan(0, |acc, &rk| {
-                    let o = *acc;
-                    *acc += rk;
-                    Some(o)
-                })
-                .collect();
-            let trace = |ei: usize| {
-                sigma[offsets[ei]..offsets[ei] + ranks[ei]]
-                    .iter()
-                    .sum::<f64>()
-            };
             let mut scales = vec![s_g; g];
             match spec {
                 SpecScale::Constant { s_base } => scales.extend(std::iter::repeat_n(s_base, e)),
                 SpecScale::TraceInverse { s_base } => {
-                    let traces: Vec<f64> = (g..g + e).map(trace).collect();
-                    let c = traces.iter().sum::<f64>() / e.max(1) as f64;
-                    for (i, tr) in traces.iter().enumerate() {
-                        let floor = m.max(n) as f64
-                            * f64::from(f32::EPSILON)
-                            * sigma.first().copied().unwrap_or(0.0)
-                            * ranks[g + i] as f64;
-                        if *tr <= floor {
-                            return Err(Error::Numeric {
+                    let floor = noise_floor_per_rank(m, n, sigma.first().copied().unwrap_or(0.0));
+                    let spec_scales =
+                        trace_inverse(&sigma, &slices[g..], s_base, floor).map_err(|reason| {
+                            Error::Numeric {
                                 tensor: name.clone(),
-                                reason: format!(
-                                    "rank-deficient: Tr(Σ_{}) = {tr:.3e} is at the noise floor {floor:.3e}, so the trace-inverse scale is undefined",
-                                    i + 1
-                                ),
-                            });
-                        }
-                        scales.push(s_base * c / tr);
-                    }
+                                reason,
+                            }
+                        })?;
+                    scales.extend(spec_scales);
                 }
             }
-            for (ei, &rk) in ranks.iter().enumerate() {
-                let (c0, s) = (offsets[ei], scales[ei]);
-                let mut a = vec![0.0; rk * n];
-                let mut b = vec![0.0; m * rk];
-                for c in 0..rk {
-                    let f = (sigma[c0 + c].max(0.0) / s).sqrt();
-                    for j in 0..n {
-                        a[c * n + j] = f * svd.v[(j, c0 + c)];
-                    }
-                    for i in 0..m {
-                        b[i * rk + c] = f * svd.u[(i, c0 + c)];
-                    }
-                }
-                // W̃0 −= ω s B A with ω = 1/G (generalized) or 1/E (specialized).
+            let spectrum = Spectrum {
+                sigma: &sigma,
+                u: svd.u.as_ref(),
+                v: svd.v.as_ref(),
+            };
+            experts = svd_experts(&spectrum, &slices, &scales, 1.0, Rounding::Exact);
+            // W̃0 −= ω s B A with ω = 1/G (generalized) or 1/E (specialized), in f64,
+            // expert by expert (the lab keeps W̃0 unrounded).
+            for (ei, ex) in experts.iter().enumerate() {
                 let omega = if ei < g {
                     1.0 / g as f64
                 } else {
                     1.0 / e as f64
                 };
+                let rk = ex.rank;
                 for i in 0..m {
                     let row = &mut base[i * n..(i + 1) * n];
                     for c in 0..rk {
-                        axpy(-omega * s * b[i * rk + c], &a[c * n..(c + 1) * n], row);
+                        axpy(
+                            -omega * ex.scale * ex.b[i * rk + c],
+                            &ex.a[c * n..(c + 1) * n],
+                            row,
+                        );
                     }
                 }
-                experts.push(Expert {
-                    rank: rk,
-                    a,
-                    b,
-                    scale: s,
-                });
             }
         }
         InitRule::NoSvd { s_g, s_base } => {
-            let mut brng = Rng::for_tensor(seed, &name, "no-svd-B");
-            for (ei, &rk) in ranks.iter().enumerate() {
-                let b: Vec<f64> = (0..m * rk).map(|_| router_std * brng.normal()).collect();
-                experts.push(Expert {
-                    rank: rk,
-                    a: vec![0.0; rk * n],
-                    b,
-                    scale: if ei < g { s_g } else { s_base },
-                });
-            }
+            let mut brng = Rng::for_tensor(seed, &name, STREAM_NO_SVD_B);
+            let scales: Vec<f64> = (0..g + e)
+                .map(|ei| if ei < g { s_g } else { s_base })
+                .collect();
+            experts = no_svd_experts(
+                m,
+                n,
+                &ranks,
+                &scales,
+                router_std,
+                &mut brng,
+                Rounding::Exact,
+            );
         }
         InitRule::LoraZero { scale } => {
             let mut arng = Rng::for_tensor(seed, &name, "lora-A");
@@ -721,12 +722,15 @@ pub fn init_layer(
             }
         }
     }
-    let router: Vec<f64> = if e > 0 {
-        let mut rng = Rng::for_tensor(seed, &name, "router");
-        (0..e * n).map(|_| router_std * rng.normal()).collect()
-    } else {
-        Vec::new()
-    };
+    let mut rng = Rng::for_tensor(seed, &name, STREAM_ROUTER);
+    let router = router(
+        e,
+        n,
+        Convention::Paper,
+        router_std,
+        &mut rng,
+        Rounding::Exact,
+    );
     let specialized = experts.split_off(g);
     Ok(InitLayer {
         layer: GseLayer {
@@ -2381,7 +2385,7 @@ pub fn write_adapter(
     ck: &Checkpoint,
     base_model: &str,
 ) -> Result<()> {
-    use crate::gse::adapter::{AdapterConfig, Convention, Init, SpecializedScaling, SvdSettings};
+    use crate::gse::adapter::{AdapterConfig, AdapterSpec, Init, SpecializedScaling};
     use safetensors::Dtype;
     let sh = &cfg.shape;
     let (g, e) = (sh.generalized, sh.specialized());
@@ -2410,39 +2414,22 @@ pub fn write_adapter(
         }) => (Init::Svd, SpecializedScaling::Constant),
         _ => (Init::Svd, SpecializedScaling::TraceInverse),
     };
-    let config = AdapterConfig {
-        format: crate::gse::adapter::FORMAT.into(),
-        format_version: crate::gse::adapter::FORMAT_VERSION,
-        gse_version: env!("CARGO_PKG_VERSION").into(),
+    let spec = AdapterSpec {
         convention: Convention::Paper,
         init,
-        rank: sh.rank,
-        num_experts: sh.experts,
-        num_generalized_experts: g,
-        num_specialized_experts: e,
-        generalized_rank: d,
-        specialized_rank: d,
-        top_k: sh.top_k,
+        layout: sh.layout(),
         s_g: sh.s_g,
         s_base: sh.s_base,
         specialized_scaling: scaling,
         router_std: sh.router_std,
-        router_init: "normal(0, router_std)".into(),
         adapter_dtype: crate::io::dtype::FloatDtype::F32,
-        base_dtype: "f32".into(),
-        svd: SvdSettings {
-            method: "truncated".into(),
-            tol: 1e-5,
-            max_passes: 64,
-        },
+        base_dtype: Some(crate::io::dtype::FloatDtype::F32),
+        svd: SvdOptions::default(),
         seed: cfg.seed,
         base_model: base_model.to_string(),
-        target_modules: run.model.layers().map(|l| l.module.clone()).collect(),
-        rho: None,
-        eta: None,
-        init_cof: None,
-        at_init: false,
     };
+    let targets = run.model.layers().map(|l| l.module.clone()).collect();
+    let config = AdapterConfig::new(&spec, targets, false);
     let mut tensors = Vec::new();
     let mut base: std::collections::HashMap<String, Vec<u8>> = std::collections::HashMap::new();
     let f32s = |v: &mut dyn Iterator<Item = f64>| -> Vec<f32> { v.map(|x| x as f32).collect() };
@@ -2499,7 +2486,7 @@ pub fn write_adapter(
         .map(|r| (r.module.clone(), json!(r.w_mean)))
         .collect();
     crate::io::writer::write_json(
-        &dir.join(crate::verify::ROUTING_STATS_FILE),
+        &dir.join(crate::gse::routing::ROUTING_STATS_FILE),
         &Value::Object(stats),
     )
 }
@@ -2619,10 +2606,8 @@ mod tests {
     /// same factors and W̃0 up to init's f32 rounding.
     #[test]
     fn init_layer_matches_init_target() {
-        use crate::gse::adapter::{
-            AdapterConfig, Convention, Init, SpecializedScaling, SvdSettings,
-        };
-        use crate::gse::init::{init_target, svd_options, InitSettings};
+        use crate::gse::adapter::{AdapterSpec, Init, SpecializedScaling};
+        use crate::gse::init::{init_target, InitSettings};
         for (init, rule) in [
             (
                 Init::Svd,
@@ -2640,44 +2625,21 @@ mod tests {
             ),
         ] {
             let t = tw("m.mlp.up_proj", 40, 24, 8);
-            let cfg = AdapterConfig {
-                format: "gse".into(),
-                format_version: 1,
-                gse_version: "t".into(),
+            let spec = AdapterSpec {
                 convention: Convention::Paper,
                 init,
-                rank: 8,
-                num_experts: 4,
-                num_generalized_experts: 1,
-                num_specialized_experts: 3,
-                generalized_rank: 2,
-                specialized_rank: 2,
-                top_k: 2,
+                layout: ExpertLayout::new(8, 4, 1, 2).unwrap(),
                 s_g: 2.0,
                 s_base: 2.0,
                 specialized_scaling: SpecializedScaling::TraceInverse,
                 router_std: 0.02,
-                router_init: "normal(0, router_std)".into(),
                 adapter_dtype: crate::io::dtype::FloatDtype::F32,
-                base_dtype: "f32".into(),
-                svd: SvdSettings {
-                    method: "truncated".into(),
-                    tol: 1e-5,
-                    max_passes: 64,
-                },
+                base_dtype: Some(crate::io::dtype::FloatDtype::F32),
+                svd: SvdOptions::default(),
                 seed: 3,
                 base_model: "x".into(),
-                target_modules: vec![],
-                rho: None,
-                eta: None,
-                init_cof: None,
-                at_init: true,
             };
-            let set = InitSettings {
-                config: cfg,
-                svd: svd_options(SvdMethod::Truncated, 1e-5),
-                base_dtype: Some(crate::io::dtype::FloatDtype::F32),
-            };
+            let set = InitSettings::new(&spec);
             let target = crate::model::plan::Target {
                 name: "m.mlp.up_proj.weight".into(),
                 module: "m.mlp.up_proj".into(),

@@ -39,12 +39,14 @@ use safetensors::Dtype;
 use serde::Serialize;
 
 use crate::error::Result;
-use crate::export::{expected_weight, rows_per_block, ExpertSum, RoutingStats};
 use crate::gse::adapter::{
     Adapter, AdapterConfig, Convention, Init, Keys, SpecializedScaling, TargetFactors,
 };
-use crate::gse::budget::{Budget, ExpertLayout};
-use crate::gse::init::{residual_weight, scales, slice_of};
+use crate::gse::budget::Budget;
+use crate::gse::fold::{rows_per_block, ExpertSum};
+use crate::gse::layout::ExpertLayout;
+use crate::gse::routing::{RoutingStats, ROUTING_STATS_FILE};
+use crate::gse::scales::{expected_weight, noise_floor_per_rank, residual_weight, scales};
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
 use crate::model::plan::{fold_indices, module_kind, Plan, Target};
@@ -52,8 +54,6 @@ use crate::util::progress::Reporter;
 
 /// Version of the JSON report.
 pub const SCHEMA: u32 = 1;
-/// Routing statistics a trained adapter directory may hold (formats/routing-stats.md).
-pub const ROUTING_STATS_FILE: &str = "routing_stats.json";
 /// Slack on per-element bounds for f64 evaluation-order differences, relative to
 /// `|W0| + |W̃0|` (2⁻⁴⁰, far below any storage dtype's ½ulp).
 pub const SLACK: f64 = 1.0 / 1_099_511_627_776.0;
@@ -1119,7 +1119,7 @@ fn certificate(
     let mut norms = vec![(0f64, 0f64, 0f64, 0usize); r]; // (‖A_c‖, ‖B_c‖, s, expert)
     for e in 0..cfg.num_experts {
         let (a, b, s) = f.expert(cfg, e);
-        let (c0, rk) = slice_of(cfg, e);
+        let (c0, rk) = cfg.layout().slice(e);
         for c in 0..rk {
             let k = c0 + c;
             let nb = (0..m)
@@ -1161,7 +1161,7 @@ fn certificate(
     let mut blamed: HashSet<(String, usize)> = HashSet::new();
     for k in (0..r).filter(|&k| !ok[k]) {
         let (na, nb, s, e) = norms[k];
-        let c = k - slice_of(cfg, e).0;
+        let c = k - cfg.layout().slice(e).0;
         let (ka, kb) = if e < cfg.num_generalized_experts {
             (&keys.gen_a, &keys.gen_b)
         } else {
@@ -1334,10 +1334,7 @@ fn scale_rule(
     let cfg = cx.cfg;
     let (m, n) = (t.shape[0], t.shape[1]);
     let key = Keys::new(&t.module).scaling;
-    let floor = (m.max(n) as f64)
-        * f64::from(f32::EPSILON)
-        * sigma.first().copied().unwrap_or(0.0)
-        * cfg.specialized_rank as f64;
+    let floor = noise_floor_per_rank(m, n, sigma.first().copied().unwrap_or(0.0));
     let rule = match cfg.convention {
         Convention::Paper => match (cfg.specialized_scaling, cfg.init) {
             (SpecializedScaling::TraceInverse, Init::Svd) => {
