@@ -16,6 +16,7 @@ pub mod budget;
 pub mod factors;
 pub mod fold;
 pub mod init;
+pub mod kernels;
 pub mod layer;
 pub mod layout;
 pub mod routing;

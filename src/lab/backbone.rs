@@ -1,0 +1,116 @@
+//! The frozen backbone taken from a checkpoint (the reference lab, [`super`]).
+
+#![allow(clippy::needless_range_loop)]
+
+use super::*;
+
+/// One target weight `W0` `[m, n]`, as read (f32).
+#[derive(Clone, Debug)]
+pub struct TargetWeight {
+    pub module: String,
+    pub m: usize,
+    pub n: usize,
+    pub w0: Vec<f32>,
+}
+
+/// One MLP block of the checkpoint: norm weight, ε, gate/up/down.
+#[derive(Clone, Debug)]
+pub struct FrozenBlock {
+    pub prefix: String,
+    pub norm: Vec<f64>,
+    pub eps: f64,
+    pub proj: [TargetWeight; 3],
+}
+
+#[derive(Clone, Debug)]
+pub struct Backbone {
+    pub hidden: usize,
+    pub intermediate: usize,
+    pub blocks: Vec<FrozenBlock>,
+}
+
+impl Backbone {
+    /// The first `k` text MLP blocks of `ck` (`model.language_model.layers.{i}` or
+    /// `model.layers.{i}`: `post_attention_layernorm`, `mlp.{gate,up,down}_proj`).
+    pub fn from_checkpoint(ck: &Checkpoint, k: usize) -> Result<Backbone> {
+        if k == 0 {
+            return Err(Error::Usage("`--blocks` must be at least 1".into()));
+        }
+        let root = ["model.language_model.layers", "model.layers"]
+            .into_iter()
+            .find(|r| ck.get(&format!("{r}.0.mlp.gate_proj.weight")).is_some())
+            .ok_or_else(|| Error::TensorNotFound {
+                tensor: "model.language_model.layers.0.mlp.gate_proj.weight".into(),
+                path: ck.display_path(),
+            })?;
+        let cfg = ck.config()?;
+        let eps = cfg
+            .as_ref()
+            .and_then(|c| {
+                c.get("text_config")
+                    .and_then(|t| t.get("rms_norm_eps"))
+                    .or_else(|| c.get("rms_norm_eps"))
+                    .and_then(Value::as_f64)
+            })
+            .unwrap_or(1e-6);
+        let mut blocks = Vec::with_capacity(k);
+        let (mut hidden, mut inter) = (0, 0);
+        for l in 0..k {
+            let prefix = format!("{root}.{l}");
+            let read = |name: &str, want: &[usize]| -> Result<Vec<f32>> {
+                let t = ck.require(name)?;
+                if !want.is_empty() && t.shape != want {
+                    return Err(Error::Shape {
+                        tensor: name.to_string(),
+                        path: ck.shard_path(t).to_path_buf(),
+                        expected: want.to_vec(),
+                        got: t.shape.clone(),
+                    });
+                }
+                ck.read_f32_finite(t)
+            };
+            let gname = format!("{prefix}.mlp.gate_proj.weight");
+            let gt = ck.require(&gname)?;
+            if gt.shape.len() != 2 {
+                return Err(Error::Shape {
+                    tensor: gname,
+                    path: ck.shard_path(gt).to_path_buf(),
+                    expected: vec![inter.max(1), hidden.max(1)],
+                    got: gt.shape.clone(),
+                });
+            }
+            let (i_, h_) = (gt.shape[0], gt.shape[1]);
+            if l == 0 {
+                hidden = h_;
+                inter = i_;
+            }
+            let (hh, ii) = (hidden, inter);
+            let weight = |leaf: &str, m: usize, n: usize| -> Result<TargetWeight> {
+                let module = format!("{prefix}.mlp.{leaf}");
+                let w0 = read(&format!("{module}.weight"), &[m, n])?;
+                Ok(TargetWeight { module, m, n, w0 })
+            };
+            let proj = [
+                weight("gate_proj", ii, hh)?,
+                weight("up_proj", ii, hh)?,
+                weight("down_proj", hh, ii)?,
+            ];
+            let norm = read(&format!("{prefix}.post_attention_layernorm.weight"), &[hh])?;
+            blocks.push(FrozenBlock {
+                prefix,
+                norm: norm.iter().map(|&x| x as f64).collect(),
+                eps,
+                proj,
+            });
+        }
+        Ok(Backbone {
+            hidden,
+            intermediate: inter,
+            blocks,
+        })
+    }
+
+    pub fn targets(&self) -> impl Iterator<Item = &TargetWeight> {
+        self.blocks.iter().flat_map(|b| b.proj.iter())
+    }
+}

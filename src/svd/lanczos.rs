@@ -1,0 +1,306 @@
+//! The truncated engine: block Golub–Kahan–Lanczos with thick restarts, f32 block
+//! products with `W` ([`product`]), everything else in f64.
+
+use super::*;
+
+/// `a · x` as an f32 GEMM (x rounded to f32), returned in f64, with its largest column norm.
+pub(super) fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64>, f64)> {
+    let (m, w) = (a.nrows(), x.ncols());
+    let x32 = Mat::<f32>::from_fn(x.nrows(), w, |i, j| x[(i, j)] as f32);
+    let mut p = Mat::<f64>::zeros(m, w);
+    let mut sq = vec![0.0f64; w];
+    let mut finite = true;
+    if a.col_stride().unsigned_abs() == 1 {
+        // Rows of `a` are contiguous: a row-major destination lets the GEMM stream
+        // `a` as dot products without packing it (measured 1.7× faster at b = 32).
+        let mut pt = Mat::<f32>::zeros(w, m);
+        matmul(
+            pt.as_mut().transpose_mut(),
+            Accum::Replace,
+            a,
+            x32.as_ref(),
+            1.0f32,
+            PAR,
+        );
+        // Blocked transpose into the column-major f64 result.
+        const CHUNK: usize = 64;
+        let mut i0 = 0;
+        while i0 < m {
+            let h = CHUNK.min(m - i0);
+            for (j, sqj) in sq.iter_mut().enumerate() {
+                let dst = &mut p.col_as_slice_mut(j)[i0..i0 + h];
+                let mut acc = 0.0f64;
+                for (ii, d) in dst.iter_mut().enumerate() {
+                    let s = pt.col_as_slice(i0 + ii)[j];
+                    finite &= s.is_finite();
+                    *d = s as f64;
+                    acc += *d * *d;
+                }
+                *sqj += acc;
+            }
+            i0 += h;
+        }
+    } else {
+        let mut p32 = Mat::<f32>::zeros(m, w);
+        matmul(p32.as_mut(), Accum::Replace, a, x32.as_ref(), 1.0f32, PAR);
+        for (j, sqj) in sq.iter_mut().enumerate() {
+            for (d, &s) in p.col_as_slice_mut(j).iter_mut().zip(p32.col_as_slice(j)) {
+                finite &= s.is_finite();
+                *d = s as f64;
+                *sqj += *d * *d;
+            }
+        }
+    }
+    if !finite {
+        return None;
+    }
+    Some((p, sq.iter().copied().fold(0.0f64, f64::max).sqrt()))
+}
+
+/// Ritz triplets of a projection `X Θ Yᵀ`: `(θᵢ, U xᵢ, V[:, ..v_cols] yᵢ)`.
+pub(super) struct Ritz {
+    theta: Vec<f64>,
+    /// Left vectors, only when the Ritz vectors are to be formed.
+    x: Option<Mat<f64>>,
+    y: Mat<f64>,
+    /// Columns of V the right vectors refer to.
+    v_cols: usize,
+    /// Estimated residual of each triplet (absolute).
+    est: Vec<f64>,
+}
+
+/// Block Golub–Kahan–Lanczos state on the tall orientation `a` (m ≥ n).
+pub(super) struct Lanczos<'a> {
+    a: MatRef<'a, f32>,
+    b: usize,
+    cap: usize,
+    /// m × cap, the first `cu` columns in use.
+    u: Mat<f64>,
+    /// n × cap, the first `cu + b` columns in use (the pending block last).
+    v: Mat<f64>,
+    /// cap × cap, `Uᵀ A V` on the first cu × cu.
+    h: Mat<f64>,
+    cu: usize,
+    /// R factor of the last V remainder (b × b): `Aᵀ U_last = … + V_pending L`.
+    tail: Mat<f64>,
+    /// `Uᵀ A V_pending` (row offset into U, block), known from the recurrence.
+    coupling: (usize, Mat<f64>),
+    /// ‖R‖₂ of the last U-side step, a proxy for the next one.
+    r_norm: f64,
+    passes: usize,
+    /// Running estimate of ‖A‖ (largest product column norm seen).
+    scale: f64,
+    rng: Rng,
+}
+
+impl<'a> Lanczos<'a> {
+    pub(super) fn new(a: MatRef<'a, f32>, b: usize, mut rng: Rng) -> Self {
+        let (m, n) = a.shape();
+        let cap = (MAX_BASIS_BLOCKS * b).min(n);
+        let mut start = Mat::<f64>::from_fn(n, b, |_, _| rng.normal());
+        let empty = Mat::<f64>::zeros(n, 0);
+        orthonormalize(empty.as_ref(), &mut start, None, 0.0, &mut rng);
+        let mut v = Mat::<f64>::zeros(n, cap);
+        v.as_mut().subcols_mut(0, b).copy_from(&start);
+        Lanczos {
+            a,
+            b,
+            cap,
+            u: Mat::zeros(m, cap),
+            v,
+            h: Mat::zeros(cap, cap),
+            cu: 0,
+            tail: Mat::zeros(b, b),
+            coupling: (0, Mat::zeros(0, b)),
+            r_norm: 0.0,
+            passes: 0,
+            scale: 0.0,
+            rng,
+        }
+    }
+
+    /// One block step: U_j from A V_pending, the next V_pending from Aᵀ U_j. Two passes.
+    fn step(&mut self) -> Option<()> {
+        let (b, cu) = (self.b, self.cu);
+        debug_assert!(cu + 2 * b <= self.cap);
+        let (mut p, pn) = product(self.a, self.v.as_ref().subcols(cu, b))?;
+        self.passes += 1;
+        self.scale = self.scale.max(pn);
+        let (off, ref cpl) = self.coupling;
+        let known = (cpl.nrows() > 0).then(|| (off, cpl.as_ref()));
+        let thr = DEFICIENT * self.scale;
+        let (coeff, r) = orthonormalize(
+            self.u.as_ref().subcols(0, cu),
+            &mut p,
+            known,
+            thr,
+            &mut self.rng,
+        );
+        self.h
+            .as_mut()
+            .submatrix_mut(0, cu, cu, b)
+            .copy_from(&coeff);
+        self.h.as_mut().submatrix_mut(cu, cu, b, b).copy_from(&r);
+        self.u.as_mut().subcols_mut(cu, b).copy_from(&p);
+        self.cu = cu + b;
+        self.r_norm = dense_svd(r.as_ref(), false, false).map_or(f64::INFINITY, |d| d.s[0]);
+
+        let (mut z, zn) = product(self.a.transpose(), self.u.as_ref().subcols(cu, b))?;
+        self.passes += 1;
+        self.scale = self.scale.max(zn);
+        // U_jᵀ A V = [0 … 0 R]: the only known coupling is Rᵀ on the pending block.
+        let rt = r.transpose().to_owned();
+        let thr = DEFICIENT * self.scale;
+        let (_, l) = orthonormalize(
+            self.v.as_ref().subcols(0, cu + b),
+            &mut z,
+            Some((cu, rt.as_ref())),
+            thr,
+            &mut self.rng,
+        );
+        self.v.as_mut().subcols_mut(cu + b, b).copy_from(&z);
+        self.coupling = (cu, l.transpose().to_owned());
+        self.tail = l;
+        Some(())
+    }
+
+    /// Rayleigh–Ritz on the square `H = Uᵀ A V[:, ..cu]`; these triplets satisfy
+    /// `A vᵢ = θᵢ uᵢ`, as a thick restart needs.
+    fn ritz_square(&self) -> Result<Ritz, SvdError> {
+        let c = self.cu;
+        let d = dense_svd(self.h.as_ref().submatrix(0, 0, c, c), true, true)?;
+        let (theta, x, y) = (d.s, d.u, d.v.expect("asked for v"));
+        Ok(Ritz {
+            theta,
+            x,
+            y,
+            v_cols: c,
+            est: Vec::new(),
+        })
+    }
+
+    /// Rayleigh–Ritz on the rectangular `K = Uᵀ A V = [H | coupling]` (cu × (cu + b)),
+    /// which also uses the pending block: `Aᵀ uᵢ = θᵢ vᵢ` exactly and
+    /// `A vᵢ − θᵢ uᵢ = (I − UUᵀ) A V_pending y_{i,pending}`, estimated by
+    /// `‖R_last‖₂ ‖y_{i,pending}‖` (the next R is not known before the next pass).
+    fn ritz_rect(&self, with_x: bool) -> Result<Ritz, SvdError> {
+        let (b, c) = (self.b, self.cu);
+        let mut k = Mat::<f64>::zeros(c, c + b);
+        k.as_mut()
+            .submatrix_mut(0, 0, c, c)
+            .copy_from(self.h.as_ref().submatrix(0, 0, c, c));
+        let (off, ref cpl) = self.coupling;
+        k.as_mut()
+            .submatrix_mut(off, c, cpl.nrows(), b)
+            .copy_from(cpl);
+        let d = dense_svd(k.as_ref(), with_x, true)?;
+        let (theta, x, y) = (d.s, d.u, d.v.expect("asked for v"));
+        let est = (0..c)
+            .map(|i| self.r_norm * col_norm(y.as_ref().subrows(c, b), i))
+            .collect();
+        Ok(Ritz {
+            theta,
+            x,
+            y,
+            v_cols: c + b,
+            est,
+        })
+    }
+
+    /// The leading `r` Ritz vectors: (U X_r, V Y_r).
+    fn vectors(&self, ritz: &Ritz, r: usize) -> (Mat<f64>, Mat<f64>) {
+        let mut u = Mat::<f64>::zeros(self.u.nrows(), r);
+        let mut v = Mat::<f64>::zeros(self.v.nrows(), r);
+        let ub = self.u.as_ref().subcols(0, self.cu);
+        let vb = self.v.as_ref().subcols(0, ritz.v_cols);
+        matmul(
+            u.as_mut(),
+            Accum::Replace,
+            ub,
+            ritz.x
+                .as_ref()
+                .expect("left Ritz vectors computed")
+                .subcols(0, r),
+            1.0,
+            PAR,
+        );
+        matmul(
+            v.as_mut(),
+            Accum::Replace,
+            vb,
+            ritz.y.as_ref().subcols(0, r),
+            1.0,
+            PAR,
+        );
+        (u, v)
+    }
+
+    /// Thick restart: keep the leading `r` square Ritz triplets and the pending block.
+    /// Then `A V_r = U_r Θ_r` and `Aᵀ U_r = V_r Θ_r + V_pending L X_{last,r}`.
+    fn restart(&mut self, r: usize) -> Result<(), SvdError> {
+        let (b, c) = (self.b, self.cu);
+        let ritz = self.ritz_square()?;
+        let (u, v) = self.vectors(&ritz, r);
+        let pending = self.v.as_ref().subcols(c, b).to_owned();
+        self.u.as_mut().subcols_mut(0, r).copy_from(&u);
+        self.v.as_mut().subcols_mut(0, r).copy_from(&v);
+        self.v.as_mut().subcols_mut(r, b).copy_from(&pending);
+        self.h.as_mut().submatrix_mut(0, 0, c, c).fill(0.0);
+        for i in 0..r {
+            self.h[(i, i)] = ritz.theta[i];
+        }
+        let mut lx = Mat::<f64>::zeros(b, r);
+        let x = ritz.x.as_ref().expect("square Ritz has left vectors");
+        let last = x.as_ref().submatrix(c - b, 0, b, r);
+        matmul(
+            lx.as_mut(),
+            Accum::Replace,
+            self.tail.as_ref(),
+            last,
+            1.0,
+            PAR,
+        );
+        self.coupling = (0, lx.transpose().to_owned());
+        self.cu = r;
+        Ok(())
+    }
+
+    pub(super) fn run(&mut self, w: MatRef<'_, f32>, k: usize, opts: &SvdOptions) -> Result<Svd, SvdError> {
+        let b = self.b;
+        let mut target = opts.tol;
+        loop {
+            if self.step().is_none() {
+                return Err(product_failure(w));
+            }
+            let rz = self.ritz_rect(false)?;
+            let theta1 = rz.theta[0];
+            let est_max = rz.est[..k].iter().copied().fold(0.0f64, f64::max);
+            let est_rel = if theta1 > 0.0 { est_max / theta1 } else { 0.0 };
+            let can_step = self.passes + STEP_PASSES + CERTIFICATE_PASSES <= opts.max_passes;
+            if est_rel <= target || !can_step {
+                let rz = self.ritz_rect(true)?;
+                let (u, v) = self.vectors(&rz, k);
+                let s = rz.theta[..k].to_vec();
+                let res = residuals(self.a, &s, u.as_ref(), v.as_ref());
+                self.passes += CERTIFICATE_PASSES;
+                let ok = res.iter().all(|&r| r <= opts.tol);
+                let can_step = self.passes + STEP_PASSES + CERTIFICATE_PASSES <= opts.max_passes;
+                if ok || !can_step {
+                    return Ok(Svd {
+                        s,
+                        u,
+                        v,
+                        residuals: res,
+                        passes: self.passes,
+                        converged: ok,
+                    });
+                }
+                // The estimate was optimistic (or the f32 floor is near): aim lower.
+                target = target.min(est_rel) * 0.1;
+            }
+            if self.cu + 2 * b > self.cap {
+                self.restart(b)?;
+            }
+        }
+    }
+}

@@ -1,0 +1,269 @@
+//! Orthonormalization: CholeskyQR2 with a Householder fallback, and projection
+//! against a basis (twice, for stability).
+
+use super::*;
+
+/// ‖a[:, j]‖₂ by a plain sum of squares (f64 holds any f32-range value squared).
+pub(super) fn col_norm(a: MatRef<'_, f64>, j: usize) -> f64 {
+    let col = a.col(j);
+    match col.try_as_col_major() {
+        Some(c) => c.as_slice().iter().map(|x| x * x).sum::<f64>().sqrt(),
+        None => (0..col.nrows())
+            .map(|i| col[i] * col[i])
+            .sum::<f64>()
+            .sqrt(),
+    }
+}
+
+/// Cholesky QR, twice (CholeskyQR2): GEMM-shaped, and as accurate as Householder
+/// when cond(a) ≲ 1e6; `None` when the Gram matrix is too ill-conditioned for that
+/// (the caller falls back to Householder).
+pub(super) fn chol_qr2(a: MatRef<'_, f64>) -> Option<(Mat<f64>, Mat<f64>)> {
+    let w = a.ncols();
+    // Pivot floors: R_jj ≥ 1e-6·max‖a_j‖ in the first pass (orthogonality after it
+    // ≈ u·cond² ≤ 1e-4), ≥ 0.1 in the second (then ≈ u·100).
+    let (q1, r1) = chol_qr_once(a, 1e-12)?;
+    let (q2, r2) = chol_qr_once(q1.as_ref(), 1e-2)?;
+    let mut r = Mat::<f64>::zeros(w, w);
+    matmul(
+        r.as_mut(),
+        Accum::Replace,
+        r2.as_ref(),
+        r1.as_ref(),
+        1.0,
+        PAR,
+    );
+    Some((q2, r))
+}
+
+/// One Cholesky QR pass: `aᵀa = RᵀR`, `Q = a R⁻¹`; `None` when a pivot R_jj² falls
+/// below `min_pivot · max_j ‖a_j‖²`.
+pub(super) fn chol_qr_once(a: MatRef<'_, f64>, min_pivot: f64) -> Option<(Mat<f64>, Mat<f64>)> {
+    let (m, w) = a.shape();
+    let mut g = Mat::<f64>::zeros(w, w);
+    matmul(g.as_mut(), Accum::Replace, a.transpose(), a, 1.0, PAR);
+    let gmax = (0..w).map(|j| g[(j, j)]).fold(0.0f64, f64::max);
+    if !(gmax > 0.0 && gmax.is_finite()) {
+        return None;
+    }
+    let mut r = Mat::<f64>::zeros(w, w);
+    for j in 0..w {
+        for i in 0..j {
+            let mut x = g[(i, j)];
+            for l in 0..i {
+                x -= r[(l, i)] * r[(l, j)];
+            }
+            r[(i, j)] = x / r[(i, i)];
+        }
+        let mut d = g[(j, j)];
+        for l in 0..j {
+            d -= r[(l, j)] * r[(l, j)];
+        }
+        if d.is_nan() || d <= min_pivot * gmax {
+            return None;
+        }
+        r[(j, j)] = d.sqrt();
+    }
+    // R⁻¹ by back substitution, column by column (upper triangular).
+    let mut rinv = Mat::<f64>::zeros(w, w);
+    for j in 0..w {
+        rinv[(j, j)] = 1.0 / r[(j, j)];
+        for i in (0..j).rev() {
+            let mut x = 0.0;
+            for l in i + 1..=j {
+                x += r[(i, l)] * rinv[(l, j)];
+            }
+            rinv[(i, j)] = -x / r[(i, i)];
+        }
+    }
+    let mut q = Mat::<f64>::zeros(m, w);
+    matmul(q.as_mut(), Accum::Replace, a, rinv.as_ref(), 1.0, PAR);
+    Some((q, r))
+}
+
+/// Thin Householder QR (`Par::Seq`) of `a` (m × w, m ≥ w): (Q m × w, R w × w).
+pub(super) fn thin_qr(a: MatRef<'_, f64>) -> (Mat<f64>, Mat<f64>) {
+    use faer::linalg::householder::{
+        apply_block_householder_sequence_on_the_left_in_place_scratch as apply_scratch,
+        apply_block_householder_sequence_on_the_left_in_place_with_conj as apply,
+    };
+    use faer::linalg::qr::no_pivoting::factor::{
+        qr_in_place, qr_in_place_scratch, recommended_block_size,
+    };
+    let (m, w) = a.shape();
+    let mut qr = a.to_owned();
+    let bs = recommended_block_size::<f64>(m, w);
+    let mut coeff = Mat::<f64>::zeros(bs, w);
+    let mut buf = MemBuffer::new(qr_in_place_scratch::<f64>(
+        m,
+        w,
+        bs,
+        PAR,
+        Default::default(),
+    ));
+    qr_in_place(
+        qr.as_mut(),
+        coeff.as_mut(),
+        PAR,
+        MemStack::new(&mut buf),
+        Default::default(),
+    );
+    let mut r = Mat::<f64>::zeros(w, w);
+    for j in 0..w {
+        for i in 0..=j {
+            r[(i, j)] = qr[(i, j)];
+            qr[(i, j)] = if i == j { 1.0 } else { 0.0 };
+        }
+    }
+    let mut q = Mat::<f64>::zeros(m, w);
+    for j in 0..w {
+        q[(j, j)] = 1.0;
+    }
+    let mut buf = MemBuffer::new(apply_scratch::<f64>(m, bs, w));
+    apply(
+        qr.as_ref(),
+        coeff.as_ref(),
+        Conj::No,
+        q.as_mut(),
+        PAR,
+        MemStack::new(&mut buf),
+    );
+    (q, r)
+}
+
+/// Remove from `p` its components along the orthonormal `basis` by block classical
+/// Gram–Schmidt, adding the coefficients to `coeff` (basis.ncols() × w). `known`
+/// (row offset, block) is a coupling `basis[:, off..]ᵀ p` known from the recurrence;
+/// it is subtracted first and then one full sweep suffices, otherwise two. A further
+/// sweep (at most 3 in all) follows any sweep that removed more than half of a
+/// column's norm ("twice is enough", Kahan–Parlett).
+pub(super) fn project_out(
+    basis: MatRef<'_, f64>,
+    mut p: MatMut<'_, f64>,
+    coeff: &mut Mat<f64>,
+    known: Option<(usize, MatRef<'_, f64>)>,
+) {
+    let (c, w) = (basis.ncols(), p.ncols());
+    if c == 0 {
+        return;
+    }
+    let mut sweeps = 2;
+    if let Some((off, kn)) = known {
+        let rows = kn.nrows();
+        matmul(
+            p.rb_mut(),
+            Accum::Add,
+            basis.subcols(off, rows),
+            kn,
+            -1.0,
+            PAR,
+        );
+        let mut dst = coeff.as_mut().subrows_mut(off, rows);
+        dst += kn;
+        sweeps = 1;
+    }
+    let norms = |p: MatRef<'_, f64>| (0..w).map(|j| col_norm(p, j)).collect::<Vec<_>>();
+    let mut before = norms(p.rb());
+    let mut cj = Mat::<f64>::zeros(c, w);
+    for sweep in 1..=3 {
+        matmul(
+            cj.as_mut(),
+            Accum::Replace,
+            basis.transpose(),
+            p.rb(),
+            1.0,
+            PAR,
+        );
+        matmul(p.rb_mut(), Accum::Add, basis, cj.as_ref(), -1.0, PAR);
+        *coeff += &cj;
+        let after = norms(p.rb());
+        let dropped = before.iter().zip(&after).any(|(&b0, &a0)| a0 < 0.5 * b0);
+        if sweep >= sweeps && !dropped {
+            break;
+        }
+        before = after;
+    }
+}
+
+/// Orthonormalize the block `p` against the orthonormal `basis` and within itself:
+/// on return `p` holds Q with `p_original = basis·C + Q·R` (up to `thr` per column)
+/// and `[basis Q]` orthonormal; returns (C, R). Columns whose remainder is ≤ `thr`
+/// are replaced by random orthonormal directions (their row of R is zero).
+pub(super) fn orthonormalize(
+    basis: MatRef<'_, f64>,
+    p: &mut Mat<f64>,
+    known: Option<(usize, MatRef<'_, f64>)>,
+    thr: f64,
+    rng: &mut Rng,
+) -> (Mat<f64>, Mat<f64>) {
+    let w = p.ncols();
+    let mut coeff = Mat::<f64>::zeros(basis.ncols(), w);
+    project_out(basis, p.as_mut(), &mut coeff, known);
+    let (q, r) = chol_qr2(p.as_ref()).unwrap_or_else(|| thin_qr(p.as_ref()));
+    if (0..w).all(|j| r[(j, j)].abs() > thr) {
+        *p = q;
+        return (coeff, r);
+    }
+    // Rare path (a deficient block, e.g. W = 0 or exactly low rank): column-wise
+    // Gram–Schmidt, twice, with random replacement of the deficient columns.
+    let mut r = Mat::<f64>::zeros(w, w);
+    for j in 0..w {
+        for _ in 0..2 {
+            let (done, mut rest) = p.as_mut().split_at_col_mut(j);
+            let mut col = rest.rb_mut().subcols_mut(0, 1);
+            let c = project_out_once(basis, col.rb_mut());
+            for (i, ci) in c.iter().enumerate() {
+                coeff[(i, j)] += ci;
+            }
+            let d = project_out_once(done.rb(), col.rb_mut());
+            for (i, di) in d.iter().enumerate() {
+                r[(i, j)] += di;
+            }
+        }
+        let nrm = p.col(j).norm_l2();
+        if nrm > thr {
+            r[(j, j)] = nrm;
+        } else {
+            // A random direction keeps at least ~1/√2 of its norm after projection
+            // on a basis this small relative to the dimension; retry a few times.
+            for _ in 0..8 {
+                for x in p.col_as_slice_mut(j).iter_mut() {
+                    *x = rng.normal();
+                }
+                let n0 = p.col(j).norm_l2();
+                for _ in 0..2 {
+                    let (done, mut rest) = p.as_mut().split_at_col_mut(j);
+                    let mut col = rest.rb_mut().subcols_mut(0, 1);
+                    project_out_once(basis, col.rb_mut());
+                    project_out_once(done.rb(), col.rb_mut());
+                }
+                if p.col(j).norm_l2() > 1e-3 * n0 {
+                    break;
+                }
+            }
+        }
+        let inv = 1.0 / p.col(j).norm_l2();
+        p.col_as_slice_mut(j).iter_mut().for_each(|x| *x *= inv);
+    }
+    (coeff, r)
+}
+
+/// One classical Gram–Schmidt sweep of the column `x` against the orthonormal `basis`;
+/// returns the coefficients.
+pub(super) fn project_out_once(basis: MatRef<'_, f64>, mut x: MatMut<'_, f64>) -> Vec<f64> {
+    let c_len = basis.ncols();
+    if c_len == 0 {
+        return Vec::new();
+    }
+    let mut c = Mat::<f64>::zeros(c_len, 1);
+    matmul(
+        c.as_mut(),
+        Accum::Replace,
+        basis.transpose(),
+        x.rb(),
+        1.0,
+        PAR,
+    );
+    matmul(x.rb_mut(), Accum::Add, basis, c.as_ref(), -1.0, PAR);
+    (0..c_len).map(|i| c[(i, 0)]).collect()
+}

@@ -1,0 +1,462 @@
+//! Tests of the SVD engines against exact references on tall, wide, square and
+//! rank-deficient seeded matrices.
+
+use super::*;
+
+const EPS32: f64 = f32::EPSILON as f64;
+
+/// Orthonormal m × r (QR of a seeded Gaussian).
+fn orthonormal(m: usize, r: usize, rng: &mut Rng) -> Mat<f64> {
+    let g = Mat::<f64>::from_fn(m, r, |_, _| rng.normal());
+    let (q, _) = thin_qr(g.as_ref());
+    q
+}
+
+/// Row-major f32 buffer of `U diag(sig) Vᵀ + noise·G` (m × n).
+fn spectral(m: usize, n: usize, sig: &[f64], noise: f64, seed: u64) -> Vec<f32> {
+    let mut rng = Rng::new(seed);
+    let r = sig.len();
+    let u = orthonormal(m, r, &mut rng);
+    let v = orthonormal(n, r, &mut rng);
+    let mut us = u.clone();
+    for j in 0..r {
+        for i in 0..m {
+            us[(i, j)] *= sig[j];
+        }
+    }
+    let mut w = Mat::<f64>::zeros(m, n);
+    matmul(
+        w.as_mut(),
+        Accum::Replace,
+        us.as_ref(),
+        v.transpose(),
+        1.0,
+        PAR,
+    );
+    let mut buf = vec![0f32; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            buf[i * n + j] = (w[(i, j)] + noise * rng.normal()) as f32;
+        }
+    }
+    buf
+}
+
+fn power_law(r: usize, c: f64) -> Vec<f64> {
+    (1..=r).map(|i| c * (i as f64).powf(-0.5)).collect()
+}
+
+fn gaussian(m: usize, n: usize, seed: u64) -> Vec<f32> {
+    let mut rng = Rng::new(seed);
+    (0..m * n).map(|_| rng.normal() as f32).collect()
+}
+
+fn opts(rank: usize) -> SvdOptions {
+    SvdOptions {
+        rank,
+        seed: 42,
+        ..SvdOptions::default()
+    }
+}
+
+fn max_ortho_err(q: MatRef<'_, f64>) -> f64 {
+    let k = q.ncols();
+    let mut g = Mat::<f64>::zeros(k, k);
+    matmul(g.as_mut(), Accum::Replace, q.transpose(), q, 1.0, PAR);
+    let mut e = 0.0f64;
+    for i in 0..k {
+        for j in 0..k {
+            let t = if i == j { 1.0 } else { 0.0 };
+            e = e.max((g[(i, j)] - t).abs());
+        }
+    }
+    e
+}
+
+/// Everything a certified result must satisfy, whatever the matrix.
+fn check_invariants(w: MatRef<'_, f32>, r: &Svd, o: &SvdOptions) {
+    let k = o.rank;
+    assert_eq!(r.s.len(), k);
+    assert_eq!((r.u.nrows(), r.u.ncols()), (w.nrows(), k));
+    assert_eq!((r.v.nrows(), r.v.ncols()), (w.ncols(), k));
+    assert!(
+        r.s.windows(2).all(|p| p[0] >= p[1]),
+        "s not sorted: {:?}",
+        r.s
+    );
+    assert!(r.s.iter().all(|&x| x >= 0.0));
+    assert!(max_ortho_err(r.u.as_ref()) < 1e-10);
+    assert!(max_ortho_err(r.v.as_ref()) < 1e-10);
+    if o.method == SvdMethod::Truncated {
+        assert!(
+            r.passes <= o.max_passes,
+            "{} passes > {}",
+            r.passes,
+            o.max_passes
+        );
+    }
+    // The reported certificate is the one `residuals` recomputes.
+    let again = residuals(w, &r.s, r.u.as_ref(), r.v.as_ref());
+    for (a, b) in again.iter().zip(&r.residuals) {
+        assert!((a - b).abs() <= 1e-12, "{a} vs {b}");
+    }
+    assert_eq!(r.converged, r.residuals.iter().all(|&x| x <= o.tol));
+    // Sign convention: the entry of largest |value| of each uᵢ is positive.
+    for i in 0..k {
+        let col = r.u.col(i);
+        let mut best = 0.0f64;
+        let mut val = 0.0f64;
+        for x in col.iter() {
+            if x.abs() > best {
+                best = x.abs();
+                val = *x;
+            }
+        }
+        assert!(val >= 0.0);
+    }
+}
+
+/// Truncated and exact agree: every σᵢ within 2·tol·σ₁ (a residual ε bounds the
+/// distance of a Ritz value to the spectrum by √2·ε), plus the f32 noise floor.
+fn check_against_exact(w: MatRef<'_, f32>, o: &SvdOptions) -> Svd {
+    let t = svd(w, o).unwrap();
+    check_invariants(w, &t, o);
+    assert!(t.converged, "not converged: {:?}", t.residuals);
+    let eo = SvdOptions {
+        method: SvdMethod::Exact,
+        ..o.clone()
+    };
+    let e = svd(w, &eo).unwrap();
+    check_invariants(w, &e, &eo);
+    assert!(
+        e.residuals.iter().all(|&x| x < 1e-12),
+        "exact residuals {:?}",
+        e.residuals
+    );
+    for i in 0..o.rank {
+        let d = (t.s[i] - e.s[i]).abs() / e.s[0];
+        assert!(
+            d <= 2.0 * o.tol + 10.0 * EPS32,
+            "σ{} {} vs exact {} ({d:e})",
+            i + 1,
+            t.s[i],
+            e.s[i]
+        );
+    }
+    t
+}
+
+#[test]
+fn tall_decaying_plus_noise_matches_exact() {
+    let (m, n) = (300, 160);
+    let buf = spectral(m, n, &power_law(64, 3.0), 1e-3, 1);
+    let w = MatRef::from_row_major_slice(&buf, m, n);
+    let t = check_against_exact(w, &opts(16));
+    assert!(t.passes > 2, "the block iteration ran");
+}
+
+#[test]
+fn wide_exponential_decay_matches_exact() {
+    let (m, n) = (128, 320);
+    let sig: Vec<f64> = (0..64).map(|i| (-(i as f64) / 8.0).exp()).collect();
+    let buf = spectral(m, n, &sig, 1e-4, 2);
+    check_against_exact(MatRef::from_row_major_slice(&buf, m, n), &opts(16));
+}
+
+#[test]
+fn square_full_power_law_needs_restart_and_matches_exact() {
+    // σᵢ ∝ i^-0.5 over the whole spectrum: slow decay, the basis (capped at n)
+    // fills before convergence, so this goes through thick restarts.
+    let n = 200;
+    let buf = spectral(n, n, &power_law(n, 1.0), 0.0, 3);
+    let w = MatRef::from_row_major_slice(&buf, n, n);
+    let t = check_against_exact(w, &opts(16));
+    // The basis holds n columns: (n − b)/b steps fit before the first restart.
+    let b = 16 + OVERSAMPLE;
+    let before_restart = STEP_PASSES * ((n - b) / b) + CERTIFICATE_PASSES;
+    assert!(t.passes > before_restart, "{} passes: no restart", t.passes);
+}
+
+#[test]
+fn column_major_view_matches_row_major() {
+    let (m, n) = (240, 120);
+    let buf = spectral(m, n, &power_law(40, 1.0), 1e-3, 4);
+    let row = MatRef::from_row_major_slice(&buf, m, n);
+    let col = row.to_owned();
+    let o = opts(12);
+    let a = svd(row, &o).unwrap();
+    let b = svd(col.as_ref(), &o).unwrap();
+    check_invariants(col.as_ref(), &b, &o);
+    assert!(a.converged && b.converged);
+    for i in 0..12 {
+        assert!((a.s[i] - b.s[i]).abs() <= 2.0 * o.tol * a.s[0]);
+    }
+}
+
+#[test]
+fn rank_deficient_has_zero_tail_and_orthonormal_completion() {
+    let (m, n) = (200, 120);
+    let sig = [5.0, 4.0, 3.0, 2.0, 1.0];
+    let buf = spectral(m, n, &sig, 0.0, 5);
+    let w = MatRef::from_row_major_slice(&buf, m, n);
+    let o = opts(16);
+    let t = svd(w, &o).unwrap();
+    check_invariants(w, &t, &o);
+    assert!(t.converged, "{:?}", t.residuals);
+    for (i, &s) in sig.iter().enumerate() {
+        // W is rounded to f32: its singular values move by ≲ ‖E‖₂ ≤ ‖E‖_F ≈ u·‖W‖_F.
+        assert!(
+            (t.s[i] - s).abs() <= 1e-5 * sig[0],
+            "σ{} = {}",
+            i + 1,
+            t.s[i]
+        );
+    }
+    for i in sig.len()..16 {
+        assert!(
+            t.s[i] <= 100.0 * EPS32 * sig[0],
+            "σ{} = {} should be ~0",
+            i + 1,
+            t.s[i]
+        );
+    }
+}
+
+#[test]
+fn exactly_low_rank_with_zero_columns_matches_exact() {
+    // W = [G 0] with G 220 × 40: rank 40 < the Krylov basis, and W's zero
+    // columns make some products exactly zero (deficient blocks).
+    let (m, n, r) = (220, 150, 40);
+    let g = gaussian(m, r, 13);
+    let mut buf = vec![0f32; m * n];
+    for i in 0..m {
+        buf[i * n..i * n + r].copy_from_slice(&g[i * r..(i + 1) * r]);
+    }
+    let w = MatRef::from_row_major_slice(&buf, m, n);
+    check_against_exact(w, &opts(16));
+}
+
+#[test]
+fn overflowing_products_are_an_error() {
+    let buf = vec![1e38f32; 150 * 100];
+    let w = MatRef::from_row_major_slice(&buf, 150, 100);
+    assert!(matches!(svd(w, &opts(8)), Err(SvdError::Overflow { .. })));
+}
+
+#[test]
+fn zero_matrix_is_certified() {
+    let (m, n) = (150, 100);
+    let buf = vec![0f32; m * n];
+    let w = MatRef::from_row_major_slice(&buf, m, n);
+    for method in [SvdMethod::Truncated, SvdMethod::Exact] {
+        let o = SvdOptions { method, ..opts(8) };
+        let t = svd(w, &o).unwrap();
+        check_invariants(w, &t, &o);
+        assert!(t.converged);
+        assert!(t.s.iter().all(|&s| s == 0.0));
+        assert!(t.residuals.iter().all(|&r| r == 0.0));
+    }
+}
+
+#[test]
+fn flat_gaussian_stops_within_the_pass_bound() {
+    let (m, n) = (300, 200);
+    let buf = gaussian(m, n, 6);
+    let w = MatRef::from_row_major_slice(&buf, m, n);
+    for max_passes in [4, 5, 20] {
+        let o = SvdOptions {
+            max_passes,
+            tol: 1e-9,
+            ..opts(16)
+        };
+        let t = svd(w, &o).unwrap();
+        check_invariants(w, &t, &o);
+        // A flat spectrum cannot be resolved to 1e-9 in so few passes; the result
+        // is still a set of orthonormal Ritz triplets with honest residuals.
+        assert!(!t.converged);
+        assert!(t.residuals.iter().any(|&r| r > o.tol));
+    }
+}
+
+#[test]
+fn deterministic_for_a_seed() {
+    let (m, n) = (260, 130);
+    let buf = spectral(m, n, &power_law(64, 2.0), 1e-3, 7);
+    let w = MatRef::from_row_major_slice(&buf, m, n);
+    let o = opts(16);
+    let a = svd(w, &o).unwrap();
+    let b = svd(w, &o).unwrap();
+    let bits = |r: &Svd| {
+        let mut v: Vec<u64> =
+            r.s.iter()
+                .chain(&r.residuals)
+                .map(|x| x.to_bits())
+                .collect();
+        for j in 0..r.u.ncols() {
+            v.extend(r.u.col(j).iter().map(|x| x.to_bits()));
+            v.extend(r.v.col(j).iter().map(|x| x.to_bits()));
+        }
+        v.push(r.passes as u64);
+        v
+    };
+    assert_eq!(bits(&a), bits(&b));
+    // Another seed gives the same triplets up to the certified tolerance.
+    let c = svd(
+        w,
+        &SvdOptions {
+            seed: 43,
+            ..o.clone()
+        },
+    )
+    .unwrap();
+    for i in 0..16 {
+        assert!((a.s[i] - c.s[i]).abs() <= 2.0 * o.tol * a.s[0]);
+    }
+}
+
+#[test]
+fn small_matrix_uses_the_dense_path() {
+    let (m, n) = (20, 12);
+    let buf = gaussian(m, n, 8);
+    let w = MatRef::from_row_major_slice(&buf, m, n);
+    let o = opts(4);
+    let t = svd(w, &o).unwrap();
+    check_invariants(w, &t, &o);
+    assert!(t.converged);
+    assert_eq!(t.passes, CERTIFICATE_PASSES);
+    // Full rank: k = min(m, n) works too.
+    let t = svd(w, &opts(12)).unwrap();
+    check_invariants(w, &t, &opts(12));
+}
+
+#[test]
+fn rank_above_min_dim_is_an_error() {
+    let buf = vec![1f32; 10 * 6];
+    let w = MatRef::from_row_major_slice(&buf, 10, 6);
+    match svd(w, &opts(7)) {
+        Err(SvdError::RankTooLarge {
+            rank: 7,
+            m: 10,
+            n: 6,
+        }) => {}
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn non_finite_input_is_an_error_with_its_position() {
+    let (m, n) = (150, 100);
+    for (bad, method) in [
+        (f32::NAN, SvdMethod::Truncated),
+        (f32::INFINITY, SvdMethod::Truncated),
+        (f32::NAN, SvdMethod::Exact),
+    ] {
+        let mut buf = gaussian(m, n, 9);
+        buf[17 * n + 33] = bad;
+        let w = MatRef::from_row_major_slice(&buf, m, n);
+        match svd(w, &SvdOptions { method, ..opts(8) }) {
+            Err(SvdError::NonFinite { row: 17, col: 33 }) => {}
+            other => panic!("{other:?}"),
+        }
+        // Same position through a wide (transposed) view.
+        match svd(w.transpose(), &SvdOptions { method, ..opts(8) }) {
+            Err(SvdError::NonFinite { row: 33, col: 17 }) => {}
+            other => panic!("{other:?}"),
+        }
+    }
+}
+
+#[test]
+fn invalid_options_are_errors() {
+    let buf = gaussian(150, 100, 10);
+    let w = MatRef::from_row_major_slice(&buf, 150, 100);
+    assert!(matches!(
+        svd(
+            w,
+            &SvdOptions {
+                max_passes: 3,
+                ..opts(8)
+            }
+        ),
+        Err(SvdError::TooFewPasses {
+            max_passes: 3,
+            min: 4
+        })
+    ));
+    assert!(matches!(
+        svd(
+            w,
+            &SvdOptions {
+                tol: f64::NAN,
+                ..opts(8)
+            }
+        ),
+        Err(SvdError::InvalidTolerance { .. })
+    ));
+    let t = svd(w, &opts(0)).unwrap();
+    assert!(t.s.is_empty() && t.converged && t.u.ncols() == 0);
+}
+
+#[test]
+fn residuals_detect_wrong_factors_in_any_layout() {
+    let (m, n) = (90, 70);
+    let buf = spectral(m, n, &power_law(30, 1.0), 1e-3, 11);
+    let w = MatRef::from_row_major_slice(&buf, m, n);
+    let o = SvdOptions {
+        method: SvdMethod::Exact,
+        ..opts(6)
+    };
+    let e = svd(w, &o).unwrap();
+    let col = w.to_owned();
+    for view in [w, col.as_ref()] {
+        let r = residuals(view, &e.s, e.u.as_ref(), e.v.as_ref());
+        assert!(r.iter().all(|&x| x < 1e-13), "{r:?}");
+        // Wide orientation: (Wᵀ, v, u) has the same residuals.
+        let rt = residuals(view.transpose(), &e.s, e.v.as_ref(), e.u.as_ref());
+        for (a, b) in r.iter().zip(&rt) {
+            assert!((a - b).abs() < 1e-14);
+        }
+    }
+    // A perturbed singular value shows up in its own residual only.
+    let mut s = e.s.clone();
+    s[2] *= 1.0 + 1e-4;
+    let r = residuals(w, &s, e.u.as_ref(), e.v.as_ref());
+    let expect = 1e-4 * e.s[2] / e.s[0];
+    assert!(
+        (r[2] - expect).abs() < 1e-3 * expect,
+        "{} vs {expect}",
+        r[2]
+    );
+    assert!(r[0] < 1e-13 && r[1] < 1e-13);
+    // Zero claimed spectrum of a non-zero matrix is infinitely wrong.
+    let z = vec![0.0; 6];
+    assert!(residuals(w, &z, e.u.as_ref(), e.v.as_ref())
+        .iter()
+        .all(|r| r.is_infinite()));
+}
+
+#[test]
+fn tighter_tolerance_costs_more_passes() {
+    let (m, n) = (300, 160);
+    let buf = spectral(m, n, &power_law(64, 1.0), 1e-3, 12);
+    let w = MatRef::from_row_major_slice(&buf, m, n);
+    let loose = svd(
+        w,
+        &SvdOptions {
+            tol: 1e-3,
+            ..opts(16)
+        },
+    )
+    .unwrap();
+    let tight = svd(
+        w,
+        &SvdOptions {
+            tol: 1e-7,
+            ..opts(16)
+        },
+    )
+    .unwrap();
+    assert!(loose.converged && tight.converged);
+    assert!(loose.passes < tight.passes);
+    assert!(tight.residuals.iter().all(|&r| r <= 1e-7));
+}

@@ -1,0 +1,478 @@
+//! Structure checks, always run: `adapter_config.json` on its own, the tensor sets of
+//! the adapter and of `DIR/base` (nothing missing, nothing extra, shapes, dtypes, shard
+//! layout), the parameter count against `gse budget`, byte-identical untouched tensors
+//! and non-weight files, and `routing_stats.json`.
+
+use super::*;
+
+/// `adapter_config.json` on its own. Returns whether the expert layout is usable.
+pub(super) fn config_checks(cfg: &AdapterConfig, file: &str, fails: &mut Vec<Failure>) -> bool {
+    let mut cf = |msg: String| {
+        fails.push(fail(
+            Check::Config,
+            crate::gse::adapter::CONFIG_FILE,
+            file,
+            None,
+            msg,
+        ))
+    };
+    let (g, e, rg, d) = (
+        cfg.num_generalized_experts,
+        cfg.num_specialized_experts,
+        cfg.generalized_rank,
+        cfg.specialized_rank,
+    );
+    let mut usable = true;
+    if cfg.rank != g * rg + e * d {
+        cf(format!(
+            "`rank` {} is not G·r_g + E·d = {g}·{rg} + {e}·{d}",
+            cfg.rank
+        ));
+        usable = false;
+    }
+    if cfg.num_experts != g + e {
+        cf(format!(
+            "`num_experts` {} is not G + E = {g} + {e}",
+            cfg.num_experts
+        ));
+    }
+    match ExpertLayout::new(cfg.rank, cfg.num_experts, g, cfg.top_k) {
+        Ok(l) if (l.num_specialized, l.generalized_rank, l.specialized_rank) != (e, rg, d) => cf(
+            format!(
+                "expert ranks (r_g {rg}, d {d}) are not the even split r/(G+E) = {} of `gse budget`",
+                l.generalized_rank
+            ),
+        ),
+        Ok(_) => {}
+        Err(err) => cf(format!("the expert layout is invalid: {err}")),
+    }
+    if !(cfg.s_g.is_finite() && cfg.s_g > 0.0 && cfg.s_base.is_finite() && cfg.s_base > 0.0) {
+        cf(format!(
+            "`s_g` {} and `s_base` {} must be positive",
+            cfg.s_g, cfg.s_base
+        ));
+    }
+    match cfg.convention {
+        Convention::Reference => {
+            for (k, v) in [
+                ("rho", cfg.rho),
+                ("eta", cfg.eta),
+                ("init_cof", cfg.init_cof),
+            ] {
+                if !v.is_some_and(|x| x.is_finite() && x > 0.0) {
+                    cf(format!(
+                        "convention `reference` needs a positive `{k}`, got {v:?}"
+                    ));
+                }
+            }
+        }
+        Convention::Paper => {
+            if cfg.specialized_scaling == SpecializedScaling::Sqrt3EtaNOverR {
+                cf(
+                    "`specialized_scaling` `sqrt3-eta-n-over-r` belongs to convention `reference`"
+                        .into(),
+                );
+            }
+        }
+    }
+    if cfg.base_dtype != "same" && cfg.base_dtype != "f32" {
+        cf(format!(
+            "`base_dtype` `{}` is neither `same` nor `f32`",
+            cfg.base_dtype
+        ));
+    }
+    if cfg.target_modules.is_empty() {
+        cf("`target_modules` is empty".into());
+    }
+    let mut seen = HashSet::new();
+    for m in &cfg.target_modules {
+        if !seen.insert(m.as_str()) {
+            cf(format!("target `{m}` is listed twice in `target_modules`"));
+        }
+    }
+    usable
+}
+
+/// The targets of `adapter_config.json` located in the original checkpoint, by tensor name.
+pub(super) fn resolve_targets(
+    cfg: &AdapterConfig,
+    original: &Checkpoint,
+    paths: &Paths,
+    fails: &mut Vec<Failure>,
+) -> HashMap<String, Target> {
+    let mut resolved = HashMap::new();
+    for module in &cfg.target_modules {
+        let name = format!("{module}.weight");
+        let mut bad = |check, msg: String| {
+            fails.push(fail(check, &name, &paths.model, Some(module), msg));
+        };
+        let Some(t) = original.get(&name) else {
+            bad(
+                Check::Missing,
+                format!(
+                    "target `{module}` of adapter_config.json is not a weight of the base model"
+                ),
+            );
+            continue;
+        };
+        let Some(dtype) = t.float_dtype().filter(|_| t.shape.len() == 2) else {
+            bad(
+                Check::Config,
+                format!(
+                    "target `{module}` is {:?} {}, not a 2-D float weight",
+                    t.shape,
+                    crate::io::dtype::dtype_name(t.dtype)
+                ),
+            );
+            continue;
+        };
+        let shape = [t.shape[0], t.shape[1]];
+        if shape[0].min(shape[1]) < cfg.rank {
+            bad(
+                Check::Config,
+                format!(
+                    "min(out, in) = {} < rank {}",
+                    shape[0].min(shape[1]),
+                    cfg.rank
+                ),
+            );
+            continue;
+        }
+        resolved.insert(
+            name.clone(),
+            Target {
+                name,
+                module: module.clone(),
+                shape,
+                dtype,
+                kind: module_kind(module),
+                pattern: fold_indices(module),
+            },
+        );
+    }
+    resolved
+}
+
+/// The adapter file: every key of every target with its shape and dtype, nothing
+/// else, and `format` metadata. Returns the targets whose tensors are all usable.
+pub(super) fn adapter_tensors(
+    adapter: &Adapter,
+    targets: &[Target],
+    layout_usable: bool,
+    paths: &Paths,
+    fails: &mut Vec<Failure>,
+) -> HashSet<String> {
+    let cfg = &adapter.config;
+    if let Some(f) = adapter.tensors.shards[0]
+        .metadata
+        .as_ref()
+        .and_then(|m| m.get("format"))
+        .filter(|f| *f != crate::gse::adapter::FORMAT)
+    {
+        fails.push(fail(
+            Check::Config,
+            "__metadata__",
+            &paths.adapter,
+            None,
+            format!(
+                "header metadata `format` is `{f}`, not `{}`",
+                crate::gse::adapter::FORMAT
+            ),
+        ));
+    }
+    let mut expected: HashSet<String> = HashSet::new();
+    for module in &cfg.target_modules {
+        let k = Keys::new(module);
+        expected.extend([
+            k.gen_a, k.gen_b, k.spec_a, k.spec_b, k.router, k.scaling, k.sigma,
+        ]);
+    }
+    let factor_dtype = cfg.adapter_dtype.to_safetensors();
+    let mut usable = HashSet::new();
+    for t in targets {
+        let keys = Keys::new(&t.module);
+        let mut ok = layout_usable;
+        for (i, (key, shape)) in keys
+            .with_shapes(cfg, t.shape[0], t.shape[1])
+            .into_iter()
+            .enumerate()
+        {
+            // Factors and router in the adapter dtype, scaling and σ in f32.
+            let want_dtype = if i < 5 { factor_dtype } else { Dtype::F32 };
+            let mut bad = |check, msg: String| {
+                ok = false;
+                fails.push(fail(check, key, &paths.adapter, Some(&t.module), msg));
+            };
+            match adapter.tensors.get(key) {
+                None => bad(Check::Missing, "not in the adapter".into()),
+                Some(at) => {
+                    if at.shape != shape {
+                        bad(Check::Shape, format!("shape {:?}, expected {shape:?}", at.shape));
+                    }
+                    if at.dtype != want_dtype {
+                        bad(
+                            Check::Dtype,
+                            format!(
+                                "dtype {}, expected {}",
+                                crate::io::dtype::dtype_name(at.dtype),
+                                crate::io::dtype::dtype_name(want_dtype)
+                            ),
+                        );
+                    }
+                }
+            }
+        }
+        if ok {
+            usable.insert(t.name.clone());
+        }
+    }
+    for t in &adapter.tensors.tensors {
+        if !expected.contains(&t.name) {
+            fails.push(fail(
+                Check::Extra,
+                &t.name,
+                &paths.adapter,
+                None,
+                "not a tensor of any target in adapter_config.json",
+            ));
+        }
+    }
+    usable
+}
+
+/// `DIR/base` against the original: same tensors, shapes, shard layout and dtypes
+/// (W̃0 in the configured base dtype). Returns the original's tensors (storage order)
+/// whose `base/` counterpart can be compared; drops unusable targets from `usable`.
+pub(super) fn base_tensors<'a>(
+    cfg: &AdapterConfig,
+    base: &Checkpoint,
+    original: &'a Checkpoint,
+    resolved: &HashMap<String, Target>,
+    usable: &mut HashSet<String>,
+    fails: &mut Vec<Failure>,
+) -> Vec<&'a TensorInfo> {
+    let mut compare = Vec::new();
+    let order = original
+        .shards
+        .iter()
+        .flat_map(|s| s.tensors.iter().map(|&i| &original.tensors[i]));
+    for to in order {
+        let target = resolved.get(&to.name).map(|t| t.module.as_str());
+        let Some(tb) = base.get(&to.name) else {
+            let dir = base.dir.display().to_string();
+            fails.push(fail(Check::Missing, &to.name, dir, target, "not in `base/`"));
+            usable.remove(&to.name);
+            continue;
+        };
+        let file = base.shard_path(tb).display().to_string();
+        let mut ok = true;
+        if tb.shape != to.shape {
+            ok = false;
+            fails.push(fail(
+                Check::Shape,
+                &to.name,
+                &file,
+                target,
+                format!(
+                    "shape {:?} in `base/`, {:?} in the base model",
+                    tb.shape, to.shape
+                ),
+            ));
+        }
+        let (bf, of) = (
+            &base.shards[tb.shard].file_name,
+            &original.shards[to.shard].file_name,
+        );
+        if bf != of {
+            fails.push(fail(
+                Check::Layout,
+                &to.name,
+                &file,
+                target,
+                format!("stored in `{bf}`, but in `{of}` in the base model"),
+            ));
+        }
+        let want = match target {
+            Some(_) if cfg.base_dtype == "f32" => Dtype::F32,
+            _ => to.dtype,
+        };
+        if tb.dtype != want {
+            ok = false;
+            fails.push(fail(
+                if target.is_some() {
+                    Check::Dtype
+                } else {
+                    Check::Untouched
+                },
+                &to.name,
+                &file,
+                target,
+                format!(
+                    "dtype {} in `base/`, expected {}",
+                    crate::io::dtype::dtype_name(tb.dtype),
+                    crate::io::dtype::dtype_name(want)
+                ),
+            ));
+        }
+        if ok {
+            compare.push(to);
+        } else {
+            usable.remove(&to.name);
+        }
+    }
+    for tb in &base.tensors {
+        if original.get(&tb.name).is_none() {
+            fails.push(fail(
+                Check::Extra,
+                &tb.name,
+                base.shard_path(tb).display().to_string(),
+                None,
+                "in `base/` but not in the base model",
+            ));
+        }
+    }
+    compare
+}
+
+/// Elements of the factor and router tensors against `Budget::gse_params` of the same
+/// targets and layout.
+pub(super) fn param_count(
+    adapter: &Adapter,
+    original: &Checkpoint,
+    targets: &[Target],
+    paths: &Paths,
+    fails: &mut Vec<Failure>,
+) -> Params {
+    let cfg = &adapter.config;
+    let counted: u64 = targets
+        .iter()
+        .flat_map(|t| {
+            let k = Keys::new(&t.module);
+            [k.gen_a, k.gen_b, k.spec_a, k.spec_b, k.router]
+        })
+        .filter_map(|k| adapter.tensors.get(&k).map(|t| t.numel() as u64))
+        .sum();
+    let layout = ExpertLayout::new(
+        cfg.rank,
+        cfg.num_experts,
+        cfg.num_generalized_experts,
+        cfg.top_k,
+    );
+    let budget = layout.ok().map(|layout| {
+        let plan = Plan {
+            targets: targets.to_vec(),
+            skipped: Vec::new(),
+        };
+        Budget::new(original.total_params(), &plan, layout, None).gse_params
+    });
+    if let Some(b) = budget.filter(|&b| b != counted) {
+        fails.push(fail(
+            Check::ParamCount,
+            crate::gse::adapter::MODEL_FILE,
+            &paths.adapter,
+            None,
+            format!(
+                "the adapter holds {counted} parameters, `gse budget` counts {b} for the same targets and layout"
+            ),
+        ));
+    }
+    Params {
+        counted,
+        budget,
+        equal: budget == Some(counted),
+    }
+}
+
+/// `DIR/routing_stats.json`, when present, must be valid for the adapter.
+pub(super) fn routing_stats(adapter: &Adapter, fails: &mut Vec<Failure>) {
+    let stats = adapter.dir.join(ROUTING_STATS_FILE);
+    if stats.is_file() {
+        if let Err(e) = RoutingStats::load(&stats, &adapter.config) {
+            let file = stats.display().to_string();
+            fails.push(fail(
+                Check::RoutingStats,
+                ROUTING_STATS_FILE,
+                file,
+                None,
+                e.to_string(),
+            ));
+        }
+    }
+}
+
+/// Non-weight files of the base model must be in `DIR/base`, byte for byte.
+pub(super) fn non_weight_files(
+    original: &Checkpoint,
+    base: &Checkpoint,
+    fails: &mut Vec<Failure>,
+) -> Result<()> {
+    let name = |p: &Path| {
+        p.file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
+    let theirs: HashMap<String, std::path::PathBuf> = base
+        .non_weight_files()?
+        .into_iter()
+        .map(|p| (name(&p), p))
+        .collect();
+    let mut ours = HashSet::new();
+    for p in original.non_weight_files()? {
+        let n = name(&p);
+        ours.insert(n.clone());
+        match theirs.get(&n) {
+            None => fails.push(fail(
+                Check::NonWeightFile,
+                &n,
+                base.dir.join(&n).display().to_string(),
+                None,
+                "missing from `base/`",
+            )),
+            Some(q) => {
+                let a = std::fs::read(&p).map_err(|e| crate::Error::io("read", &p, e))?;
+                let b = std::fs::read(q).map_err(|e| crate::Error::io("read", q, e))?;
+                if a != b {
+                    fails.push(fail(
+                        Check::NonWeightFile,
+                        &n,
+                        q.display().to_string(),
+                        None,
+                        "differs from the base model's copy",
+                    ));
+                }
+            }
+        }
+    }
+    for (n, q) in &theirs {
+        if !ours.contains(n) {
+            fails.push(fail(
+                Check::Extra,
+                n,
+                q.display().to_string(),
+                None,
+                "in `base/` but not among the base model's files",
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// A non-target tensor of `DIR/base` must be the input's bytes.
+pub(super) fn compare_bytes(cx: &Cx, to: &TensorInfo, tb: &TensorInfo) -> Option<Failure> {
+    let (a, b) = (cx.original.bytes(to), cx.base.bytes(tb));
+    if a == b {
+        return None;
+    }
+    let at = a.iter().zip(b).position(|(x, y)| x != y).unwrap_or(0);
+    let size = crate::io::dtype::dtype_bytes(to.dtype).unwrap_or(1).max(1);
+    Some(fail(
+        Check::Untouched,
+        &to.name,
+        cx.base_file(tb),
+        None,
+        format!(
+            "not a target, but differs from the base model (first at element {})",
+            at / size
+        ),
+    ))
+}
