@@ -1,10 +1,26 @@
 //! One module per verb, holding only orchestration: resolve what the user typed
-//! into a plan, run the library, print the report.
+//! (`crate::cli::settings`), run the library, print the report. Verbs never call each
+//! other; what two verbs share is here.
 
-use crate::cli::{Cli, Command, GlobalArgs, OutputFormat};
-use crate::util::progress::Reporter;
+use std::path::{Path, PathBuf};
+
+use serde_json::json;
+
+use crate::cli::settings::{self, ExportRequest};
+use crate::cli::{Cli, Command};
+use crate::error::Error;
+use crate::export::dense::MergeSettings;
+use crate::export::peft_lora::LoraSettings;
+use crate::export::Format;
+use crate::gse::adapter::{Adapter, Convention, BASE_DIR};
+use crate::gse::routing::Routing;
+use crate::io::checkpoint::Checkpoint;
+use crate::io::writer::Staging;
+
+pub use crate::cli::settings::Context;
 
 pub mod budget;
+pub mod export;
 pub mod forward;
 pub mod init;
 pub mod inspect;
@@ -20,32 +36,6 @@ pub enum Outcome {
     CheckFailed,
 }
 
-/// Settings every verb shares, resolved from the global flags.
-#[derive(Debug, Clone, Copy)]
-pub struct Context {
-    pub threads: usize,
-    pub seed: u64,
-    pub json: bool,
-    pub reporter: Reporter,
-}
-
-impl Context {
-    pub fn from_global(g: &GlobalArgs) -> Self {
-        let json = g.output_format == OutputFormat::Json;
-        let threads = g.threads.filter(|&t| t > 0).unwrap_or_else(|| {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
-        });
-        Context {
-            threads,
-            seed: g.seed,
-            json,
-            reporter: Reporter::new(g.quiet, g.verbose, g.no_progress, json),
-        }
-    }
-}
-
 pub fn run(cli: Cli) -> crate::Result<Outcome> {
     let ctx = Context::from_global(&cli.global);
     match cli.command {
@@ -55,9 +45,164 @@ pub fn run(cli: Cli) -> crate::Result<Outcome> {
         Command::Init(a) => init::run(&ctx, a),
         Command::Verify(a) => verify::run(&ctx, a),
         Command::Merge(a) => merge::run(&ctx, a),
+        Command::Export(a) => export::run(&ctx, a),
         Command::Forward(a) => forward::run(&ctx, a),
         Command::Train(a) => train::run(&ctx, a),
     }
+}
+
+/// Builds an output directory atomically: `build` writes into a staging directory
+/// beside `out` (refused when it overlaps `inputs`; an existing `out` is replaced only
+/// with `force`), which is renamed to `out` once `build` succeeded.
+pub fn staged<T>(
+    out: &Path,
+    inputs: &[&Path],
+    force: bool,
+    build: impl FnOnce(&Path) -> crate::Result<T>,
+) -> crate::Result<(PathBuf, T)> {
+    let staging = Staging::new(out, inputs, force)?;
+    let value = build(staging.path())?;
+    Ok((staging.commit()?, value))
+}
+
+/// Certificate tolerance of the SVD of ΔW in a LoRA export.
+const LORA_SVD_TOL: f64 = 1e-5;
+
+/// Writes an adapter in an export format: the shared orchestration of `gse export`
+/// and `gse merge` (open the adapter and its backbone, say what a merge of routed
+/// experts means, stage, run the format's writer, commit, report).
+pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> {
+    let adapter = Adapter::open(&req.dir)?;
+    let cfg = &adapter.config;
+    let routing = settings::routing(req.routing, req.stats, cfg)?;
+    let base_dir = req.dir.join(BASE_DIR);
+    if !base_dir.is_dir() {
+        return Err(Error::NotFound { path: base_dir });
+    }
+    let base = Checkpoint::open(&base_dir.to_string_lossy(), None)?;
+
+    // What a merge of routed experts means, said once.
+    let (g, e) = (cfg.num_generalized_experts, cfg.num_specialized_experts);
+    if e > 0 {
+        let how = match &routing {
+            Routing::Uniform => format!("each specialized expert weighted 1/E = 1/{e}"),
+            Routing::Stats(_) => {
+                "specialized experts weighted by the mean routing weights of the stats file".into()
+            }
+            Routing::GeneralizedOnly => "specialized experts dropped".into(),
+        };
+        ctx.reporter.info(&format!(
+            "note: merging routed experts is exact only in expectation: the router picks top-{} of {e} experts per input, \
+             while the merged weight is the fixed W̃0 + (1/G)·Σ_g s_g B_g A_g + Σ_i ω_i s_i B_i A_i ({how}, G = {g})",
+            cfg.top_k
+        ));
+    }
+    if cfg.convention == Convention::Reference {
+        ctx.reporter.info(
+            "note: convention `reference`: the expected weight folded here differs from W0 at init by the gap \
+             (1 − 1/E)·(1/ρ)·Σ_i U_i Σ_i V_iᵀ that `gse verify` reports",
+        );
+    }
+
+    if req.format == Format::PeftLora {
+        let rank = req
+            .rank
+            .ok_or_else(|| Error::Usage("`--format peft-lora` needs `--rank R`".into()))?;
+        let spec = req
+            .base_model
+            .map(str::to_string)
+            .unwrap_or_else(|| cfg.base_model.clone());
+        let original = Checkpoint::open(&spec, None)?;
+        let orig_path = original.display_path();
+        let set = LoraSettings {
+            routing,
+            rank,
+            seed: ctx.seed,
+            base_model_name: &spec,
+            svd_tol: LORA_SVD_TOL,
+        };
+        let inputs: [&Path; 4] = [req.dir, &base_dir, &orig_path, &original.dir];
+        let (out, summary) = staged(req.out, &inputs, req.force, |dir| {
+            crate::export::peft_lora::export_lora(
+                &adapter,
+                &base,
+                &original,
+                &set,
+                dir,
+                ctx.threads,
+                &ctx.reporter,
+            )
+        })?;
+        if ctx.json {
+            print_json(&json!({
+                "schema": 1,
+                "mode": "lora",
+                "format": req.format.name(),
+                "out": out,
+                "routing": set.routing.name(),
+                "base_model": spec,
+                "summary": summary,
+            }));
+        } else {
+            let w = summary
+                .targets
+                .iter()
+                .map(|t| t.module.len())
+                .max()
+                .unwrap_or(0);
+            for t in &summary.targets {
+                println!(
+                    "{:<w$}  [{}, {}]  rank {:>3}  ‖ΔW − BA‖/‖ΔW‖ {:.3e}  ‖ΔW − BA‖/‖W0‖ {:.3e}",
+                    t.module, t.shape[0], t.shape[1], t.kept_rank, t.rel_error, t.rel_error_to_w0
+                );
+            }
+            ctx.reporter.info(&format!(
+                "exported {} targets as a PEFT LoRA adapter of rank {rank} into `{}` ({}) in {:.1} s; worst relative error {:.3e}",
+                summary.targets.len(),
+                out.display(),
+                human_bytes(summary.bytes_written),
+                summary.wall_seconds,
+                summary.max_rel_error
+            ));
+        }
+        return Ok(Outcome::Ok);
+    }
+
+    let dtype = req.dtype;
+    let set = MergeSettings { routing, dtype };
+    let (out, summary) = staged(req.out, &[req.dir, &base_dir], req.force, |dir| {
+        crate::export::dense::merge_checkpoint(
+            &adapter,
+            &base,
+            &set,
+            dir,
+            ctx.threads,
+            &ctx.reporter,
+        )
+    })?;
+    if ctx.json {
+        print_json(&json!({
+            "schema": 1,
+            "mode": "checkpoint",
+            "format": req.format.name(),
+            "out": out,
+            "routing": set.routing.name(),
+            "dtype": dtype.map(|d| d.name()).unwrap_or("same"),
+            "summary": summary,
+        }));
+    } else {
+        ctx.reporter.info(&format!(
+            "merged {} targets ({} tensors) into `{}` (routing {}, dtype {}): wrote {} in {:.1} s",
+            summary.targets,
+            summary.tensors,
+            out.display(),
+            set.routing.name(),
+            dtype.map(|d| d.name()).unwrap_or("same"),
+            human_bytes(summary.bytes_written),
+            summary.wall_seconds
+        ));
+    }
+    Ok(Outcome::Ok)
 }
 
 /// Prints a JSON report (pretty, newline-terminated) on stdout.
@@ -67,15 +212,7 @@ pub fn print_json(v: &serde_json::Value) {
 
 /// `1234567` → `1,234,567`.
 pub fn thousands(n: u64) -> String {
-    let s = n.to_string();
-    let mut out = String::new();
-    for (i, c) in s.chars().enumerate() {
-        if i > 0 && (s.len() - i) % 3 == 0 {
-            out.push(',');
-        }
-        out.push(c);
-    }
-    out
+    indicatif::HumanCount(n).to_string()
 }
 
 /// Bytes in SI units (GB = 10⁹), as model cards state sizes.

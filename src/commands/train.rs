@@ -40,14 +40,6 @@ fn positive(flag: &str, v: f64) -> crate::Result<()> {
     }
 }
 
-fn at_least_one(flag: &str, v: usize) -> crate::Result<()> {
-    if v >= 1 {
-        Ok(())
-    } else {
-        Err(Error::Usage(format!("`{flag}` must be at least 1")))
-    }
-}
-
 pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
     positive("--lr-adapter", args.lr_adapter)?;
     positive("--lr-head", args.lr_head)?;
@@ -56,17 +48,6 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
             "`--alpha` {} must be a finite non-negative number",
             args.alpha
         )));
-    }
-    for (flag, v) in [
-        ("--steps", args.steps),
-        ("--batch-size", args.batch_size),
-        ("--eval-every", args.eval_every),
-        ("--skills", args.skills),
-        ("--train-samples", args.train_samples),
-        ("--heldout-samples", args.heldout_samples),
-        ("--probe-batches", args.probe_batches),
-    ] {
-        at_least_one(flag, v)?;
     }
     let mut variants: Vec<Variant> = Vec::new();
     for name in &args.variants {

@@ -113,7 +113,13 @@ pub(super) fn linear_forward(l: &Linear, x: &[f64], t: usize) -> Vec<f64> {
     y
 }
 
-pub(super) fn linear_backward(l: &Linear, g: &mut Linear, x: &[f64], dy: &[f64], t: usize) -> Vec<f64> {
+pub(super) fn linear_backward(
+    l: &Linear,
+    g: &mut Linear,
+    x: &[f64],
+    dy: &[f64],
+    t: usize,
+) -> Vec<f64> {
     matmul_acc_dytx(dy, x, t, l.out, l.inp, &mut g.w);
     for row in dy.chunks_exact(l.out) {
         g.b.iter_mut().zip(row).for_each(|(gb, d)| *gb += d);

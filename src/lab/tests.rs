@@ -252,8 +252,7 @@ fn expected_weight_is_w0_at_init() {
                 for i in 0..m {
                     for j in 0..n {
                         for q in 0..ex.rank {
-                            w[i * n + j] +=
-                                c * ex.scale * ex.b[i * ex.rank + q] * ex.a[q * n + j];
+                            w[i * n + j] += c * ex.scale * ex.b[i * ex.rank + q] * ex.a[q * n + j];
                         }
                     }
                 }

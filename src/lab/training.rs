@@ -83,7 +83,12 @@ impl Batches {
     }
 }
 
-pub(super) fn gather(split: &Split, idx: &[usize], hidden: usize, outputs: usize) -> (Vec<f64>, Vec<f64>) {
+pub(super) fn gather(
+    split: &Split,
+    idx: &[usize],
+    hidden: usize,
+    outputs: usize,
+) -> (Vec<f64>, Vec<f64>) {
     let mut x = Vec::with_capacity(idx.len() * hidden);
     let mut a = Vec::with_capacity(idx.len() * outputs);
     for &i in idx {

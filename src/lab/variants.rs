@@ -92,7 +92,6 @@ impl Variant {
     }
 }
 
-
 /// A variant's model at init, its layer plans, budget and the kept singular values.
 pub struct VariantModel {
     pub model: Model,

@@ -11,7 +11,11 @@ pub(super) struct DenseSvd {
 }
 
 /// Dense thin SVD in f64 (`Par::Seq`).
-pub(super) fn dense_svd(a: MatRef<'_, f64>, with_u: bool, with_v: bool) -> Result<DenseSvd, SvdError> {
+pub(super) fn dense_svd(
+    a: MatRef<'_, f64>,
+    with_u: bool,
+    with_v: bool,
+) -> Result<DenseSvd, SvdError> {
     use faer::linalg::svd::{svd as faer_svd, svd_scratch, ComputeSvdVectors};
     let (m, n) = a.shape();
     let size = m.min(n);

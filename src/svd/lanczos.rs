@@ -265,7 +265,12 @@ impl<'a> Lanczos<'a> {
         Ok(())
     }
 
-    pub(super) fn run(&mut self, w: MatRef<'_, f32>, k: usize, opts: &SvdOptions) -> Result<Svd, SvdError> {
+    pub(super) fn run(
+        &mut self,
+        w: MatRef<'_, f32>,
+        k: usize,
+        opts: &SvdOptions,
+    ) -> Result<Svd, SvdError> {
         let b = self.b;
         let mut target = opts.tol;
         loop {

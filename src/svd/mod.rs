@@ -382,4 +382,3 @@ mod tests;
 use dense::*;
 use lanczos::*;
 use qr::*;
-

@@ -169,7 +169,10 @@ pub(super) fn invariant(
 }
 
 /// The reference convention's gap aggregated per target kind (`None` without a gap).
-pub(super) fn reference_gap(cfg: &AdapterConfig, per_target: &[TargetCheck]) -> Option<ReferenceGap> {
+pub(super) fn reference_gap(
+    cfg: &AdapterConfig,
+    per_target: &[TargetCheck],
+) -> Option<ReferenceGap> {
     // kind → (targets, Σ‖gap‖², Σ‖W0‖², max rel, max abs)
     let mut kinds: BTreeMap<&str, (usize, f64, f64, f64, f64)> = BTreeMap::new();
     for t in per_target {

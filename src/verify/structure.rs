@@ -207,7 +207,10 @@ pub(super) fn adapter_tensors(
                 None => bad(Check::Missing, "not in the adapter".into()),
                 Some(at) => {
                     if at.shape != shape {
-                        bad(Check::Shape, format!("shape {:?}, expected {shape:?}", at.shape));
+                        bad(
+                            Check::Shape,
+                            format!("shape {:?}, expected {shape:?}", at.shape),
+                        );
                     }
                     if at.dtype != want_dtype {
                         bad(
@@ -260,7 +263,13 @@ pub(super) fn base_tensors<'a>(
         let target = resolved.get(&to.name).map(|t| t.module.as_str());
         let Some(tb) = base.get(&to.name) else {
             let dir = base.dir.display().to_string();
-            fails.push(fail(Check::Missing, &to.name, dir, target, "not in `base/`"));
+            fails.push(fail(
+                Check::Missing,
+                &to.name,
+                dir,
+                target,
+                "not in `base/`",
+            ));
             usable.remove(&to.name);
             continue;
         };

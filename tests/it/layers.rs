@@ -99,7 +99,15 @@ fn layers_only_use_layers_below() {
                     && rel.parent() == Some(Path::new("commands"))
                 {
                     let verb = rel.file_stem().unwrap().to_string_lossy();
-                    let shared = ["Context", "Outcome", "print_json", "human_bytes", "commit"];
+                    let shared = [
+                        "Context",
+                        "Outcome",
+                        "print_json",
+                        "human_bytes",
+                        "thousands",
+                        "staged",
+                        "export_with",
+                    ];
                     if verb != "mod" && !shared.contains(&b.as_str()) && b != verb {
                         bad.push(format!(
                             "src/{}: verb `{verb}` uses verb `{b}`",

@@ -478,16 +478,26 @@ fn usage_errors_exit_2() {
     let (_, adapter) = fixture();
     let t = tmp();
     let out = t.path().join("o");
+    // Flag dependencies and ranges are clap's (exit 2, the flag named).
     let e = merge(adapter, &out, &["--routing", "stats"]).fails();
-    assert!(e.contains("needs `--stats FILE`"), "{e}");
+    assert!(
+        e.contains("required") && e.contains("--stats <FILE>"),
+        "{e}"
+    );
     let e = merge(adapter, &out, &["--stats", "x.json"]).fails();
     assert!(e.contains("only read with `--routing stats`"), "{e}");
     let e = merge(adapter, &out, &["--to-lora", "0"]).fails();
-    assert!(e.contains("at least 1"), "{e}");
+    assert!(
+        e.contains("--to-lora") && e.contains("0 is not in 1.."),
+        "{e}"
+    );
     let e = merge(adapter, &out, &["--to-lora", "4", "--dtype", "bf16"]).fails();
     assert!(e.contains("cannot be used with"), "{e}");
     let e = merge(adapter, &out, &["--base-model", "x"]).fails();
-    assert!(e.contains("only used by `--to-lora`"), "{e}");
+    assert!(
+        e.contains("required") && e.contains("--to-lora <RANK>"),
+        "{e}"
+    );
     let e = merge(&t.path().join("none"), &out, &[]).fails();
     assert!(e.contains("none"), "{e}");
     assert!(!out.exists());

@@ -445,7 +445,10 @@ fn bad_arguments_exit_2() {
         "{err}"
     );
     let err = gse(root, &["train", "--out", o, "--blocks", "0"]).fails();
-    assert!(err.contains("`--blocks` must be at least 1"), "{err}");
+    assert!(
+        err.contains("--blocks") && err.contains("0 is not in 1.."),
+        "{err}"
+    );
     let err = gse(root, &["train", "--out", o, "--rank", "12"]).fails();
     assert!(err.contains("`--rank` 12"), "{err}");
     let err = gse(root, &["train", "--out", o, "--lr-head=-1"]).fails();

@@ -44,13 +44,7 @@ fn loss(l: &GseLayer, x: &[f64], t: usize, c: &[f64], lam: f64) -> (f64, Vec<usi
 
 /// Relative error ‖fd − an‖ / ‖an‖ of the gradient of every trainable tensor and
 /// of the input, by central differences with step h = 1e-5.
-fn fd_check(
-    l: &GseLayer,
-    x: &[f64],
-    t: usize,
-    c: &[f64],
-    lam: f64,
-) -> Vec<(String, Option<f64>)> {
+fn fd_check(l: &GseLayer, x: &[f64], t: usize, c: &[f64], lam: f64) -> Vec<(String, Option<f64>)> {
     let (_, cache) = l.forward(x, t);
     let topk0 = cache.routing.topk.clone();
     let mut grads = l.zero_grads();
@@ -231,8 +225,7 @@ fn per_sample_terms_match_per_token_gradients() {
         assert!((terms.w_sq[i] - w2[i]).abs() <= 1e-14);
         // Unrouted ≥ routed: the weights are at most 1.
         assert!(
-            terms.unrouted_a[i] >= terms.routed_a[i]
-                && terms.unrouted_b[i] >= terms.routed_b[i]
+            terms.unrouted_a[i] >= terms.routed_a[i] && terms.unrouted_b[i] >= terms.routed_b[i]
         );
     }
 }

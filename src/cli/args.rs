@@ -1,0 +1,470 @@
+//! What the user typed: the clap definitions of every verb (doc comments are the
+//! help text). Ranges and flag dependencies are checked here by clap (exit 2);
+//! [`super::settings`] resolves the rest. Nothing here computes anything.
+
+use std::path::PathBuf;
+
+use clap::builder::RangedU64ValueParser;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+/// A count that must be at least 1.
+fn positive() -> RangedU64ValueParser<usize> {
+    RangedU64ValueParser::<usize>::new().range(1..)
+}
+
+#[derive(Debug, Parser)]
+#[command(name = "gse", version, about = "Offline, verified VLA-GSE initialization and checkpoint surgery", long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+    #[command(flatten)]
+    pub global: GlobalArgs,
+}
+
+#[derive(Debug, Args, Clone)]
+pub struct GlobalArgs {
+    /// Print nothing but the requested data and errors
+    #[arg(short, long, global = true)]
+    pub quiet: bool,
+    /// Print more about what is being done
+    #[arg(short, long, global = true)]
+    pub verbose: bool,
+    /// Worker threads (default: the number of CPUs); outputs do not depend on it
+    #[arg(long, global = true, value_name = "N", value_parser = positive())]
+    pub threads: Option<usize>,
+    /// Seed of every random draw (mixed with each tensor's name)
+    #[arg(long, global = true, default_value_t = 0, value_name = "S")]
+    pub seed: u64,
+    /// Never show a progress bar
+    #[arg(long, global = true)]
+    pub no_progress: bool,
+    /// Format of reports on stdout
+    #[arg(long, global = true, value_enum, default_value_t = OutputFormat::Text)]
+    pub output_format: OutputFormat,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum OutputFormat {
+    Text,
+    Json,
+}
+
+/// A checkpoint on the command line.
+#[derive(Debug, Args, Clone)]
+pub struct ModelArgs {
+    /// Model directory, `.safetensors` file, or hub id (`org/name`) in the local Hugging Face cache
+    #[arg(value_name = "MODEL")]
+    pub model: String,
+    /// Revision of a hub id (branch, tag or commit) in the local cache
+    #[arg(long, value_name = "REV")]
+    pub revision: Option<String>,
+}
+
+/// Which weights get experts.
+#[derive(Debug, Args, Clone)]
+pub struct TargetArgs {
+    /// Total rank r per target (G·r_g + E·d); weights with min(out, in) < r are skipped
+    #[arg(long, default_value_t = 16, value_name = "R", value_parser = positive())]
+    pub rank: usize,
+    /// Keep only modules whose path matches REGEX (repeatable)
+    #[arg(long = "target", value_name = "REGEX")]
+    pub targets: Vec<String>,
+    /// Drop modules whose path matches REGEX (repeatable)
+    #[arg(long = "exclude", value_name = "REGEX")]
+    pub excludes: Vec<String>,
+}
+
+/// The expert layout: r = G·r_g + E·d.
+#[derive(Debug, Args, Clone)]
+pub struct ExpertArgs {
+    /// Total number of experts, generalized plus specialized
+    #[arg(long, default_value_t = 8, value_name = "N", value_parser = positive())]
+    pub experts: usize,
+    /// Number of generalized (always-on) experts G
+    #[arg(long, default_value_t = 1, value_name = "G")]
+    pub generalized: usize,
+    /// Specialized experts routed per token
+    #[arg(long, default_value_t = 2, value_name = "K")]
+    pub top_k: usize,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// List a checkpoint's tensors, shards, parameter totals and target plan
+    Inspect(InspectArgs),
+    /// Build a Qwen3-VL checkpoint with real tensor names and shapes and generated weights
+    Synth(SynthArgs),
+    /// Report parameter budgets from a checkpoint or a config.json (a CI gate with --max-trainable-percent)
+    Budget(BudgetArgs),
+    /// Initialize GSE experts from a truncated SVD of every target and write the adjusted backbone
+    Init(InitArgs),
+    /// Check an adapter directory against its base model numerically (exit 1 on a violation)
+    Verify(VerifyArgs),
+    /// Fold the experts back into a dense checkpoint (`--to-lora R`: `gse export --format peft-lora`)
+    Merge(MergeArgs),
+    /// Write an adapter in another format: a dense checkpoint or a PEFT LoRA adapter
+    Export(ExportArgs),
+    /// Run one target's GSE layer on a batch of inputs and write golden vectors
+    Forward(ForwardArgs),
+    /// Reference training run of GSE and baselines on a synthetic multi-skill task
+    Train(TrainArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    #[command(flatten)]
+    pub targets: TargetArgs,
+    /// In text output, list every tensor instead of folding layer indices
+    #[arg(long)]
+    pub all_tensors: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ScaleArg {
+    Tiny,
+    Full,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FloatDtypeArg {
+    Bf16,
+    F16,
+    F32,
+}
+
+impl From<FloatDtypeArg> for crate::io::dtype::FloatDtype {
+    fn from(d: FloatDtypeArg) -> Self {
+        match d {
+            FloatDtypeArg::Bf16 => crate::io::dtype::FloatDtype::Bf16,
+            FloatDtypeArg::F16 => crate::io::dtype::FloatDtype::F16,
+            FloatDtypeArg::F32 => crate::io::dtype::FloatDtype::F32,
+        }
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// A built-in config: qwen3-vl-2b, qwen3-vl-4b, qwen3-vl-8b, qwen3-vl-32b, qwen3-vl-30b-a3b
+    #[arg(
+        long,
+        value_name = "NAME",
+        conflicts_with = "config",
+        default_value = "qwen3-vl-4b"
+    )]
+    pub model: String,
+    /// A Qwen3-VL config.json (model_type qwen3_vl or qwen3_vl_moe) instead of a built-in one
+    #[arg(long, value_name = "CONFIG.json")]
+    pub config: Option<PathBuf>,
+    /// Output directory (created; must not exist unless empty or --force)
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// tiny: same names and structure, few MB; full: the config's real sizes
+    #[arg(long, value_enum, default_value_t = ScaleArg::Tiny)]
+    pub scale: ScaleArg,
+    /// Storage dtype of every tensor
+    #[arg(long, value_enum, default_value_t = FloatDtypeArg::Bf16)]
+    pub dtype: FloatDtypeArg,
+    /// Number of shard files (1 writes model.safetensors without an index)
+    #[arg(long, default_value_t = 1, value_name = "N", value_parser = positive())]
+    pub shards: usize,
+    /// Replace an existing output directory
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ActionHeadArg {
+    None,
+    Oft,
+}
+
+#[derive(Debug, Args)]
+pub struct BudgetArgs {
+    /// Checkpoint (directory, file or hub id) or a Qwen3-VL config.json
+    #[arg(value_name = "MODEL|CONFIG.json")]
+    pub model: String,
+    /// Revision of a hub id in the local cache
+    #[arg(long, value_name = "REV")]
+    pub revision: Option<String>,
+    #[command(flatten)]
+    pub targets: TargetArgs,
+    #[command(flatten)]
+    pub experts: ExpertArgs,
+    /// Count an OpenVLA-OFT MLP action head as trainable
+    #[arg(long, value_enum, default_value_t = ActionHeadArg::None)]
+    pub action_head: ActionHeadArg,
+    /// Action dimension of the head
+    #[arg(long, default_value_t = 7, value_name = "A", value_parser = positive())]
+    pub action_dim: usize,
+    /// Exit 1 when trainable parameters exceed X percent of all parameters
+    #[arg(long, value_name = "X")]
+    pub max_trainable_percent: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ConventionArg {
+    Paper,
+    Reference,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ScalingArg {
+    TraceInverse,
+    Constant,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SvdArg {
+    Truncated,
+    Exact,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum AdapterDtypeArg {
+    F32,
+    Bf16,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum BaseDtypeArg {
+    Same,
+    F32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum AblationArg {
+    /// B Gaussian, A zero (LoRA-style), W0 untouched
+    NoSvd,
+    /// The generalized expert becomes one more specialized expert
+    NoGeneralized,
+    /// All experts generalized (always on)
+    NoSpecialized,
+}
+
+#[derive(Debug, Args)]
+pub struct InitArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Output directory: adapter_config.json, adapter_model.safetensors, base/, init_report.json
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub targets: TargetArgs,
+    #[command(flatten)]
+    pub experts: ExpertArgs,
+    /// paper: the paper's scales and E[W_eq] = W0; reference: the public PyTorch code's defaults
+    #[arg(long, value_enum, default_value_t = ConventionArg::Paper)]
+    pub convention: ConventionArg,
+    /// Scale s_g of every generalized expert (paper convention)
+    #[arg(long, default_value_t = 2.0, value_name = "S")]
+    pub s_g: f64,
+    /// Base s_base of the specialized scales (paper convention)
+    #[arg(long, default_value_t = 2.0, value_name = "S")]
+    pub s_base: f64,
+    /// Specialized scales: trace-inverse gradient balancing (Theorem 1) or constant s_base
+    #[arg(long, value_enum, default_value_t = ScalingArg::TraceInverse)]
+    pub specialized_scaling: ScalingArg,
+    /// Router init std (default: the config's initializer_range, else 0.02)
+    #[arg(long, value_name = "X")]
+    pub router_std: Option<f64>,
+    /// Reference convention only: replace the specialized sqrt(3ηn/r) scales by the trace-inverse rule
+    #[arg(long)]
+    pub gradient_scale_balancing: bool,
+    /// Truncated (certified Krylov) or exact (dense f64) SVD
+    #[arg(long, value_enum, default_value_t = SvdArg::Truncated)]
+    pub svd: SvdArg,
+    /// Certificate tolerance: residuals of every triplet relative to σ₁
+    #[arg(long, default_value_t = 1e-5, value_name = "T")]
+    pub svd_tol: f64,
+    /// Storage dtype of the expert factors and router
+    #[arg(long, value_enum, default_value_t = AdapterDtypeArg::F32)]
+    pub adapter_dtype: AdapterDtypeArg,
+    /// Storage dtype of the adjusted backbone W̃0: the input's, or f32
+    #[arg(long, value_enum, default_value_t = BaseDtypeArg::Same)]
+    pub base_dtype: BaseDtypeArg,
+    /// One of the paper's ablations
+    #[arg(long, value_enum, value_name = "ABLATION")]
+    pub ablation: Option<AblationArg>,
+    /// Replace an existing output directory
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct VerifyArgs {
+    /// Adapter directory written by `gse init` or `gse train`
+    #[arg(value_name = "DIR")]
+    pub dir: PathBuf,
+    /// The original checkpoint the adapter was made from
+    #[arg(long, value_name = "MODEL")]
+    pub base_model: String,
+    /// Revision of a hub id in the local cache
+    #[arg(long, value_name = "REV")]
+    pub revision: Option<String>,
+    /// Treat the reference convention's expected-weight gap as a failure
+    #[arg(long)]
+    pub strict: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RoutingArg {
+    /// Every specialized expert weighted 1/E: the expected equivalent weight
+    Uniform,
+    /// Per-target expert weights from --stats FILE
+    Stats,
+    /// Generalized experts only
+    GeneralizedOnly,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MergeDtypeArg {
+    Same,
+    F32,
+    Bf16,
+}
+
+#[derive(Debug, Args)]
+pub struct MergeArgs {
+    /// Adapter directory written by `gse init` or `gse train`
+    #[arg(value_name = "DIR")]
+    pub dir: PathBuf,
+    /// Output directory (a complete checkpoint, or a PEFT LoRA adapter with --to-lora)
+    #[arg(long, value_name = "OUT")]
+    pub out: PathBuf,
+    /// How the routed experts are weighted when folded
+    #[arg(long, value_enum, default_value_t = RoutingArg::Uniform)]
+    pub routing: RoutingArg,
+    /// Routing statistics (JSON: module path → E weights summing to 1) for --routing stats
+    #[arg(long, value_name = "FILE", required_if_eq("routing", "stats"))]
+    pub stats: Option<PathBuf>,
+    /// Storage dtype of the merged target weights (same: their dtype in DIR/base); other tensors are copied as they are
+    #[arg(long, value_enum, default_value_t = MergeDtypeArg::Same, conflicts_with = "to_lora")]
+    pub dtype: MergeDtypeArg,
+    /// Export ΔW = W_merged − W0 as a PEFT LoRA adapter of this rank on the original model
+    /// (the same as `gse export --format peft-lora --rank RANK`)
+    #[arg(long, value_name = "RANK", value_parser = positive())]
+    pub to_lora: Option<usize>,
+    /// The original checkpoint (default: `base_model` of adapter_config.json)
+    #[arg(long, value_name = "MODEL", requires = "to_lora")]
+    pub base_model: Option<String>,
+    /// Replace an existing output directory
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ExportFormatArg {
+    /// A dense checkpoint mirroring DIR/base with the experts folded in (as `gse merge`)
+    Dense,
+    /// A PEFT LoRA adapter of rank --rank on the original checkpoint
+    PeftLora,
+}
+
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// Adapter directory written by `gse init` or `gse train`
+    #[arg(value_name = "ADAPTER")]
+    pub dir: PathBuf,
+    /// Output format
+    #[arg(long, value_enum, value_name = "FORMAT")]
+    pub format: ExportFormatArg,
+    /// Output directory
+    #[arg(long, value_name = "OUT")]
+    pub out: PathBuf,
+    /// LoRA rank R (peft-lora)
+    #[arg(long, value_name = "R", value_parser = positive(), required_if_eq("format", "peft-lora"))]
+    pub rank: Option<usize>,
+    /// How the routed experts are weighted when folded
+    #[arg(long, value_enum, default_value_t = RoutingArg::Uniform)]
+    pub routing: RoutingArg,
+    /// Routing statistics (JSON: module path → E weights summing to 1) for --routing stats
+    #[arg(long, value_name = "FILE", required_if_eq("routing", "stats"))]
+    pub stats: Option<PathBuf>,
+    /// Storage dtype of the merged target weights (dense)
+    #[arg(long, value_enum, default_value_t = MergeDtypeArg::Same)]
+    pub dtype: MergeDtypeArg,
+    /// The original checkpoint (peft-lora; default: `base_model` of adapter_config.json)
+    #[arg(long, value_name = "MODEL")]
+    pub base_model: Option<String>,
+    /// Replace an existing output directory
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ForwardArgs {
+    /// Adapter directory written by `gse init` or `gse train`
+    #[arg(value_name = "DIR")]
+    pub dir: PathBuf,
+    /// Module path P of the target (`P.weight`)
+    #[arg(long, value_name = "P")]
+    pub module: String,
+    /// safetensors file holding one f32 tensor [T, n]
+    #[arg(long, value_name = "X.safetensors")]
+    pub input: PathBuf,
+    /// Output safetensors file (y, topk_indices, topk_weights, f, P, l_bal)
+    #[arg(long, value_name = "Y.safetensors")]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Checkpoint to take the MLP blocks from (default: a synthesized tiny Qwen3-VL-4B, f32, written to OUT/model)
+    #[arg(long, value_name = "MODEL")]
+    pub model: Option<String>,
+    /// Revision of a hub id in the local cache
+    #[arg(long, value_name = "REV")]
+    pub revision: Option<String>,
+    /// Output directory: log, plot, data set, trained adapters, routing stats
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Variants to run (repeatable; default: all but head-only): gse, lora, pissa, lora-moe, no-svd, no-generalized, no-specialized, constant-scaling, alpha-0, head-only (a control without adapters)
+    #[arg(long = "variant", value_name = "NAME")]
+    pub variants: Vec<String>,
+    /// Number of text MLP blocks in the model (the first K layers)
+    #[arg(long, default_value_t = 2, value_name = "K", value_parser = positive())]
+    pub blocks: usize,
+    /// Total rank r per target of GSE (G·r_g + E·d); every variant is matched to its budget
+    #[arg(long, default_value_t = 16, value_name = "R")]
+    pub rank: usize,
+    #[command(flatten)]
+    pub experts: ExpertArgs,
+    /// Training steps per variant
+    #[arg(long, default_value_t = 2000, value_name = "N", value_parser = positive())]
+    pub steps: usize,
+    /// Samples per training batch
+    #[arg(long, default_value_t = 64, value_name = "B", value_parser = positive())]
+    pub batch_size: usize,
+    /// Peak learning rate of the adapters and routers (the paper: 1e-5 over a long run)
+    #[arg(long, default_value_t = 1e-3, value_name = "LR")]
+    pub lr_adapter: f64,
+    /// Peak learning rate of the action head (the paper: 1e-4 over a long run)
+    #[arg(long, default_value_t = 1e-3, value_name = "LR")]
+    pub lr_head: f64,
+    /// Weight α of the load-balancing loss Σ L_bal
+    #[arg(long, default_value_t = 0.01, value_name = "A")]
+    pub alpha: f64,
+    /// Evaluate on the held-out split every N steps
+    #[arg(long, default_value_t = 25, value_name = "N", value_parser = positive())]
+    pub eval_every: usize,
+    /// Skills (input clusters) of the synthetic task
+    #[arg(long, default_value_t = 4, value_name = "C", value_parser = positive())]
+    pub skills: usize,
+    /// Training samples
+    #[arg(long, default_value_t = 16384, value_name = "N", value_parser = positive())]
+    pub train_samples: usize,
+    /// Held-out samples
+    #[arg(long, default_value_t = 1024, value_name = "N", value_parser = positive())]
+    pub heldout_samples: usize,
+    /// Measure Theorem 1 instead of training: per-expert gradient norms at init under trace-inverse and constant scaling
+    #[arg(long)]
+    pub probe_gradients: bool,
+    /// Batches the gradient probe averages over
+    #[arg(long, default_value_t = 16, value_name = "N", value_parser = positive())]
+    pub probe_batches: usize,
+    /// Replace an existing output directory
+    #[arg(long)]
+    pub force: bool,
+}
