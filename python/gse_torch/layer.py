@@ -47,8 +47,8 @@ class Routing:
     """Routing of the latest forward of one layer (``T`` tokens)."""
 
     topk_indices: torch.Tensor  # [T, k] int64, decreasing probability, ties → lower index
-    topk_weights: torch.Tensor  # [T, k] float32, renormalized, rows sum to 1
-    probs: torch.Tensor  # [T, E] float32 softmax
+    topk_weights: torch.Tensor  # [T, k] float32, renormalized, rows sum to 1 (detached)
+    probs: torch.Tensor  # [T, E] float32 softmax (detached)
     f: torch.Tensor  # [E] float32, top-k pick frequency, sums to k (no gradient)
     P: torch.Tensor  # [E] float32, mean softmax probability, sums to 1
     l_bal: torch.Tensor  # [] float32, E · Σ f_i P_i (differentiable through P)
@@ -164,6 +164,12 @@ class GSELinear(nn.Module):
                 layer.bias.copy_(linear.bias)
         return layer
 
+    def __getstate__(self):
+        # The latest routing holds autograd graph tensors, which neither copy nor pickle.
+        state = self.__dict__.copy()
+        state["last_routing"] = None
+        return state
+
     # ---- routing statistics -------------------------------------------------------
     def reset_routing_stats(self) -> None:
         """Forget the accumulated routing weights."""
@@ -218,7 +224,7 @@ class GSELinear(nn.Module):
                 f = torch.zeros(e, dtype=rdt, device=x.device)
                 p_mean = probs.sum(dim=0)  # zeros, still attached to the graph
             l_bal = e * torch.sum(f * p_mean)
-            self.last_routing = Routing(idx, wk, probs, f, p_mean, l_bal)
+            self.last_routing = Routing(idx, wk.detach(), probs.detach(), f, p_mean, l_bal)
             collect = self.training if self.collect_stats is None else self.collect_stats
             if collect and tokens > 0:
                 with torch.no_grad():

@@ -140,6 +140,6 @@ def test_empty_batch_and_leading_dims(init_paper):
     layer = gse_torch.load_layer(init_paper, MODULES[0])
     y = layer(torch.zeros(0, layer.in_features))
     assert y.shape == (0, layer.out_features)
-    assert float(layer.last_routing.l_bal) == 0.0
+    assert float(layer.last_routing.l_bal.detach()) == 0.0
     y = layer(torch.randn(2, 1, 3, layer.in_features))
     assert y.shape == (2, 1, 3, layer.out_features)
