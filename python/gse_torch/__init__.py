@@ -6,6 +6,8 @@
 - :func:`save_adapter`: write a trained adapter directory that ``gse verify`` and
   ``gse merge`` accept.
 - :func:`aux_loss`: ``α · Σ_layers L_bal`` of the latest forward.
+- With peft installed, ``import gse_torch`` registers GSE as a PEFT method
+  (:mod:`gse_torch.peft_method`).
 """
 
 from .adapter import load_adapter, load_layer, save_adapter
@@ -22,6 +24,28 @@ from .layer import (
 
 __version__ = "0.1.0"
 
+
+def register_peft():
+    """Register GSE as a PEFT method (``PeftModel.from_pretrained(model, gse_dir)``)."""
+    from .peft_method import register_peft as _register
+
+    return _register()
+
+
+def _register_peft_if_installed():
+    import importlib.util
+    import warnings
+
+    if importlib.util.find_spec("peft") is None:
+        return
+    try:
+        register_peft()
+    except Exception as err:  # an incompatible peft must not break the package
+        warnings.warn(f"gse_torch: GSE not registered with peft: {err}")
+
+
+_register_peft_if_installed()
+
 __all__ = [
     "GSELinear",
     "GSEFormatError",
@@ -32,6 +56,7 @@ __all__ = [
     "load_adapter",
     "load_layer",
     "read_config",
+    "register_peft",
     "reset_routing_stats",
     "route",
     "save_adapter",
