@@ -143,3 +143,23 @@ def test_empty_batch_and_leading_dims(init_paper):
     assert float(layer.last_routing.l_bal.detach()) == 0.0
     y = layer(torch.randn(2, 1, 3, layer.in_features))
     assert y.shape == (2, 1, 3, layer.out_features)
+
+
+@pytest.mark.parametrize("ablation", ["no-generalized", "no-specialized", "no-svd"])
+def test_ablations_match_gse_forward(gse, model_dir, tmp_path_factory, tmp_path, ablation):
+    adapter = tmp_path_factory.mktemp(ablation) / "adapter"
+    gse.run("init", model_dir, "--out", adapter, "--ablation", ablation, "-q")
+    module = MODULES[1]
+    layer = gse_torch.load_layer(adapter, module).double()
+    x = torch.randn(4, 3, layer.in_features, generator=torch.Generator().manual_seed(5))
+    ref = golden(gse, adapter, module, x.reshape(-1, layer.in_features), tmp_path)
+    y = layer(x.double()).reshape(-1, layer.out_features).detach()
+    if layer.num_specialized == 0:
+        assert layer.last_routing is None and ref["topk_indices"].shape == (12, 0)
+        assert float(gse_torch.aux_loss(layer)) == 0.0
+    else:
+        assert torch.equal(layer.last_routing.topk_indices, ref["topk_indices"])
+    yref = ref["y"].double()
+    # f64 on both sides, each rounded once to f32 (2u|y|); 1e-12 absolute covers the
+    # f64 summation differences (≈ 2⁻⁵² Σ|terms| ≈ 1e-16 here) near cancellations.
+    assert ((y - yref).abs() <= 2 * U32 * yref.abs() + 1e-12).all()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
 import gse_torch
 
@@ -38,3 +39,22 @@ def test_hardlinked_base(model_dir, init_paper, tmp_path):
         gse_torch.save_adapter(model, out, base="hardlink")  # init_dir: the loaded one
     src = init_paper / "base" / "model.safetensors"
     assert (out / "base" / "model.safetensors").stat().st_ino == src.stat().st_ino
+
+
+def test_trained_without_specialized_experts(gse, model_dir, tmp_path):
+    """E = 0 (ablation no-specialized): no routing, no routing_stats.json, still valid."""
+    init = tmp_path / "init"
+    gse.run("init", model_dir, "--out", init, "--ablation", "no-specialized", "-q")
+    model = load_hf_model(model_dir)
+    gse_torch.load_adapter(model, init)
+    model.train()
+    ids = torch.randint(0, 512, (2, 8), generator=torch.Generator().manual_seed(0))
+    loss = model(input_ids=ids, labels=ids).loss + gse_torch.aux_loss(model)
+    loss.backward()
+    torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=1e-2).step()
+    out = tmp_path / "saved"
+    gse_torch.save_adapter(model, out)
+    assert not (out / "routing_stats.json").exists()
+    assert (out / "adapter_model.safetensors").read_bytes() != (init / "adapter_model.safetensors").read_bytes()
+    proc = gse.run("verify", out, "--base-model", model_dir, check=False)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
