@@ -51,7 +51,8 @@ flock 9 || die "cannot lock \`$venv.lock\`"
 
 if ! ready; then
   tmp="$venv.tmp.$$"
-  rm -rf "$tmp"
+  # Holding the lock, no other build is running: leftovers of killed builds go.
+  rm -rf "$venv".tmp.* "$venv".old.*
   trap 'rm -rf "$tmp"' EXIT
   echo "python-env.sh: building $venv (pins: ${PINS[*]})" >&2
   start=$(date +%s)
