@@ -335,6 +335,10 @@ def save_adapter(model: nn.Module, out_dir, *, init_dir=None, base: str = "copy"
     if extra:
         raise GSEFormatError(f"the model's GSE layer `{extra[0]}` is not a target of `{idir / CONFIG_FILE}`")
 
+    expected = [f"{t}.{s}" for t in lay.target_modules for s in KEY_SUFFIXES]
+    if list(entries) != expected:
+        odd = next((k for k, e in zip(list(entries) + [None] * len(expected), expected) if k != e), None)
+        raise GSEFormatError(f"`{mpath}` does not hold the format's keys in order (first difference: `{odd}`)")
     blobs = []
     for key, ent in entries.items():
         target, suffix = None, None
