@@ -69,7 +69,15 @@ pub fn init_spec(
     seed: u64,
 ) -> Result<AdapterSpec> {
     let layout = init_layout(args)?;
-    let initializer_range = model_config.and_then(crate::model::qwen3_vl::initializer_range);
+    let initializer_range = match (args.router_std, model_config) {
+        // `--router-std` wins: the config's value is not read.
+        (None, Some(cfg)) => crate::model::qwen3_vl::initializer_range(cfg).map_err(|reason| {
+            Error::Usage(format!(
+                "the model's config.json: {reason}; pass `--router-std X` to set the router's init std"
+            ))
+        })?,
+        _ => None,
+    };
     let router_std = args.router_std.or(initializer_range).unwrap_or(0.02);
     if !(router_std.is_finite() && router_std >= 0.0) {
         return Err(Error::Usage(format!(

@@ -106,11 +106,16 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
             )
         }
     };
-    let router_std = ck
-        .config()?
-        .as_ref()
-        .and_then(crate::model::qwen3_vl::initializer_range)
-        .unwrap_or(0.02);
+    let router_std = match ck.config()? {
+        Some(c) => crate::model::qwen3_vl::initializer_range(&c).map_err(|reason| {
+            Error::BadConfig {
+                path: ck.dir.join("config.json"),
+                reason,
+            }
+        })?,
+        None => None,
+    }
+    .unwrap_or(0.02);
     let backbone = Backbone::from_checkpoint(&ck, args.blocks)?;
     if let Some(t) = backbone.targets().find(|t| t.m.min(t.n) < args.rank) {
         return Err(Error::Usage(format!(

@@ -145,46 +145,7 @@ impl Plan {
     }
 }
 
-/// Replaces every purely numeric path component by `{i}`.
-pub fn fold_indices(path: &str) -> String {
-    path.split('.')
-        .map(|c| {
-            if !c.is_empty() && c.bytes().all(|b| b.is_ascii_digit()) {
-                "{i}"
-            } else {
-                c
-            }
-        })
-        .collect::<Vec<_>>()
-        .join(".")
-}
-
-/// The kind of a module, for grouping: known Qwen3-VL prefixes are named
-/// (`text.`, `vision.`, `vision.deepstack.`), any other path keeps its folded
-/// pattern with the `{i}` components dropped.
-pub fn module_kind(module: &str) -> String {
-    let folded = fold_indices(module);
-    const PREFIXES: &[(&str, &str)] = &[
-        ("model.language_model.layers.{i}.", "text."),
-        ("model.language_model.", "text."),
-        ("model.visual.blocks.{i}.", "vision."),
-        (
-            "model.visual.deepstack_merger_list.{i}.",
-            "vision.deepstack.",
-        ),
-        ("model.visual.", "vision."),
-    ];
-    for (p, k) in PREFIXES {
-        if let Some(rest) = folded.strip_prefix(p) {
-            return format!("{k}{rest}");
-        }
-    }
-    folded
-        .split('.')
-        .filter(|c| *c != "{i}")
-        .collect::<Vec<_>>()
-        .join(".")
-}
+pub use super::family::{fold_indices, module_kind};
 
 #[cfg(test)]
 mod tests {

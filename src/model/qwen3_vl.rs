@@ -23,7 +23,21 @@
 use safetensors::Dtype;
 use serde_json::Value;
 
+use super::family::Family;
 use crate::io::TensorMeta;
+
+/// The Qwen3-VL family (dense and MoE): module kinds by path prefix.
+pub const FAMILY: Family = Family {
+    name: "qwen3-vl",
+    model_types: &["qwen3_vl", "qwen3_vl_moe"],
+    kinds: &[
+        ("model.language_model.layers.{i}.", "text."),
+        ("model.language_model.", "text."),
+        ("model.visual.blocks.{i}.", "vision."),
+        ("model.visual.deepstack_merger_list.{i}.", "vision.deepstack."),
+        ("model.visual.", "vision."),
+    ],
+};
 
 /// An embedded official config: (short name, hub id, config.json text).
 pub const BUILTIN_CONFIGS: &[(&str, &str, &str)] = &[
@@ -63,13 +77,22 @@ pub fn builtin_config(name: &str) -> Option<&'static str> {
 }
 
 /// `initializer_range` of a config (top level, else `text_config`), any architecture.
-pub fn initializer_range(cfg: &Value) -> Option<f64> {
-    cfg.get("initializer_range")
-        .or_else(|| {
-            cfg.get("text_config")
-                .and_then(|t| t.get("initializer_range"))
-        })
-        .and_then(Value::as_f64)
+/// A value that is present but not a finite number ≥ 0 is an error message naming the
+/// field.
+pub fn initializer_range(cfg: &Value) -> Result<Option<f64>, String> {
+    let (key, v) = match cfg.get("initializer_range") {
+        Some(v) => ("initializer_range", v),
+        None => match cfg.get("text_config").and_then(|t| t.get("initializer_range")) {
+            Some(v) => ("text_config.initializer_range", v),
+            None => return Ok(None),
+        },
+    };
+    match v.as_f64() {
+        Some(x) if x.is_finite() && x >= 0.0 && x <= 1e3 => Ok(Some(x)),
+        _ => Err(format!(
+            "`{key}` is {v}, not a standard deviation (a finite number from 0 to 1000)"
+        )),
+    }
 }
 
 /// The dimensions of a Qwen3-VL model that determine its tensor shapes.
@@ -102,18 +125,82 @@ pub struct Dims {
     pub initializer_range: Option<f64>,
 }
 
-fn get_usize(obj: &Value, key: &str, section: &str) -> Result<usize, String> {
-    obj.get(key)
-        .and_then(Value::as_u64)
-        .map(|v| v as usize)
-        .ok_or_else(|| format!("`{section}.{key}` is missing or not an integer"))
+/// The fields of a Qwen3-VL `config.json` that determine its tensor shapes, as
+/// transformers writes them (`Qwen3VLConfig`, `Qwen3VLMoeConfig`). Unknown fields are
+/// ignored; a field of the wrong JSON type is an error.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(default)]
+struct RawConfig {
+    model_type: Option<String>,
+    tie_word_embeddings: Option<bool>,
+    initializer_range: Option<f64>,
+    text_config: Option<RawText>,
+    vision_config: Option<RawVision>,
+}
+
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(default)]
+struct RawText {
+    vocab_size: Option<u64>,
+    hidden_size: Option<u64>,
+    intermediate_size: Option<u64>,
+    num_hidden_layers: Option<u64>,
+    num_attention_heads: Option<u64>,
+    num_key_value_heads: Option<u64>,
+    head_dim: Option<u64>,
+    num_experts: Option<u64>,
+    moe_intermediate_size: Option<u64>,
+    mlp_only_layers: Vec<u64>,
+    decoder_sparse_step: Option<u64>,
+    tie_word_embeddings: Option<bool>,
+    initializer_range: Option<f64>,
+}
+
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(default)]
+struct RawVision {
+    depth: Option<u64>,
+    hidden_size: Option<u64>,
+    intermediate_size: Option<u64>,
+    out_hidden_size: Option<u64>,
+    in_channels: Option<u64>,
+    patch_size: Option<u64>,
+    temporal_patch_size: Option<u64>,
+    spatial_merge_size: Option<u64>,
+    num_position_embeddings: Option<u64>,
+    deepstack_visual_indexes: Vec<u64>,
+}
+
+/// Upper bounds on what a config may ask for, far above every published model
+/// (Qwen3-VL-235B: 94 layers, hidden 4096, 128 experts, vocabulary 151,936), so a
+/// corrupted or hostile config is an error instead of a layout of 10¹² layers.
+const MAX_LAYERS: u64 = 4096;
+const MAX_WIDTH: u64 = 1 << 20;
+const MAX_VOCAB: u64 = 1 << 24;
+const MAX_EXPERTS: u64 = 1 << 16;
+
+/// `section.key`, required, at least 1 and at most `max`.
+fn count(v: Option<u64>, section: &str, key: &str, max: u64) -> Result<usize, String> {
+    match v {
+        None => Err(format!("`{section}.{key}` is missing or not an integer")),
+        Some(0) => Err(format!("`{section}.{key}` must be at least 1")),
+        Some(x) if x > max => Err(format!(
+            "`{section}.{key}` = {x} is out of range (at most {max})"
+        )),
+        Some(x) => Ok(x as usize),
+    }
 }
 
 impl Dims {
     /// Reads the dimensions from a parsed config.json of model_type `qwen3_vl` or
-    /// `qwen3_vl_moe`; any other model type is an error message.
+    /// `qwen3_vl_moe`; any other model type, a missing or out-of-range count, or a
+    /// field of the wrong type is an error message.
     pub fn from_config(cfg: &Value) -> Result<Dims, String> {
-        let model_type = cfg.get("model_type").and_then(Value::as_str).unwrap_or("");
+        if !cfg.is_object() {
+            return Err("not a JSON object".into());
+        }
+        let raw: RawConfig = serde_json::from_value(cfg.clone()).map_err(|e| e.to_string())?;
+        let model_type = raw.model_type.as_deref().unwrap_or("");
         let moe = match model_type {
             "qwen3_vl" => false,
             "qwen3_vl_moe" => true,
@@ -123,70 +210,82 @@ impl Dims {
                 ))
             }
         };
-        let text = cfg.get("text_config").ok_or("`text_config` is missing")?;
-        let vision = cfg
-            .get("vision_config")
-            .ok_or("`vision_config` is missing")?;
-        let t = |k: &str| get_usize(text, k, "text_config");
-        let v = |k: &str| get_usize(vision, k, "vision_config");
-        let hidden = t("hidden_size")?;
-        let heads = t("num_attention_heads")?;
-        let head_dim = t("head_dim").unwrap_or(hidden / heads.max(1));
-        let tie = cfg
-            .get("tie_word_embeddings")
-            .or_else(|| text.get("tie_word_embeddings"))
-            .and_then(Value::as_bool)
-            .unwrap_or(false);
+        let text = raw.text_config.ok_or("`text_config` is missing")?;
+        let vision = raw.vision_config.ok_or("`vision_config` is missing")?;
+        let t = |v: Option<u64>, k: &str, max: u64| count(v, "text_config", k, max);
+        let v = |x: Option<u64>, k: &str, max: u64| count(x, "vision_config", k, max);
+        let hidden = t(text.hidden_size, "hidden_size", MAX_WIDTH)?;
+        let heads = t(text.num_attention_heads, "num_attention_heads", MAX_WIDTH)?;
+        let head_dim = match text.head_dim {
+            Some(_) => t(text.head_dim, "head_dim", MAX_WIDTH)?,
+            None => (hidden / heads).max(1),
+        };
+        let layers = t(text.num_hidden_layers, "num_hidden_layers", MAX_LAYERS)?;
+        let index_list = |xs: &[u64], what: &str, below: usize| -> Result<Vec<usize>, String> {
+            xs.iter()
+                .map(|&x| {
+                    usize::try_from(x)
+                        .ok()
+                        .filter(|&x| x < below)
+                        .ok_or_else(|| format!("`{what}` entry {x} is out of range (below {below})"))
+                })
+                .collect()
+        };
+        let depth = v(vision.depth, "depth", MAX_LAYERS)?;
         Ok(Dims {
             moe,
-            tie_word_embeddings: tie,
-            vocab_size: t("vocab_size")?,
+            tie_word_embeddings: raw
+                .tie_word_embeddings
+                .or(text.tie_word_embeddings)
+                .unwrap_or(false),
+            vocab_size: t(text.vocab_size, "vocab_size", MAX_VOCAB)?,
             hidden_size: hidden,
-            intermediate_size: t("intermediate_size")?,
-            num_hidden_layers: t("num_hidden_layers")?,
+            intermediate_size: t(text.intermediate_size, "intermediate_size", MAX_WIDTH)?,
+            num_hidden_layers: layers,
             num_attention_heads: heads,
-            num_key_value_heads: t("num_key_value_heads")?,
+            num_key_value_heads: t(text.num_key_value_heads, "num_key_value_heads", MAX_WIDTH)?,
             head_dim,
-            num_experts: if moe { t("num_experts")? } else { 0 },
-            moe_intermediate_size: if moe { t("moe_intermediate_size")? } else { 0 },
-            mlp_only_layers: text
-                .get("mlp_only_layers")
-                .and_then(Value::as_array)
-                .map(|a| {
-                    a.iter()
-                        .filter_map(Value::as_u64)
-                        .map(|x| x as usize)
-                        .collect()
-                })
-                .unwrap_or_default(),
+            num_experts: if moe {
+                t(text.num_experts, "num_experts", MAX_EXPERTS)?
+            } else {
+                0
+            },
+            moe_intermediate_size: if moe {
+                t(text.moe_intermediate_size, "moe_intermediate_size", MAX_WIDTH)?
+            } else {
+                0
+            },
+            mlp_only_layers: index_list(&text.mlp_only_layers, "text_config.mlp_only_layers", layers)?,
             decoder_sparse_step: if moe {
-                t("decoder_sparse_step").unwrap_or(1)
+                match text.decoder_sparse_step {
+                    Some(_) => t(text.decoder_sparse_step, "decoder_sparse_step", MAX_LAYERS)?,
+                    None => 1,
+                }
             } else {
                 1
             },
-            vision_depth: v("depth")?,
-            vision_hidden_size: v("hidden_size")?,
-            vision_intermediate_size: v("intermediate_size")?,
-            vision_out_hidden_size: v("out_hidden_size")?,
-            in_channels: v("in_channels").unwrap_or(3),
-            patch_size: v("patch_size")?,
-            temporal_patch_size: v("temporal_patch_size")?,
-            spatial_merge_size: v("spatial_merge_size")?,
-            num_position_embeddings: v("num_position_embeddings")?,
-            deepstack_visual_indexes: vision
-                .get("deepstack_visual_indexes")
-                .and_then(Value::as_array)
-                .map(|a| {
-                    a.iter()
-                        .filter_map(Value::as_u64)
-                        .map(|x| x as usize)
-                        .collect()
-                })
-                .unwrap_or_default(),
-            initializer_range: text
-                .get("initializer_range")
-                .or_else(|| cfg.get("initializer_range"))
-                .and_then(Value::as_f64),
+            vision_depth: depth,
+            vision_hidden_size: v(vision.hidden_size, "hidden_size", MAX_WIDTH)?,
+            vision_intermediate_size: v(vision.intermediate_size, "intermediate_size", MAX_WIDTH)?,
+            vision_out_hidden_size: v(vision.out_hidden_size, "out_hidden_size", MAX_WIDTH)?,
+            in_channels: match vision.in_channels {
+                Some(_) => v(vision.in_channels, "in_channels", 64)?,
+                None => 3,
+            },
+            patch_size: v(vision.patch_size, "patch_size", 1024)?,
+            temporal_patch_size: v(vision.temporal_patch_size, "temporal_patch_size", 1024)?,
+            spatial_merge_size: v(vision.spatial_merge_size, "spatial_merge_size", 64)?,
+            num_position_embeddings: v(
+                vision.num_position_embeddings,
+                "num_position_embeddings",
+                MAX_VOCAB,
+            )?,
+            deepstack_visual_indexes: index_list(
+                &vision.deepstack_visual_indexes,
+                "vision_config.deepstack_visual_indexes",
+                depth,
+            )?,
+            initializer_range: text.initializer_range.or(raw.initializer_range),
         })
     }
 

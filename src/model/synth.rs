@@ -14,7 +14,6 @@
 use std::path::Path;
 
 use faer::{Accum, MatMut, MatRef, Par};
-use safetensors::Dtype;
 use serde_json::Value;
 
 use crate::error::{Error, Result};
@@ -271,10 +270,6 @@ pub fn read_config(path: &Path) -> Result<Value> {
         path: path.to_path_buf(),
         reason: format!("invalid JSON: {e}"),
     })
-}
-
-pub fn dtype_of(dtype: Dtype) -> Option<FloatDtype> {
-    FloatDtype::from_safetensors(dtype)
 }
 
 #[cfg(test)]
