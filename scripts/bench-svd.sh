@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Benchmark of the truncated SVD engine (src/svd.rs) on synthetic f32 weights of the
+# Benchmark of the truncated SVD engine (src/svd/) on synthetic f32 weights of the
 # real target shapes, single-threaded, release build. Not a test: it prints figures.
 #
 #   scripts/bench-svd.sh [REPS] [--exact]

@@ -4,7 +4,7 @@
 //! output byte-identical; a change that moves one of them on purpose updates the
 //! table and says why in CHANGELOG.md. `init_report.json` is left out (it holds
 //! timings); JSON files that record their own directory are hashed with that
-//! directory replaced by `<tmp>`.
+//! directory replaced by `<tmp>`, and `train_log.json` without its `seconds` fields.
 //!
 //! Digests are of one CPU type: faer picks SIMD kernels at run time, so the SVD's
 //! last bits may differ on another (docs/ARCHITECTURE.md, "What is reproducible").
@@ -39,6 +39,18 @@ fn files(root: &Path, dir: &Path, out: &mut Vec<(String, Vec<u8>)>) {
             let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
             out.push((rel, std::fs::read(&p).unwrap()));
         }
+    }
+}
+
+/// Removes every `seconds` field (wall-clock timings) from a JSON value.
+fn drop_seconds(v: &mut serde_json::Value) {
+    match v {
+        serde_json::Value::Object(m) => {
+            m.retain(|k, _| k != "seconds");
+            m.values_mut().for_each(drop_seconds);
+        }
+        serde_json::Value::Array(a) => a.iter_mut().for_each(drop_seconds),
+        _ => {}
     }
 }
 

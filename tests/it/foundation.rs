@@ -4,7 +4,7 @@
 //! `gse synth` determinism and spectra, and CLI snapshots.
 //!
 //! References are independent of the code under test: numpy decodes tensors from the
-//! raw bytes and the header, bad files are built byte by byte (tests/common), and the
+//! raw bytes and the header, bad files are built byte by byte (tests/it/common.rs), and the
 //! tensor list of the real Qwen3-VL-4B checkpoint is fixtures/configs/…/tensors.tsv.
 
 use crate::common;

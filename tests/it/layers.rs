@@ -90,7 +90,13 @@ fn layers_only_use_layers_below() {
         }
         let own =
             rank(&top).unwrap_or_else(|| panic!("`src/{}` has no rank in RANKS", rel.display()));
-        let text = std::fs::read_to_string(f).unwrap();
+        // Code only: doc links and comments name other layers without depending on them.
+        let text: String = std::fs::read_to_string(f)
+            .unwrap()
+            .lines()
+            .filter(|l| !l.trim_start().starts_with("//"))
+            .collect::<Vec<_>>()
+            .join("\n");
         for (a, b) in crate_paths(&text) {
             if a == "Error" || a == "Result" || a == top {
                 // The crate root re-exports `error::{Error, Result}`; a layer may use itself.

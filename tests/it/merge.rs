@@ -13,7 +13,7 @@ use std::sync::OnceLock;
 use crate::common::*;
 use serde_json::{json, Value};
 
-/// The shared fixture (tests/common): bf16 model in 2 shards and its paper-convention
+/// The shared fixture (tests/it/common.rs): bf16 model in 2 shards and its paper-convention
 /// init on `FIXTURE_TARGETS`, once per test binary.
 fn fixture() -> &'static (PathBuf, PathBuf) {
     static F: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
@@ -552,4 +552,54 @@ fn ablations_verify_and_round_trip() {
             }
         }
     }
+}
+
+/// Every file of a directory tree with its bytes, by relative path.
+fn tree(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// `gse export` writes exactly what the `merge` spellings write: `--format dense` is
+/// `merge`, `--format peft-lora --rank R` is `merge --to-lora R`, which says on stderr
+/// that it is an alias.
+#[test]
+fn export_formats_equal_the_merge_spellings() {
+    let (_, adapter) = fixture();
+    let t = tmp();
+    let d = t.path();
+    let dense_m = d.join("dense-merge");
+    merge(adapter, &dense_m, &[]).ok();
+    let dense_e = d.join("dense-export");
+    gse(d, &["export", s(adapter), "--format", "dense", "--out", s(&dense_e)]).ok();
+    assert_eq!(tree(&dense_m), tree(&dense_e));
+
+    let lora_m = d.join("lora-merge");
+    let run = merge(adapter, &lora_m, &["--to-lora", "4"]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    assert!(
+        run.stderr.contains("`gse export --format peft-lora --rank 4`"),
+        "{}",
+        run.stderr
+    );
+    let lora_e = d.join("lora-export");
+    let args = ["export", s(adapter), "--format", "peft-lora", "--rank", "4", "--out", s(&lora_e)];
+    gse(d, &args).ok();
+    assert_eq!(tree(&lora_m), tree(&lora_e));
+
+    // peft-lora needs its rank; clap says so (exit 2).
+    let e = gse(d, &["export", s(adapter), "--format", "peft-lora", "--out", s(&d.join("x"))]).fails();
+    assert!(e.contains("--rank <R>"), "{e}");
 }

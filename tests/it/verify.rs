@@ -16,7 +16,7 @@ use serde_json::Value;
 
 const Q: &str = "model.language_model.layers.0.self_attn.q_proj";
 
-/// The shared fixture (tests/common): bf16 model in 2 shards and its paper-convention
+/// The shared fixture (tests/it/common.rs): bf16 model in 2 shards and its paper-convention
 /// init on `FIXTURE_TARGETS`, once per test binary.
 fn fixture() -> &'static (PathBuf, PathBuf) {
     static F: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();

@@ -1,4 +1,4 @@
-"""Independent numpy reference for `gse merge` (driven by tests/merge.rs).
+"""Independent numpy reference for `gse merge` (driven by tests/it/merge.rs).
 
 Nothing here shares code with gse: safetensors files are parsed from the format's
 definition (8-byte little-endian header length N, N bytes of JSON, raw little-endian

@@ -1,4 +1,4 @@
-"""Independent numpy reference for `gse verify` (driven by tests/verify.rs).
+"""Independent numpy reference for `gse verify` (driven by tests/it/verify.rs).
 
 Safetensors are parsed by hand (merge_reference.py beside this file); nothing is
 shared with gse. Commands (each prints one JSON object on stdout):
