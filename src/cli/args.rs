@@ -407,6 +407,9 @@ pub struct ForwardArgs {
     /// Output safetensors file (y, topk_indices, topk_weights, f, P, l_bal)
     #[arg(long, value_name = "Y.safetensors")]
     pub out: PathBuf,
+    /// Replace an existing output file
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Debug, Args)]

@@ -79,21 +79,33 @@ pub fn init_spec(
         _ => None,
     };
     let router_std = args.router_std.or(initializer_range).unwrap_or(0.02);
-    if !(router_std.is_finite() && router_std >= 0.0) {
+    // Values stored as f32 (the router, the scales) must be normal f32 numbers, and a
+    // std beyond 1000 overflows the factors of the no-svd ablation long before use.
+    if !(router_std.is_finite() && (0.0..=1e3).contains(&router_std)) {
         return Err(Error::Usage(format!(
-            "`--router-std` {router_std} must be a finite non-negative number"
+            "`--router-std` {router_std} must be a finite number from 0 to 1000"
         )));
     }
-    for (flag, v) in [
-        ("--s-g", args.s_g),
-        ("--s-base", args.s_base),
-        ("--svd-tol", args.svd_tol),
-    ] {
-        if !(v.is_finite() && v > 0.0) {
+    let normal = f64::from(f32::MIN_POSITIVE);
+    for (flag, v) in [("--s-g", args.s_g), ("--s-base", args.s_base)] {
+        if !(v.is_finite() && (normal..=1e30).contains(&v)) {
             return Err(Error::Usage(format!(
-                "`{flag}` {v} must be a positive number"
+                "`{flag}` {v} must be a positive number from {normal:e} (the smallest normal f32) to 1e30"
             )));
         }
+    }
+    if !(args.svd_tol.is_finite() && args.svd_tol > 0.0 && args.svd_tol < 1.0) {
+        return Err(Error::Usage(format!(
+            "`--svd-tol` {} must be a number between 0 and 1 (relative to σ₁)",
+            args.svd_tol
+        )));
+    }
+    if args.gradient_scale_balancing && args.convention == ConventionArg::Paper {
+        return Err(Error::Usage(
+            "`--gradient-scale-balancing` applies to `--convention reference` only; the paper convention balances \
+             with `--specialized-scaling trace-inverse` (its default)"
+                .into(),
+        ));
     }
     let convention = match args.convention {
         ConventionArg::Paper => Convention::Paper,

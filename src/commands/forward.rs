@@ -58,11 +58,21 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
         .collect();
 
     crate::io::writer::refuse_overlap(&args.out, &[&args.input, &args.dir])?;
-    if args.out.is_dir() {
-        return Err(Error::Usage(format!(
-            "output `{}` is a directory",
-            args.out.display()
-        )));
+    match std::fs::symlink_metadata(&args.out) {
+        Err(_) => {}
+        Ok(m) if !m.file_type().is_file() => {
+            return Err(Error::Usage(format!(
+                "output `{}` exists and is not a regular file; gse replaces only files",
+                args.out.display()
+            )))
+        }
+        Ok(_) if !args.force => {
+            return Err(Error::Usage(format!(
+                "output `{}` exists; pass `--force` to replace it",
+                args.out.display()
+            )))
+        }
+        Ok(_) => {}
     }
     let (y, cache) = layer.forward(&x, tokens);
     let r = &cache.routing;

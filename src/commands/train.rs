@@ -107,12 +107,12 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
         }
     };
     let router_std = match ck.config()? {
-        Some(c) => crate::model::qwen3_vl::initializer_range(&c).map_err(|reason| {
-            Error::BadConfig {
+        Some(c) => {
+            crate::model::qwen3_vl::initializer_range(&c).map_err(|reason| Error::BadConfig {
                 path: ck.dir.join("config.json"),
                 reason,
-            }
-        })?,
+            })?
+        }
         None => None,
     }
     .unwrap_or(0.02);

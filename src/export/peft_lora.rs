@@ -91,6 +91,33 @@ pub fn export_lora(
         .filter(|tb| targets.contains_key(&tb.name))
         .map(|tb| Ok((tb, original.require(&tb.name)?)))
         .collect::<Result<_>>()?;
+    // A rank no target can hold would only write zeros (and bytes): refused before any
+    // work, naming the narrowest target, and the output is sized with checked arithmetic.
+    if let Some((name, [m, n])) = targets
+        .iter()
+        .map(|(name, (_, shape))| (name, *shape))
+        .min_by_key(|(name, [m, n])| ((*m).min(*n), (*name).clone()))
+    {
+        if r > m.min(n) {
+            return Err(Error::Usage(format!(
+                "LoRA rank {r} exceeds min(out, in) = {} of `{name}` [{m}, {n}], the largest rank every target can hold",
+                m.min(n)
+            )));
+        }
+    }
+    let bytes = items.iter().try_fold(0u64, |acc, (tb, _)| {
+        let [m, n] = targets[&tb.name].1;
+        (m as u64)
+            .checked_add(n as u64)
+            .and_then(|mn| mn.checked_mul(r as u64))
+            .and_then(|x| x.checked_mul(4))
+            .and_then(|x| acc.checked_add(x))
+    });
+    if bytes.is_none() {
+        return Err(Error::Usage(format!(
+            "LoRA rank {r}: the adapter's size overflows 64 bits"
+        )));
+    }
     let mut specs = Vec::with_capacity(2 * items.len());
     for &(tb, to) in &items {
         if to.shape != tb.shape {

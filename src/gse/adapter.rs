@@ -196,6 +196,123 @@ impl AdapterConfig {
         }
     }
 
+    /// The rules every adapter config follows (formats/gse-adapter.md): the format and
+    /// version, a layout `ExpertLayout::new` accepts with these very ranks, positive
+    /// finite scales and tolerances, an adapter dtype of `f32`/`bf16`, a base dtype of
+    /// `same`/`f32`, the reference convention's constants exactly when it is used, and
+    /// at least one target, none listed twice. The first violation is the message.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.format != FORMAT || self.format_version != FORMAT_VERSION {
+            return Err(format!(
+                "format `{}` version {} is not `{FORMAT}` version {FORMAT_VERSION}",
+                self.format, self.format_version
+            ));
+        }
+        let (g, e) = (self.num_generalized_experts, self.num_specialized_experts);
+        if self.num_experts != g + e {
+            return Err(format!(
+                "`num_experts` {} is not G + E = {g} + {e}",
+                self.num_experts
+            ));
+        }
+        let k = self.top_k;
+        if e == 0 && k != 0 {
+            return Err(format!(
+                "`top_k` {k} routes specialized experts, but `num_specialized_experts` is 0"
+            ));
+        }
+        if e > 0 && !(1..=e).contains(&k) {
+            return Err(format!(
+                "`top_k` {k} must be between 1 and `num_specialized_experts` = {e}"
+            ));
+        }
+        let layout = ExpertLayout::new(self.rank, self.num_experts, g, k).map_err(|err| {
+            format!(
+                "`rank` {} over `num_experts` {}: {err}",
+                self.rank, self.num_experts
+            )
+        })?;
+        if layout != self.layout() {
+            return Err(format!(
+                "expert ranks (r_g {}, d {}) and counts do not follow the even split r/(G+E) = {} of rank {} over {} experts",
+                self.generalized_rank, self.specialized_rank, layout.generalized_rank, self.rank, self.num_experts
+            ));
+        }
+        for (k, v) in [
+            ("s_g", self.s_g),
+            ("s_base", self.s_base),
+            ("svd.tol", self.svd.tol),
+        ] {
+            if !(v.is_finite() && v >= f64::from(f32::MIN_POSITIVE)) {
+                return Err(format!(
+                    "`{k}` {v} must be a positive, normal, finite number"
+                ));
+            }
+        }
+        if !(self.router_std.is_finite() && self.router_std >= 0.0) {
+            return Err(format!(
+                "`router_std` {} must be a finite number ≥ 0",
+                self.router_std
+            ));
+        }
+        if self.adapter_dtype == FloatDtype::F16 {
+            return Err(
+                "`adapter_dtype` `f16` is not a gse adapter dtype (`f32` or `bf16`)".into(),
+            );
+        }
+        if self.base_dtype != "same" && self.base_dtype != "f32" {
+            return Err(format!(
+                "`base_dtype` `{}` is neither `same` nor `f32`",
+                self.base_dtype
+            ));
+        }
+        match self.convention {
+            Convention::Reference => {
+                for (k, v) in [
+                    ("rho", self.rho),
+                    ("eta", self.eta),
+                    ("init_cof", self.init_cof),
+                ] {
+                    if !v.is_some_and(|x| x.is_finite() && x > 0.0) {
+                        return Err(format!(
+                            "convention `reference` needs a positive `{k}`, got {v:?}"
+                        ));
+                    }
+                }
+            }
+            Convention::Paper => {
+                if self.specialized_scaling == SpecializedScaling::Sqrt3EtaNOverR {
+                    return Err(
+                        "`specialized_scaling` `sqrt3-eta-n-over-r` belongs to convention `reference`"
+                            .into(),
+                    );
+                }
+                if let Some(k) = [
+                    ("rho", self.rho),
+                    ("eta", self.eta),
+                    ("init_cof", self.init_cof),
+                ]
+                .iter()
+                .find(|(_, v)| v.is_some())
+                {
+                    return Err(format!("`{}` belongs to convention `reference`", k.0));
+                }
+            }
+        }
+        if self.target_modules.is_empty() {
+            return Err("`target_modules` is empty: an adapter has at least one target".into());
+        }
+        let mut seen = std::collections::HashSet::new();
+        if let Some(m) = self
+            .target_modules
+            .iter()
+            .find(|m| !seen.insert(m.as_str()))
+        {
+            return Err(format!("target `{m}` is listed twice in `target_modules`"));
+        }
+        Ok(())
+    }
+
     /// ρ of the reference convention, 1 for the paper's.
     pub fn rho(&self) -> f64 {
         self.rho.unwrap_or(1.0)
@@ -360,29 +477,137 @@ pub struct Adapter {
 }
 
 impl Adapter {
+    /// Opens and validates an adapter directory: [`AdapterConfig::validate`], then the
+    /// tensor file against it (`__metadata__` exactly [`file_metadata`], exactly the
+    /// seven tensors of every target in the format's dtypes and mutually consistent
+    /// shapes, nothing else). Every verb reads adapters through here, so one set of
+    /// rules decides what a valid directory is; a violation is an error (exit 2)
+    /// naming the file and the tensor or field.
     pub fn open(dir: &Path) -> Result<Adapter> {
         let cfg_path = dir.join(CONFIG_FILE);
         let text = std::fs::read_to_string(&cfg_path).at("open", &cfg_path)?;
-        let config: AdapterConfig = serde_json::from_str(&text).map_err(|e| Error::BadConfig {
+        let bad_config = |reason: String| Error::BadConfig {
             path: cfg_path.clone(),
-            reason: format!("not a gse adapter config: {e}"),
-        })?;
-        if config.format != FORMAT || config.format_version != FORMAT_VERSION {
-            return Err(Error::BadConfig {
-                path: cfg_path,
-                reason: format!(
-                    "format `{}` version {} is not `{FORMAT}` version {FORMAT_VERSION}",
-                    config.format, config.format_version
-                ),
-            });
+            reason,
+        };
+        let value: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| bad_config(format!("not a gse adapter config: {e}")))?;
+        let (format, version) = (value.get("format"), value.get("format_version"));
+        if format.and_then(|f| f.as_str()) != Some(FORMAT)
+            || version.and_then(|v| v.as_u64()) != Some(u64::from(FORMAT_VERSION))
+        {
+            let show =
+                |v: Option<&serde_json::Value>| v.map_or("(none)".to_string(), |v| v.to_string());
+            return Err(bad_config(format!(
+                "format {} version {} is not `{FORMAT}` version {FORMAT_VERSION}",
+                show(format),
+                show(version)
+            )));
         }
+        let config: AdapterConfig = serde_json::from_value(value)
+            .map_err(|e| bad_config(format!("not a gse adapter config: {e}")))?;
+        config.validate().map_err(bad_config)?;
         let model = dir.join(MODEL_FILE);
         let tensors = Checkpoint::open(&model.to_string_lossy(), None)?;
-        Ok(Adapter {
+        let adapter = Adapter {
             dir: dir.to_path_buf(),
             config,
             tensors,
-        })
+        };
+        adapter.validate_tensors()?;
+        Ok(adapter)
+    }
+
+    /// `[m, n]` of a target, from its stored factors (`lora_B [G, m, r_g]`,
+    /// `lora_A [G, r_g, n]`; present even when `G = 0`). Validated by [`Adapter::open`].
+    pub fn target_shape(&self, module: &str) -> Result<[usize; 2]> {
+        let keys = Keys::new(module);
+        let a = self.tensors.require(&keys.gen_a)?;
+        let b = self.tensors.require(&keys.gen_b)?;
+        match (&a.shape[..], &b.shape[..]) {
+            ([_, _, n], [_, m, _]) => Ok([*m, *n]),
+            _ => Err(Error::Shape {
+                tensor: keys.gen_a.clone(),
+                path: self.tensors.shard_path(a).to_path_buf(),
+                expected: vec![
+                    self.config.num_generalized_experts,
+                    self.config.generalized_rank,
+                    0,
+                ],
+                got: a.shape.clone(),
+            }),
+        }
+    }
+
+    fn validate_tensors(&self) -> Result<()> {
+        let file = self.tensors.shards[0].path.clone();
+        let bad = |reason: String| Error::BadConfig {
+            path: file.clone(),
+            reason,
+        };
+        let want = file_metadata();
+        match &self.tensors.shards[0].metadata {
+            Some(m) if *m == want => {}
+            Some(m) => {
+                let mut got: Vec<String> = m.iter().map(|(k, v)| format!("{k:?}: {v:?}")).collect();
+                got.sort();
+                return Err(bad(format!(
+                    "`__metadata__` is {{{}}}, not {{\"format\": \"{FORMAT}\", \"format_version\": \"{FORMAT_VERSION}\"}}",
+                    got.join(", ")
+                )));
+            }
+            None => {
+                return Err(bad(format!(
+                    "`__metadata__` is missing (a gse adapter file has {{\"format\": \"{FORMAT}\", \"format_version\": \"{FORMAT_VERSION}\"}})"
+                )))
+            }
+        }
+        let cfg = &self.config;
+        let mut expected = std::collections::HashSet::new();
+        for module in &cfg.target_modules {
+            let [m, n] = self.target_shape(module)?;
+            for (i, (key, shape)) in Keys::new(module)
+                .with_shapes(cfg, m, n)
+                .into_iter()
+                .enumerate()
+            {
+                let t = self.tensors.require(key)?;
+                let dtype = if i < 5 {
+                    cfg.adapter_dtype.to_safetensors()
+                } else {
+                    safetensors::Dtype::F32
+                };
+                if t.shape != shape {
+                    return Err(Error::Shape {
+                        tensor: key.to_string(),
+                        path: file.clone(),
+                        expected: shape,
+                        got: t.shape.clone(),
+                    });
+                }
+                if t.dtype != dtype {
+                    return Err(bad(format!(
+                        "tensor `{key}` has dtype {}, expected {} (`adapter_dtype` {})",
+                        crate::io::dtype::dtype_name(t.dtype),
+                        crate::io::dtype::dtype_name(dtype),
+                        cfg.adapter_dtype
+                    )));
+                }
+                expected.insert(key.to_string());
+            }
+        }
+        if let Some(t) = self
+            .tensors
+            .tensors
+            .iter()
+            .find(|t| !expected.contains(&t.name))
+        {
+            return Err(bad(format!(
+                "tensor `{}` is not one of the seven tensors of a target in `target_modules`",
+                t.name
+            )));
+        }
+        Ok(())
     }
 
     /// Reads and shape-checks one target's tensors; `m`, `n` come from the base weight.

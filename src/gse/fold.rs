@@ -85,9 +85,16 @@ pub fn rows_per_block(m: usize, n: usize) -> usize {
 
 /// `W̃0 = round_dt(W0 − Σ_e c_e s_e B_e A_e)` of one target (`w0` `[m, n]` row-major
 /// f32), encoded in `dt`: the backbone init writes, with `c_e` = the residual weights.
-pub fn backbone(w0: &[f32], sum: &ExpertSum, dt: FloatDtype) -> Vec<u8> {
+/// A value beyond `dt`'s range is an error giving its element index (the caller names
+/// the tensor), never an infinity written into a checkpoint.
+pub fn backbone(
+    w0: &[f32],
+    sum: &ExpertSum,
+    dt: FloatDtype,
+) -> std::result::Result<Vec<u8>, String> {
     let (m, n) = (sum.m, sum.n);
     let rows = rows_per_block(m, n);
+    let max = dt.max_finite();
     let mut buf = vec![0f64; rows * n];
     let mut out = Vec::with_capacity(m * n * dt.size());
     let mut r0 = 0;
@@ -98,10 +105,18 @@ pub fn backbone(w0: &[f32], sum: &ExpertSum, dt: FloatDtype) -> Vec<u8> {
         for (x, w) in blk.iter_mut().zip(&w0[r0 * n..(r0 + nr) * n]) {
             *x = *w as f64 - *x;
         }
+        // `!(|x| <= max)` also catches NaN.
+        if let Some(k) = blk.iter().position(|x| !(x.abs() <= max)) {
+            return Err(format!(
+                "W̃0 element {} is {:e}, beyond the range of {dt}",
+                r0 * n + k,
+                blk[k]
+            ));
+        }
         dt.encode_f64_into(blk, &mut out);
         r0 += nr;
     }
-    out
+    Ok(out)
 }
 
 /// `W̃0 + Σ ω s B A` of one target, row block by row block, handed to `each` in f64

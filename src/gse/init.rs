@@ -35,6 +35,10 @@ use crate::model::plan::Target;
 use crate::svd::SvdOptions;
 use crate::util::rng::Rng;
 
+/// The smallest σ₁ a target may have to be initialized: 2⁻¹⁰⁰ ≈ 7.9e-31, so that
+/// `ε_f32·σ₁` is still a normal f32 (≥ 2⁻¹²⁶) and every certificate holds.
+pub const MIN_SIGMA1: f64 = 7.888609052210118e-31;
+
 /// Time spent per stage on one target (seconds of one worker).
 #[derive(Clone, Copy, Debug, Default, Serialize)]
 pub struct Timing {
@@ -157,9 +161,20 @@ pub fn init_target(
         skipped: None,
         seconds: timing,
     };
+    // A weight whose σ₁ is near the bottom of f32's normal range cannot be factored in
+    // f32 storage (σ and the factors lose their precision to subnormals, and no
+    // certificate relative to σ₁ can hold): kept unchanged, like a rank-deficient one.
+    let sigma1 = sigma.first().copied().unwrap_or(0.0);
+    let scaled = if cfg.init == Init::Svd && !(sigma1 >= MIN_SIGMA1) {
+        Err(format!(
+            "σ₁ = {sigma1:.3e} is below {MIN_SIGMA1:.1e}: the weight is zero or too small to factor in f32"
+        ))
+    } else {
+        scales(cfg, &sigma, n, floor)
+    };
     // Scales are stored as f32: round them once here so the factors and W̃0 are built
     // from the stored values (otherwise W̃0 + Σ s_stored·B·A misses W0 by ~2⁻²⁴·|W_res|).
-    let s = match scales(cfg, &sigma, n, floor) {
+    let s = match scaled {
         Ok(s) => s.into_iter().map(|x| x as f32 as f64).collect::<Vec<f64>>(),
         Err(reason) => {
             report.skipped = Some(reason);
@@ -207,6 +222,16 @@ pub fn init_target(
         scaling: s.iter().map(|&x| x as f32).collect(),
         sigma: sigma.iter().map(|&x| x as f32).collect(),
     };
+    // Checked before anything is written: flags such as a tiny `--s-base` or a huge
+    // `--router-std` can push a factor beyond f32.
+    if let Some((key, index, value)) = factors.non_finite().into_iter().next() {
+        return Err(Error::Numeric {
+            tensor: key,
+            reason: format!(
+                "element {index} would be stored as {value} (check `--s-g`, `--s-base` and `--router-std`)"
+            ),
+        });
+    }
     timing.factors = t1.elapsed().as_secs_f64();
 
     // 3. W̃0 = W0 − Σ_e c_e s_e B̂_e Â_e in f64 from the stored factors, rounded once.
@@ -214,7 +239,13 @@ pub fn init_target(
     let base_dt = set.base_dtype_of(t.dtype);
     let base = if cfg.init == Init::Svd {
         let coef: Vec<f64> = (0..g + e).map(|x| residual_weight(cfg, x)).collect();
-        Some(backbone(w0, &ExpertSum::new(cfg, &factors, &coef), base_dt))
+        let sum = ExpertSum::new(cfg, &factors, &coef);
+        Some(
+            backbone(w0, &sum, base_dt).map_err(|reason| Error::Numeric {
+                tensor: t.name.clone(),
+                reason,
+            })?,
+        )
     } else if base_dt == t.dtype {
         None
     } else {
@@ -368,6 +399,16 @@ pub fn run(
         })
         .collect();
     summary.targets = config.target_modules.len();
+    if config.target_modules.is_empty() {
+        let why = reports
+            .iter()
+            .find_map(|r| r.skipped.as_ref().map(|w| format!("`{}`: {w}", r.name)))
+            .unwrap_or_default();
+        return Err(Error::Usage(format!(
+            "no target could be initialized: all {} were skipped ({why}); an adapter needs at least one",
+            reports.len()
+        )));
+    }
     summary.skipped = reports.iter().filter(|r| r.skipped.is_some()).count();
     summary.not_converged = reports
         .iter()

@@ -61,6 +61,15 @@ impl FloatDtype {
         }
     }
 
+    /// The largest finite value: f32 and bf16 ≈ 3.4e38, f16 65504.
+    pub fn max_finite(self) -> f64 {
+        match self {
+            FloatDtype::F32 => f64::from(f32::MAX),
+            FloatDtype::F16 => f64::from(half::f16::MAX),
+            FloatDtype::Bf16 => f64::from(half::bf16::MAX),
+        }
+    }
+
     /// Unit roundoff u = 2^-p (half an ulp of 1): 2^-24, 2^-11, 2^-8.
     pub fn unit_roundoff(self) -> f64 {
         match self {

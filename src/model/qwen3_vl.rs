@@ -34,7 +34,10 @@ pub const FAMILY: Family = Family {
         ("model.language_model.layers.{i}.", "text."),
         ("model.language_model.", "text."),
         ("model.visual.blocks.{i}.", "vision."),
-        ("model.visual.deepstack_merger_list.{i}.", "vision.deepstack."),
+        (
+            "model.visual.deepstack_merger_list.{i}.",
+            "vision.deepstack.",
+        ),
         ("model.visual.", "vision."),
     ],
 };
@@ -80,9 +83,15 @@ pub fn builtin_config(name: &str) -> Option<&'static str> {
 /// A value that is present but not a finite number ≥ 0 is an error message naming the
 /// field.
 pub fn initializer_range(cfg: &Value) -> Result<Option<f64>, String> {
+    if !cfg.is_object() {
+        return Err("not a JSON object".into());
+    }
     let (key, v) = match cfg.get("initializer_range") {
         Some(v) => ("initializer_range", v),
-        None => match cfg.get("text_config").and_then(|t| t.get("initializer_range")) {
+        None => match cfg
+            .get("text_config")
+            .and_then(|t| t.get("initializer_range"))
+        {
             Some(v) => ("text_config.initializer_range", v),
             None => return Ok(None),
         },
@@ -227,7 +236,9 @@ impl Dims {
                     usize::try_from(x)
                         .ok()
                         .filter(|&x| x < below)
-                        .ok_or_else(|| format!("`{what}` entry {x} is out of range (below {below})"))
+                        .ok_or_else(|| {
+                            format!("`{what}` entry {x} is out of range (below {below})")
+                        })
                 })
                 .collect()
         };
@@ -251,11 +262,19 @@ impl Dims {
                 0
             },
             moe_intermediate_size: if moe {
-                t(text.moe_intermediate_size, "moe_intermediate_size", MAX_WIDTH)?
+                t(
+                    text.moe_intermediate_size,
+                    "moe_intermediate_size",
+                    MAX_WIDTH,
+                )?
             } else {
                 0
             },
-            mlp_only_layers: index_list(&text.mlp_only_layers, "text_config.mlp_only_layers", layers)?,
+            mlp_only_layers: index_list(
+                &text.mlp_only_layers,
+                "text_config.mlp_only_layers",
+                layers,
+            )?,
             decoder_sparse_step: if moe {
                 match text.decoder_sparse_step {
                     Some(_) => t(text.decoder_sparse_step, "decoder_sparse_step", MAX_LAYERS)?,

@@ -115,7 +115,6 @@ pub(super) fn fail(
 
 /// Files named in failures.
 struct Paths {
-    config: String,
     adapter: String,
     model: String,
     base: String,
@@ -134,20 +133,18 @@ pub fn run(
     let cfg = &adapter.config;
     let shown = |p: &Path| p.display().to_string();
     let paths = Paths {
-        config: shown(&adapter.dir.join(crate::gse::adapter::CONFIG_FILE)),
         adapter: shown(&adapter.dir.join(crate::gse::adapter::MODEL_FILE)),
         model: shown(&original.display_path()),
         base: shown(&base.dir),
     };
     let mut fails: Vec<Failure> = Vec::new();
-    let layout_usable = config_checks(cfg, &paths.config, &mut fails);
     let resolved = resolve_targets(cfg, original, &paths, &mut fails);
     let targets: Vec<Target> = original
         .tensors
         .iter()
         .filter_map(|t| resolved.get(&t.name).cloned())
         .collect();
-    let mut structural_ok = adapter_tensors(adapter, &targets, layout_usable, &paths, &mut fails);
+    let mut structural_ok = adapter_tensors(adapter, &targets, &paths, &mut fails)?;
     let compare = base_tensors(
         cfg,
         base,

@@ -1,97 +1,11 @@
-//! Structure checks, always run: `adapter_config.json` on its own, the tensor sets of
-//! the adapter and of `DIR/base` (nothing missing, nothing extra, shapes, dtypes, shard
-//! layout), the parameter count against `gse budget`, byte-identical untouched tensors
-//! and non-weight files, and `routing_stats.json`.
+//! Structure checks against the base model, always run (the adapter directory itself
+//! was validated by [`Adapter::open`], which every verb uses): the targets exist in
+//! MODEL with the shapes the experts were built for, `DIR/base` has MODEL's tensors
+//! (nothing missing, nothing extra, shapes, dtypes, shard layout), the parameter count
+//! against `gse budget`, byte-identical untouched tensors and non-weight files, and
+//! `routing_stats.json`.
 
 use super::*;
-
-/// `adapter_config.json` on its own. Returns whether the expert layout is usable.
-pub(super) fn config_checks(cfg: &AdapterConfig, file: &str, fails: &mut Vec<Failure>) -> bool {
-    let mut cf = |msg: String| {
-        fails.push(fail(
-            Check::Config,
-            crate::gse::adapter::CONFIG_FILE,
-            file,
-            None,
-            msg,
-        ))
-    };
-    let (g, e, rg, d) = (
-        cfg.num_generalized_experts,
-        cfg.num_specialized_experts,
-        cfg.generalized_rank,
-        cfg.specialized_rank,
-    );
-    let mut usable = true;
-    if cfg.rank != g * rg + e * d {
-        cf(format!(
-            "`rank` {} is not G·r_g + E·d = {g}·{rg} + {e}·{d}",
-            cfg.rank
-        ));
-        usable = false;
-    }
-    if cfg.num_experts != g + e {
-        cf(format!(
-            "`num_experts` {} is not G + E = {g} + {e}",
-            cfg.num_experts
-        ));
-    }
-    match ExpertLayout::new(cfg.rank, cfg.num_experts, g, cfg.top_k) {
-        Ok(l) if (l.num_specialized, l.generalized_rank, l.specialized_rank) != (e, rg, d) => cf(
-            format!(
-                "expert ranks (r_g {rg}, d {d}) are not the even split r/(G+E) = {} of `gse budget`",
-                l.generalized_rank
-            ),
-        ),
-        Ok(_) => {}
-        Err(err) => cf(format!("the expert layout is invalid: {err}")),
-    }
-    if !(cfg.s_g.is_finite() && cfg.s_g > 0.0 && cfg.s_base.is_finite() && cfg.s_base > 0.0) {
-        cf(format!(
-            "`s_g` {} and `s_base` {} must be positive",
-            cfg.s_g, cfg.s_base
-        ));
-    }
-    match cfg.convention {
-        Convention::Reference => {
-            for (k, v) in [
-                ("rho", cfg.rho),
-                ("eta", cfg.eta),
-                ("init_cof", cfg.init_cof),
-            ] {
-                if !v.is_some_and(|x| x.is_finite() && x > 0.0) {
-                    cf(format!(
-                        "convention `reference` needs a positive `{k}`, got {v:?}"
-                    ));
-                }
-            }
-        }
-        Convention::Paper => {
-            if cfg.specialized_scaling == SpecializedScaling::Sqrt3EtaNOverR {
-                cf(
-                    "`specialized_scaling` `sqrt3-eta-n-over-r` belongs to convention `reference`"
-                        .into(),
-                );
-            }
-        }
-    }
-    if cfg.base_dtype != "same" && cfg.base_dtype != "f32" {
-        cf(format!(
-            "`base_dtype` `{}` is neither `same` nor `f32`",
-            cfg.base_dtype
-        ));
-    }
-    if cfg.target_modules.is_empty() {
-        cf("`target_modules` is empty".into());
-    }
-    let mut seen = HashSet::new();
-    for m in &cfg.target_modules {
-        if !seen.insert(m.as_str()) {
-            cf(format!("target `{m}` is listed twice in `target_modules`"));
-        }
-    }
-    usable
-}
 
 /// The targets of `adapter_config.json` located in the original checkpoint, by tensor name.
 pub(super) fn resolve_targets(
@@ -153,94 +67,34 @@ pub(super) fn resolve_targets(
     resolved
 }
 
-/// The adapter file: every key of every target with its shape and dtype, nothing
-/// else, and `format` metadata. Returns the targets whose tensors are all usable.
+/// The adapter's targets against the original: each adapter was built for a weight
+/// of the shape the original has (the adapter file itself was validated by
+/// [`Adapter::open`]). Returns the targets whose tensors can be checked numerically.
 pub(super) fn adapter_tensors(
     adapter: &Adapter,
     targets: &[Target],
-    layout_usable: bool,
     paths: &Paths,
     fails: &mut Vec<Failure>,
-) -> HashSet<String> {
-    let cfg = &adapter.config;
-    if let Some(f) = adapter.tensors.shards[0]
-        .metadata
-        .as_ref()
-        .and_then(|m| m.get("format"))
-        .filter(|f| *f != crate::gse::adapter::FORMAT)
-    {
-        fails.push(fail(
-            Check::Config,
-            "__metadata__",
-            &paths.adapter,
-            None,
-            format!(
-                "header metadata `format` is `{f}`, not `{}`",
-                crate::gse::adapter::FORMAT
-            ),
-        ));
-    }
-    let mut expected: HashSet<String> = HashSet::new();
-    for module in &cfg.target_modules {
-        let k = Keys::new(module);
-        expected.extend([
-            k.gen_a, k.gen_b, k.spec_a, k.spec_b, k.router, k.scaling, k.sigma,
-        ]);
-    }
-    let factor_dtype = cfg.adapter_dtype.to_safetensors();
+) -> Result<HashSet<String>> {
     let mut usable = HashSet::new();
     for t in targets {
-        let keys = Keys::new(&t.module);
-        let mut ok = layout_usable;
-        for (i, (key, shape)) in keys
-            .with_shapes(cfg, t.shape[0], t.shape[1])
-            .into_iter()
-            .enumerate()
-        {
-            // Factors and router in the adapter dtype, scaling and σ in f32.
-            let want_dtype = if i < 5 { factor_dtype } else { Dtype::F32 };
-            let mut bad = |check, msg: String| {
-                ok = false;
-                fails.push(fail(check, key, &paths.adapter, Some(&t.module), msg));
-            };
-            match adapter.tensors.get(key) {
-                None => bad(Check::Missing, "not in the adapter".into()),
-                Some(at) => {
-                    if at.shape != shape {
-                        bad(
-                            Check::Shape,
-                            format!("shape {:?}, expected {shape:?}", at.shape),
-                        );
-                    }
-                    if at.dtype != want_dtype {
-                        bad(
-                            Check::Dtype,
-                            format!(
-                                "dtype {}, expected {}",
-                                crate::io::dtype::dtype_name(at.dtype),
-                                crate::io::dtype::dtype_name(want_dtype)
-                            ),
-                        );
-                    }
-                }
-            }
-        }
-        if ok {
+        let built_for = adapter.target_shape(&t.module)?;
+        if built_for != t.shape {
+            fails.push(fail(
+                Check::Shape,
+                Keys::new(&t.module).gen_b,
+                &paths.adapter,
+                Some(&t.module),
+                format!(
+                    "the experts are built for a [{}, {}] weight, but `{}` of the base model is {:?}",
+                    built_for[0], built_for[1], t.name, t.shape
+                ),
+            ));
+        } else {
             usable.insert(t.name.clone());
         }
     }
-    for t in &adapter.tensors.tensors {
-        if !expected.contains(&t.name) {
-            fails.push(fail(
-                Check::Extra,
-                &t.name,
-                &paths.adapter,
-                None,
-                "not a tensor of any target in adapter_config.json",
-            ));
-        }
-    }
-    usable
+    Ok(usable)
 }
 
 /// `DIR/base` against the original: same tensors, shapes, shard layout and dtypes

@@ -39,26 +39,16 @@ pub(super) fn check_target(
         ..Default::default()
     };
     let f = cx.adapter.factors(module, m, n)?;
-    let mut finite = true;
-    for (key, v) in [
-        (&keys.gen_a, &f.gen_a),
-        (&keys.gen_b, &f.gen_b),
-        (&keys.spec_a, &f.spec_a),
-        (&keys.spec_b, &f.spec_b),
-        (&keys.router, &f.router),
-        (&keys.scaling, &f.scaling),
-        (&keys.sigma, &f.sigma),
-    ] {
-        if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
-            finite = false;
-            fails.push(fail(
-                Check::Finite,
-                key.as_str(),
-                &cx.adapter_file,
-                Some(module),
-                format!("element {i} is {x}"),
-            ));
-        }
+    let non_finite = f.non_finite();
+    let finite = non_finite.is_empty();
+    for (key, i, x) in non_finite {
+        fails.push(fail(
+            Check::Finite,
+            key,
+            &cx.adapter_file,
+            Some(module),
+            format!("element {i} is {x}"),
+        ));
     }
     if let Some(i) =
         (0..f.sigma.len()).find(|&i| f.sigma[i] < 0.0 || (i > 0 && f.sigma[i] > f.sigma[i - 1]))

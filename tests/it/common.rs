@@ -322,3 +322,57 @@ pub fn tsv_rows() -> Vec<(String, Vec<usize>, String)> {
         })
         .collect()
 }
+
+/// One tensor of a parsed safetensors file: name, dtype string, shape, bytes.
+pub type StTensor = (String, String, Vec<usize>, Vec<u8>);
+
+/// Rewrites a safetensors file through `edit`, which gets its tensors (in offset
+/// order) and its `__metadata__` (`None` when absent); the file is rebuilt by
+/// [`st_file`], offsets recomputed.
+pub fn rewrite_safetensors(
+    file: &Path,
+    edit: impl FnOnce(&mut Vec<StTensor>, &mut Option<Vec<(String, String)>>),
+) {
+    let bytes = std::fs::read(file).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let mut meta: Option<Vec<(String, String)>> = header
+        .get("__metadata__")
+        .and_then(|m| m.as_object())
+        .map(|m| {
+            m.iter()
+                .map(|(a, b)| (a.clone(), b.as_str().unwrap().to_string()))
+                .collect()
+        });
+    let uz = |v: &serde_json::Value| v.as_u64().unwrap() as usize;
+    let mut tensors: Vec<(usize, StTensor)> = header
+        .iter()
+        .filter(|(k, _)| *k != "__metadata__")
+        .map(|(k, v)| {
+            let (b, e) = (
+                uz(&v["data_offsets"][0]) + 8 + n,
+                uz(&v["data_offsets"][1]) + 8 + n,
+            );
+            let shape: Vec<usize> = v["shape"].as_array().unwrap().iter().map(uz).collect();
+            let t = (
+                k.clone(),
+                v["dtype"].as_str().unwrap().to_string(),
+                shape,
+                bytes[b..e].to_vec(),
+            );
+            (b, t)
+        })
+        .collect();
+    tensors.sort_by_key(|(b, _)| *b);
+    let mut tensors: Vec<StTensor> = tensors.into_iter().map(|(_, t)| t).collect();
+    edit(&mut tensors, &mut meta);
+    let raws: Vec<Raw> = tensors
+        .iter()
+        .map(|(k, d, shape, data)| raw(k, d, shape, data.clone()))
+        .collect();
+    let meta_ref: Option<Vec<(&str, &str)>> = meta
+        .as_ref()
+        .map(|m| m.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect());
+    std::fs::write(file, st_file(&raws, meta_ref.as_deref())).unwrap();
+}

@@ -178,7 +178,14 @@ fn outputs_are_pinned() {
         .iter()
         .filter(|(rel, _)| !rel.ends_with("init_report.json") && rel != "x.safetensors")
         .map(|(rel, bytes)| {
-            let bytes = if rel.ends_with(".json") {
+            let bytes = if rel.ends_with("train_log.json") {
+                let mut v: serde_json::Value = serde_json::from_slice(bytes).unwrap();
+                drop_seconds(&mut v);
+                serde_json::to_string(&v)
+                    .unwrap()
+                    .replace(&prefix, "<tmp>")
+                    .into_bytes()
+            } else if rel.ends_with(".json") {
                 String::from_utf8(bytes.clone())
                     .unwrap()
                     .replace(&prefix, "<tmp>")
@@ -283,6 +290,6 @@ e9b190341b13176d t2/model/config.json
 99f67b543c7d1c18 t2/model/generation_config.json
 1366ce908f1ee4e2 t2/model/model.safetensors
 11552addb8bdf671 t2/train_log.csv
-80b95ada035d99a4 t2/train_log.json
+a5112e22e79f370a t2/train_log.json
 309c9e8c5461d3a1 y.safetensors
 ";

@@ -3,10 +3,12 @@
 //! safetensors builders in `common`).
 mod common;
 
+mod adapter_rules;
 mod budget;
 mod digests;
 mod forward;
 mod foundation;
+mod hostile;
 mod init;
 mod layers;
 mod merge;

@@ -564,7 +564,10 @@ fn tree(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
             if p.is_dir() {
                 stack.push(p);
             } else {
-                out.push((p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap()));
+                out.push((
+                    p.strip_prefix(root).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                ));
             }
         }
     }
@@ -583,23 +586,55 @@ fn export_formats_equal_the_merge_spellings() {
     let dense_m = d.join("dense-merge");
     merge(adapter, &dense_m, &[]).ok();
     let dense_e = d.join("dense-export");
-    gse(d, &["export", s(adapter), "--format", "dense", "--out", s(&dense_e)]).ok();
+    gse(
+        d,
+        &[
+            "export",
+            s(adapter),
+            "--format",
+            "dense",
+            "--out",
+            s(&dense_e),
+        ],
+    )
+    .ok();
     assert_eq!(tree(&dense_m), tree(&dense_e));
 
     let lora_m = d.join("lora-merge");
     let run = merge(adapter, &lora_m, &["--to-lora", "4"]);
     assert_eq!(run.code, 0, "{}", run.stderr);
     assert!(
-        run.stderr.contains("`gse export --format peft-lora --rank 4`"),
+        run.stderr
+            .contains("`gse export --format peft-lora --rank 4`"),
         "{}",
         run.stderr
     );
     let lora_e = d.join("lora-export");
-    let args = ["export", s(adapter), "--format", "peft-lora", "--rank", "4", "--out", s(&lora_e)];
+    let args = [
+        "export",
+        s(adapter),
+        "--format",
+        "peft-lora",
+        "--rank",
+        "4",
+        "--out",
+        s(&lora_e),
+    ];
     gse(d, &args).ok();
     assert_eq!(tree(&lora_m), tree(&lora_e));
 
     // peft-lora needs its rank; clap says so (exit 2).
-    let e = gse(d, &["export", s(adapter), "--format", "peft-lora", "--out", s(&d.join("x"))]).fails();
+    let e = gse(
+        d,
+        &[
+            "export",
+            s(adapter),
+            "--format",
+            "peft-lora",
+            "--out",
+            s(&d.join("x")),
+        ],
+    )
+    .fails();
     assert!(e.contains("--rank <R>"), "{e}");
 }

@@ -120,51 +120,16 @@ fn edit_bf16_bits(file: &Path, name: &str, k: usize, delta: i32) {
 
 /// Rewrites a safetensors file without `drop` (offsets of the rest recomputed).
 fn delete_tensor(file: &Path, drop: &str) {
-    let bytes = std::fs::read(file).unwrap();
-    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let header: serde_json::Map<String, Value> = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
-    assert!(
-        header.contains_key(drop),
-        "`{drop}` is not in {}",
-        file.display()
-    );
-    let meta: Vec<(String, String)> = header
-        .get("__metadata__")
-        .and_then(Value::as_object)
-        .map(|m| {
-            m.iter()
-                .map(|(a, b)| (a.clone(), b.as_str().unwrap().to_string()))
-                .collect()
-        })
-        .unwrap_or_default();
-    let mut items: Vec<(String, Value)> = header
-        .into_iter()
-        .filter(|(k, _)| k != drop && k != "__metadata__")
-        .collect();
-    items.sort_by_key(|(_, v)| v["data_offsets"][0].as_u64().unwrap());
-    let uz = |v: &Value| v.as_u64().unwrap() as usize;
-    let raws: Vec<Raw> = items
-        .iter()
-        .map(|(k, v)| {
-            let (b, e) = (
-                uz(&v["data_offsets"][0]) + 8 + n,
-                uz(&v["data_offsets"][1]) + 8 + n,
-            );
-            let shape: Vec<usize> = v["shape"].as_array().unwrap().iter().map(uz).collect();
-            raw(
-                k,
-                v["dtype"].as_str().unwrap(),
-                &shape,
-                bytes[b..e].to_vec(),
-            )
-        })
-        .collect();
-    let meta_ref: Vec<(&str, &str)> = meta.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect();
-    std::fs::write(
-        file,
-        st_file(&raws, (!meta_ref.is_empty()).then_some(&meta_ref[..])),
-    )
-    .unwrap();
+    rewrite_safetensors(file, |tensors, _| {
+        let before = tensors.len();
+        tensors.retain(|t| t.0 != drop);
+        assert_eq!(
+            tensors.len() + 1,
+            before,
+            "`{drop}` is not in {}",
+            file.display()
+        );
+    });
 }
 
 fn failures(v: &Value) -> Vec<(String, String, String)> {
@@ -494,19 +459,13 @@ fn deleting_a_tensor_names_it() {
     let a = copy_adapter(t.path());
     let key = "model.visual.blocks.0.attn.qkv.gse.router.weight";
     delete_tensor(&a.join("adapter_model.safetensors"), key);
-    let (code, v, _) = verify_json(&a, model, &[]);
-    assert_eq!(code, 1, "{v}");
-    let f = failures(&v);
+    // The adapter directory itself is malformed: a structural error (exit 2), as in
+    // every verb that reads adapters.
+    let e = gse(t.path(), &["verify", s(&a), "--base-model", s(model)]).fails();
     assert!(
-        f.iter().any(|(c, n, _)| c == "missing" && n == key),
-        "{f:?}"
+        e.contains(key) && e.contains("adapter_model.safetensors"),
+        "{e}"
     );
-    // The parameter count no longer matches the budget: E·n = 7·32 fewer.
-    assert_eq!(
-        v["params"]["budget"].as_u64().unwrap() - v["params"]["counted"].as_u64().unwrap(),
-        7 * 32
-    );
-    assert!(f.iter().any(|(c, _, _)| c == "param-count"));
     // A tensor deleted from base/ (index rewritten to match) is missing there.
     let b = copy_adapter(&t.path().join("second"));
     let name = "model.language_model.norm.weight";

@@ -450,24 +450,7 @@ impl GseLayer {
             }
             None => None,
         };
-        let fac = adapter.factors(module, m, n)?;
-        let all = fac
-            .gen_a
-            .iter()
-            .chain(&fac.gen_b)
-            .chain(&fac.spec_a)
-            .chain(&fac.spec_b)
-            .chain(&fac.router)
-            .chain(&fac.scaling);
-        if all.clone().any(|x| !x.is_finite()) {
-            return Err(Error::Numeric {
-                tensor: format!("{module}.gse.*"),
-                reason: format!(
-                    "a non-finite value in the adapter `{}`",
-                    adapter.tensors.display_path().display()
-                ),
-            });
-        }
+        let fac = adapter.finite_factors(module, m, n)?;
         let g = cfg.num_generalized_experts;
         let expert = |e: usize, rank: usize| {
             let (a, b, s) = fac.expert(cfg, e);
