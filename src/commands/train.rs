@@ -6,70 +6,18 @@
 use serde_json::json;
 
 use super::{print_json, thousands, Context, Outcome};
+use crate::cli::settings::{train_config, train_plan};
 use crate::cli::TrainArgs;
 use crate::error::Error;
-use crate::gse::layout::ExpertLayout;
 use crate::io::checkpoint::Checkpoint;
 use crate::io::writer::{write_file, write_json, Staging};
-use crate::lab::optim::GroupSettings;
 use crate::lab::{
     log_csv, log_json, plot_svg, probe_gradients, train_variant, write_adapter, write_dataset,
-    Backbone, DataSpec, Dataset, GseShape, Head, ProbeRun, TrainConfig, Variant, VariantRun,
+    Backbone, Dataset, Head, ProbeRun, TrainConfig, VariantRun,
 };
 
-/// The task's fixed definition (see `crate::lab`, `docs/training.md`): within-skill
-/// variation as strong as the skill identity (noise 1), block outputs as strong as
-/// the residual stream, a rank-2 hidden change per skill and target of half W0's σ₁.
-const NOISE: f64 = 1.0;
-const RESIDUAL_RATIO: f64 = 1.0;
-const TEACHER_RANK: usize = 2;
-const TEACHER_STRENGTH: f64 = 0.5;
-const CHUNK: usize = 4;
-const ACTION_DIM: usize = 7;
-const CLIP_NORM: f64 = 1.0;
-const WEIGHT_DECAY_HEAD: f64 = 0.01;
-const LORA_SCALE: f64 = 2.0;
-
-fn positive(flag: &str, v: f64) -> crate::Result<()> {
-    if v.is_finite() && v > 0.0 {
-        Ok(())
-    } else {
-        Err(Error::Usage(format!(
-            "`{flag}` {v} must be a positive number"
-        )))
-    }
-}
-
 pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
-    positive("--lr-adapter", args.lr_adapter)?;
-    positive("--lr-head", args.lr_head)?;
-    if !(args.alpha.is_finite() && args.alpha >= 0.0) {
-        return Err(Error::Usage(format!(
-            "`--alpha` {} must be a finite non-negative number",
-            args.alpha
-        )));
-    }
-    let mut variants: Vec<Variant> = Vec::new();
-    for name in &args.variants {
-        let v = Variant::parse(name).ok_or_else(|| {
-            Error::Usage(format!(
-                "unknown variant `{name}` (known: {})",
-                Variant::ALL.map(Variant::name).join(", ")
-            ))
-        })?;
-        if !variants.contains(&v) {
-            variants.push(v);
-        }
-    }
-    if variants.is_empty() {
-        variants = Variant::DEFAULT.to_vec();
-    }
-    let layout = ExpertLayout::new(
-        args.rank,
-        args.experts.experts,
-        args.experts.generalized,
-        args.experts.top_k,
-    )?;
+    let (variants, layout) = train_plan(&args)?;
 
     let inputs: Vec<std::path::PathBuf> = args.model.iter().map(Into::into).collect();
     let input_refs: Vec<&std::path::Path> = inputs.iter().map(|p| p.as_path()).collect();
@@ -123,51 +71,8 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
             t.module, t.m, t.n, args.rank
         )));
     }
-    let (train, heldout) = if args.probe_gradients {
-        (args.probe_batches * args.batch_size, args.batch_size)
-    } else {
-        (args.train_samples, args.heldout_samples)
-    };
-    let data_spec = DataSpec {
-        seed: ctx.seed,
-        skills: args.skills,
-        train,
-        heldout,
-        noise: NOISE,
-        residual_ratio: RESIDUAL_RATIO,
-        teacher_rank: TEACHER_RANK.min(backbone.hidden),
-        teacher_strength: TEACHER_STRENGTH,
-        chunk: CHUNK,
-        action_dim: ACTION_DIM,
-    };
-    let cfg = TrainConfig {
-        seed: ctx.seed,
-        steps: args.steps,
-        batch_size: args.batch_size,
-        warmup_steps: (args.steps / 20).max(1),
-        adapter: GroupSettings {
-            lr: args.lr_adapter,
-            weight_decay: 0.0,
-        },
-        head: GroupSettings {
-            lr: args.lr_head,
-            weight_decay: WEIGHT_DECAY_HEAD,
-        },
-        clip_norm: CLIP_NORM,
-        alpha: args.alpha,
-        eval_every: args.eval_every,
-        shape: GseShape {
-            rank: layout.rank,
-            experts: layout.num_experts,
-            generalized: layout.num_generalized,
-            top_k: layout.top_k,
-            s_g: 2.0,
-            s_base: 2.0,
-            router_std,
-            lora_scale: LORA_SCALE,
-        },
-        data: data_spec,
-    };
+    let cfg = train_config(&args, ctx.seed, &layout, router_std, backbone.hidden);
+    let (data_spec, train, heldout) = (cfg.data, cfg.data.train, cfg.data.heldout);
     let head = Head::init(backbone.hidden, data_spec.outputs(), ctx.seed);
     let t0 = std::time::Instant::now();
     let data = Dataset::generate(&backbone, &head, data_spec)?;

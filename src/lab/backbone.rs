@@ -43,6 +43,20 @@ impl Backbone {
                 tensor: "model.language_model.layers.0.mlp.gate_proj.weight".into(),
                 path: ck.display_path(),
             })?;
+        // The checkpoint must have k text layers: say so, rather than naming a tensor of
+        // layer k that a later read would miss.
+        let layers = (0..)
+            .take_while(|l| {
+                ck.get(&format!("{root}.{l}.mlp.gate_proj.weight"))
+                    .is_some()
+            })
+            .count();
+        if k > layers {
+            return Err(Error::Usage(format!(
+                "`--blocks` {k}: `{}` has {layers} text layers with an MLP (`{root}.{{i}}.mlp`)",
+                ck.display_path().display()
+            )));
+        }
         let cfg = ck.config()?;
         let eps = cfg
             .as_ref()

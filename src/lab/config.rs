@@ -76,3 +76,16 @@ pub struct TrainConfig {
     pub shape: GseShape,
     pub data: DataSpec,
 }
+
+/// The task's fixed definition (see `crate::lab`, `docs/training.md`): within-skill
+/// variation as strong as the skill identity (noise 1), block outputs as strong as
+/// the residual stream, a rank-2 hidden change per skill and target of half W0's σ₁.
+pub const NOISE: f64 = 1.0;
+pub const RESIDUAL_RATIO: f64 = 1.0;
+pub const TEACHER_RANK: usize = 2;
+pub const TEACHER_STRENGTH: f64 = 0.5;
+pub const CHUNK: usize = 4;
+pub const ACTION_DIM: usize = 7;
+pub const CLIP_NORM: f64 = 1.0;
+pub const WEIGHT_DECAY_HEAD: f64 = 0.01;
+pub const LORA_SCALE: f64 = 2.0;
