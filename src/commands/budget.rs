@@ -97,7 +97,8 @@ fn checkpoint_hidden_size(ck: &Checkpoint) -> Result<usize> {
             ck.display_path().display()
         )));
     };
-    cfg.get("text_config")
+    let hidden = cfg
+        .get("text_config")
         .and_then(|t| t.get("hidden_size"))
         .or_else(|| cfg.get("hidden_size"))
         .and_then(Value::as_u64)
@@ -108,7 +109,24 @@ fn checkpoint_hidden_size(ck: &Checkpoint) -> Result<usize> {
             reason: "`--action-head oft` needs the language model's hidden size, but \
                      `text_config.hidden_size` (or `hidden_size`) is missing or not a positive integer"
                 .into(),
-        })
+        })?;
+    // The head is sized from the config: it must describe these tensors.
+    if let Some(t) = ck
+        .tensors
+        .iter()
+        .find(|t| t.name.ends_with("embed_tokens.weight") && t.shape.len() == 2)
+    {
+        if t.shape[1] != hidden {
+            return Err(Error::BadConfig {
+                path: ck.dir.join("config.json"),
+                reason: format!(
+                    "hidden size {hidden} disagrees with the checkpoint: `{}` is {:?}, so the OFT head cannot be sized",
+                    t.name, t.shape
+                ),
+            });
+        }
+    }
+    Ok(hidden)
 }
 
 pub fn run(ctx: &Context, args: BudgetArgs) -> Result<Outcome> {

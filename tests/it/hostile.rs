@@ -285,3 +285,17 @@ fn forward_never_replaces_an_existing_output_silently() {
     gse(d, &forced).ok();
     assert_ne!(std::fs::read(d.join("y.safetensors")).unwrap(), b"precious");
 }
+
+#[test]
+fn an_action_head_sized_from_a_config_that_contradicts_the_tensors_is_refused() {
+    let t = tmp();
+    let d = t.path();
+    let model = d.join("m");
+    synth(&model, "bf16", 1, 1, 1);
+    let p = model.join("config.json");
+    let mut cfg: Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    cfg["text_config"]["hidden_size"] = json!(999);
+    std::fs::write(&p, cfg.to_string()).unwrap();
+    let e = gse(d, &["budget", s(&model), "--action-head", "oft"]).fails();
+    assert!(e.contains("999") && e.contains("embed_tokens.weight") && e.contains("config.json"), "{e}");
+}
