@@ -104,6 +104,8 @@ pub enum Command {
     Merge(MergeArgs),
     /// Write an adapter in another format: a dense checkpoint or a PEFT LoRA adapter
     Export(ExportArgs),
+    /// Assemble the parts of a sharded `gse init --shard I/N` into one adapter directory
+    Join(JoinArgs),
     /// Run one target's GSE layer on a batch of inputs and write golden vectors
     Forward(ForwardArgs),
     /// Reference training run of GSE and baselines on a synthetic multi-skill task
@@ -287,6 +289,10 @@ pub struct InitArgs {
     /// One of the paper's ablations
     #[arg(long, value_enum, value_name = "ABLATION")]
     pub ablation: Option<AblationArg>,
+    /// Initialize only shard I of N (0-based; `env/N` takes I from a Kubernetes Indexed
+    /// Job or a SLURM array) into a part that `gse join` assembles
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<String>,
     /// Replace an existing output directory
     #[arg(long)]
     pub force: bool,
@@ -388,6 +394,19 @@ pub struct ExportArgs {
     /// The original checkpoint (peft-lora; default: `base_model` of adapter_config.json)
     #[arg(long, value_name = "MODEL")]
     pub base_model: Option<String>,
+    /// Replace an existing output directory
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct JoinArgs {
+    /// The part directories, one per shard, in any order
+    #[arg(value_name = "PART", required = true)]
+    pub parts: Vec<PathBuf>,
+    /// Output directory: exactly what one `gse init` run writes
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
     /// Replace an existing output directory
     #[arg(long)]
     pub force: bool,

@@ -350,3 +350,72 @@ pub fn train_config(
         data,
     }
 }
+
+/// The target rule of `--rank`, `--target` and `--exclude`.
+impl From<&crate::cli::TargetArgs> for crate::model::plan::TargetRule {
+    fn from(a: &crate::cli::TargetArgs) -> Self {
+        crate::model::plan::TargetRule {
+            rank: a.rank,
+            include: a.targets.clone(),
+            exclude: a.excludes.clone(),
+        }
+    }
+}
+
+/// Which shard of how many a `--shard` value names: `I/N` (0-based `I`), or `env/N`
+/// with the index from the scheduler's environment: a Kubernetes Indexed Job's
+/// `JOB_COMPLETION_INDEX`, else a SLURM array's `SLURM_ARRAY_TASK_ID` minus
+/// `SLURM_ARRAY_TASK_MIN` (checked against `SLURM_ARRAY_TASK_COUNT` when set).
+pub fn shard(value: &str, env: impl Fn(&str) -> Option<String>) -> Result<(usize, usize)> {
+    let bad = |why: String| Error::Usage(format!("`--shard {value}`: {why}"));
+    let (i, n) = value
+        .split_once('/')
+        .ok_or_else(|| bad("expected I/N (0-based I) or env/N".into()))?;
+    let n: usize = n
+        .parse()
+        .ok()
+        .filter(|&n| n >= 1)
+        .ok_or_else(|| bad(format!("N `{n}` is not a count ≥ 1")))?;
+    let num = |k: &str| -> Result<Option<usize>> {
+        match env(k) {
+            None => Ok(None),
+            Some(v) => v
+                .trim()
+                .parse()
+                .map(Some)
+                .map_err(|_| bad(format!("`{k}` = `{v}` is not a non-negative integer"))),
+        }
+    };
+    let i = if i == "env" {
+        if let Some(i) = num("JOB_COMPLETION_INDEX")? {
+            i
+        } else if let Some(id) = num("SLURM_ARRAY_TASK_ID")? {
+            let min = num("SLURM_ARRAY_TASK_MIN")?.unwrap_or(0);
+            let i = id.checked_sub(min).ok_or_else(|| {
+                bad(format!(
+                    "SLURM_ARRAY_TASK_ID {id} is below SLURM_ARRAY_TASK_MIN {min}"
+                ))
+            })?;
+            if let Some(count) = num("SLURM_ARRAY_TASK_COUNT")? {
+                if count != n {
+                    return Err(bad(format!(
+                        "the SLURM array has {count} tasks (SLURM_ARRAY_TASK_COUNT), not N = {n}"
+                    )));
+                }
+            }
+            i
+        } else {
+            return Err(bad(
+                "neither JOB_COMPLETION_INDEX (a Kubernetes Indexed Job) nor SLURM_ARRAY_TASK_ID (a SLURM job array) is set"
+                    .into(),
+            ));
+        }
+    } else {
+        i.parse()
+            .map_err(|_| bad(format!("I `{i}` is not a non-negative integer")))?
+    };
+    if i >= n {
+        return Err(bad(format!("shard index {i} is not below N = {n}")));
+    }
+    Ok((i, n))
+}

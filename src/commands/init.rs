@@ -4,7 +4,7 @@
 use serde_json::json;
 
 use super::{human_bytes, print_json, staged, Context, Outcome};
-use crate::cli::settings::init_spec;
+use crate::cli::settings::{self, init_spec};
 use crate::cli::InitArgs;
 use crate::error::Error;
 use crate::gse::init::InitSettings;
@@ -25,6 +25,42 @@ pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
     }
     let settings = InitSettings::new(&spec);
     let input_path = ck.display_path();
+    if let Some(value) = &args.shard {
+        let (index, shards) = settings::shard(value, |k| std::env::var(k).ok())?;
+        let rule = TargetRule::from(&args.targets);
+        let (out, manifest) = staged(&args.out, &[&input_path, &ck.dir], args.force, |dir| {
+            crate::gse::shard::run_shard(
+                &ck,
+                &rule,
+                &plan,
+                &settings,
+                index,
+                shards,
+                dir,
+                ctx.threads,
+                &ctx.reporter,
+            )
+        })?;
+        if ctx.json {
+            print_json(&json!({
+                "schema": 1,
+                "out": out,
+                "shard": index,
+                "shards": shards,
+                "plan": manifest.plan,
+                "targets": manifest.targets.len(),
+            }));
+        } else {
+            ctx.reporter.info(&format!(
+                "initialized shard {index}/{shards} ({} of {} targets) of plan {} into `{}`; `gse join` assembles the {shards} parts",
+                manifest.targets.len(),
+                plan.targets.len(),
+                manifest.plan,
+                out.display()
+            ));
+        }
+        return Ok(Outcome::Ok);
+    }
     let (out, (summary, config)) = staged(&args.out, &[&input_path, &ck.dir], args.force, |dir| {
         ctx.reporter.debug(&format!(
             "init: {} targets, {} threads, staging in `{}`",

@@ -10,16 +10,6 @@ use crate::io::checkpoint::Checkpoint;
 use crate::io::dtype::dtype_name;
 use crate::model::plan::{fold_indices, Plan, TargetRule};
 
-impl From<&crate::cli::TargetArgs> for TargetRule {
-    fn from(a: &crate::cli::TargetArgs) -> Self {
-        TargetRule {
-            rank: a.rank,
-            include: a.targets.clone(),
-            exclude: a.excludes.clone(),
-        }
-    }
-}
-
 /// Rows folded by layer index: (pattern, shape, dtype) → count, in first-seen order.
 fn fold<'a>(
     items: impl Iterator<Item = (&'a str, String, String)>,

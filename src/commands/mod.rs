@@ -24,6 +24,7 @@ pub mod export;
 pub mod forward;
 pub mod init;
 pub mod inspect;
+pub mod join;
 pub mod merge;
 pub mod synth;
 pub mod train;
@@ -46,6 +47,7 @@ pub fn run(cli: Cli) -> crate::Result<Outcome> {
         Command::Verify(a) => verify::run(&ctx, a),
         Command::Merge(a) => merge::run(&ctx, a),
         Command::Export(a) => export::run(&ctx, a),
+        Command::Join(a) => join::run(&ctx, a),
         Command::Forward(a) => forward::run(&ctx, a),
         Command::Train(a) => train::run(&ctx, a),
     }

@@ -91,25 +91,15 @@ pub fn export_lora(
         .filter(|tb| targets.contains_key(&tb.name))
         .map(|tb| Ok((tb, original.require(&tb.name)?)))
         .collect::<Result<_>>()?;
-    // A rank no target can hold would only write zeros (and bytes): refused before any
-    // work, naming the narrowest target, and the output is sized with checked arithmetic.
-    if let Some((name, [m, n])) = targets
-        .iter()
-        .map(|(name, (_, shape))| (name, *shape))
-        .min_by_key(|(name, [m, n])| ((*m).min(*n), (*name).clone()))
-    {
-        if r > m.min(n) {
-            return Err(Error::Usage(format!(
-                "LoRA rank {r} exceeds min(out, in) = {} of `{name}` [{m}, {n}], the largest rank every target can hold",
-                m.min(n)
-            )));
-        }
-    }
+    // Each target keeps rank min(R, out, in): a higher rank would only store zero rows
+    // (a rank of 100000 once wrote 18.7 GB for a 3 MB model). PEFT reads the capped
+    // ranks from `rank_pattern` (and `alpha_pattern`, so every scaling stays α/r = 1).
+    let kept = |m: usize, n: usize| r.min(m.min(n));
     let bytes = items.iter().try_fold(0u64, |acc, (tb, _)| {
         let [m, n] = targets[&tb.name].1;
         (m as u64)
             .checked_add(n as u64)
-            .and_then(|mn| mn.checked_mul(r as u64))
+            .and_then(|mn| mn.checked_mul(kept(m, n) as u64))
             .and_then(|x| x.checked_mul(4))
             .and_then(|x| acc.checked_add(x))
     });
@@ -117,6 +107,19 @@ pub fn export_lora(
         return Err(Error::Usage(format!(
             "LoRA rank {r}: the adapter's size overflows 64 bits"
         )));
+    }
+    let capped: Vec<(&String, usize)> = items
+        .iter()
+        .map(|(tb, _)| &targets[&tb.name])
+        .filter(|(_, [m, n])| kept(*m, *n) < r)
+        .map(|(module, [m, n])| (module, kept(*m, *n)))
+        .collect();
+    if !capped.is_empty() {
+        rep.info(&format!(
+            "note: LoRA rank {r} is above min(out, in) of {} of {} targets; each keeps rank min({r}, out, in) (`rank_pattern` in adapter_config.json)",
+            capped.len(),
+            items.len()
+        ));
     }
     let mut specs = Vec::with_capacity(2 * items.len());
     for &(tb, to) in &items {
@@ -129,15 +132,16 @@ pub fn export_lora(
             });
         }
         let (module, [m, n]) = &targets[&tb.name];
+        let k = kept(*m, *n);
         specs.push(TensorMeta {
             name: peft_key(module, "lora_A"),
             dtype: Dtype::F32,
-            shape: vec![r, *n],
+            shape: vec![k, *n],
         });
         specs.push(TensorMeta {
             name: peft_key(module, "lora_B"),
             dtype: Dtype::F32,
-            shape: vec![*m, r],
+            shape: vec![*m, k],
         });
     }
     let model_path = out_dir.join("adapter_model.safetensors");
@@ -178,6 +182,10 @@ pub fn export_lora(
     let written = writer.finish()?;
     bar.finish_and_clear();
     let target_modules: Vec<&str> = reports.iter().map(|t| t.module.as_str()).collect();
+    let pattern: serde_json::Map<String, serde_json::Value> = capped
+        .iter()
+        .map(|(module, k)| ((*module).clone(), serde_json::Value::from(*k)))
+        .collect();
     let config = serde_json::json!({
         "peft_type": "LORA",
         "task_type": "CAUSAL_LM",
@@ -196,8 +204,8 @@ pub fn export_lora(
         "modules_to_save": null,
         "layers_to_transform": null,
         "layers_pattern": null,
-        "rank_pattern": {},
-        "alpha_pattern": {},
+        "rank_pattern": pattern,
+        "alpha_pattern": pattern,
         "exported_by": format!("gse {} merge --to-lora {r} --routing {}", env!("CARGO_PKG_VERSION"), set.routing.name()),
     });
     crate::io::writer::write_json(&out_dir.join("adapter_config.json"), &config)?;
@@ -211,7 +219,8 @@ pub fn export_lora(
     })
 }
 
-/// One target of [`export_lora`]: `(lora_A [R, n], lora_B [m, R], report)`.
+/// One target of [`export_lora`]: `(lora_A [k, n], lora_B [m, k], report)` with
+/// `k = min(R, m, n)`.
 fn lora_target(
     adapter: &Adapter,
     base: &Checkpoint,
@@ -224,6 +233,7 @@ fn lora_target(
     let cfg = &adapter.config;
     let (module, [m, n]) = &targets[&tb.name];
     let (m, n, r) = (*m, *n, set.rank);
+    // Rank min(R, out, in) (see `export_lora`).
     let f = adapter.finite_factors(module, m, n)?;
     let sum = ExpertSum::new(cfg, &f, &set.routing.weights(cfg, module));
     let w0 = original.read_f32_finite(to)?;
@@ -255,20 +265,20 @@ fn lora_target(
         }
     })?;
     drop(dw);
-    let mut a = vec![0f32; r * n];
-    let mut b = vec![0f32; m * r];
+    let mut a = vec![0f32; k * n];
+    let mut b = vec![0f32; m * k];
     for c in 0..k {
         let h = svd.s[c].max(0.0).sqrt();
         for j in 0..n {
             a[c * n + j] = (h * svd.v[(j, c)]) as f32;
         }
         for row in 0..m {
-            b[row * r + c] = (h * svd.u[(row, c)]) as f32;
+            b[row * k + c] = (h * svd.u[(row, c)]) as f32;
         }
     }
     // ‖ΔW − B·A‖_F with the stored (f32) factors, ΔW recomputed in f64.
     let at = Mat::<f64>::from_fn(n, k, |j, c| a[c * n + j] as f64);
-    let bt = Mat::<f64>::from_fn(k, m, |c, row| b[row * r + c] as f64);
+    let bt = Mat::<f64>::from_fn(k, m, |c, row| b[row * k + c] as f64);
     let rows = rows_per_block(m, n);
     let mut ba = vec![0f64; rows * n];
     let mut esq = 0f64;

@@ -19,6 +19,8 @@
 //! rounding. Every random draw (SVD start, router) is seeded by `--seed` and the
 //! tensor name.
 
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use faer::{Mat, MatRef};
@@ -30,9 +32,12 @@ use crate::gse::factors::{self, Rounding, Spectrum, STREAM_NO_SVD_B, STREAM_ROUT
 use crate::gse::fold::{backbone, ExpertSum};
 use crate::gse::layer::Expert;
 use crate::gse::scales::{noise_floor_per_rank, residual_weight, scales};
+use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
-use crate::model::plan::Target;
+use crate::io::writer::{DeferredSafetensorsWriter, MirrorWriter};
+use crate::model::plan::{Plan, Target};
 use crate::svd::SvdOptions;
+use crate::util::progress::Reporter;
 use crate::util::rng::Rng;
 
 /// The smallest σ₁ a target may have to be initialized: 2⁻¹⁰⁰ ≈ 7.9e-31, so that
@@ -40,7 +45,7 @@ use crate::util::rng::Rng;
 pub const MIN_SIGMA1: f64 = 7.888609052210118e-31;
 
 /// Time spent per stage on one target (seconds of one worker).
-#[derive(Clone, Copy, Debug, Default, Serialize)]
+#[derive(Clone, Copy, Debug, Default, Serialize, serde::Deserialize)]
 pub struct Timing {
     pub decode: f64,
     pub svd: f64,
@@ -49,7 +54,7 @@ pub struct Timing {
 }
 
 /// What `init_report.json` says about one target.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct TargetReport {
     pub name: String,
     pub shape: [usize; 2],
@@ -89,6 +94,24 @@ impl InitSettings {
             config: AdapterConfig::new(spec, Vec::new(), true),
             svd: spec.svd.clone(),
             base_dtype: spec.base_dtype,
+        }
+    }
+
+    /// The settings an adapter config records (a sharded run's parts carry it).
+    pub fn from_config(config: &AdapterConfig) -> InitSettings {
+        InitSettings {
+            config: config.clone(),
+            svd: SvdOptions {
+                method: if config.svd.method == "exact" {
+                    crate::svd::SvdMethod::Exact
+                } else {
+                    crate::svd::SvdMethod::Truncated
+                },
+                tol: config.svd.tol,
+                max_passes: config.svd.max_passes,
+                ..SvdOptions::default()
+            },
+            base_dtype: (config.base_dtype == "f32").then_some(FloatDtype::F32),
         }
     }
 
@@ -287,156 +310,222 @@ pub struct StageSeconds {
     pub write: f64,
 }
 
+/// The writer side of an init: `base/` mirrored from the checkpoint with each target's
+/// `W̃0`, the expert tensors appended to `adapter_model.safetensors`, the reports,
+/// then `adapter_config.json` and `init_report.json`. It is fed every tensor of the
+/// checkpoint in storage order, with the outcome of each target: by [`run`] from its
+/// worker pool, or by `gse::shard::join` from the parts of a sharded run, so that both
+/// write the same bytes.
+pub struct Assembler<'a> {
+    ck: &'a Checkpoint,
+    settings: &'a InitSettings,
+    rep: &'a Reporter,
+    dir: PathBuf,
+    mirror: MirrorWriter<'a>,
+    adapter: DeferredSafetensorsWriter,
+    reports: Vec<TargetReport>,
+    targets: usize,
+    write_s: f64,
+    bar: indicatif::ProgressBar,
+    start: Instant,
+}
+
+impl<'a> Assembler<'a> {
+    /// Starts the output in `dir` (a staging directory the caller commits).
+    pub fn new(
+        ck: &'a Checkpoint,
+        plan: &Plan,
+        settings: &'a InitSettings,
+        dir: &Path,
+        rep: &'a Reporter,
+    ) -> Result<Self> {
+        let base_dir = dir.join(crate::gse::adapter::BASE_DIR);
+        std::fs::create_dir(&base_dir).map_err(|e| Error::io("create directory", &base_dir, e))?;
+        let targets: HashSet<&str> = plan.targets.iter().map(|t| t.name.as_str()).collect();
+        let base_dtype = settings.base_dtype;
+        let mirror = MirrorWriter::new(ck, &base_dir, |t| {
+            match (targets.contains(t.name.as_str()), base_dtype) {
+                (true, Some(dt)) => dt.to_safetensors(),
+                _ => t.dtype,
+            }
+        });
+        let adapter =
+            DeferredSafetensorsWriter::create(&dir.join(crate::gse::adapter::MODEL_FILE))?;
+        Ok(Assembler {
+            ck,
+            settings,
+            rep,
+            dir: dir.to_path_buf(),
+            mirror,
+            adapter,
+            reports: Vec::new(),
+            targets: plan.targets.len(),
+            write_s: 0.0,
+            bar: rep.bytes_bar(ck.total_bytes(), "init"),
+            start: Instant::now(),
+        })
+    }
+
+    /// The next tensor of the checkpoint (storage order) and, for a target, its outcome.
+    pub fn put(&mut self, t: &TensorInfo, outcome: Option<TargetOutcome>) -> Result<()> {
+        let (ck, tw) = (self.ck, Instant::now());
+        match outcome {
+            None => self.mirror.write(t, ck.bytes(t))?,
+            Some(o) => {
+                match &o.base {
+                    Some(b) => self.mirror.write(t, b)?,
+                    None => {
+                        let input = ck.float_dtype(t)?;
+                        let want = self.settings.base_dtype_of(input);
+                        if want == input {
+                            self.mirror.write(t, ck.bytes(t))?
+                        } else {
+                            self.mirror.write(t, &want.encode(&ck.read_f32(t)?))?
+                        }
+                    }
+                }
+                for (meta, bytes) in &o.adapter {
+                    self.adapter
+                        .write(&meta.name, meta.dtype, &meta.shape, bytes)?;
+                }
+                let r = o.report;
+                warn_about(self.rep, &r, self.settings.svd.tol);
+                self.reports.push(r);
+                self.bar
+                    .set_message(format!("init {}/{}", self.reports.len(), self.targets));
+            }
+        }
+        ck.release(t);
+        self.write_s += tw.elapsed().as_secs_f64();
+        self.bar.inc(t.range.len() as u64);
+        Ok(())
+    }
+
+    /// Finishes every file; the config lists the targets that were initialized.
+    pub fn finish(mut self) -> Result<(RunSummary, AdapterConfig)> {
+        let tw = Instant::now();
+        let base_bytes = self.mirror.finish()?;
+        let adapter_bytes = self
+            .adapter
+            .finish(Some(crate::gse::adapter::file_metadata()))?;
+        self.write_s += tw.elapsed().as_secs_f64();
+        self.bar.finish_and_clear();
+        let reports = &self.reports;
+        let mut summary = RunSummary::default();
+        let mut config = self.settings.config.clone();
+        config.target_modules = reports
+            .iter()
+            .filter(|r| r.skipped.is_none())
+            .map(|r| {
+                r.name
+                    .strip_suffix(".weight")
+                    .unwrap_or(&r.name)
+                    .to_string()
+            })
+            .collect();
+        summary.targets = config.target_modules.len();
+        if config.target_modules.is_empty() {
+            let why = reports
+                .iter()
+                .find_map(|r| r.skipped.as_ref().map(|w| format!("`{}`: {w}", r.name)))
+                .unwrap_or_default();
+            return Err(Error::Usage(format!(
+                "no target could be initialized: all {} were skipped ({why}); an adapter needs at least one",
+                reports.len()
+            )));
+        }
+        summary.skipped = reports.iter().filter(|r| r.skipped.is_some()).count();
+        summary.not_converged = reports
+            .iter()
+            .filter(|r| r.skipped.is_none() && !r.converged)
+            .count();
+        for r in reports {
+            let st = &mut summary.stage_seconds;
+            st.decode += r.seconds.decode;
+            st.svd += r.seconds.svd;
+            st.factors += r.seconds.factors;
+            st.backbone += r.seconds.backbone;
+            if r.max_residual >= summary.worst_residual {
+                summary.worst_residual = r.max_residual;
+                summary.worst_residual_tensor = r.name.clone();
+            }
+        }
+        summary.stage_seconds.write = self.write_s;
+        summary.bytes_read = self.ck.total_bytes();
+        summary.bytes_written = base_bytes + adapter_bytes;
+        summary.wall_seconds = self.start.elapsed().as_secs_f64();
+        crate::io::writer::write_json(
+            &self.dir.join(crate::gse::adapter::CONFIG_FILE),
+            &serde_json::to_value(&config).unwrap_or_default(),
+        )?;
+        crate::io::writer::write_json(
+            &self.dir.join(crate::gse::adapter::REPORT_FILE),
+            &serde_json::json!({ "schema": 1, "summary": summary, "targets": reports }),
+        )?;
+        Ok((summary, config))
+    }
+}
+
+/// Says on stderr what a target's report means for the user: skipped, or not certified.
+pub fn warn_about(rep: &Reporter, r: &TargetReport, tol: f64) {
+    if let Some(why) = &r.skipped {
+        rep.warn(&format!(
+            "skipped `{}`: {why}; its weight is kept unchanged",
+            r.name
+        ));
+    } else if !r.converged {
+        rep.warn(&format!(
+            "`{}`: SVD certificate not met after {} passes (worst residual {:.2e} > tol {:.1e})",
+            r.name, r.passes, r.max_residual, tol
+        ));
+    }
+}
+
+/// Decodes and initializes target `t` of `ck` (the per-target job of every init).
+pub fn compute(
+    ck: &Checkpoint,
+    settings: &InitSettings,
+    t: &TensorInfo,
+    target: &Target,
+) -> Result<TargetOutcome> {
+    let t0 = Instant::now();
+    let w0 = ck.read_f32_finite(t)?;
+    let decode = t0.elapsed().as_secs_f64();
+    init_target(settings, target, &w0, decode)
+}
+
 /// Runs the whole init: streams every tensor of `ck` in storage order through the
 /// worker pool, writes `dir/base/` (mirroring `ck`), `dir/adapter_model.safetensors`,
-/// `dir/adapter_config.json` and `dir/init_report.json`. `dir` is a staging
-/// directory; the caller commits it.
+/// `dir/adapter_config.json` and `dir/init_report.json` ([`Assembler`]). `dir` is a
+/// staging directory; the caller commits it.
 pub fn run(
-    ck: &crate::io::checkpoint::Checkpoint,
-    plan: &crate::model::plan::Plan,
+    ck: &Checkpoint,
+    plan: &Plan,
     settings: &InitSettings,
-    dir: &std::path::Path,
+    dir: &Path,
     threads: usize,
-    rep: &crate::util::progress::Reporter,
+    rep: &Reporter,
 ) -> Result<(RunSummary, AdapterConfig)> {
-    use crate::io::writer::{DeferredSafetensorsWriter, MirrorWriter};
-    let start = Instant::now();
-    let base_dir = dir.join(crate::gse::adapter::BASE_DIR);
-    std::fs::create_dir(&base_dir).map_err(|e| Error::io("create directory", &base_dir, e))?;
-    let target_of: std::collections::HashMap<&str, &Target> =
+    let target_of: HashMap<&str, &Target> =
         plan.targets.iter().map(|t| (t.name.as_str(), t)).collect();
-    let base_dtype = settings.base_dtype;
-    let mut mirror = MirrorWriter::new(ck, &base_dir, |t| {
-        match (target_of.get(t.name.as_str()), base_dtype) {
-            (Some(_), Some(dt)) => dt.to_safetensors(),
-            _ => t.dtype,
-        }
-    });
-    let mut adapter =
-        DeferredSafetensorsWriter::create(&dir.join(crate::gse::adapter::MODEL_FILE))?;
-    let total_bytes = ck.total_bytes();
-    let bar = rep.bytes_bar(total_bytes, "init");
-    let mut reports: Vec<TargetReport> = Vec::new();
-    let mut summary = RunSummary::default();
+    let mut out = Assembler::new(ck, plan, settings, dir, rep)?;
     let items: Vec<usize> = ck
         .shards
         .iter()
         .flat_map(|s| s.tensors.iter().copied())
         .collect();
-    let mut write_s = 0f64;
     crate::util::pipeline::ordered_map(
         &items,
         threads,
         2 * threads,
         |_, &i| {
             let t = &ck.tensors[i];
-            let Some(target) = target_of.get(t.name.as_str()) else {
-                return Ok(None);
-            };
-            let t0 = Instant::now();
-            let w0 = ck.read_f32_finite(t)?;
-            let decode = t0.elapsed().as_secs_f64();
-            init_target(settings, target, &w0, decode).map(Some)
-        },
-        |_, &i, outcome| {
-            let t = &ck.tensors[i];
-            let tw = Instant::now();
-            match outcome {
-                None => mirror.write(t, ck.bytes(t))?,
-                Some(o) => {
-                    match &o.base {
-                        Some(b) => mirror.write(t, b)?,
-                        None => {
-                            let input = ck.float_dtype(t)?;
-                            let want = settings.base_dtype_of(input);
-                            if want == input {
-                                mirror.write(t, ck.bytes(t))?
-                            } else {
-                                mirror.write(t, &want.encode(&ck.read_f32(t)?))?
-                            }
-                        }
-                    }
-                    for (meta, bytes) in &o.adapter {
-                        adapter.write(&meta.name, meta.dtype, &meta.shape, bytes)?;
-                    }
-                    let r = o.report;
-                    if let Some(why) = &r.skipped {
-                        rep.warn(&format!(
-                            "skipped `{}`: {why}; its weight is kept unchanged",
-                            r.name
-                        ));
-                    } else if !r.converged {
-                        rep.warn(&format!(
-                            "`{}`: SVD certificate not met after {} passes (worst residual {:.2e} > tol {:.1e})",
-                            r.name, r.passes, r.max_residual, settings.svd.tol
-                        ));
-                    }
-                    reports.push(r);
-                    bar.set_message(format!("init {}/{}", reports.len(), plan.targets.len()));
-                }
+            match target_of.get(t.name.as_str()) {
+                None => Ok(None),
+                Some(target) => compute(ck, settings, t, target).map(Some),
             }
-            ck.release(t);
-            write_s += tw.elapsed().as_secs_f64();
-            bar.inc(t.range.len() as u64);
-            Ok(())
         },
+        |_, &i, outcome| out.put(&ck.tensors[i], outcome),
     )?;
-    let tw = Instant::now();
-    let base_bytes = mirror.finish()?;
-    let adapter_bytes = adapter.finish(Some(crate::gse::adapter::file_metadata()))?;
-    write_s += tw.elapsed().as_secs_f64();
-    bar.finish_and_clear();
-
-    let mut config = settings.config.clone();
-    config.target_modules = reports
-        .iter()
-        .filter(|r| r.skipped.is_none())
-        .map(|r| {
-            r.name
-                .strip_suffix(".weight")
-                .unwrap_or(&r.name)
-                .to_string()
-        })
-        .collect();
-    summary.targets = config.target_modules.len();
-    if config.target_modules.is_empty() {
-        let why = reports
-            .iter()
-            .find_map(|r| r.skipped.as_ref().map(|w| format!("`{}`: {w}", r.name)))
-            .unwrap_or_default();
-        return Err(Error::Usage(format!(
-            "no target could be initialized: all {} were skipped ({why}); an adapter needs at least one",
-            reports.len()
-        )));
-    }
-    summary.skipped = reports.iter().filter(|r| r.skipped.is_some()).count();
-    summary.not_converged = reports
-        .iter()
-        .filter(|r| r.skipped.is_none() && !r.converged)
-        .count();
-    for r in &reports {
-        let st = &mut summary.stage_seconds;
-        st.decode += r.seconds.decode;
-        st.svd += r.seconds.svd;
-        st.factors += r.seconds.factors;
-        st.backbone += r.seconds.backbone;
-        if r.max_residual >= summary.worst_residual {
-            summary.worst_residual = r.max_residual;
-            summary.worst_residual_tensor = r.name.clone();
-        }
-    }
-    summary.stage_seconds.write = write_s;
-    summary.bytes_read = total_bytes;
-    summary.bytes_written = base_bytes + adapter_bytes;
-    summary.wall_seconds = start.elapsed().as_secs_f64();
-
-    crate::io::writer::write_json(
-        &dir.join(crate::gse::adapter::CONFIG_FILE),
-        &serde_json::to_value(&config).unwrap_or_default(),
-    )?;
-    crate::io::writer::write_json(
-        &dir.join(crate::gse::adapter::REPORT_FILE),
-        &serde_json::json!({ "schema": 1, "summary": summary, "targets": reports }),
-    )?;
-    Ok((summary, config))
+    out.finish()
 }

@@ -10,7 +10,8 @@
 //!   weight merge and verify compute, in one product order;
 //! - [`routing`]: expert weights of a fold, `routing_stats.json`;
 //! - [`layer`]: the GSE layer's forward and backward pass;
-//! - [`init`]: the streaming init over a checkpoint; [`budget`]: parameter counts.
+//! - [`init`]: the streaming init over a checkpoint; [`shard`]: the same init split
+//!   over many machines and joined; [`budget`]: parameter counts.
 pub mod adapter;
 pub mod budget;
 pub mod factors;
@@ -21,3 +22,4 @@ pub mod layer;
 pub mod layout;
 pub mod routing;
 pub mod scales;
+pub mod shard;

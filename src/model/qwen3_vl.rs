@@ -150,17 +150,17 @@ struct RawConfig {
 #[derive(Debug, Default, serde::Deserialize)]
 #[serde(default)]
 struct RawText {
-    vocab_size: Option<u64>,
-    hidden_size: Option<u64>,
-    intermediate_size: Option<u64>,
-    num_hidden_layers: Option<u64>,
-    num_attention_heads: Option<u64>,
-    num_key_value_heads: Option<u64>,
-    head_dim: Option<u64>,
-    num_experts: Option<u64>,
-    moe_intermediate_size: Option<u64>,
-    mlp_only_layers: Vec<u64>,
-    decoder_sparse_step: Option<u64>,
+    vocab_size: Option<Value>,
+    hidden_size: Option<Value>,
+    intermediate_size: Option<Value>,
+    num_hidden_layers: Option<Value>,
+    num_attention_heads: Option<Value>,
+    num_key_value_heads: Option<Value>,
+    head_dim: Option<Value>,
+    num_experts: Option<Value>,
+    moe_intermediate_size: Option<Value>,
+    mlp_only_layers: Vec<Value>,
+    decoder_sparse_step: Option<Value>,
     tie_word_embeddings: Option<bool>,
     initializer_range: Option<f64>,
 }
@@ -168,16 +168,16 @@ struct RawText {
 #[derive(Debug, Default, serde::Deserialize)]
 #[serde(default)]
 struct RawVision {
-    depth: Option<u64>,
-    hidden_size: Option<u64>,
-    intermediate_size: Option<u64>,
-    out_hidden_size: Option<u64>,
-    in_channels: Option<u64>,
-    patch_size: Option<u64>,
-    temporal_patch_size: Option<u64>,
-    spatial_merge_size: Option<u64>,
-    num_position_embeddings: Option<u64>,
-    deepstack_visual_indexes: Vec<u64>,
+    depth: Option<Value>,
+    hidden_size: Option<Value>,
+    intermediate_size: Option<Value>,
+    out_hidden_size: Option<Value>,
+    in_channels: Option<Value>,
+    patch_size: Option<Value>,
+    temporal_patch_size: Option<Value>,
+    spatial_merge_size: Option<Value>,
+    num_position_embeddings: Option<Value>,
+    deepstack_visual_indexes: Vec<Value>,
 }
 
 /// Upper bounds on what a config may ask for, far above every published model
@@ -188,10 +188,15 @@ const MAX_WIDTH: u64 = 1 << 20;
 const MAX_VOCAB: u64 = 1 << 24;
 const MAX_EXPERTS: u64 = 1 << 16;
 
-/// `section.key`, required, at least 1 and at most `max`.
-fn count(v: Option<u64>, section: &str, key: &str, max: u64) -> Result<usize, String> {
-    match v {
-        None => Err(format!("`{section}.{key}` is missing or not an integer")),
+/// `section.key`, required, an integer from 1 to `max`.
+fn count(v: Option<Value>, section: &str, key: &str, max: u64) -> Result<usize, String> {
+    let Some(v) = v else {
+        return Err(format!("`{section}.{key}` is missing"));
+    };
+    match v.as_u64() {
+        None => Err(format!(
+            "`{section}.{key}` is {v}, not a non-negative integer"
+        )),
         Some(0) => Err(format!("`{section}.{key}` must be at least 1")),
         Some(x) if x > max => Err(format!(
             "`{section}.{key}` = {x} is out of range (at most {max})"
@@ -221,8 +226,8 @@ impl Dims {
         };
         let text = raw.text_config.ok_or("`text_config` is missing")?;
         let vision = raw.vision_config.ok_or("`vision_config` is missing")?;
-        let t = |v: Option<u64>, k: &str, max: u64| count(v, "text_config", k, max);
-        let v = |x: Option<u64>, k: &str, max: u64| count(x, "vision_config", k, max);
+        let t = |v: Option<Value>, k: &str, max: u64| count(v, "text_config", k, max);
+        let v = |x: Option<Value>, k: &str, max: u64| count(x, "vision_config", k, max);
         let hidden = t(text.hidden_size, "hidden_size", MAX_WIDTH)?;
         let heads = t(text.num_attention_heads, "num_attention_heads", MAX_WIDTH)?;
         let head_dim = match text.head_dim {
@@ -230,15 +235,13 @@ impl Dims {
             None => (hidden / heads).max(1),
         };
         let layers = t(text.num_hidden_layers, "num_hidden_layers", MAX_LAYERS)?;
-        let index_list = |xs: &[u64], what: &str, below: usize| -> Result<Vec<usize>, String> {
+        let index_list = |xs: &[Value], what: &str, below: usize| -> Result<Vec<usize>, String> {
             xs.iter()
-                .map(|&x| {
-                    usize::try_from(x)
-                        .ok()
+                .map(|x| {
+                    x.as_u64()
+                        .and_then(|x| usize::try_from(x).ok())
                         .filter(|&x| x < below)
-                        .ok_or_else(|| {
-                            format!("`{what}` entry {x} is out of range (below {below})")
-                        })
+                        .ok_or_else(|| format!("`{what}` entry {x} is not an index below {below}"))
                 })
                 .collect()
         };

@@ -229,7 +229,7 @@ fn tensor_file_rules_are_one_for_every_verb() {
                 x.3.truncate(x.3.len() / 2);
             })
         },
-        &[file, &key, "BF16"],
+        &[file, &key, "dtype bf16"],
     );
     let k = key.clone();
     case(

@@ -399,7 +399,7 @@ fn usage_errors_exit_2() {
         (vec!["--generalized", "8"], "pass `--top-k 0`"),
         (
             vec!["--action-head", "oft", "--action-dim", "0"],
-            "`--action-dim`",
+            "'--action-dim <A>'",
         ),
         (
             vec!["--revision", "main"],

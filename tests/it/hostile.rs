@@ -216,13 +216,19 @@ fn configs_with_absurd_counts_are_refused_at_once() {
 }
 
 #[test]
-fn lora_rank_above_every_target_is_refused_before_writing() {
+fn lora_rank_above_the_targets_is_capped_and_the_output_sized_by_it() {
     let t = tmp();
     let d = t.path();
     let model = two_targets(d, values(3, 1024), None);
     init(d, &model, &["--rank", "8", "--experts", "4"]).ok();
-    for rank in ["33", "100000", "18446744073709551615"] {
-        let e = gse(
+    // 100000 once wrote 18.7 GB for a 3 MB model: each target now keeps rank
+    // min(R, out, in) = 32, said on stderr and in rank_pattern.
+    for (rank, dir) in [
+        ("100000", "l1"),
+        ("18446744073709551615", "l2"),
+        ("32", "l3"),
+    ] {
+        let run = gse(
             d,
             &[
                 "export",
@@ -232,28 +238,29 @@ fn lora_rank_above_every_target_is_refused_before_writing() {
                 "--rank",
                 rank,
                 "--out",
-                "lora",
+                dir,
             ],
+        );
+        assert_eq!(run.code, 0, "{rank}: {}", run.stderr);
+        let size = std::fs::metadata(d.join(dir).join("adapter_model.safetensors"))
+            .unwrap()
+            .len();
+        // Two targets, rank 32, (32 + 32)·32 f32 each, plus the header.
+        assert!(size < 2 * 64 * 32 * 4 + 4096, "{rank}: {size} bytes");
+        let cfg: Value = serde_json::from_str(
+            &std::fs::read_to_string(d.join(dir).join("adapter_config.json")).unwrap(),
         )
-        .fails();
-        assert!(e.contains("exceeds min(out, in) = 32"), "{rank}: {e}");
-        assert!(!e.contains("not a valid safetensors"), "{e}");
-        assert!(!d.join("lora").exists());
+        .unwrap();
+        if rank != "32" {
+            assert!(run.stderr.contains("rank_pattern"), "{}", run.stderr);
+            assert_eq!(
+                cfg["rank_pattern"]["model.layers.0.mlp.up_proj"], 32,
+                "{cfg}"
+            );
+        } else {
+            assert_eq!(cfg["rank_pattern"], json!({}));
+        }
     }
-    gse(
-        d,
-        &[
-            "export",
-            "out",
-            "--format",
-            "peft-lora",
-            "--rank",
-            "32",
-            "--out",
-            "lora",
-        ],
-    )
-    .ok();
 }
 
 #[test]
@@ -297,5 +304,8 @@ fn an_action_head_sized_from_a_config_that_contradicts_the_tensors_is_refused() 
     cfg["text_config"]["hidden_size"] = json!(999);
     std::fs::write(&p, cfg.to_string()).unwrap();
     let e = gse(d, &["budget", s(&model), "--action-head", "oft"]).fails();
-    assert!(e.contains("999") && e.contains("embed_tokens.weight") && e.contains("config.json"), "{e}");
+    assert!(
+        e.contains("999") && e.contains("embed_tokens.weight") && e.contains("config.json"),
+        "{e}"
+    );
 }

@@ -12,5 +12,6 @@ mod hostile;
 mod init;
 mod layers;
 mod merge;
+mod shard;
 mod train;
 mod verify;

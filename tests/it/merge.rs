@@ -351,8 +351,16 @@ fn to_lora_reloads_as_w0_plus_scaled_ba() {
         assert!(rep["keys"].as_array().unwrap().contains(&json!(want_a)));
         let a = &v["a"];
         assert_eq!(a[0], "F32");
-        assert_eq!(a[1][0], 128);
-        assert_eq!(v["b"][1][1], 128);
+        // Rank min(128, out, in): capped targets are named in rank_pattern and
+        // alpha_pattern (scaling α/r = 1 for every target).
+        let (out_f, in_f) = (v["b"][1][0].as_u64().unwrap(), a[1][1].as_u64().unwrap());
+        let k = 128.min(out_f).min(in_f);
+        assert_eq!(a[1][0], k);
+        assert_eq!(v["b"][1][1], k);
+        if k < 128 {
+            assert_eq!(cfg["rank_pattern"][m.as_str()], k, "{m}");
+            assert_eq!(cfg["alpha_pattern"][m.as_str()], k, "{m}");
+        }
         assert!(f(v, "rel_error") < 1e-6, "{m}: {v}");
         let mine = ours["summary"]["targets"]
             .as_array()

@@ -219,7 +219,11 @@ def check_lora(lora, adapter, original, routing, rest):
         adt, ash, araw = lt[f"base_model.model.{module}.lora_A.weight"]
         bdt, bsh, braw = lt[f"base_model.model.{module}.lora_B.weight"]
         a, b = decode(adt, ash, araw), decode(bdt, bsh, braw)
-        recon = w0 + (alpha / r) * (b @ a)
+        # PEFT: a module named in rank_pattern/alpha_pattern has its own r and alpha.
+        r_t = lcfg.get("rank_pattern", {}).get(module, r)
+        alpha_t = lcfg.get("alpha_pattern", {}).get(module, alpha)
+        assert ash[0] == r_t and bsh[1] == r_t, (module, ash, bsh, r_t)
+        recon = w0 + (alpha_t / r_t) * (b @ a)
         dw = wf - w0
         dn = np.linalg.norm(dw)
         sv = np.linalg.svd(dw, compute_uv=False)

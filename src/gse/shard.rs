@@ -1,0 +1,398 @@
+//! One init spread over many machines: a deterministic, work-balanced split of the
+//! targets into `N` shards ([`assign`]), the partial output each shard writes
+//! ([`run_shard`], formats/init-shard.md), and [`join`], which assembles the parts into
+//! exactly what one `gse init` run writes (same tensors and files, byte for byte on the
+//! same CPU type; the timing fields of `init_report.json` aside).
+//!
+//! Balance: a target's cost is dominated by the SVD's block products with `W0`, each
+//! `O(m·n)` for a fixed number of passes, then the `O(m·n·r)` backbone product: so
+//! the weight is `m·n`. Targets are dealt greedily in decreasing weight (ties by name)
+//! to the least loaded shard (ties to the lowest index), the LPT rule, which keeps the
+//! largest shard within 4/3 of the optimum.
+//!
+//! A part is identified by the digest of its *plan*: the adapter config the flags
+//! resolve to (targets aside), every tensor of the checkpoint (name, dtype, shape,
+//! shard file) and, for every target, 64 bytes from the start and end of its data.
+//! `join` refuses parts of another model, other flags or another `N`, a missing or
+//! duplicated shard index, and anything that is not a complete part; it reads the
+//! checkpoint again (the non-target tensors come from there), so only the checkpoint
+//! and the parts must be on storage every machine sees.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, IoContext, Result};
+use crate::gse::adapter::AdapterConfig;
+use crate::gse::init::{
+    compute, warn_about, Assembler, InitSettings, RunSummary, TargetOutcome, TargetReport,
+};
+use crate::io::checkpoint::Checkpoint;
+use crate::io::writer::DeferredSafetensorsWriter;
+use crate::io::TensorMeta;
+use crate::model::plan::{Plan, TargetRule};
+use crate::util::progress::Reporter;
+use crate::util::rng::fnv1a64;
+
+/// The manifest of a part.
+pub const MANIFEST: &str = "shard.json";
+/// The adapter tensors of a part's targets.
+pub const ADAPTER_PART: &str = "adapter_part.safetensors";
+/// The `W̃0` of a part's targets.
+pub const BASE_PART: &str = "base_part.safetensors";
+/// `format` of a manifest.
+pub const FORMAT: &str = "gse-init-shard";
+pub const FORMAT_VERSION: u32 = 1;
+
+/// `shard.json`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub format_version: u32,
+    /// 0-based index of this shard.
+    pub shard: usize,
+    /// Number of shards of the plan.
+    pub shards: usize,
+    /// Digest of the plan (16 hex digits).
+    pub plan: String,
+    /// The checkpoint, as `base_model` of the config records it (join opens it).
+    pub model: String,
+    /// The target rule: `--rank`, `--target`, `--exclude`.
+    pub rank: usize,
+    pub include: Vec<String>,
+    pub exclude: Vec<String>,
+    /// The adapter config the flags resolved to (`target_modules` empty).
+    pub config: AdapterConfig,
+    /// Targets of the whole plan.
+    pub plan_targets: usize,
+    /// The reports of this shard's targets, in storage order.
+    pub targets: Vec<TargetReport>,
+}
+
+/// The shard index of every target of `plan` (same order) for `n` shards.
+pub fn assign(plan: &Plan, n: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..plan.targets.len()).collect();
+    let cost = |i: usize| plan.targets[i].shape[0] as u128 * plan.targets[i].shape[1] as u128;
+    order.sort_by(|&a, &b| {
+        cost(b)
+            .cmp(&cost(a))
+            .then_with(|| plan.targets[a].name.cmp(&plan.targets[b].name))
+    });
+    let mut load = vec![0u128; n.max(1)];
+    let mut out = vec![0; plan.targets.len()];
+    for i in order {
+        let s = (0..load.len()).min_by_key(|&s| (load[s], s)).unwrap_or(0);
+        load[s] += cost(i);
+        out[i] = s;
+    }
+    out
+}
+
+/// The digest that identifies a plan (module header).
+pub fn plan_digest(ck: &Checkpoint, plan: &Plan, config: &AdapterConfig) -> String {
+    let mut cfg = config.clone();
+    cfg.target_modules.clear();
+    cfg.gse_version.clear();
+    let mut text = serde_json::to_string(&cfg).unwrap_or_default();
+    for s in &ck.shards {
+        for &i in &s.tensors {
+            let t = &ck.tensors[i];
+            text.push_str(&format!(
+                "\n{} {:?} {:?} {}",
+                t.name, t.dtype, t.shape, s.file_name
+            ));
+        }
+    }
+    for t in &plan.targets {
+        if let Some(info) = ck.get(&t.name) {
+            let b = ck.bytes(info);
+            let k = b.len().min(64);
+            text.push_str(&format!(
+                "\n{} {:?} {:?}",
+                t.name,
+                &b[..k],
+                &b[b.len() - k..]
+            ));
+        }
+    }
+    format!("{:016x}", fnv1a64(text.as_bytes()))
+}
+
+/// Initializes the targets of shard `index` of `shards` into the part directory `dir`
+/// (a staging directory the caller commits): [`ADAPTER_PART`], [`BASE_PART`] and the
+/// manifest, written last.
+#[allow(clippy::too_many_arguments)]
+pub fn run_shard(
+    ck: &Checkpoint,
+    rule: &TargetRule,
+    plan: &Plan,
+    settings: &InitSettings,
+    index: usize,
+    shards: usize,
+    dir: &Path,
+    threads: usize,
+    rep: &Reporter,
+) -> Result<Manifest> {
+    let mine = assign(plan, shards);
+    let targets: HashMap<&str, usize> = plan
+        .targets
+        .iter()
+        .enumerate()
+        .filter(|&(i, _)| mine[i] == index)
+        .map(|(i, t)| (t.name.as_str(), i))
+        .collect();
+    let items: Vec<usize> = ck
+        .shards
+        .iter()
+        .flat_map(|s| s.tensors.iter().copied())
+        .filter(|&i| targets.contains_key(ck.tensors[i].name.as_str()))
+        .collect();
+    let mut adapter = DeferredSafetensorsWriter::create(&dir.join(ADAPTER_PART))?;
+    let mut base = DeferredSafetensorsWriter::create(&dir.join(BASE_PART))?;
+    let mut reports = Vec::with_capacity(items.len());
+    let bar = rep.bytes_bar(
+        items
+            .iter()
+            .map(|&i| ck.tensors[i].range.len() as u64)
+            .sum(),
+        "init",
+    );
+    crate::util::pipeline::ordered_map(
+        &items,
+        threads,
+        2 * threads,
+        |_, &i| {
+            let t = &ck.tensors[i];
+            compute(ck, settings, t, &plan.targets[targets[t.name.as_str()]])
+        },
+        |_, &i, o: TargetOutcome| {
+            let t = &ck.tensors[i];
+            if let Some(b) = &o.base {
+                let dt = settings.base_dtype_of(ck.float_dtype(t)?);
+                base.write(&t.name, dt.to_safetensors(), &t.shape, b)?;
+            }
+            for (meta, bytes) in &o.adapter {
+                adapter.write(&meta.name, meta.dtype, &meta.shape, bytes)?;
+            }
+            warn_about(rep, &o.report, settings.svd.tol);
+            reports.push(o.report);
+            ck.release(t);
+            bar.inc(t.range.len() as u64);
+            Ok(())
+        },
+    )?;
+    bar.finish_and_clear();
+    adapter.finish(None)?;
+    base.finish(None)?;
+    let manifest = Manifest {
+        format: FORMAT.into(),
+        format_version: FORMAT_VERSION,
+        shard: index,
+        shards,
+        plan: plan_digest(ck, plan, &settings.config),
+        model: settings.config.base_model.clone(),
+        rank: rule.rank,
+        include: rule.include.clone(),
+        exclude: rule.exclude.clone(),
+        config: settings.config.clone(),
+        plan_targets: plan.targets.len(),
+        targets: reports,
+    };
+    crate::io::writer::write_json(
+        &dir.join(MANIFEST),
+        &serde_json::to_value(&manifest).unwrap_or_default(),
+    )?;
+    Ok(manifest)
+}
+
+/// Reads a part's manifest; anything else than a complete part is an error naming it.
+pub fn read_manifest(part: &Path) -> Result<Manifest> {
+    let path = part.join(MANIFEST);
+    if !part.is_dir() {
+        return Err(Error::Usage(format!(
+            "`{}` is not a shard part (a directory written by `gse init --shard I/N`)",
+            part.display()
+        )));
+    }
+    let text = std::fs::read_to_string(&path).at("read", &path)?;
+    let m: Manifest = serde_json::from_str(&text).map_err(|e| Error::BadConfig {
+        path: path.clone(),
+        reason: format!("not a gse shard manifest: {e}"),
+    })?;
+    if m.format != FORMAT || m.format_version != FORMAT_VERSION {
+        return Err(Error::BadConfig {
+            path,
+            reason: format!(
+                "format `{}` version {} is not `{FORMAT}` version {FORMAT_VERSION}",
+                m.format, m.format_version
+            ),
+        });
+    }
+    Ok(m)
+}
+
+/// Checks that `parts` are exactly the shards `0..N` of one plan, in any order, and
+/// returns them sorted by index.
+pub fn check_parts(parts: &[(PathBuf, Manifest)]) -> Result<Vec<&(PathBuf, Manifest)>> {
+    let Some((first_path, first)) = parts.first() else {
+        return Err(Error::Usage(
+            "`gse join` needs the parts of a sharded init".into(),
+        ));
+    };
+    let mut by_index: Vec<Option<&(PathBuf, Manifest)>> = vec![None; first.shards];
+    for p in parts {
+        let (path, m) = p;
+        if m.plan != first.plan || m.shards != first.shards {
+            return Err(Error::Usage(format!(
+                "`{}` is shard {}/{} of plan {}, but `{}` is shard {}/{} of plan {}: another model, other flags or another N",
+                path.display(), m.shard, m.shards, m.plan,
+                first_path.display(), first.shard, first.shards, first.plan
+            )));
+        }
+        match by_index.get_mut(m.shard) {
+            None => {
+                return Err(Error::Usage(format!(
+                    "`{}` claims shard {} of {}",
+                    path.display(),
+                    m.shard,
+                    m.shards
+                )))
+            }
+            Some(Some((other, _))) => {
+                return Err(Error::Usage(format!(
+                    "shard {} is given twice: `{}` and `{}`",
+                    m.shard,
+                    other.display(),
+                    path.display()
+                )))
+            }
+            Some(slot) => *slot = Some(p),
+        }
+    }
+    let missing: Vec<String> = by_index
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| p.is_none())
+        .map(|(i, _)| i.to_string())
+        .collect();
+    if !missing.is_empty() {
+        return Err(Error::Usage(format!(
+            "shard(s) {} of {} are missing (a shard that did not finish leaves no part)",
+            missing.join(", "),
+            first.shards
+        )));
+    }
+    Ok(by_index.into_iter().flatten().collect())
+}
+
+/// Assembles the parts (already checked by [`check_parts`]) into the output `dir` (a
+/// staging directory): the same files one `gse init` writes, through the same
+/// [`Assembler`]. The checkpoint, the target rule and the settings come from the
+/// manifests; the plan digest is computed again from the checkpoint as it is now.
+pub fn join(
+    parts: &[&(PathBuf, Manifest)],
+    dir: &Path,
+    rep: &Reporter,
+) -> Result<(RunSummary, AdapterConfig)> {
+    let m0 = &parts[0].1;
+    let ck = Checkpoint::open(&m0.model, None)?;
+    let rule = TargetRule {
+        rank: m0.rank,
+        include: m0.include.clone(),
+        exclude: m0.exclude.clone(),
+    };
+    let plan = Plan::resolve(&ck.metas(), &rule)?;
+    let settings = InitSettings::from_config(&m0.config);
+    let digest = plan_digest(&ck, &plan, &settings.config);
+    if let Some((path, m)) = parts
+        .iter()
+        .map(|p| (&p.0, &p.1))
+        .find(|(_, m)| m.plan != digest)
+    {
+        return Err(Error::Usage(format!(
+            "`{}` was made from another checkpoint than `{}` is now, or with other flags (plan {} ≠ {digest})",
+            path.display(),
+            m0.model,
+            m.plan
+        )));
+    }
+    let (ck, plan, settings) = (&ck, &plan, &settings);
+    let owner = assign(plan, parts.len());
+    let mut reports: HashMap<String, (usize, TargetReport)> = HashMap::new();
+    for (i, (path, m)) in parts.iter().map(|p| (&p.0, &p.1)).enumerate() {
+        for r in &m.targets {
+            reports.insert(r.name.clone(), (i, r.clone()));
+        }
+        let want = owner.iter().filter(|&&s| s == i).count();
+        if m.targets.len() != want {
+            return Err(Error::Usage(format!(
+                "`{}` holds {} targets, but shard {} of this plan has {want}: an incomplete part",
+                path.display(),
+                m.targets.len(),
+                m.shard
+            )));
+        }
+    }
+    let open = |name: &str, p: &Path| Checkpoint::open(&p.join(name).to_string_lossy(), None);
+    let adapters: Vec<Checkpoint> = parts
+        .iter()
+        .map(|p| open(ADAPTER_PART, &p.0))
+        .collect::<Result<_>>()?;
+    let bases: Vec<Checkpoint> = parts
+        .iter()
+        .map(|p| open(BASE_PART, &p.0))
+        .collect::<Result<_>>()?;
+    let target_of: HashMap<&str, usize> = plan
+        .targets
+        .iter()
+        .enumerate()
+        .map(|(i, t)| (t.name.as_str(), i))
+        .collect();
+    let mut out = Assembler::new(ck, plan, settings, dir, rep)?;
+    for s in &ck.shards {
+        for &i in &s.tensors {
+            let t = &ck.tensors[i];
+            let Some(&ti) = target_of.get(t.name.as_str()) else {
+                out.put(t, None)?;
+                continue;
+            };
+            let Some((part, report)) = reports.remove(&t.name) else {
+                return Err(Error::Usage(format!(
+                    "no part holds target `{}` (shard {})",
+                    t.name, owner[ti]
+                )));
+            };
+            let target = &plan.targets[ti];
+            let mut adapter = Vec::new();
+            if report.skipped.is_none() {
+                let keys = crate::gse::adapter::Keys::new(&target.module);
+                let a = &adapters[part];
+                for (key, _) in keys.with_shapes(&settings.config, target.shape[0], target.shape[1])
+                {
+                    let info = a.require(key)?;
+                    adapter.push((
+                        TensorMeta {
+                            name: key.to_string(),
+                            dtype: info.dtype,
+                            shape: info.shape.clone(),
+                        },
+                        a.bytes(info).to_vec(),
+                    ));
+                }
+            }
+            let base = bases[part]
+                .get(&t.name)
+                .map(|b| bases[part].bytes(b).to_vec());
+            out.put(
+                t,
+                Some(TargetOutcome {
+                    adapter,
+                    base,
+                    report,
+                }),
+            )?;
+        }
+    }
+    out.finish()
+}

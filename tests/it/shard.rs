@@ -1,0 +1,193 @@
+//! A sharded init (`gse init --shard I/N`, `gse join`): N local processes with the
+//! environment of a Kubernetes Indexed Job or a SLURM array, joined, give exactly
+//! what one run writes; a killed, missing, duplicated or foreign shard is refused.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use crate::common::*;
+use serde_json::Value;
+
+fn shard_cmd(d: &Path, model: &Path, out: &str, shard: &str, extra: &[&str]) -> Command {
+    let mut c = gse_cmd(d);
+    c.args([
+        "-q",
+        "init",
+        s(model),
+        "--out",
+        out,
+        "--shard",
+        shard,
+        "--rank",
+        "8",
+        "--experts",
+        "4",
+    ]);
+    c.args(extra);
+    c
+}
+
+/// Every file of a directory tree by relative path; `init_report.json` without its
+/// timing fields (`seconds`, `wall_seconds`, `stage_seconds`).
+fn tree(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    fn strip(v: &mut Value) {
+        match v {
+            Value::Object(m) => {
+                m.retain(|k, _| !k.ends_with("seconds"));
+                m.values_mut().for_each(strip);
+            }
+            Value::Array(a) => a.iter_mut().for_each(strip),
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+                continue;
+            }
+            let mut bytes = std::fs::read(&p).unwrap();
+            if p.file_name().unwrap() == "init_report.json" {
+                let mut v: Value = serde_json::from_slice(&bytes).unwrap();
+                strip(&mut v);
+                bytes = v.to_string().into_bytes();
+            }
+            out.push((p.strip_prefix(root).unwrap().to_path_buf(), bytes));
+        }
+    }
+    out.sort();
+    out
+}
+
+fn model(d: &Path) -> PathBuf {
+    let m = d.join("model");
+    synth(&m, "bf16", 2, 3, 1);
+    m
+}
+
+#[test]
+fn shards_from_scheduler_environments_join_into_one_run() {
+    let t = tmp();
+    let d = t.path();
+    let m = model(d);
+    let single = d.join("single");
+    gse(
+        d,
+        &[
+            "-q",
+            "init",
+            s(&m),
+            "--out",
+            s(&single),
+            "--rank",
+            "8",
+            "--experts",
+            "4",
+        ],
+    )
+    .ok();
+
+    // A Kubernetes Indexed Job: JOB_COMPLETION_INDEX, three processes at once.
+    let mut kids: Vec<_> = (0..3)
+        .map(|i| {
+            let mut c = shard_cmd(d, &m, &format!("k{i}"), "env/3", &[]);
+            c.env("JOB_COMPLETION_INDEX", i.to_string());
+            c.spawn().unwrap()
+        })
+        .collect();
+    for k in &mut kids {
+        assert!(k.wait().unwrap().success());
+    }
+    gse(d, &["-q", "join", "k2", "k0", "k1", "--out", "joined-k8s"]).ok();
+    assert_eq!(tree(&single), tree(&d.join("joined-k8s")));
+
+    // A SLURM array 10-12: SLURM_ARRAY_TASK_ID − SLURM_ARRAY_TASK_MIN.
+    for i in 0..3 {
+        let mut c = shard_cmd(d, &m, &format!("s{i}"), "env/3", &[]);
+        c.env("SLURM_ARRAY_TASK_ID", (10 + i).to_string())
+            .env("SLURM_ARRAY_TASK_MIN", "10")
+            .env("SLURM_ARRAY_TASK_COUNT", "3");
+        assert!(c.status().unwrap().success());
+    }
+    gse(
+        d,
+        &["-q", "join", "s0", "s1", "s2", "--out", "joined-slurm"],
+    )
+    .ok();
+    assert_eq!(tree(&single), tree(&d.join("joined-slurm")));
+    gse(d, &["verify", "joined-slurm", "--base-model", s(&m)]).ok();
+
+    // The parts split the work: every target in exactly one, none empty here.
+    let counts: Vec<usize> = (0..3)
+        .map(|i| {
+            let v: Value = serde_json::from_str(
+                &std::fs::read_to_string(d.join(format!("s{i}/shard.json"))).unwrap(),
+            )
+            .unwrap();
+            v["targets"].as_array().unwrap().len()
+        })
+        .collect();
+    assert_eq!(counts.iter().sum::<usize>(), 356, "{counts:?}");
+    assert!(counts.iter().all(|&c| c > 0), "{counts:?}");
+
+    // A count of 2 with a 3-task array, no scheduler at all: refused.
+    let mut c = shard_cmd(d, &m, "x", "env/2", &[]);
+    c.env("SLURM_ARRAY_TASK_ID", "1")
+        .env("SLURM_ARRAY_TASK_COUNT", "3");
+    let e = run_cmd(c).fails();
+    assert!(e.contains("SLURM_ARRAY_TASK_COUNT"), "{e}");
+    let e = run_cmd(shard_cmd(d, &m, "x", "env/2", &[])).fails();
+    assert!(
+        e.contains("JOB_COMPLETION_INDEX") && e.contains("SLURM_ARRAY_TASK_ID"),
+        "{e}"
+    );
+    let e = run_cmd(shard_cmd(d, &m, "x", "3/3", &[])).fails();
+    assert!(e.contains("not below N = 3"), "{e}");
+}
+
+#[test]
+fn a_killed_missing_duplicated_or_foreign_shard_is_refused() {
+    let t = tmp();
+    let d = t.path();
+    let m = model(d);
+    for i in [0, 2] {
+        run_cmd(shard_cmd(d, &m, &format!("p{i}"), &format!("{i}/3"), &[])).ok();
+    }
+    // Shard 1 is killed at once: it leaves no part, and join names it.
+    let mut k = shard_cmd(d, &m, "p1", "1/3", &[]).spawn().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    k.kill().unwrap();
+    k.wait().unwrap();
+    assert!(!d.join("p1").exists(), "a killed shard left a part");
+    let e = gse(d, &["join", "p0", "p2", "--out", "j"]).fails();
+    assert!(e.contains("shard(s) 1 of 3 are missing"), "{e}");
+    let e = gse(d, &["join", "p0", "p2", "p2", "--out", "j"]).fails();
+    assert!(e.contains("shard 2 is given twice"), "{e}");
+    // Another seed is another plan.
+    run_cmd(shard_cmd(d, &m, "q1", "1/3", &["--seed", "1"])).ok();
+    let e = gse(d, &["join", "p0", "q1", "p2", "--out", "j"]).fails();
+    assert!(e.contains("another model, other flags or another N"), "{e}");
+    // Another N.
+    run_cmd(shard_cmd(d, &m, "r1", "1/4", &[])).ok();
+    let e = gse(d, &["join", "p0", "r1", "p2", "--out", "j"]).fails();
+    assert!(e.contains("another model, other flags or another N"), "{e}");
+    // Not a part at all.
+    let e = gse(d, &["join", "p0", s(&m), "p2", "--out", "j"]).fails();
+    assert!(e.contains("shard.json"), "{e}");
+    // The checkpoint changed since the parts were made: its digest no longer matches.
+    run_cmd(shard_cmd(d, &m, "p1", "1/3", &[])).ok();
+    let other = d.join("other");
+    synth(&other, "bf16", 2, 4, 1);
+    for f in [
+        "model-00001-of-00002.safetensors",
+        "model-00002-of-00002.safetensors",
+    ] {
+        std::fs::copy(other.join(f), m.join(f)).unwrap();
+    }
+    let e = gse(d, &["join", "p0", "p1", "p2", "--out", "j"]).fails();
+    assert!(e.contains("another checkpoint"), "{e}");
+    assert!(!d.join("j").exists());
+}
