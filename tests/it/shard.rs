@@ -62,6 +62,22 @@ fn tree(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     out
 }
 
+/// Asserts two trees are equal, naming the first file that differs.
+fn same_tree(a: &Path, b: &Path) {
+    let (ta, tb) = (tree(a), tree(b));
+    let names = |t: &[(PathBuf, Vec<u8>)]| t.iter().map(|x| x.0.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&ta), names(&tb), "{} vs {}", a.display(), b.display());
+    for ((p, x), (_, y)) in ta.iter().zip(&tb) {
+        assert!(
+            x == y,
+            "`{}` differs between {} and {}",
+            p.display(),
+            a.display(),
+            b.display()
+        );
+    }
+}
+
 fn model(d: &Path) -> PathBuf {
     let m = d.join("model");
     synth(&m, "bf16", 2, 3, 1);
@@ -102,7 +118,7 @@ fn shards_from_scheduler_environments_join_into_one_run() {
         assert!(k.wait().unwrap().success());
     }
     gse(d, &["-q", "join", "k2", "k0", "k1", "--out", "joined-k8s"]).ok();
-    assert_eq!(tree(&single), tree(&d.join("joined-k8s")));
+    same_tree(&single, &d.join("joined-k8s"));
 
     // A SLURM array 10-12: SLURM_ARRAY_TASK_ID − SLURM_ARRAY_TASK_MIN.
     for i in 0..3 {
@@ -117,7 +133,7 @@ fn shards_from_scheduler_environments_join_into_one_run() {
         &["-q", "join", "s0", "s1", "s2", "--out", "joined-slurm"],
     )
     .ok();
-    assert_eq!(tree(&single), tree(&d.join("joined-slurm")));
+    same_tree(&single, &d.join("joined-slurm"));
     gse(d, &["verify", "joined-slurm", "--base-model", s(&m)]).ok();
 
     // The parts split the work: every target in exactly one, none empty here.
