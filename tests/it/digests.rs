@@ -290,6 +290,6 @@ e9b190341b13176d t2/model/config.json
 99f67b543c7d1c18 t2/model/generation_config.json
 1366ce908f1ee4e2 t2/model/model.safetensors
 11552addb8bdf671 t2/train_log.csv
-a5112e22e79f370a t2/train_log.json
+f3395629fa516b2c t2/train_log.json
 309c9e8c5461d3a1 y.safetensors
 ";
