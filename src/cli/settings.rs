@@ -310,7 +310,7 @@ pub fn train_config(
         (args.train_samples, args.heldout_samples)
     };
     let data = lab::DataSpec {
-        seed: seed,
+        seed,
         skills: args.skills,
         train,
         heldout,
@@ -322,7 +322,7 @@ pub fn train_config(
         action_dim: lab::ACTION_DIM,
     };
     lab::TrainConfig {
-        seed: seed,
+        seed,
         steps: args.steps,
         batch_size: args.batch_size,
         warmup_steps: (args.steps / 20).max(1),

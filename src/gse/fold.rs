@@ -105,8 +105,7 @@ pub fn backbone(
         for (x, w) in blk.iter_mut().zip(&w0[r0 * n..(r0 + nr) * n]) {
             *x = *w as f64 - *x;
         }
-        // `!(|x| <= max)` also catches NaN.
-        if let Some(k) = blk.iter().position(|x| !(x.abs() <= max)) {
+        if let Some(k) = blk.iter().position(|x| x.is_nan() || x.abs() > max) {
             return Err(format!(
                 "W̃0 element {} is {:e}, beyond the range of {dt}",
                 r0 * n + k,

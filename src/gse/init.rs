@@ -188,7 +188,7 @@ pub fn init_target(
     // f32 storage (σ and the factors lose their precision to subnormals, and no
     // certificate relative to σ₁ can hold): kept unchanged, like a rank-deficient one.
     let sigma1 = sigma.first().copied().unwrap_or(0.0);
-    let scaled = if cfg.init == Init::Svd && !(sigma1 >= MIN_SIGMA1) {
+    let scaled = if cfg.init == Init::Svd && (sigma1.is_nan() || sigma1 < MIN_SIGMA1) {
         Err(format!(
             "σ₁ = {sigma1:.3e} is below {MIN_SIGMA1:.1e}: the weight is zero or too small to factor in f32"
         ))

@@ -97,7 +97,7 @@ pub fn initializer_range(cfg: &Value) -> Result<Option<f64>, String> {
         },
     };
     match v.as_f64() {
-        Some(x) if x.is_finite() && x >= 0.0 && x <= 1e3 => Ok(Some(x)),
+        Some(x) if (0.0..=1e3).contains(&x) => Ok(Some(x)),
         _ => Err(format!(
             "`{key}` is {v}, not a standard deviation (a finite number from 0 to 1000)"
         )),
