@@ -562,27 +562,6 @@ fn ablations_verify_and_round_trip() {
     }
 }
 
-/// Every file of a directory tree with its bytes, by relative path.
-fn tree(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.push((
-                    p.strip_prefix(root).unwrap().to_path_buf(),
-                    std::fs::read(&p).unwrap(),
-                ));
-            }
-        }
-    }
-    out.sort();
-    out
-}
-
 /// `gse export` writes exactly what the `merge` spellings write: `--format dense` is
 /// `merge`, `--format peft-lora --rank R` is `merge --to-lora R`, which says on stderr
 /// that it is an alias.
@@ -606,7 +585,7 @@ fn export_formats_equal_the_merge_spellings() {
         ],
     )
     .ok();
-    assert_eq!(tree(&dense_m), tree(&dense_e));
+    assert_eq!(dir_contents(&dense_m), dir_contents(&dense_e));
 
     let lora_m = d.join("lora-merge");
     let run = merge(adapter, &lora_m, &["--to-lora", "4"]);
@@ -629,7 +608,7 @@ fn export_formats_equal_the_merge_spellings() {
         s(&lora_e),
     ];
     gse(d, &args).ok();
-    assert_eq!(tree(&lora_m), tree(&lora_e));
+    assert_eq!(dir_contents(&lora_m), dir_contents(&lora_e));
 
     // peft-lora needs its rank; clap says so (exit 2).
     let e = gse(

@@ -27,9 +27,10 @@ fn shard_cmd(d: &Path, model: &Path, out: &str, shard: &str, extra: &[&str]) -> 
     c
 }
 
-/// Every file of a directory tree by relative path; `init_report.json` without its
-/// timing fields (`seconds`, `wall_seconds`, `stage_seconds`).
-fn tree(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+/// Every file of a directory tree by relative path ([`dir_contents`]);
+/// `init_report.json` without its timing fields (`seconds`, `wall_seconds`,
+/// `stage_seconds`).
+fn tree(root: &Path) -> Vec<(String, Vec<u8>)> {
     fn strip(v: &mut Value) {
         match v {
             Value::Object(m) => {
@@ -40,38 +41,29 @@ fn tree(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
             _ => {}
         }
     }
-    let mut out = Vec::new();
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-                continue;
-            }
-            let mut bytes = std::fs::read(&p).unwrap();
-            if p.file_name().unwrap() == "init_report.json" {
+    dir_contents(root)
+        .into_iter()
+        .map(|(rel, bytes)| {
+            if rel.ends_with("init_report.json") {
                 let mut v: Value = serde_json::from_slice(&bytes).unwrap();
                 strip(&mut v);
-                bytes = v.to_string().into_bytes();
+                (rel, v.to_string().into_bytes())
+            } else {
+                (rel, bytes)
             }
-            out.push((p.strip_prefix(root).unwrap().to_path_buf(), bytes));
-        }
-    }
-    out.sort();
-    out
+        })
+        .collect()
 }
 
 /// Asserts two trees are equal, naming the first file that differs.
 fn same_tree(a: &Path, b: &Path) {
     let (ta, tb) = (tree(a), tree(b));
-    let names = |t: &[(PathBuf, Vec<u8>)]| t.iter().map(|x| x.0.clone()).collect::<Vec<_>>();
+    let names = |t: &[(String, Vec<u8>)]| t.iter().map(|x| x.0.clone()).collect::<Vec<_>>();
     assert_eq!(names(&ta), names(&tb), "{} vs {}", a.display(), b.display());
     for ((p, x), (_, y)) in ta.iter().zip(&tb) {
         assert!(
             x == y,
-            "`{}` differs between {} and {}",
-            p.display(),
+            "`{p}` differs between {} and {}",
             a.display(),
             b.display()
         );
