@@ -51,11 +51,11 @@ impl ExpertLayout {
         }
         if rank == 0 || rank % experts != 0 {
             let below = rank / experts * experts;
-            let above = below + experts;
-            let such_as = if below == 0 {
-                above.to_string()
-            } else {
-                format!("{below} or {above}")
+            // The multiple above may not exist (near usize::MAX): never suggest a wrap.
+            let such_as = match (below, below.checked_add(experts)) {
+                (0, Some(above)) => above.to_string(),
+                (_, Some(above)) => format!("{below} or {above}"),
+                (_, None) => below.to_string(),
             };
             return Err(Error::Usage(format!(
                 "`--rank` {rank} cannot be split evenly over {experts} experts \
@@ -172,6 +172,10 @@ mod tests {
             let err = ExpertLayout::new(r, e, g, k).unwrap_err();
             assert!(matches!(err, Error::Usage(_)), "{r} {e} {g} {k}: {err}");
         }
+        // Near usize::MAX the multiple above would wrap to 0: only the one below.
+        let msg = ExpertLayout::new(usize::MAX, 8, 1, 2).unwrap_err().to_string();
+        assert!(msg.contains(&format!("such as {}", usize::MAX / 8 * 8)), "{msg}");
+        assert!(!msg.contains(" or 0"), "{msg}");
         let msg = ExpertLayout::new(15, 8, 1, 2).unwrap_err().to_string();
         assert!(
             msg.contains("`--rank` 15") && msg.contains("8 or 16"),
