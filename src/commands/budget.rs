@@ -153,7 +153,7 @@ pub fn run(ctx: &Context, args: BudgetArgs) -> Result<Outcome> {
         _ => None,
     };
     let base_params = loaded.metas.iter().map(TensorMeta::numel).sum();
-    let budget = Budget::new(base_params, &plan, layout, head);
+    let budget = Budget::new(base_params, &plan, layout, head)?;
     if ctx.json {
         print_json(&report_json(&args, &loaded.source, &budget));
     } else {

@@ -21,6 +21,7 @@
 //! trainable. A [`Budget`] is a plain value computed from the base model's parameter
 //! count and a resolved [`Plan`]; it never looks at tensor data.
 
+use crate::error::{Error, Result};
 use crate::gse::layout::ExpertLayout;
 use crate::model::plan::Plan;
 
@@ -45,11 +46,14 @@ impl OftActionHead {
 
     /// `2H + (H·h + h) + 2·(h² + 3h) + 2h + (h·a + a)`: input LayerNorm, input Linear,
     /// two blocks of LayerNorm + Linear(h, h), output LayerNorm, output Linear.
-    pub fn params(&self) -> u64 {
-        let hh = self.hidden_size as u64;
-        let h = self.head_hidden() as u64;
-        let a = self.action_dim as u64;
-        2 * hh + (hh * h + h) + Self::BLOCKS * (h * h + 3 * h) + 2 * h + (h * a + a)
+    /// `None` when the count does not fit 64 bits.
+    pub fn params(&self) -> Option<u64> {
+        let hh = self.hidden_size as u128;
+        let h = 2 * hh;
+        let a = self.action_dim as u128;
+        let total =
+            2 * hh + (hh * h + h) + Self::BLOCKS as u128 * (h * h + 3 * h) + 2 * h + (h * a + a);
+        u64::try_from(total).ok()
     }
 }
 
@@ -120,19 +124,25 @@ pub struct Budget {
 }
 
 impl Budget {
-    /// Counts the budget of `plan`'s targets on a base model of `base_params`.
+    /// Counts the budget of `plan`'s targets on a base model of `base_params`, in
+    /// checked arithmetic: a total beyond 64 bits is an error (exit 2), never a wrap.
     pub fn new(
         base_params: u64,
         plan: &Plan,
         layout: ExpertLayout,
         action_head: Option<OftActionHead>,
-    ) -> Budget {
+    ) -> Result<Budget> {
+        let overflow = || Error::Usage("a parameter total does not fit in 64 bits".into());
+        let add = |a: u64, b: u64| a.checked_add(b).ok_or_else(overflow);
         let mut by_kind: Vec<KindRow> = Vec::new();
         let mut lora_params_per_rank = 0u64;
         for t in &plan.targets {
-            lora_params_per_rank += t.shape[0] as u64 + t.shape[1] as u64;
-            let adapter = layout.adapter_params(t.shape);
-            let router = layout.router_params(t.shape);
+            lora_params_per_rank = add(
+                lora_params_per_rank,
+                add(t.shape[0] as u64, t.shape[1] as u64)?,
+            )?;
+            let adapter = layout.adapter_params(t.shape).ok_or_else(overflow)?;
+            let router = layout.router_params(t.shape).ok_or_else(overflow)?;
             let row = match by_kind
                 .iter_mut()
                 .find(|r| r.kind == t.kind && r.shape == t.shape)
@@ -153,37 +163,40 @@ impl Budget {
                 }
             };
             row.targets += 1;
-            row.adapter_params += adapter;
-            row.router_params += router;
-            row.gse_params += adapter + router;
-            row.generalized_experts += layout.num_generalized as u64;
-            row.specialized_experts += layout.num_specialized as u64;
+            row.adapter_params = add(row.adapter_params, adapter)?;
+            row.router_params = add(row.router_params, router)?;
+            row.gse_params = add(row.gse_params, add(adapter, router)?)?;
+            row.generalized_experts = add(row.generalized_experts, layout.num_generalized as u64)?;
+            row.specialized_experts = add(row.specialized_experts, layout.num_specialized as u64)?;
         }
         by_kind.sort_by(|a, b| (&a.kind, a.shape).cmp(&(&b.kind, b.shape)));
-        let sum = |f: fn(&KindRow) -> u64| by_kind.iter().map(f).sum::<u64>();
-        let adapter_params = sum(|r| r.adapter_params);
-        let router_params = sum(|r| r.router_params);
-        let gse_params = adapter_params + router_params;
-        let action_head_params = action_head.map_or(0, |h| h.params());
-        let trainable_params = gse_params + action_head_params;
-        Budget {
+        let sum = |f: fn(&KindRow) -> u64| by_kind.iter().map(f).try_fold(0u64, add);
+        let adapter_params = sum(|r| r.adapter_params)?;
+        let router_params = sum(|r| r.router_params)?;
+        let gse_params = add(adapter_params, router_params)?;
+        let action_head_params = match action_head {
+            None => 0,
+            Some(h) => h.params().ok_or_else(overflow)?,
+        };
+        let trainable_params = add(gse_params, action_head_params)?;
+        Ok(Budget {
             layout,
             action_head,
             base_params,
             targets: plan.targets.len() as u64,
             skipped: plan.skipped.len() as u64,
-            generalized_experts: sum(|r| r.generalized_experts),
-            specialized_experts: sum(|r| r.specialized_experts),
+            generalized_experts: sum(|r| r.generalized_experts)?,
+            specialized_experts: sum(|r| r.specialized_experts)?,
             adapter_params,
             router_params,
             gse_params,
             action_head_params,
             trainable_params,
             frozen_params: base_params,
-            total_params: base_params + trainable_params,
+            total_params: add(base_params, trainable_params)?,
             lora_params_per_rank,
             by_kind,
-        }
+        })
     }
 
     /// `100 · trainable / total` (0 for an empty model).
@@ -202,11 +215,12 @@ impl Budget {
             return None;
         }
         // Nearest integer, halves up, in exact integer arithmetic.
-        let rank = (2 * self.gse_params + per_rank) / (2 * per_rank);
+        let (g, p) = (self.gse_params as u128, per_rank as u128);
+        let rank = ((2 * g + p) / (2 * p)) as u64;
         Some(ComparableLora {
             exact: self.gse_params as f64 / per_rank as f64,
             rank,
-            params: rank * per_rank,
+            params: u64::try_from(rank as u128 * p).ok()?,
         })
     }
 
@@ -230,7 +244,7 @@ mod tests {
             hidden_size: 1,
             action_dim: 1,
         };
-        assert_eq!(head.params(), 2 + 4 + 2 * 10 + 4 + 3);
+        assert_eq!(head.params().unwrap(), 2 + 4 + 2 * 10 + 4 + 3);
     }
 
     fn target(kind: &str, shape: [usize; 2]) -> Target {
@@ -255,7 +269,7 @@ mod tests {
             skipped: vec![],
         };
         let l = ExpertLayout::new(16, 8, 1, 2).unwrap();
-        let b = Budget::new(1000, &plan, l, None);
+        let b = Budget::new(1000, &plan, l, None).unwrap();
         // a: 16·80 = 1280 adapter, 7·64 = 448 router; b ×2: 2·16·48 = 1536, 2·7·16 = 224.
         assert_eq!(b.by_kind.len(), 2);
         assert_eq!(b.by_kind[0].kind, "a");
@@ -287,7 +301,8 @@ mod tests {
             &one([1, 1]),
             ExpertLayout::new(2, 2, 1, 1).unwrap(),
             None,
-        );
+        )
+        .unwrap();
         let c = b.comparable_lora().unwrap();
         assert_eq!((b.gse_params, c.rank, c.params), (5, 3, 6));
         // [2, 3], r = 3 as 1 G + 2 E: adapter 3·5 = 15, router 2·3 = 6; 21 / 5 = 4.2 → 4.
@@ -296,7 +311,8 @@ mod tests {
             &one([2, 3]),
             ExpertLayout::new(3, 3, 1, 1).unwrap(),
             None,
-        );
+        )
+        .unwrap();
         assert_eq!(b.comparable_lora().unwrap().rank, 4);
         // [2, 3], r = 4 as 1 G + 3 E: adapter 20, router 9; 29 / 5 = 5.8 → 6.
         let b = Budget::new(
@@ -304,10 +320,12 @@ mod tests {
             &one([2, 3]),
             ExpertLayout::new(4, 4, 1, 1).unwrap(),
             None,
-        );
+        )
+        .unwrap();
         assert_eq!(b.comparable_lora().unwrap().rank, 6);
         let l = ExpertLayout::new(2, 2, 1, 1).unwrap();
         assert!(Budget::new(6, &Plan::default(), l, None)
+            .unwrap()
             .comparable_lora()
             .is_none());
     }
@@ -331,7 +349,7 @@ mod tests {
             ..Default::default()
         };
         let plan = Plan::resolve(&metas, &rule).unwrap();
-        let b = Budget::new(1280, &plan, ExpertLayout::new(16, 8, 1, 2).unwrap(), None);
+        let b = Budget::new(1280, &plan, ExpertLayout::new(16, 8, 1, 2).unwrap(), None).unwrap();
         assert_eq!((b.targets, b.skipped), (1, 1));
         // 16·64 + 7·32.
         assert_eq!(b.gse_params, 1024 + 224);

@@ -86,14 +86,16 @@ impl ExpertLayout {
         })
     }
 
-    /// Adapter parameters of one target `[m, n]`: `r·(m+n)`.
-    pub fn adapter_params(&self, shape: [usize; 2]) -> u64 {
-        self.rank as u64 * (shape[0] as u64 + shape[1] as u64)
+    /// Adapter parameters of one target `[m, n]`: `r·(m+n)` (`None` beyond 64 bits).
+    pub fn adapter_params(&self, shape: [usize; 2]) -> Option<u64> {
+        (shape[0] as u64)
+            .checked_add(shape[1] as u64)?
+            .checked_mul(self.rank as u64)
     }
 
-    /// Router parameters of one target `[m, n]`: `E·n`.
-    pub fn router_params(&self, shape: [usize; 2]) -> u64 {
-        self.num_specialized as u64 * shape[1] as u64
+    /// Router parameters of one target `[m, n]`: `E·n` (`None` beyond 64 bits).
+    pub fn router_params(&self, shape: [usize; 2]) -> Option<u64> {
+        (self.num_specialized as u64).checked_mul(shape[1] as u64)
     }
 
     /// `(first component, rank)` of expert `e`'s spectrum slice (0-based), generalized
@@ -137,8 +139,8 @@ mod tests {
         assert_eq!(l.slice(1), (2, 2));
         assert_eq!(l.slice(7), (14, 2));
         // r(m+n) and E·n on a [10, 3] weight: 16·13 and 7·3.
-        assert_eq!(l.adapter_params([10, 3]), 208);
-        assert_eq!(l.router_params([10, 3]), 21);
+        assert_eq!(l.adapter_params([10, 3]), Some(208));
+        assert_eq!(l.router_params([10, 3]), Some(21));
     }
 
     #[test]
@@ -149,7 +151,7 @@ mod tests {
         assert_eq!(l.slice(0), (0, 2));
         // w/o specialized: 8 generalized, nothing routed, no router.
         let l = ExpertLayout::new(16, 8, 8, 0).unwrap();
-        assert_eq!(l.router_params([10, 3]), 0);
+        assert_eq!(l.router_params([10, 3]), Some(0));
         assert_eq!(l.slice(7), (14, 2));
         // 2 generalized + 2 specialized of rank 4.
         let l = ExpertLayout::new(16, 4, 2, 1).unwrap();
@@ -173,8 +175,13 @@ mod tests {
             assert!(matches!(err, Error::Usage(_)), "{r} {e} {g} {k}: {err}");
         }
         // Near usize::MAX the multiple above would wrap to 0: only the one below.
-        let msg = ExpertLayout::new(usize::MAX, 8, 1, 2).unwrap_err().to_string();
-        assert!(msg.contains(&format!("such as {}", usize::MAX / 8 * 8)), "{msg}");
+        let msg = ExpertLayout::new(usize::MAX, 8, 1, 2)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains(&format!("such as {}", usize::MAX / 8 * 8)),
+            "{msg}"
+        );
         assert!(!msg.contains(" or 0"), "{msg}");
         let msg = ExpertLayout::new(15, 8, 1, 2).unwrap_err().to_string();
         assert!(

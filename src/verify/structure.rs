@@ -221,12 +221,14 @@ pub(super) fn param_count(
         cfg.num_generalized_experts,
         cfg.top_k,
     );
-    let budget = layout.ok().map(|layout| {
+    let budget = layout.ok().and_then(|layout| {
         let plan = Plan {
             targets: targets.to_vec(),
             skipped: Vec::new(),
         };
-        Budget::new(original.total_params(), &plan, layout, None).gse_params
+        Budget::new(original.total_params(), &plan, layout, None)
+            .ok()
+            .map(|b| b.gse_params)
     });
     if let Some(b) = budget.filter(|&b| b != counted) {
         fails.push(fail(
