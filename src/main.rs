@@ -9,14 +9,9 @@ use clap::Parser;
 /// other Unix tools instead of panicking in `println!` (Rust ignores SIGPIPE).
 #[cfg(unix)]
 fn reset_sigpipe() {
-    extern "C" {
-        fn signal(signum: i32, handler: usize) -> usize;
-    }
-    const SIGPIPE: i32 = 13; // the same on Linux and the BSDs/macOS
-    const SIG_DFL: usize = 0;
     // SAFETY: installing the default disposition for one signal, before any thread starts.
     unsafe {
-        signal(SIGPIPE, SIG_DFL);
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }
 
