@@ -101,6 +101,9 @@ pub enum Error {
         relation: &'static str,
     },
 
+    #[error("`{path}` is {kind}, not a regular file")]
+    NotRegular { path: PathBuf, kind: &'static str },
+
     #[error("{0}")]
     Usage(String),
 
@@ -142,6 +145,9 @@ impl Error {
                 "gse never downloads; fetch it first (e.g. `huggingface-cli download {id}`) or pass a local directory"
             )),
             Error::NotFound { .. } => None,
+            Error::NotRegular { .. } => {
+                Some("gse reads only regular files (not FIFOs, devices or sockets)".into())
+            }
             Error::OutputOverlapsInput { .. } => {
                 Some("choose an output directory outside the input".into())
             }

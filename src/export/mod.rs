@@ -29,7 +29,7 @@ use faer::{Accum, Mat, MatMut, MatRef, Par};
 use safetensors::Dtype;
 use serde::Serialize;
 
-use crate::error::{Error, IoContext, Result};
+use crate::error::{Error, Result};
 use crate::gse::adapter::{Adapter, AdapterConfig, TargetFactors};
 use crate::gse::init::slice_of;
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
@@ -168,7 +168,7 @@ pub struct RoutingStats {
 impl RoutingStats {
     /// Reads and validates `path` against the adapter's targets and E.
     pub fn load(path: &Path, cfg: &AdapterConfig) -> Result<RoutingStats> {
-        let text = std::fs::read_to_string(path).at("read", path)?;
+        let text = crate::io::file::read_to_string(path)?;
         let bad = |reason: String| Error::BadConfig {
             path: path.to_path_buf(),
             reason,

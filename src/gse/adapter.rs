@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, IoContext, Result};
+use crate::error::{Error, Result};
 use crate::io::checkpoint::Checkpoint;
 use crate::io::dtype::FloatDtype;
 
@@ -236,7 +236,7 @@ pub struct Adapter {
 impl Adapter {
     pub fn open(dir: &Path) -> Result<Adapter> {
         let cfg_path = dir.join(CONFIG_FILE);
-        let text = std::fs::read_to_string(&cfg_path).at("open", &cfg_path)?;
+        let text = crate::io::file::read_to_string(&cfg_path)?;
         let config: AdapterConfig = serde_json::from_str(&text).map_err(|e| Error::BadConfig {
             path: cfg_path.clone(),
             reason: format!("not a gse adapter config: {e}"),

@@ -20,6 +20,7 @@ use safetensors::{Dtype, SafeTensors};
 
 use crate::error::{Error, IoContext, Result};
 use crate::io::dtype::FloatDtype;
+use crate::io::file::is_regular;
 use crate::io::hub;
 
 pub const INDEX_FILE: &str = "model.safetensors.index.json";
@@ -111,11 +112,18 @@ impl Checkpoint {
     /// looked up offline in the Hugging Face cache at `revision` (default `main`).
     pub fn open(spec: &str, revision: Option<&str>) -> Result<Self> {
         let path = Path::new(spec);
-        if path.is_dir() {
-            return Self::open_dir(path, Source::Dir(path.to_path_buf()));
-        }
-        if path.is_file() {
-            return Self::open_file(path);
+        if let Ok(md) = std::fs::metadata(path) {
+            if md.is_dir() {
+                return Self::open_dir(path, Source::Dir(path.to_path_buf()));
+            }
+            if md.is_file() {
+                return Self::open_file(path);
+            }
+            // `/dev/zero` or a FIFO: say what it is, never open it.
+            return Err(Error::NotRegular {
+                path: path.to_path_buf(),
+                kind: crate::io::file::kind_of(&md),
+            });
         }
         // `out/model.safetensors` is a mistyped path, not a repository of that name.
         if hub::looks_like_hub_id(spec) && !spec.ends_with(".safetensors") {
@@ -173,11 +181,11 @@ impl Checkpoint {
             tensors: Vec::new(),
             by_name: HashMap::new(),
         };
-        if index_path.is_file() {
+        if is_regular(&index_path)? {
             let index = read_index(&index_path)?;
             for file in index.shard_order() {
                 let shard_path = dir.join(file);
-                if !shard_path.is_file() {
+                if !is_regular(&shard_path)? {
                     return Err(Error::MissingShard {
                         index: index_path.clone(),
                         shard: shard_path,
@@ -214,7 +222,7 @@ impl Checkpoint {
             }
             ck.index_metadata = index.metadata;
             ck.index = Some(index_path);
-        } else if single.is_file() {
+        } else if is_regular(&single)? {
             ck.add_shard(single, SINGLE_FILE.to_string())?;
         } else {
             // Accept a directory with exactly one safetensors file of another name.
@@ -250,7 +258,7 @@ impl Checkpoint {
     }
 
     fn add_shard(&mut self, path: PathBuf, file_name: String) -> Result<()> {
-        let file = File::open(&path).at("open", &path)?;
+        let file: File = crate::io::file::open_regular(&path)?;
         // SAFETY: the map is read-only and private; gse never writes to its inputs, and
         // writers refuse output paths inside the input directory. A concurrent external
         // truncation of the file is outside what any mmap-based reader can defend against.
@@ -424,10 +432,10 @@ impl Checkpoint {
     /// `config.json` of the model directory, when there is one.
     pub fn config(&self) -> Result<Option<serde_json::Value>> {
         let p = self.dir.join("config.json");
-        if matches!(self.source, Source::File(_)) || !p.is_file() {
+        if matches!(self.source, Source::File(_)) || !is_regular(&p)? {
             return Ok(None);
         }
-        let text = std::fs::read_to_string(&p).at("read", &p)?;
+        let text = crate::io::file::read_to_string(&p)?;
         let v = serde_json::from_str(&text).map_err(|e| Error::BadConfig {
             path: p.clone(),
             reason: format!("invalid JSON: {e}"),
@@ -474,7 +482,7 @@ pub fn read_index(path: &Path) -> Result<Index> {
         path: path.to_path_buf(),
         reason,
     };
-    let text = std::fs::read(path).at("read", path)?;
+    let text = crate::io::file::read(path)?;
     if text.starts_with(LFS_MAGIC) {
         return Err(Error::LfsPointer {
             path: path.to_path_buf(),

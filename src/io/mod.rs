@@ -1,8 +1,10 @@
 //! Bytes on disk: float dtypes and their exact conversions, reading checkpoints
 //! (memory-mapped safetensors, shards, the Hugging Face cache) and writing them
-//! (streaming safetensors writers, staged output directories).
+//! (streaming safetensors writers, staged output directories). Every input file is
+//! opened through [`file::open_regular`].
 pub mod checkpoint;
 pub mod dtype;
+pub mod file;
 pub mod hub;
 pub mod writer;
 

@@ -374,7 +374,10 @@ pub fn copy_non_weight_files(ck: &Checkpoint, dest: &Path) -> Result<()> {
     for src in ck.non_weight_files()? {
         let name = src.file_name().unwrap_or_default();
         let to = dest.join(name);
-        std::fs::copy(&src, &to).at("copy", &src)?;
+        let mut from = crate::io::file::open_regular(&src)?;
+        let mut into = File::create(&to).at("create", &to)?;
+        std::io::copy(&mut from, &mut into).at("copy", &src)?;
+        into.sync_all().at("sync", &to)?;
     }
     Ok(())
 }

@@ -266,7 +266,7 @@ pub fn write(
 
 /// Parses a config file given on the command line.
 pub fn read_config(path: &Path) -> Result<Value> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io("open", path, e))?;
+    let text = crate::io::file::read_to_string(path)?;
     serde_json::from_str(&text).map_err(|e| Error::BadConfig {
         path: path.to_path_buf(),
         reason: format!("invalid JSON: {e}"),

@@ -909,8 +909,8 @@ fn non_weight_files(
                 "missing from `base/`",
             )),
             Some(q) => {
-                let a = std::fs::read(&p).map_err(|e| crate::Error::io("read", &p, e))?;
-                let b = std::fs::read(q).map_err(|e| crate::Error::io("read", q, e))?;
+                let a = crate::io::file::read(&p)?;
+                let b = crate::io::file::read(q)?;
                 if a != b {
                     fails.push(fail(
                         "non-weight-file",

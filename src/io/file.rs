@@ -1,0 +1,89 @@
+//! Opening input files: the one place every reader goes through.
+//!
+//! Invariant: gse reads only regular files. A FIFO, a device node or a socket given
+//! as a shard, a config, an index or a `--stats` file is an error naming it and
+//! saying what it is, and it is detected *before* any blocking open: the path is
+//! `stat`ed first (opening some devices has side effects), then opened with
+//! `O_NONBLOCK | O_NOCTTY` (a FIFO swapped in between cannot block the open) and
+//! `fstat`ed again, so what is read is the regular file that was checked.
+
+use std::fs::{File, Metadata};
+use std::io::Read;
+use std::os::unix::fs::{FileTypeExt, OpenOptionsExt};
+use std::path::Path;
+
+use crate::error::{Error, IoContext, Result};
+
+/// What a file is, in words, for messages ("a FIFO (named pipe)").
+pub fn kind_of(md: &Metadata) -> &'static str {
+    let ft = md.file_type();
+    if ft.is_file() {
+        "a regular file"
+    } else if ft.is_dir() {
+        "a directory"
+    } else if ft.is_symlink() {
+        "a symbolic link"
+    } else if ft.is_fifo() {
+        "a FIFO (named pipe)"
+    } else if ft.is_char_device() {
+        "a character device"
+    } else if ft.is_block_device() {
+        "a block device"
+    } else if ft.is_socket() {
+        "a socket"
+    } else {
+        "a special file"
+    }
+}
+
+fn not_regular(path: &Path, md: &Metadata) -> Error {
+    Error::NotRegular {
+        path: path.to_path_buf(),
+        kind: kind_of(md),
+    }
+}
+
+/// `Ok(true)` for a regular file (symlinks followed), `Ok(false)` when nothing is
+/// there, an error naming it for anything else (directory, FIFO, device, socket).
+pub fn is_regular(path: &Path) -> Result<bool> {
+    match std::fs::metadata(path) {
+        Ok(md) if md.is_file() => Ok(true),
+        Ok(md) => Err(not_regular(path, &md)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(false),
+        Err(e) => Err(Error::io("stat", path, e)),
+    }
+}
+
+/// Opens a regular file for reading without ever blocking on a special file.
+pub fn open_regular(path: &Path) -> Result<File> {
+    let md = std::fs::metadata(path).at("open", path)?;
+    if !md.is_file() {
+        return Err(not_regular(path, &md));
+    }
+    let f = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY)
+        .open(path)
+        .at("open", path)?;
+    let md = f.metadata().at("stat", path)?;
+    if !md.is_file() {
+        return Err(not_regular(path, &md));
+    }
+    Ok(f)
+}
+
+/// The whole of a regular file (see [`open_regular`]).
+pub fn read(path: &Path) -> Result<Vec<u8>> {
+    let mut f = open_regular(path)?;
+    let mut v = Vec::new();
+    f.read_to_end(&mut v).at("read", path)?;
+    Ok(v)
+}
+
+/// The whole of a regular UTF-8 text file (see [`open_regular`]).
+pub fn read_to_string(path: &Path) -> Result<String> {
+    let mut f = open_regular(path)?;
+    let mut s = String::new();
+    f.read_to_string(&mut s).at("read", path)?;
+    Ok(s)
+}
