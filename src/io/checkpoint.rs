@@ -269,6 +269,14 @@ impl Checkpoint {
         if mmap.starts_with(LFS_MAGIC) {
             return Err(Error::LfsPointer { path });
         }
+        // serde (and so the safetensors crate) keeps the last of two equal keys: a name
+        // given twice must be caught on the raw header, before it is parsed.
+        if let Some(dup) = header_json(&mmap).and_then(duplicate_top_level_key) {
+            return Err(Error::bad_safetensors(
+                &path,
+                format!("tensor `{dup}` appears twice in the header"),
+            ));
+        }
         let (header_len, meta) = SafeTensors::read_metadata(&mmap)
             .map_err(|e| Error::bad_safetensors(&path, describe_st_error(&e, &mmap)))?;
         let data_start = 8 + header_len;
@@ -515,6 +523,9 @@ pub fn read_index(path: &Path) -> Result<Index> {
         }
         weight_map.insert(k.clone(), f.to_string());
     }
+    if wm.is_empty() {
+        return Err(bad("`weight_map` is empty: it names no tensor and no shard".into()));
+    }
     if let Some(dup) = duplicate_key_in(&text, wm.len()) {
         return Err(bad(format!("tensor `{dup}` appears twice in `weight_map`")));
     }
@@ -531,32 +542,38 @@ pub fn read_index(path: &Path) -> Result<Index> {
     })
 }
 
+/// The keys of a JSON object in document order, repeats included (serde_json's own
+/// maps keep only the last of two equal keys).
+struct Keys(Vec<String>);
+
+impl<'de> serde::Deserialize<'de> for Keys {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        use serde::de::{MapAccess, Visitor};
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = Keys;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a map")
+            }
+            fn visit_map<A: MapAccess<'de>>(self, mut m: A) -> std::result::Result<Keys, A::Error> {
+                let mut keys = Vec::new();
+                while let Some((k, _)) = m.next_entry::<String, serde::de::IgnoredAny>()? {
+                    keys.push(k);
+                }
+                Ok(Keys(keys))
+            }
+        }
+        d.deserialize_map(V)
+    }
+}
+
+fn first_repeat(keys: Vec<String>) -> Option<String> {
+    let mut seen = std::collections::HashSet::new();
+    keys.into_iter().find(|k| !seen.insert(k.clone()))
+}
+
 /// Finds a key repeated inside the `weight_map` object of raw index JSON.
 fn duplicate_key_in(text: &[u8], unique: usize) -> Option<String> {
-    use serde::de::{MapAccess, Visitor};
-    struct Keys(Vec<String>);
-    impl<'de> serde::Deserialize<'de> for Keys {
-        fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
-            struct V;
-            impl<'de> Visitor<'de> for V {
-                type Value = Keys;
-                fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                    f.write_str("a map")
-                }
-                fn visit_map<A: MapAccess<'de>>(
-                    self,
-                    mut m: A,
-                ) -> std::result::Result<Keys, A::Error> {
-                    let mut keys = Vec::new();
-                    while let Some((k, _)) = m.next_entry::<String, serde::de::IgnoredAny>()? {
-                        keys.push(k);
-                    }
-                    Ok(Keys(keys))
-                }
-            }
-            d.deserialize_map(V)
-        }
-    }
     #[derive(serde::Deserialize)]
     struct Top {
         weight_map: Keys,
@@ -565,11 +582,22 @@ fn duplicate_key_in(text: &[u8], unique: usize) -> Option<String> {
     if top.weight_map.0.len() == unique {
         return None;
     }
-    let mut seen = std::collections::HashSet::new();
-    top.weight_map
-        .0
-        .into_iter()
-        .find(|k| !seen.insert(k.clone()))
+    first_repeat(top.weight_map.0)
+}
+
+/// The header JSON bytes of a safetensors file, when its length field fits the file.
+fn header_json(file: &[u8]) -> Option<&[u8]> {
+    let n = u64::from_le_bytes(file.get(..8)?.try_into().ok()?);
+    if n > 100_000_000 {
+        return None; // the safetensors crate's limit, reported by it
+    }
+    let end = 8usize.checked_add(usize::try_from(n).ok()?)?;
+    file.get(8..end)
+}
+
+/// A top-level key given twice in a safetensors header (valid JSON only).
+fn duplicate_top_level_key(header: &[u8]) -> Option<String> {
+    first_repeat(serde_json::from_slice::<Keys>(header).ok()?.0)
 }
 
 fn describe_st_error(e: &safetensors::SafeTensorError, file: &[u8]) -> String {
@@ -580,7 +608,10 @@ fn describe_st_error(e: &safetensors::SafeTensorError, file: &[u8]) -> String {
         E::InvalidHeaderLength => "header length points past the end of the file".into(),
         E::HeaderTooLarge => "header length is larger than 100 MB".into(),
         E::InvalidHeader(u) => format!("header is not UTF-8 ({u})"),
-        E::InvalidHeaderDeserialization(j) => format!("header is not valid JSON ({j})"),
+        E::InvalidHeaderDeserialization(j) => match tensor_that_fails_to_parse(file) {
+            Some((t, why)) => format!("tensor `{t}` has an invalid entry in the header ({why})"),
+            None => format!("header is not valid JSON ({j})"),
+        },
         E::InvalidOffset(t) => format!(
             "tensor `{t}` has overlapping, out-of-order or out-of-bounds data offsets"
         ),
@@ -596,7 +627,10 @@ fn describe_st_error(e: &safetensors::SafeTensorError, file: &[u8]) -> String {
             ),
             None => "the data offsets do not cover the data section exactly (truncated file or trailing bytes)".into(),
         },
-        E::ValidationOverflow => "a tensor's shape overflows".into(),
+        E::ValidationOverflow => match tensor_with_overflowing_shape(file) {
+            Some(t) => format!("tensor `{t}` has a shape whose size overflows"),
+            None => "a tensor's shape overflows".into(),
+        },
         other => other.to_string(),
     }
 }
@@ -618,6 +652,40 @@ fn data_overrun(file: &[u8]) -> Option<(String, usize, usize)> {
         .filter(|&(_, end)| end > have)
         .max_by_key(|&(_, end)| end)
         .map(|(name, end)| (name, end, have))
+}
+
+/// The header as a JSON object of raw entries, when it is one.
+fn header_entries(file: &[u8]) -> Option<serde_json::Map<String, serde_json::Value>> {
+    serde_json::from_slice(header_json(file)?).ok()
+}
+
+/// The first tensor entry that is not a valid `{dtype, shape, data_offsets}`, and why
+/// (the safetensors crate reports serde's position, not the name).
+fn tensor_that_fails_to_parse(file: &[u8]) -> Option<(String, String)> {
+    header_entries(file)?
+        .into_iter()
+        .filter(|(name, _)| name != "__metadata__")
+        .find_map(|(name, v)| {
+            serde_json::from_value::<safetensors::tensor::TensorInfo>(v)
+                .err()
+                .map(|e| (name, e.to_string()))
+        })
+}
+
+/// The first tensor whose element count or byte size overflows.
+fn tensor_with_overflowing_shape(file: &[u8]) -> Option<String> {
+    header_entries(file)?
+        .into_iter()
+        .filter(|(name, _)| name != "__metadata__")
+        .find_map(|(name, v)| {
+            let info: safetensors::tensor::TensorInfo = serde_json::from_value(v).ok()?;
+            let fits = info
+                .shape
+                .iter()
+                .try_fold(1usize, |a, &b| a.checked_mul(b))
+                .and_then(|n| n.checked_mul(info.dtype.bitsize()));
+            fits.is_none().then_some(name)
+        })
 }
 
 /// Names the tensor whose byte span disagrees with shape × dtype (the safetensors

@@ -191,3 +191,241 @@ fn special_files_are_refused_without_hanging() {
     assert!(leftovers(t).is_empty(), "{:?}", leftovers(t));
 }
 
+// ---------------------------------------------------------------------------------
+// 13 and the malformed-checkpoint generator.
+
+/// One malformed input: what to write, and what the error must name.
+struct Case {
+    what: String,
+    files: Vec<(String, Vec<u8>)>,
+    /// The file the error must name (relative to the case directory).
+    culprit: String,
+    tensor: Option<String>,
+}
+
+fn case(what: &str, files: Vec<(&str, Vec<u8>)>, culprit: &str, tensor: Option<&str>) -> Case {
+    Case {
+        what: what.into(),
+        files: files.into_iter().map(|(n, b)| (n.to_string(), b)).collect(),
+        culprit: culprit.into(),
+        tensor: tensor.map(Into::into),
+    }
+}
+
+/// Two small tensors, written from the format's definition.
+fn tiny_file() -> Vec<u8> {
+    st_file(
+        &[
+            raw("a", "F32", &[2, 2], f32_bytes(&[1.0, 2.0, 3.0, 4.0])),
+            raw("b", "BF16", &[4], vec![0x80, 0x3f, 0, 0x40, 0x40, 0x40, 0x80, 0x40]),
+        ],
+        Some(&[("format", "pt")]),
+    )
+}
+
+fn header_lie(header: &str, data: usize) -> Vec<u8> {
+    raw_file(header, &vec![0u8; data])
+}
+
+fn index(weight_map: &str) -> Vec<u8> {
+    format!("{{\"metadata\":{{\"total_size\":24}},\"weight_map\":{weight_map}}}").into_bytes()
+}
+
+const M: &str = "model.safetensors";
+const I: &str = "model.safetensors.index.json";
+const S1: &str = "model-00001-of-00001.safetensors";
+
+fn malformed_cases() -> Vec<Case> {
+    let mut cases = Vec::new();
+    let good = tiny_file();
+    for cut in (0..good.len()).step_by(8) {
+        cases.push(case(&format!("truncated at byte {cut}"), vec![(M, good[..cut].to_vec())], M, None));
+    }
+    let mut trailing = good.clone();
+    trailing.extend_from_slice(b"junk");
+    cases.push(case("trailing bytes", vec![(M, trailing)], M, None));
+    let f32x = |name: &str, offsets: &str| {
+        format!("\"{name}\":{{\"dtype\":\"F32\",\"shape\":[2],\"data_offsets\":{offsets}}}")
+    };
+    let lies: Vec<(&str, String, usize, Option<&str>)> = vec![
+        ("overlapping offsets", format!("{{{},{}}}", f32x("a", "[0,8]"), f32x("b", "[4,12]")), 12, Some("b")),
+        ("offsets out of range", format!("{{{}}}", f32x("a", "[0,8]")), 4, Some("a")),
+        ("offsets not covering the data", format!("{{{}}}", f32x("a", "[0,8]")), 16, None),
+        ("gap between tensors", format!("{{{},{}}}", f32x("a", "[0,8]"), f32x("b", "[12,20]")), 20, Some("b")),
+        ("end before begin", format!("{{{}}}", f32x("a", "[8,0]")), 8, Some("a")),
+        ("size disagrees with shape", "{\"a\":{\"dtype\":\"F32\",\"shape\":[3],\"data_offsets\":[0,8]}}".into(), 8, Some("a")),
+        ("bad dtype", "{\"a\":{\"dtype\":\"F33\",\"shape\":[2],\"data_offsets\":[0,8]}}".into(), 8, Some("a")),
+        ("shape overflow", "{\"a\":{\"dtype\":\"F32\",\"shape\":[4611686018427387904,4611686018427387904],\"data_offsets\":[0,8]}}".into(), 8, Some("a")),
+        ("negative offset", "{\"a\":{\"dtype\":\"F32\",\"shape\":[2],\"data_offsets\":[-8,0]}}".into(), 8, Some("a")),
+        ("duplicate name, other dtype", format!("{{{},\"a\":{{\"dtype\":\"F16\",\"shape\":[4],\"data_offsets\":[0,8]}}}}", f32x("a", "[0,8]")), 8, Some("a")),
+        ("not JSON", "{\"a\":".into(), 0, None),
+        ("JSON array", "[1,2,3]".into(), 0, None),
+        ("metadata not strings", "{\"__metadata__\":{\"k\":1}}".into(), 0, None),
+    ];
+    for (what, header, data, tensor) in lies {
+        cases.push(case(what, vec![(M, header_lie(&header, data))], M, tensor));
+    }
+    // Non-UTF-8 name.
+    let mut h = b"{\"\xff\xfe\":{\"dtype\":\"F32\",\"shape\":[2],\"data_offsets\":[0,8]}}".to_vec();
+    while h.len() % 8 != 0 {
+        h.push(b' ');
+    }
+    let mut bytes = (h.len() as u64).to_le_bytes().to_vec();
+    bytes.extend_from_slice(&h);
+    bytes.extend_from_slice(&[0; 8]);
+    cases.push(case("non-UTF-8 name", vec![(M, bytes)], M, None));
+    // A header length far past the end.
+    let mut huge = u64::MAX.to_le_bytes().to_vec();
+    huge.extend_from_slice(b"{}");
+    cases.push(case("header length u64::MAX", vec![(M, huge)], M, None));
+    let mut big = 90_000_000u64.to_le_bytes().to_vec();
+    big.extend_from_slice(b"{}      ");
+    cases.push(case("header length past the end", vec![(M, big)], M, None));
+    // Index files.
+    let shard = st_file(&[raw("a", "F32", &[2], f32_bytes(&[1.0, 2.0]))], None);
+    let with_index = |idx: Vec<u8>| vec![(I, idx), (S1, shard.clone())];
+    cases.push(case("index not JSON", with_index(b"{".to_vec()), I, None));
+    cases.push(case("index without weight_map", with_index(b"{}".to_vec()), I, None));
+    cases.push(case("index names a path", with_index(index(&format!("{{\"a\":\"../{S1}\"}}"))), I, Some("a")));
+    cases.push(case("index duplicate key", with_index(index(&format!("{{\"a\":\"{S1}\",\"a\":\"{S1}\"}}"))), I, Some("a")));
+    cases.push(case("index entry not a string", with_index(index("{\"a\":1}")), I, Some("a")));
+    cases.push(case("index names a missing shard", vec![(I, index("{\"a\":\"gone.safetensors\"}"))], "gone.safetensors", None));
+    cases.push(case("index names a tensor the shard lacks", with_index(index(&format!("{{\"a\":\"{S1}\",\"z\":\"{S1}\"}}"))), I, Some("z")));
+    cases.push(case("index misses a tensor", with_index(index("{}")), I, Some("a")));
+    cases
+}
+
+#[test]
+fn malformed_checkpoints_fail_cleanly_naming_the_culprit() {
+    let d = tmp();
+    let t = d.path();
+    let cases = malformed_cases();
+    for (i, c) in cases.iter().enumerate() {
+        let dir = t.join(format!("case{i}"));
+        std::fs::create_dir(&dir).unwrap();
+        for (name, bytes) in &c.files {
+            write(&dir.join(name), bytes);
+        }
+        let mut names = vec![c.culprit.as_str()];
+        if let Some(tensor) = &c.tensor {
+            names.push(tensor);
+        }
+        let run = guarded(t, &["inspect", s(&dir)]);
+        if run.code != 2 {
+            panic!("case `{}`: exit {}\n{}{}", c.what, run.code, run.stdout, run.stderr);
+        }
+        let e = run.stderr.clone();
+        for n in &names {
+            assert!(e.contains(n), "case `{}`: stderr does not name `{n}`:\n{e}", c.what);
+        }
+        assert!(!e.contains("panicked"), "case `{}`:\n{e}", c.what);
+    }
+    // The writing verbs refuse them too, before writing anything (a sample).
+    for i in [0, cases.len() / 2, cases.len() - 1] {
+        let dir = t.join(format!("case{i}"));
+        let out = t.join(format!("out{i}"));
+        fails_naming(guarded(t, &init_args(&dir, &out, &[])), &[&cases[i].culprit]);
+        assert!(!out.exists());
+    }
+    // Special files where weights are expected.
+    let sp = t.join("special");
+    std::fs::create_dir(&sp).unwrap();
+    let sock = sp.join(M);
+    let _l = std::os::unix::net::UnixListener::bind(&sock).unwrap();
+    assert!(file_type(&sock).is_socket());
+    fails_naming(guarded(t, &["inspect", s(&sp)]), &[M, "socket"]);
+    let dirm = t.join("dir-as-weights");
+    std::fs::create_dir_all(dirm.join(M)).unwrap();
+    fails_naming(guarded(t, &["inspect", s(&dirm)]), &[M, "directory"]);
+    let shard_fifo = t.join("shard-fifo");
+    write(&shard_fifo.join(I), index(&format!("{{\"a\":\"{S1}\"}}")));
+    mkfifo(&shard_fifo.join(S1));
+    fails_naming(guarded(t, &["inspect", s(&shard_fifo)]), &[S1, "FIFO"]);
+    let index_fifo = t.join("index-fifo");
+    std::fs::create_dir(&index_fifo).unwrap();
+    mkfifo(&index_fifo.join(I));
+    fails_naming(guarded(t, &["inspect", s(&index_fifo)]), &[I, "FIFO"]);
+}
+
+#[test]
+fn duplicate_tensor_names_in_one_header_are_refused() {
+    let d = tmp();
+    let t = d.path();
+    let f = t.join("dup.safetensors");
+    write(
+        &f,
+        header_lie(
+            "{\"w\":{\"dtype\":\"F32\",\"shape\":[2],\"data_offsets\":[0,8]},\"w\":{\"dtype\":\"F16\",\"shape\":[2,2],\"data_offsets\":[0,8]}}",
+            8,
+        ),
+    );
+    let e = fails_naming(guarded(t, &["inspect", s(&f)]), &[s(&f), "`w`", "twice"]);
+    assert!(!e.contains("F16") || e.contains("twice"));
+}
+
+// ---------------------------------------------------------------------------------
+// Header parsing never panics.
+
+fn open_bytes(dir: &Path, bytes: &[u8]) -> Result<(), String> {
+    let p = dir.join("p.safetensors");
+    std::fs::write(&p, bytes).unwrap();
+    gse::io::checkpoint::Checkpoint::open(s(&p), None)
+        .map(|_| ())
+        .map_err(|e| e.to_string())
+}
+
+fn mutate(mut bytes: Vec<u8>, edits: &[(usize, u8)], cut: Option<usize>) -> Vec<u8> {
+    for &(at, b) in edits {
+        let n = bytes.len();
+        bytes[at % n] = b;
+    }
+    if let Some(c) = cut {
+        bytes.truncate(c % (bytes.len() + 1));
+    }
+    bytes
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 512, .. ProptestConfig::default() })]
+
+    #[test]
+    fn random_bytes_never_panic_the_reader(bytes in proptest::collection::vec(any::<u8>(), 0..256)) {
+        let d = tmp();
+        if let Err(e) = open_bytes(d.path(), &bytes) {
+            prop_assert!(e.contains("p.safetensors"), "{}", e);
+        }
+    }
+
+    #[test]
+    fn mutated_headers_never_panic_the_reader(
+        edits in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..6),
+        cut in proptest::option::of(any::<usize>()),
+    ) {
+        let d = tmp();
+        let bytes = mutate(tiny_file(), &edits, cut);
+        if let Err(e) = open_bytes(d.path(), &bytes) {
+            prop_assert!(e.contains("p.safetensors"), "{}", e);
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 24, .. ProptestConfig::default() })]
+
+    /// The same through the binary: exit 0 or 2, never a panic or a signal.
+    #[test]
+    fn mutated_headers_exit_0_or_2(
+        edits in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..6),
+        cut in proptest::option::of(any::<usize>()),
+    ) {
+        let d = tmp();
+        let p = d.path().join("p.safetensors");
+        std::fs::write(&p, mutate(tiny_file(), &edits, cut)).unwrap();
+        let run = guarded(d.path(), &["inspect", s(&p)]);
+        prop_assert!(run.code == 0 || run.code == 2, "exit {}: {}", run.code, run.stderr);
+        prop_assert!(!run.stderr.contains("panicked"), "{}", run.stderr);
+        if run.code == 2 {
+            prop_assert!(run.stderr.contains("p.safetensors"), "{}", run.stderr);
+        }
+    }
+}
