@@ -104,6 +104,9 @@ pub enum Error {
     #[error("`{path}` is {kind}, not a regular file")]
     NotRegular { path: PathBuf, kind: &'static str },
 
+    #[error("hub reference `{path}` is invalid: {reason}")]
+    BadRef { path: PathBuf, reason: String },
+
     #[error("{0}")]
     Usage(String),
 

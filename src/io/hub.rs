@@ -1,14 +1,18 @@
 //! Offline resolution of hub ids (`Qwen/Qwen3-VL-4B-Instruct`) in the local Hugging
-//! Face cache, through hf-hub's synchronous `Cache` API.
+//! Face cache, with hf-hub's naming of repository folders.
 //!
 //! Cache root: `HF_HUB_CACHE`, else `HF_HOME/hub`, else `~/.cache/huggingface/hub`.
 //! Layout: `models--org--name/refs/<revision>` holds a commit sha, and the files live
 //! in `models--org--name/snapshots/<sha>/`. A revision that is itself a commit sha
 //! names its snapshot directly. gse never downloads anything.
+//!
+//! Containment: a ref is trusted only as a 40-hex commit hash, and the snapshot it
+//! names must canonicalize to a path inside the cache root; hf-hub's own `Cache::get`
+//! joins a ref's content into a path unchecked, so it is not used.
 
 use std::path::PathBuf;
 
-use hf_hub::{Cache, Repo, RepoType};
+use hf_hub::{Repo, RepoType};
 
 use crate::error::{Error, Result};
 
@@ -42,43 +46,78 @@ pub fn cache_root() -> PathBuf {
     home.join(".cache").join("huggingface").join("hub")
 }
 
+/// 40 lowercase or uppercase hex digits: a Git commit hash.
+pub fn is_commit_hash(s: &str) -> bool {
+    s.len() == 40 && s.bytes().all(|b| b.is_ascii_hexdigit())
+}
+
+/// A revision names a file under `refs/`: relative, no `.`/`..`/empty components.
+fn valid_revision(rev: &str) -> bool {
+    !rev.is_empty()
+        && !rev.starts_with('/')
+        && !rev.contains('\\')
+        && !rev.contains('\0')
+        && rev.split('/').all(|c| !c.is_empty() && c != "." && c != "..")
+}
+
 /// The snapshot directory of `id` at `revision`.
+///
+/// `refs/<revision>` must hold a 40-hex commit hash (a trailing newline is allowed),
+/// or the revision must itself be one; the snapshot must resolve, symlinks followed,
+/// to a directory inside the cache root. A ref that names anything else is an error:
+/// it must never lead gse to read a directory outside the cache.
 pub fn resolve(id: &str, revision: &str) -> Result<PathBuf> {
     let root = cache_root();
     let repo = Repo::with_revision(id.to_string(), RepoType::Model, revision.to_string());
     let repo_dir = root.join(repo.folder_name());
-    let cache = Cache::new(root.clone()).repo(repo);
-    // hf-hub finds files through refs/<revision>; every HF checkpoint directory has a config.json
-    // or one of the weight files.
-    for probe in [
-        "config.json",
-        crate::io::checkpoint::INDEX_FILE,
-        crate::io::checkpoint::SINGLE_FILE,
-    ] {
-        if let Some(p) = cache.get(probe) {
-            if let Some(dir) = p.parent() {
-                return Ok(dir.to_path_buf());
-            }
-        }
-    }
-    // A commit sha as revision, or a ref file with a trailing newline.
     let ref_file = repo_dir.join("refs").join(revision);
-    let sha = std::fs::read_to_string(&ref_file)
-        .map(|s| s.trim().to_string())
-        .unwrap_or_else(|_| revision.to_string());
-    let snapshot = repo_dir.join("snapshots").join(&sha);
-    if snapshot.is_dir() {
-        return Ok(snapshot);
+    if !valid_revision(revision) {
+        return Err(Error::BadRef {
+            path: ref_file,
+            reason: format!("revision `{revision}` is not a ref name or commit hash"),
+        });
     }
-    Err(Error::HubMiss {
-        id: id.to_string(),
-        revision: revision.to_string(),
-        looked: if ref_file.is_file() {
-            snapshot
-        } else {
-            ref_file
-        },
-    })
+    let sha = if crate::io::file::is_regular(&ref_file)? {
+        let text = crate::io::file::read_to_string(&ref_file)?;
+        let sha = text.trim();
+        if !is_commit_hash(sha) {
+            let shown: String = sha.chars().take(80).collect();
+            return Err(Error::BadRef {
+                path: ref_file,
+                reason: format!("it holds `{shown}`, not a 40-hex commit hash"),
+            });
+        }
+        sha.to_string()
+    } else if is_commit_hash(revision) {
+        revision.to_string()
+    } else {
+        return Err(Error::HubMiss {
+            id: id.to_string(),
+            revision: revision.to_string(),
+            looked: ref_file,
+        });
+    };
+    let snapshot = repo_dir.join("snapshots").join(&sha);
+    if !snapshot.is_dir() {
+        return Err(Error::HubMiss {
+            id: id.to_string(),
+            revision: revision.to_string(),
+            looked: snapshot,
+        });
+    }
+    let canon_root = std::fs::canonicalize(&root).map_err(|e| Error::io("resolve", &root, e))?;
+    let canon = std::fs::canonicalize(&snapshot).map_err(|e| Error::io("resolve", &snapshot, e))?;
+    if !canon.starts_with(&canon_root) {
+        return Err(Error::BadRef {
+            path: snapshot,
+            reason: format!(
+                "the snapshot resolves to `{}`, outside the cache `{}`",
+                canon.display(),
+                canon_root.display()
+            ),
+        });
+    }
+    Ok(snapshot)
 }
 
 #[cfg(test)]
@@ -92,5 +131,15 @@ mod tests {
         assert!(!looks_like_hub_id("a/b/c"));
         assert!(!looks_like_hub_id("model.safetensors"));
         assert!(!looks_like_hub_id("../x"));
+    }
+
+    #[test]
+    fn revisions_and_hashes() {
+        assert!(is_commit_hash(&"ab".repeat(20)));
+        assert!(!is_commit_hash("../../../../etc"));
+        assert!(valid_revision("main") && valid_revision("refs/pr/1"));
+        for bad in ["", "..", "../x", "a/../b", "/abs", "a//b", "./a"] {
+            assert!(!valid_revision(bad), "{bad}");
+        }
     }
 }

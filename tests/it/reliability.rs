@@ -154,6 +154,56 @@ fn assert_complete_adapter(cwd: &Path, out: &Path) {
 }
 
 // ---------------------------------------------------------------------------------
+// 3. Hub refs stay inside the cache.
+
+fn one_tensor_model() -> Vec<u8> {
+    let v: Vec<f32> = (0..64).map(|i| i as f32).collect();
+    st_file(&[raw("w.weight", "F32", &[2, 32], f32_bytes(&v))], None)
+}
+
+#[test]
+fn hub_refs_cannot_escape_the_cache() {
+    let d = tmp();
+    let t = d.path();
+    let outside = t.join("outside");
+    write(&outside.join("model.safetensors"), one_tensor_model());
+    let cache = t.join("cache");
+    let repo = cache.join("models--Org--M");
+    let sha = "3".repeat(40);
+    write(&repo.join("snapshots").join(&sha).join("model.safetensors"), one_tensor_model());
+    let inspect = |rev: Option<&str>| {
+        let mut c = gse_cmd(t);
+        c.env("HF_HUB_CACHE", &cache).args(["inspect", "Org/M"]);
+        if let Some(r) = rev {
+            c.args(["--revision", r]);
+        }
+        let (st, stdout, stderr) = finish(capped(c).spawn().unwrap(), "inspect Org/M");
+        Run {
+            code: st.code().unwrap_or(-1),
+            stdout,
+            stderr,
+        }
+    };
+    // A ref that climbs out of the cache: snapshots/../../../outside is `outside`.
+    write(&repo.join("refs/main"), "../../../outside");
+    let e = fails_naming(inspect(None), &[s(&repo.join("refs/main")), "40-hex"]);
+    assert!(!e.contains("w.weight"));
+    // A ref with a sha is fine…
+    write(&repo.join("refs/main"), format!("{sha}\n"));
+    inspect(None).ok();
+    // …unless its snapshot is a link out of the cache.
+    let sha2 = "4".repeat(40);
+    write(&repo.join("refs/v2"), &sha2);
+    std::os::unix::fs::symlink(&outside, repo.join("snapshots").join(&sha2)).unwrap();
+    fails_naming(inspect(Some("v2")), &[&sha2, "outside the cache"]);
+    // A revision that is a path.
+    fails_naming(inspect(Some("../../../outside")), &["../../../outside"]);
+    // A ref that is a FIFO does not hang.
+    mkfifo(&repo.join("refs/fifo"));
+    fails_naming(inspect(Some("fifo")), &[s(&repo.join("refs/fifo")), "FIFO"]);
+}
+
+// ---------------------------------------------------------------------------------
 // 4. Special files are named, never opened for a blocking read.
 
 #[test]
