@@ -104,6 +104,16 @@ pub enum Error {
     #[error("`{path}` is {kind}, not a regular file")]
     NotRegular { path: PathBuf, kind: &'static str },
 
+    #[error("refusing to replace `{path}`: {reason}")]
+    NotGseOutput { path: PathBuf, reason: String },
+
+    #[error("`{out}` is being written by another gse run ({holder}): `{lock}` is locked")]
+    Locked {
+        out: PathBuf,
+        lock: PathBuf,
+        holder: String,
+    },
+
     #[error("hub reference `{path}` is invalid: {reason}")]
     BadRef { path: PathBuf, reason: String },
 
@@ -148,6 +158,15 @@ impl Error {
                 "gse never downloads; fetch it first (e.g. `huggingface-cli download {id}`) or pass a local directory"
             )),
             Error::NotFound { .. } => None,
+            Error::NotGseOutput { .. } => Some(
+                "`--force` only replaces a directory that gse wrote (it holds a `.gse-output` marker); remove it yourself or choose another `--out`".into(),
+            ),
+            Error::Locked { .. } => Some(
+                "wait for that run to finish or stop it; a lock is released when its process ends".into(),
+            ),
+            Error::Io { action: "lock", .. } => Some(
+                "the output's filesystem refused a lock (e.g. NFS without a working lock service); write the output on a filesystem with locks (docs/RELIABILITY.md)".into(),
+            ),
             Error::NotRegular { .. } => {
                 Some("gse reads only regular files (not FIFOs, devices or sockets)".into())
             }

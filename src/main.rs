@@ -3,7 +3,7 @@
 
 use std::process::ExitCode;
 
-use clap::Parser;
+use clap::{CommandFactory, FromArgMatches};
 
 /// Restores the default SIGPIPE action so `gse inspect … | head` ends quietly like
 /// other Unix tools instead of panicking in `println!` (Rust ignores SIGPIPE).
@@ -20,7 +20,11 @@ fn reset_sigpipe() {}
 
 fn main() -> ExitCode {
     reset_sigpipe();
-    let cli = gse::cli::Cli::parse();
+    let matches = gse::cli::Cli::command().get_matches();
+    let cli = gse::cli::Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    if let Some(verb) = matches.subcommand_name() {
+        gse::io::writer::set_verb(verb);
+    }
     match gse::commands::run(cli) {
         Ok(gse::commands::Outcome::Ok) => ExitCode::SUCCESS,
         Ok(gse::commands::Outcome::CheckFailed) => ExitCode::from(1),

@@ -7,6 +7,13 @@
 //! result under the final name, and the next run clears the stale staging directory.
 //! An output that is the input, inside it, or contains it is refused.
 //!
+//! Ownership: every output directory carries a [`MARKER_FILE`] (`.gse-output`, JSON
+//! `{format, format_version, verb}`, deterministic), and `--force` replaces only a
+//! directory that holds one; a symlink, file, FIFO, device node or socket at the
+//! output path is never replaced, moved or deleted. One run at a time builds an
+//! output: [`Staging::new`] takes the destination's lock (`crate::io::lock`), and
+//! staging is `.<name>.gse-partial.<pid>`.
+//!
 //! Streaming: a [`SafetensorsWriter`] writes the header first (it is computed from
 //! names, dtypes and shapes alone, by the safetensors crate's own `Metadata`
 //! serializer) and then each tensor's bytes in order, so peak memory is one tensor,
@@ -17,21 +24,189 @@ use std::collections::HashMap;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 use safetensors::tensor::{Metadata, TensorInfo as StInfo};
 use safetensors::Dtype;
 
 use crate::error::{Error, IoContext, Result};
 use crate::io::checkpoint::{Checkpoint, INDEX_FILE};
+use crate::io::lock::DestLock;
 use crate::io::TensorMeta;
 
 /// A directory being built under a temporary name.
+///
+/// Holds the destination's [`DestLock`] from [`new`](Self::new) to the end of the
+/// run; the staging directory is this run's own (`.NAME.gse-partial.PID`) and carries
+/// the [`MARKER_FILE`] from its creation, so whatever is committed says gse wrote it.
 #[derive(Debug)]
 pub struct Staging {
     final_dir: PathBuf,
     tmp_dir: PathBuf,
     force: bool,
     committed: bool,
+    _lock: DestLock,
+}
+
+/// The marker file in every output directory gse writes: `--force` replaces only a
+/// directory that holds one (see [`marker_json`]).
+pub const MARKER_FILE: &str = ".gse-output";
+/// `format_version` of the marker; readers accept any version of the `gse-output` format.
+pub const MARKER_VERSION: u64 = 1;
+
+static VERB: OnceLock<String> = OnceLock::new();
+
+/// Names the verb recorded in output markers (the binary sets it once; library
+/// callers that do not get `gse`).
+pub fn set_verb(verb: &str) {
+    let _ = VERB.set(verb.to_string());
+}
+
+/// The marker's content: deterministic (no pid, time or host), so outputs stay
+/// byte-identical across runs.
+pub fn marker_json() -> serde_json::Value {
+    serde_json::json!({
+        "format": "gse-output",
+        "format_version": MARKER_VERSION,
+        "verb": VERB.get().map(String::as_str).unwrap_or("gse"),
+    })
+}
+
+/// Why `dir` is not a directory gse wrote, or `None` when it holds a valid marker.
+fn marker_problem(dir: &Path) -> Option<String> {
+    let p = dir.join(MARKER_FILE);
+    let text = match crate::io::file::read(&p) {
+        Ok(t) => t,
+        Err(Error::NotFound { .. }) => {
+            return Some(format!(
+                "it is a non-empty directory without a `{MARKER_FILE}` marker, so gse did not write it"
+            ))
+        }
+        Err(e) => return Some(format!("its marker is unreadable: {e}")),
+    };
+    let v: serde_json::Value = serde_json::from_slice(&text).unwrap_or_default();
+    let ok = v.get("format").and_then(|f| f.as_str()) == Some("gse-output")
+        && v.get("format_version").and_then(|f| f.as_u64()).is_some();
+    (!ok).then(|| format!("its `{MARKER_FILE}` is not a gse output marker"))
+}
+
+/// Refuses `out` unless it is absent, an empty directory, or (with `force`) a
+/// directory gse wrote. Symlinks, files, FIFOs, devices and sockets are never replaced.
+fn check_destination(out: &Path, shown: &Path, force: bool) -> Result<()> {
+    let md = match std::fs::symlink_metadata(out) {
+        Ok(md) => md,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(Error::io("stat", shown, e)),
+    };
+    let ft = md.file_type();
+    if ft.is_file() {
+        return Err(Error::Usage(format!(
+            "output `{}` exists and is a file, not a directory",
+            shown.display()
+        )));
+    }
+    if !ft.is_dir() {
+        return Err(Error::NotGseOutput {
+            path: shown.to_path_buf(),
+            reason: format!(
+                "it is {}, not a directory gse wrote",
+                crate::io::file::kind_of(&md)
+            ),
+        });
+    }
+    let nonempty = std::fs::read_dir(out)
+        .at("read directory", shown)?
+        .next()
+        .is_some();
+    if !nonempty {
+        return Ok(());
+    }
+    if !force {
+        return Err(Error::Usage(format!(
+            "output directory `{}` exists and is not empty (pass `--force` to replace it)",
+            shown.display()
+        )));
+    }
+    match marker_problem(out) {
+        None => Ok(()),
+        Some(reason) => Err(Error::NotGseOutput {
+            path: shown.to_path_buf(),
+            reason,
+        }),
+    }
+}
+
+/// `name` is `.OUT.gse-partial` or `.OUT.gse-partial.N` (or the same with `gse-old`):
+/// a staging name of a run of gse for `OUT`.
+fn is_staging_name(name: &str, out_name: &str) -> bool {
+    ["gse-partial", "gse-old"].iter().any(|kind| {
+        name.strip_prefix(&format!(".{out_name}.{kind}"))
+            .is_some_and(|rest| {
+                rest.is_empty()
+                    || rest
+                        .strip_prefix('.')
+                        .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
+            })
+    })
+}
+
+/// Removes staging left by dead runs for `out_name` in `parent`; only a run holding
+/// the destination's lock calls it, so no live run's staging can be among them.
+fn reclaim_stale(parent: &Path, out_name: &str) -> Result<()> {
+    for e in std::fs::read_dir(parent).at("read directory", parent)? {
+        let e = e.at("read directory", parent)?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        if !is_staging_name(&name, out_name) {
+            continue;
+        }
+        let p = e.path();
+        let md = std::fs::symlink_metadata(&p).at("stat", &p)?;
+        if md.is_dir() {
+            std::fs::remove_dir_all(&p).at("remove stale staging directory", &p)?;
+        } else {
+            // A file or symlink under a staging name: remove the name, never a target.
+            std::fs::remove_file(&p).at("remove stale staging file", &p)?;
+        }
+    }
+    Ok(())
+}
+
+/// Renames `from` onto `to` atomically exchanging the two (both exist), so `to` is
+/// at every instant either the old or the new tree. `Ok(false)` where the filesystem
+/// cannot exchange.
+fn exchange(from: &Path, to: &Path) -> Result<bool> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = |p: &Path| std::ffi::CString::new(p.as_os_str().as_bytes()).ok();
+    let (Some(a), Some(b)) = (c(from), c(to)) else {
+        return Ok(false);
+    };
+    // SAFETY: two valid NUL-terminated paths.
+    let rc = unsafe {
+        libc::syscall(
+            libc::SYS_renameat2,
+            libc::AT_FDCWD,
+            a.as_ptr(),
+            libc::AT_FDCWD,
+            b.as_ptr(),
+            libc::RENAME_EXCHANGE,
+        )
+    };
+    if rc == 0 {
+        return Ok(true);
+    }
+    let e = std::io::Error::last_os_error();
+    match e.raw_os_error() {
+        Some(libc::EINVAL) | Some(libc::ENOSYS) | Some(libc::EOPNOTSUPP) => Ok(false),
+        _ => Err(Error::io("rename into place", to, e)),
+    }
+}
+
+/// Syncs a directory so a rename in it survives a crash (best effort: not every
+/// filesystem supports it).
+fn sync_dir(dir: &Path) {
+    if let Ok(f) = File::open(dir) {
+        let _ = f.sync_all();
+    }
 }
 
 fn absolute(p: &Path) -> PathBuf {
@@ -105,8 +280,10 @@ pub fn write_safetensors(
     w.finish()
 }
 
-/// [`write_safetensors`] beside the final name as `.NAME.gse-partial`, renamed into
-/// place when complete; a failure removes the partial file.
+/// [`write_safetensors`] beside the final name as `.NAME.gse-partial.PID`, renamed
+/// into place when complete; a failure (or a signal) removes the partial file. The
+/// destination is locked for the write, and may be absent or a regular file: a
+/// symlink, directory, FIFO, device or socket there is refused.
 pub fn write_safetensors_atomically(
     out: &Path,
     metadata: Option<HashMap<String, String>>,
@@ -117,10 +294,26 @@ pub fn write_safetensors_atomically(
         .ok_or_else(|| Error::Usage(format!("`{}` is not a file name", out.display())))?
         .to_string_lossy()
         .into_owned();
-    let tmp = out.with_file_name(format!(".{name}.gse-partial"));
+    let refuse = |md: &std::fs::Metadata| -> Result<()> {
+        if md.is_file() {
+            return Ok(());
+        }
+        Err(Error::NotGseOutput {
+            path: out.to_path_buf(),
+            reason: format!("it is {}, not a regular file", crate::io::file::kind_of(md)),
+        })
+    };
+    if let Ok(md) = std::fs::symlink_metadata(out) {
+        refuse(&md)?;
+    }
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).at("create directory", parent)?;
     }
+    let _lock = DestLock::acquire(out, &out.with_file_name(format!(".{name}.gse-lock")))?;
+    if let Ok(md) = std::fs::symlink_metadata(out) {
+        refuse(&md)?;
+    }
+    let tmp = out.with_file_name(format!(".{name}.gse-partial.{}", std::process::id()));
     let result = write_safetensors(&tmp, metadata, tensors)
         .and_then(|_| std::fs::rename(&tmp, out).at("rename into place", out));
     if result.is_err() {
@@ -132,45 +325,36 @@ pub fn write_safetensors_atomically(
 impl Staging {
     /// Prepares to build `out`. `inputs` are the paths (files or directories) this
     /// run reads; `out` may not be one of them, lie inside one, or contain one.
-    /// An existing non-empty `out` is replaced only with `force`.
+    /// An existing non-empty `out` is replaced only with `force`, and only when gse
+    /// wrote it (it holds [`MARKER_FILE`]); anything else there is refused before any
+    /// work starts. Takes the destination's lock (a concurrent run for the same `out`
+    /// fails here), clears staging left by dead runs, and creates this run's own.
     pub fn new(out: &Path, inputs: &[&Path], force: bool) -> Result<Self> {
         refuse_overlap(out, inputs)?;
+        check_destination(out, out, force)?;
         let out_abs = absolute(out);
-        if out_abs.is_file() {
-            return Err(Error::Usage(format!(
-                "output `{}` exists and is a file, not a directory",
-                out.display()
-            )));
-        }
-        if out_abs.is_dir() && !force {
-            let nonempty = std::fs::read_dir(&out_abs)
-                .at("read directory", &out_abs)?
-                .next()
-                .is_some();
-            if nonempty {
-                return Err(Error::Usage(format!(
-                    "output directory `{}` exists and is not empty (pass `--force` to replace it)",
-                    out.display()
-                )));
-            }
-        }
         let parent = out_abs.parent().map(Path::to_path_buf).unwrap_or_default();
         let name = out_abs
             .file_name()
             .map(|s| s.to_string_lossy().into_owned())
             .ok_or_else(|| Error::Usage(format!("`{}` is not a directory name", out.display())))?;
         std::fs::create_dir_all(&parent).at("create directory", &parent)?;
-        let tmp_dir = parent.join(format!(".{name}.gse-partial"));
-        if tmp_dir.exists() {
-            std::fs::remove_dir_all(&tmp_dir).at("remove stale staging directory", &tmp_dir)?;
-        }
+        let lock_file = parent.join(format!(".{name}.gse-lock"));
+        let lock = DestLock::acquire(out, &lock_file)?;
+        // Under the lock: what is there now is what gets replaced.
+        check_destination(&out_abs, out, force)?;
+        reclaim_stale(&parent, &name)?;
+        let tmp_dir = parent.join(format!(".{name}.gse-partial.{}", std::process::id()));
         std::fs::create_dir(&tmp_dir).at("create directory", &tmp_dir)?;
-        Ok(Staging {
+        let staging = Staging {
             final_dir: out_abs,
             tmp_dir,
             force,
             committed: false,
-        })
+            _lock: lock,
+        };
+        write_json(&staging.tmp_dir.join(MARKER_FILE), &marker_json())?;
+        Ok(staging)
     }
 
     /// Where files are written until [`commit`](Self::commit).
@@ -182,27 +366,44 @@ impl Staging {
         &self.final_dir
     }
 
-    /// Renames the staging directory into place (replacing an old output when forced).
+    /// Renames the staging directory into place (replacing an old output when forced:
+    /// the two are exchanged atomically where the filesystem can, so the output is
+    /// always either the old one or the new one).
     pub fn commit(mut self) -> Result<PathBuf> {
-        if self.final_dir.exists() {
-            if !self.force {
-                // Only an empty directory can be here (checked in `new`).
+        // Under the lock nothing gse does changes it; anything else may have.
+        check_destination(&self.final_dir, &self.final_dir, self.force)?;
+        match std::fs::symlink_metadata(&self.final_dir) {
+            Err(_) => {}
+            Ok(_) if !self.force => {
+                // Only an empty directory can be here (checked above).
                 std::fs::remove_dir(&self.final_dir).at("replace", &self.final_dir)?;
-            } else {
-                let old = self.tmp_dir.with_extension("gse-old");
-                if old.exists() {
-                    std::fs::remove_dir_all(&old).at("remove", &old)?;
+            }
+            Ok(_) => {
+                if exchange(&self.tmp_dir, &self.final_dir)? {
+                    self.committed = true;
+                    sync_dir(self.final_dir.parent().unwrap_or(Path::new("/")));
+                    // The staging name now holds the old output.
+                    std::fs::remove_dir_all(&self.tmp_dir).at("remove", &self.tmp_dir)?;
+                    return Ok(self.final_dir.clone());
                 }
+                let old = self.tmp_dir.with_extension("gse-old");
+                let old = old.with_file_name(format!(
+                    "{}.{}",
+                    old.file_name().unwrap_or_default().to_string_lossy(),
+                    std::process::id()
+                ));
                 std::fs::rename(&self.final_dir, &old).at("move aside", &self.final_dir)?;
                 std::fs::rename(&self.tmp_dir, &self.final_dir)
                     .at("rename into place", &self.final_dir)?;
                 self.committed = true;
+                sync_dir(self.final_dir.parent().unwrap_or(Path::new("/")));
                 std::fs::remove_dir_all(&old).at("remove", &old)?;
                 return Ok(self.final_dir.clone());
             }
         }
         std::fs::rename(&self.tmp_dir, &self.final_dir).at("rename into place", &self.final_dir)?;
         self.committed = true;
+        sync_dir(self.final_dir.parent().unwrap_or(Path::new("/")));
         Ok(self.final_dir.clone())
     }
 }
@@ -212,6 +413,7 @@ impl Drop for Staging {
         if !self.committed {
             let _ = std::fs::remove_dir_all(&self.tmp_dir);
         }
+        // Then the lock, released when its field drops.
     }
 }
 

@@ -4,7 +4,8 @@
 //! output byte-identical; a change that moves one of them on purpose updates the
 //! table and says why in CHANGELOG.md. `init_report.json` is left out (it holds
 //! timings); JSON files that record their own directory are hashed with that
-//! directory replaced by `<tmp>`.
+//! directory replaced by `<tmp>`. Every output directory's `.gse-output` marker is
+//! pinned too (its content depends only on the verb).
 //!
 //! Digests are of one CPU type: faer picks SIMD kernels at run time, so the SVD's
 //! last bits may differ on another (docs/ARCHITECTURE.md, "What is reproducible").
@@ -188,16 +189,19 @@ fn outputs_are_pinned() {
 }
 
 const PINNED: &str = "
+429cfbbf6246e91a a/.gse-output
 38c6b5f68d3a2983 a/adapter_config.json
 d1a4c9685c2bdb86 a/adapter_model.safetensors
 247eae1143e93126 a/base/config.json
 99f67b543c7d1c18 a/base/generation_config.json
 3e6ec6ae946c7331 a/base/model.safetensors
+429cfbbf6246e91a ab/.gse-output
 557689e9f4208aeb ab/adapter_config.json
 313004412e6f5839 ab/adapter_model.safetensors
 247eae1143e93126 ab/base/config.json
 99f67b543c7d1c18 ab/base/generation_config.json
 86468ede5a811310 ab/base/model.safetensors
+429cfbbf6246e91a af/.gse-output
 86392f04ddcb5acc af/adapter_config.json
 56301133c88325ed af/adapter_model.safetensors
 e9b190341b13176d af/base/config.json
@@ -205,41 +209,52 @@ e9b190341b13176d af/base/config.json
 2f228f9a1665d563 af/base/model-00001-of-00002.safetensors
 e3f374b8445de460 af/base/model-00002-of-00002.safetensors
 3d6da6d1764920bd af/base/model.safetensors.index.json
+429cfbbf6246e91a amoe/.gse-output
 48fa91c12f98bfe2 amoe/adapter_config.json
 370c2bdfc8659956 amoe/adapter_model.safetensors
 505fc36f6575231a amoe/base/config.json
 99f67b543c7d1c18 amoe/base/generation_config.json
 0e1aa6a2030d38c3 amoe/base/model.safetensors
+625ae9ab6f3de06c la/.gse-output
 3ac5baa845dd3b57 la/adapter_config.json
 874b3644837b1d73 la/adapter_model.safetensors
+11095b55ee016cd7 m4/.gse-output
 247eae1143e93126 m4/config.json
 99f67b543c7d1c18 m4/generation_config.json
 ca44ec32183abd80 m4/model.safetensors
+11095b55ee016cd7 m4f/.gse-output
 e9b190341b13176d m4f/config.json
 99f67b543c7d1c18 m4f/generation_config.json
 6d17b583911e2408 m4f/model-00001-of-00002.safetensors
 daaedfd439e69c68 m4f/model-00002-of-00002.safetensors
 3d6da6d1764920bd m4f/model.safetensors.index.json
+625ae9ab6f3de06c ma/.gse-output
 247eae1143e93126 ma/config.json
 99f67b543c7d1c18 ma/generation_config.json
 4df5d00f30353978 ma/model.safetensors
+625ae9ab6f3de06c maf/.gse-output
 e9b190341b13176d maf/config.json
 99f67b543c7d1c18 maf/generation_config.json
 60269b595d9e1017 maf/model-00001-of-00002.safetensors
 a0c26f9d7f143223 maf/model-00002-of-00002.safetensors
 3d6da6d1764920bd maf/model.safetensors.index.json
+625ae9ab6f3de06c mmoe/.gse-output
 505fc36f6575231a mmoe/config.json
 99f67b543c7d1c18 mmoe/generation_config.json
 bed3e4972f356171 mmoe/model.safetensors
+11095b55ee016cd7 moe/.gse-output
 505fc36f6575231a moe/config.json
 99f67b543c7d1c18 moe/generation_config.json
 cc47eda4d8ff6b54 moe/model.safetensors
+66cdf82084f152b7 t/.gse-output
 d081d39dc76632e3 t/dataset.json
 1371a57dbb2a9e88 t/dataset.safetensors
 e2445c6501e6f29a t/gradient_probe.json
+66cdf82084f152b7 t/model/.gse-output
 e9b190341b13176d t/model/config.json
 99f67b543c7d1c18 t/model/generation_config.json
 1366ce908f1ee4e2 t/model/model.safetensors
+66cdf82084f152b7 t2/.gse-output
 ab16f6ac8340221c t2/adapters/alpha-0/adapter_config.json
 648e4539271009d2 t2/adapters/alpha-0/adapter_model.safetensors
 e9b190341b13176d t2/adapters/alpha-0/base/config.json
@@ -267,6 +282,7 @@ e8c6d5ec1fbcf54c t2/adapters/no-svd/routing_stats.json
 5b717a68cc825e38 t2/curves.svg
 a46e525e62645808 t2/dataset.json
 5faf8e6fd688275b t2/dataset.safetensors
+66cdf82084f152b7 t2/model/.gse-output
 e9b190341b13176d t2/model/config.json
 99f67b543c7d1c18 t2/model/generation_config.json
 1366ce908f1ee4e2 t2/model/model.safetensors

@@ -1000,6 +1000,7 @@ fn write_mirror_round_trips_a_sharded_checkpoint() {
     assert_eq!(
         files,
         [
+            ".gse-output",
             "chat_template.jinja",
             "config.json",
             "model-00001-of-00002.safetensors",
@@ -1199,7 +1200,9 @@ fn staging_refuses_overlap_with_the_input() {
     let sibling = Staging::new(&t.join("in-out"), &[&input], false).unwrap();
     assert_eq!(
         sibling.path(),
-        t.canonicalize().unwrap().join(".in-out.gse-partial")
+        t.canonicalize()
+            .unwrap()
+            .join(format!(".in-out.gse-partial.{}", std::process::id()))
     );
     drop(sibling);
     assert!(
@@ -1271,8 +1274,14 @@ fn synth_refuses_a_non_empty_output_without_force() {
     std::fs::create_dir(t.join("empty")).unwrap();
     gse(t, &["-q", "synth", "--out", "empty"]).ok();
     assert!(t.join("empty/model.safetensors").is_file());
-    gse(t, &["-q", "synth", "--out", "busy", "--force"]).ok();
-    assert!(!t.join("busy/keep.txt").exists() && t.join("busy/model.safetensors").is_file());
+    // --force replaces only what gse wrote (docs/RELIABILITY.md): not `busy`…
+    let stderr = gse(t, &["-q", "synth", "--out", "busy", "--force"]).fails();
+    assert!(stderr.contains("refusing to replace `busy`"), "{stderr}");
+    assert!(t.join("busy/keep.txt").is_file());
+    // …but a full gse output, leaving nothing else.
+    write(&t.join("empty").join("stray.txt"), "x");
+    gse(t, &["-q", "synth", "--out", "empty", "--force"]).ok();
+    assert!(!t.join("empty/stray.txt").exists() && t.join("empty/model.safetensors").is_file());
     assert!(partial_leftovers(t).is_empty());
 }
 
@@ -1461,7 +1470,7 @@ fn synth_is_deterministic_whatever_the_threads() {
         synth(&a, dtype, shards, 7, 1);
         synth(&b, dtype, shards, 7, 2);
         let (ca, cb) = (dir_contents(&a), dir_contents(&b));
-        assert_eq!(ca.len(), if shards == 1 { 3 } else { 6 });
+        assert_eq!(ca.len(), if shards == 1 { 4 } else { 7 }); // with `.gse-output`
         assert!(
             ca == cb,
             "same seed, 1 vs 2 threads: files differ ({dtype})"

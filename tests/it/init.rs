@@ -399,6 +399,7 @@ fn outputs_are_byte_identical_across_threads_and_reruns() {
     assert_eq!(
         names,
         [
+            ".gse-output",
             "adapter_config.json",
             "adapter_model.safetensors",
             "base/config.json",

@@ -468,6 +468,12 @@ fn never_overwrites_inputs_and_writes_atomically() {
     write(&out.join("old.txt"), "old");
     let e = merge(adapter, &out, &[]).fails();
     assert!(e.contains("--force"), "{e}");
+    // --force replaces only what gse wrote: not this directory, but a gse output.
+    let e = merge(adapter, &out, &["--force"]).fails();
+    assert!(e.contains("refusing to replace") && out.join("old.txt").exists(), "{e}");
+    std::fs::remove_dir_all(&out).unwrap();
+    merge(adapter, &out, &[]).ok();
+    write(&out.join("old.txt"), "old");
     merge(adapter, &out, &["--force"]).ok();
     assert!(!out.join("old.txt").exists() && out.join("config.json").exists());
     assert!(partial_leftovers(t.path()).is_empty());

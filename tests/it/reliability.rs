@@ -154,6 +154,148 @@ fn assert_complete_adapter(cwd: &Path, out: &Path) {
 }
 
 // ---------------------------------------------------------------------------------
+// 1. `--force` replaces only what gse wrote.
+
+#[test]
+fn force_refuses_anything_gse_did_not_write() {
+    let d = tmp();
+    let t = d.path();
+    let model = tiny_model(t, "m", 1);
+    let fifo = t.join("fifo");
+    mkfifo(&fifo);
+    let dev = t.join("null-device");
+    mknod_null(&dev);
+    let sock = t.join("sock");
+    let _listener = std::os::unix::net::UnixListener::bind(&sock).unwrap();
+    let target_dir = t.join("precious");
+    write(&target_dir.join("keep.txt"), "precious");
+    let link = t.join("link");
+    std::os::unix::fs::symlink(&target_dir, &link).unwrap();
+    let file = t.join("file");
+    write(&file, "a file");
+    let foreign = t.join("foreign");
+    write(&foreign.join("notes.txt"), "not a gse output");
+
+    for (p, what) in [
+        (&fifo, "FIFO"),
+        (&dev, "character device"),
+        (&sock, "socket"),
+        (&link, "symbolic link"),
+        (&file, "a file"),
+        (&foreign, "marker"),
+    ] {
+        let before = file_type(p);
+        for force in [true, false] {
+            let mut args = init_args(&model, p, &["--target", ONE_TARGET]);
+            if force {
+                args.push("--force");
+            }
+            let e = fails_naming(guarded(t, &args), &[s(p)]);
+            if force || !p.is_dir() {
+                assert!(e.contains(what), "{what}: {e}");
+            }
+            assert_eq!(file_type(p), before, "{} was changed", p.display());
+        }
+        assert!(leftovers(t).is_empty(), "{:?}", leftovers(t));
+    }
+    assert_eq!(std::fs::read_to_string(target_dir.join("keep.txt")).unwrap(), "precious");
+    assert_eq!(std::fs::read_to_string(foreign.join("notes.txt")).unwrap(), "not a gse output");
+    assert_eq!(std::fs::read_dir(&target_dir).unwrap().count(), 1);
+
+    // What gse wrote, it may replace.
+    let out = t.join("out");
+    guarded(t, &init_args(&model, &out, &["--target", ONE_TARGET])).ok();
+    guarded(t, &init_args(&model, &out, &["--target", ONE_TARGET, "--force"])).ok();
+    assert_complete_adapter(t, &out);
+    assert!(leftovers(t).is_empty(), "{:?}", leftovers(t));
+}
+
+#[test]
+fn output_markers_are_written_and_never_mirrored() {
+    let d = tmp();
+    let t = d.path();
+    let model = tiny_model(t, "m", 2);
+    let marker = |verb: &str| {
+        format!("{{\n  \"format\": \"gse-output\",\n  \"format_version\": 1,\n  \"verb\": \"{verb}\"\n}}\n")
+    };
+    assert_eq!(std::fs::read_to_string(model.join(".gse-output")).unwrap(), marker("synth"));
+    let a = t.join("a");
+    guarded(t, &init_args(&model, &a, &["--target", ONE_TARGET])).ok();
+    assert_eq!(std::fs::read_to_string(a.join(".gse-output")).unwrap(), marker("init"));
+    assert!(!a.join("base/.gse-output").exists(), "the input's marker was copied into base/");
+    let merged = t.join("merged");
+    guarded(t, &["-q", "merge", s(&a), "--out", s(&merged)]).ok();
+    assert_eq!(std::fs::read_to_string(merged.join(".gse-output")).unwrap(), marker("merge"));
+    // A merged model used as an input: its marker is not a non-weight file either.
+    let b = t.join("b");
+    guarded(t, &init_args(&merged, &b, &["--target", ONE_TARGET])).ok();
+    assert!(!b.join("base/.gse-output").exists());
+    let names: Vec<String> = std::fs::read_dir(b.join("base"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(names.iter().all(|n| !n.starts_with('.')), "{names:?}");
+}
+
+// ---------------------------------------------------------------------------------
+// 2. One run at a time per output.
+
+#[test]
+fn a_held_lock_fails_the_second_run_at_once_naming_the_holder() {
+    use std::os::unix::io::AsRawFd;
+    let d = tmp();
+    let t = d.path();
+    let model = tiny_model(t, "m", 1);
+    let out = t.join("out");
+    let lock = t.join(".out.gse-lock");
+    write(&lock, "pid 4242 on host elsewhere\n");
+    let held = std::fs::OpenOptions::new().read(true).write(true).open(&lock).unwrap();
+    // SAFETY: flock on an open descriptor.
+    assert_eq!(unsafe { libc::flock(held.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) }, 0);
+    // A stale staging directory: only the lock holder may reclaim it.
+    write(&t.join(".out.gse-partial.1").join("junk"), "x");
+    let e = fails_naming(
+        guarded(t, &init_args(&model, &out, &["--target", ONE_TARGET])),
+        &["pid 4242 on host elsewhere", s(&out), ".out.gse-lock"],
+    );
+    assert!(!e.contains(s(&model)), "the input is blamed:\n{e}");
+    assert!(t.join(".out.gse-partial.1/junk").exists(), "staging reclaimed without the lock");
+    assert!(!out.exists());
+    drop(held);
+    // Released: the next run takes it, reclaims the stale staging, and cleans up.
+    guarded(t, &init_args(&model, &out, &["--target", ONE_TARGET])).ok();
+    assert_complete_adapter(t, &out);
+    assert!(leftovers(t).is_empty(), "{:?}", leftovers(t));
+}
+
+#[test]
+fn concurrent_runs_on_one_output_never_truncate_it() {
+    let d = tmp();
+    let t = d.path();
+    let model = tiny_model(t, "m", 1);
+    let out = t.join("out");
+    let first = spawn(t, &init_args(&model, &out, &["--threads", "1"]));
+    let pid = first.id();
+    let lock = t.join(".out.gse-lock");
+    let start = Instant::now();
+    while !std::fs::read_to_string(&lock).is_ok_and(|s| s.contains("pid")) {
+        assert!(start.elapsed() < HANG, "the first run never took its lock");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let second = guarded(t, &init_args(&model, &out, &["--threads", "1"]));
+    let (st, _, err1) = finish(first, "init (first)");
+    assert_eq!(st.code(), Some(0), "the first run failed:\n{err1}");
+    let e = fails_naming(second, &[s(&out)]);
+    assert!(
+        e.contains(&format!("pid {pid} on host")) || e.contains("exists and is not empty"),
+        "{e}"
+    );
+    assert!(!e.contains(s(&model)), "the input is blamed:\n{e}");
+    assert_complete_adapter(t, &out);
+    assert!(leftovers(t).is_empty(), "{:?}", leftovers(t));
+}
+
+// ---------------------------------------------------------------------------------
 // 3. Hub refs stay inside the cache.
 
 fn one_tensor_model() -> Vec<u8> {
@@ -227,6 +369,23 @@ fn special_files_are_refused_without_hanging() {
     let model = tiny_model(t, "m", 1);
     let a = t.join("a");
     guarded(t, &init_args(&model, &a, &["--target", ONE_TARGET])).ok();
+    // As `forward --out FILE`: a FIFO or a symlink there is never replaced.
+    let q = "model.language_model.layers.0.self_attn.q_proj";
+    let x: Vec<f32> = (0..2 * 64).map(|i| i as f32 / 64.0).collect();
+    write(&t.join("x.safetensors"), st_file(&[raw("x", "F32", &[2, 64], f32_bytes(&x))], None));
+    let fifo_out = t.join("y-fifo.safetensors");
+    mkfifo(&fifo_out);
+    let link_out = t.join("y-link.safetensors");
+    write(&t.join("elsewhere"), "not gse's");
+    std::os::unix::fs::symlink(t.join("elsewhere"), &link_out).unwrap();
+    for (p, what) in [(&fifo_out, "FIFO"), (&link_out, "symbolic link")] {
+        let before = file_type(p);
+        let args = ["forward", s(&a), "--module", q, "--input", "x.safetensors", "--out", s(p)];
+        fails_naming(guarded(t, &args), &[s(p), what]);
+        assert_eq!(file_type(p), before);
+    }
+    assert_eq!(std::fs::read_to_string(t.join("elsewhere")).unwrap(), "not gse's");
+    guarded(t, &["forward", s(&a), "--module", q, "--input", "x.safetensors", "--out", "y.safetensors"]).ok();
     let stats = t.join("stats.json");
     mkfifo(&stats);
     fails_naming(
@@ -239,6 +398,84 @@ fn special_files_are_refused_without_hanging() {
     fails_naming(guarded(t, &["merge", s(&a), "--out", s(&t.join("o2"))]), &[s(&cfg), "FIFO"]);
     assert!(!t.join("o1").exists() && !t.join("o2").exists());
     assert!(leftovers(t).is_empty(), "{:?}", leftovers(t));
+}
+
+// ---------------------------------------------------------------------------------
+// kill -9.
+
+/// Starts a full `init` and waits until its staging directory exists.
+fn start_init_and_wait_for_staging(t: &Path, model: &Path, out: &Path) -> Child {
+    let child = spawn(t, &init_args(model, out, &["--threads", "1"]));
+    let start = Instant::now();
+    while !std::fs::read_dir(t)
+        .unwrap()
+        .any(|e| e.unwrap().file_name().to_string_lossy().contains(".out.gse-partial"))
+    {
+        assert!(start.elapsed() < HANG, "no staging directory appeared");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    child
+}
+
+#[test]
+fn kill_9_leaves_the_output_absent_or_complete_and_the_next_run_reclaims() {
+    let d = tmp();
+    let t = d.path();
+    let model = tiny_model(t, "m", 1);
+    let out = t.join("out");
+    for delay_ms in [0u64, 20, 300, 2000] {
+        let mut child = start_init_and_wait_for_staging(t, &model, &out);
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        let _ = child.kill(); // SIGKILL
+        let st = child.wait().unwrap();
+        if out.exists() {
+            assert_eq!(st.code(), Some(0), "a killed run left `out`");
+            assert_complete_adapter(t, &out);
+            std::fs::remove_dir_all(&out).unwrap();
+        }
+        // The next run takes the (unheld) lock, clears the dead run's staging, succeeds.
+        guarded(t, &init_args(&model, &out, &["--target", ONE_TARGET])).ok();
+        assert_complete_adapter(t, &out);
+        assert!(leftovers(t).is_empty(), "after {delay_ms} ms: {:?}", leftovers(t));
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+}
+
+// ---------------------------------------------------------------------------------
+// A full disk.
+
+struct Mount(PathBuf);
+impl Drop for Mount {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_leaves_no_partial_output() {
+    let d = tmp();
+    let t = d.path();
+    let model = tiny_model(t, "m", 1);
+    let small = t.join("small");
+    std::fs::create_dir(&small).unwrap();
+    let o = Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=1m", "tmpfs", s(&small)])
+        .output()
+        .expect("cannot run mount");
+    assert!(
+        o.status.success(),
+        "this test needs to mount a 1 MiB tmpfs (it runs as root): {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let _mount = Mount(small.clone());
+    let out = small.join("out");
+    let e = fails_naming(
+        guarded(t, &init_args(&model, &out, &["--target", ONE_TARGET])),
+        &["small/.out.gse-partial"],
+    );
+    assert!(e.contains("No space left on device"), "{e}");
+    let left: Vec<_> = std::fs::read_dir(&small).unwrap().map(|e| e.unwrap().path()).collect();
+    assert!(left.is_empty(), "{left:?}");
 }
 
 // ---------------------------------------------------------------------------------
