@@ -1,5 +1,10 @@
 //! The `gse` binary: parse arguments, call the library, map the outcome to an exit
 //! code (0 ok, 1 a check failed, 2 usage, I/O or internal error).
+//!
+//! Before anything else it installs the signal handlers of `gse::io::guard`: SIGINT,
+//! SIGTERM and SIGHUP remove this run's staging and lock and then end the process
+//! with the conventional status; a SIGBUS in a memory-mapped input names the file,
+//! removes staging and exits 2.
 
 use std::process::ExitCode;
 
@@ -20,6 +25,7 @@ fn reset_sigpipe() {}
 
 fn main() -> ExitCode {
     reset_sigpipe();
+    gse::io::guard::install();
     let matches = gse::cli::Cli::command().get_matches();
     let cli = gse::cli::Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     if let Some(verb) = matches.subcommand_name() {

@@ -21,12 +21,14 @@ use std::os::unix::io::AsRawFd;
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, IoContext, Result};
+use crate::io::guard;
 
 /// A held destination lock; dropping it unlinks the file and releases the lock.
 #[derive(Debug)]
 pub struct DestLock {
     path: PathBuf,
     _file: File,
+    _token: guard::CleanupToken,
 }
 
 /// `.NAME.gse-lock` beside `out`.
@@ -96,6 +98,7 @@ impl DestLock {
                 Ok(now) if now.dev() == md.dev() && now.ino() == md.ino() => {}
                 _ => continue,
             }
+            let token = guard::register_file(lock);
             file.set_len(0).at("write", lock)?;
             file.rewind().at("write", lock)?;
             let text = format!("pid {} on host {}\n", std::process::id(), host_name());
@@ -103,6 +106,7 @@ impl DestLock {
             return Ok(DestLock {
                 path: lock.to_path_buf(),
                 _file: file,
+                _token: token,
             });
         }
     }

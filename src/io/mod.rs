@@ -1,9 +1,11 @@
 //! Bytes on disk: float dtypes and their exact conversions, reading checkpoints
 //! (memory-mapped safetensors, shards, the Hugging Face cache) and writing them
-//! (streaming safetensors writers, staged output directories and their locks). Every input file is opened through [`file::open_regular`].
+//! (streaming safetensors writers, staged output directories, their locks and the
+//! signal-time cleanup). Every input file is opened through [`file::open_regular`].
 pub mod checkpoint;
 pub mod dtype;
 pub mod file;
+pub mod guard;
 pub mod hub;
 pub mod lock;
 pub mod writer;

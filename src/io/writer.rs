@@ -12,7 +12,8 @@
 //! directory that holds one; a symlink, file, FIFO, device node or socket at the
 //! output path is never replaced, moved or deleted. One run at a time builds an
 //! output: [`Staging::new`] takes the destination's lock (`crate::io::lock`), and
-//! staging is `.<name>.gse-partial.<pid>`.
+//! staging is `.<name>.gse-partial.<pid>`, registered with `crate::io::guard` so a
+//! SIGINT/SIGTERM/SIGBUS removes it.
 //!
 //! Streaming: a [`SafetensorsWriter`] writes the header first (it is computed from
 //! names, dtypes and shapes alone, by the safetensors crate's own `Metadata`
@@ -31,6 +32,7 @@ use safetensors::Dtype;
 
 use crate::error::{Error, IoContext, Result};
 use crate::io::checkpoint::{Checkpoint, INDEX_FILE};
+use crate::io::guard;
 use crate::io::lock::DestLock;
 use crate::io::TensorMeta;
 
@@ -45,6 +47,7 @@ pub struct Staging {
     tmp_dir: PathBuf,
     force: bool,
     committed: bool,
+    _cleanup: guard::CleanupToken,
     _lock: DestLock,
 }
 
@@ -314,6 +317,7 @@ pub fn write_safetensors_atomically(
         refuse(&md)?;
     }
     let tmp = out.with_file_name(format!(".{name}.gse-partial.{}", std::process::id()));
+    let _cleanup = guard::register_file(&tmp);
     let result = write_safetensors(&tmp, metadata, tensors)
         .and_then(|_| std::fs::rename(&tmp, out).at("rename into place", out));
     if result.is_err() {
@@ -346,11 +350,13 @@ impl Staging {
         reclaim_stale(&parent, &name)?;
         let tmp_dir = parent.join(format!(".{name}.gse-partial.{}", std::process::id()));
         std::fs::create_dir(&tmp_dir).at("create directory", &tmp_dir)?;
+        let cleanup = guard::register_tree(&tmp_dir);
         let staging = Staging {
             final_dir: out_abs,
             tmp_dir,
             force,
             committed: false,
+            _cleanup: cleanup,
             _lock: lock,
         };
         write_json(&staging.tmp_dir.join(MARKER_FILE), &marker_json())?;
@@ -392,6 +398,7 @@ impl Staging {
                     old.file_name().unwrap_or_default().to_string_lossy(),
                     std::process::id()
                 ));
+                let _old_cleanup = guard::register_tree(&old);
                 std::fs::rename(&self.final_dir, &old).at("move aside", &self.final_dir)?;
                 std::fs::rename(&self.tmp_dir, &self.final_dir)
                     .at("rename into place", &self.final_dir)?;
@@ -413,7 +420,7 @@ impl Drop for Staging {
         if !self.committed {
             let _ = std::fs::remove_dir_all(&self.tmp_dir);
         }
-        // Then the lock, released when its field drops.
+        // Then the fields: the cleanup registration, and last the lock.
     }
 }
 

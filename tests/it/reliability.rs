@@ -401,7 +401,7 @@ fn special_files_are_refused_without_hanging() {
 }
 
 // ---------------------------------------------------------------------------------
-// kill -9.
+// 9. SIGINT, SIGTERM and kill -9.
 
 /// Starts a full `init` and waits until its staging directory exists.
 fn start_init_and_wait_for_staging(t: &Path, model: &Path, out: &Path) -> Child {
@@ -415,6 +415,24 @@ fn start_init_and_wait_for_staging(t: &Path, model: &Path, out: &Path) -> Child 
         std::thread::sleep(Duration::from_millis(1));
     }
     child
+}
+
+#[test]
+fn sigint_and_sigterm_leave_nothing_behind() {
+    let d = tmp();
+    let t = d.path();
+    let model = tiny_model(t, "m", 1);
+    let out = t.join("out");
+    for sig in [libc::SIGINT, libc::SIGTERM] {
+        let child = start_init_and_wait_for_staging(t, &model, &out);
+        std::thread::sleep(Duration::from_millis(100));
+        // SAFETY: signalling our own child.
+        unsafe { libc::kill(child.id() as i32, sig) };
+        let (st, _, e) = finish(child, "init (signalled)");
+        assert_eq!(st.signal(), Some(sig), "status {st:?}:\n{e}");
+        assert!(leftovers(t).is_empty(), "signal {sig}: {:?}", leftovers(t));
+        assert!(!out.exists());
+    }
 }
 
 #[test]
