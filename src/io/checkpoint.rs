@@ -53,6 +53,7 @@ pub struct Shard {
     /// Bytes before the data section (8 + header length).
     pub data_start: usize,
     mmap: Mmap,
+    _map_token: crate::io::guard::MapToken,
 }
 
 impl Shard {
@@ -261,8 +262,10 @@ impl Checkpoint {
         let file: File = crate::io::file::open_regular(&path)?;
         // SAFETY: the map is read-only and private; gse never writes to its inputs, and
         // writers refuse output paths inside the input directory. A concurrent external
-        // truncation of the file is outside what any mmap-based reader can defend against.
+        // truncation makes a later access fault with SIGBUS: the map is registered with
+        // `guard`, whose handler names this file, removes staging and exits 2.
         let mmap = unsafe { Mmap::map(&file) }.at("memory-map", &path)?;
+        let map_token = crate::io::guard::register_map(mmap.as_ptr(), mmap.len(), &path);
         // Tensors are read front to back: let the kernel read ahead.
         #[cfg(unix)]
         let _ = mmap.advise(memmap2::Advice::Sequential);
@@ -327,6 +330,7 @@ impl Checkpoint {
             tensors: ids,
             data_start,
             mmap,
+            _map_token: map_token,
         });
         Ok(())
     }

@@ -401,6 +401,59 @@ fn special_files_are_refused_without_hanging() {
 }
 
 // ---------------------------------------------------------------------------------
+// 8. A shard truncated under the map: SIGBUS becomes a message and exit 2.
+
+/// Waits until `pid` has `path` mapped (so the run is past opening it).
+fn wait_mapped(pid: u32, path: &Path) -> bool {
+    let maps = format!("/proc/{pid}/maps");
+    let start = Instant::now();
+    while start.elapsed() < HANG {
+        match std::fs::read_to_string(&maps) {
+            Ok(m) if m.contains(s(path)) => return true,
+            Ok(_) => {}
+            Err(_) => return false,
+        }
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    false
+}
+
+#[test]
+fn a_shard_truncated_during_a_run_is_reported_not_a_crash() {
+    let d = tmp();
+    let t = d.path();
+    let model = tiny_model(t, "m", 2);
+    let shard = model.join("model-00002-of-00002.safetensors");
+    let good = std::fs::read(&shard).unwrap();
+    let out = t.join("out");
+    let mut faulted = false;
+    for _attempt in 0..5 {
+        std::fs::write(&shard, &good).unwrap();
+        let child = spawn(t, &init_args(&model, &out, &["--threads", "1"]));
+        let pid = child.id();
+        if wait_mapped(pid, &shard) {
+            let f = std::fs::OpenOptions::new().write(true).open(&shard).unwrap();
+            f.set_len(4096).unwrap();
+        }
+        let (st, _, e) = finish(child, "init (truncated shard)");
+        assert_ne!(st.signal(), Some(libc::SIGBUS), "killed by SIGBUS:\n{e}");
+        assert!(!e.contains("panicked"), "{e}");
+        assert!(leftovers(t).is_empty(), "{:?}", leftovers(t));
+        if st.code() == Some(0) {
+            // The run read everything before the cut: try again.
+            std::fs::remove_dir_all(&out).unwrap();
+            continue;
+        }
+        assert_eq!(st.code(), Some(2), "{e}");
+        assert!(e.contains(s(&shard)) && e.contains("memory map faulted"), "{e}");
+        assert!(!out.exists());
+        faulted = true;
+        break;
+    }
+    assert!(faulted, "no run was caught reading the truncated shard");
+}
+
+// ---------------------------------------------------------------------------------
 // 9. SIGINT, SIGTERM and kill -9.
 
 /// Starts a full `init` and waits until its staging directory exists.
