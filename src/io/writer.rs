@@ -31,7 +31,7 @@ use safetensors::tensor::{Metadata, TensorInfo as StInfo};
 use safetensors::Dtype;
 
 use crate::error::{Error, IoContext, Result};
-use crate::io::checkpoint::{Checkpoint, INDEX_FILE};
+use crate::io::checkpoint::{file_name_of, Checkpoint, INDEX_FILE};
 use crate::io::guard;
 use crate::io::lock::DestLock;
 use crate::io::TensorMeta;
@@ -392,16 +392,17 @@ impl Staging {
                     std::fs::remove_dir_all(&self.tmp_dir).at("remove", &self.tmp_dir)?;
                     return Ok(self.final_dir.clone());
                 }
-                let old = self.tmp_dir.with_extension("gse-old");
-                let old = old.with_file_name(format!(
-                    "{}.{}",
-                    old.file_name().unwrap_or_default().to_string_lossy(),
-                    std::process::id()
-                ));
+                let name = file_name_of(&self.final_dir);
+                let old = self
+                    .final_dir
+                    .with_file_name(format!(".{name}.gse-old.{}", std::process::id()));
                 let _old_cleanup = guard::register_tree(&old);
                 std::fs::rename(&self.final_dir, &old).at("move aside", &self.final_dir)?;
-                std::fs::rename(&self.tmp_dir, &self.final_dir)
-                    .at("rename into place", &self.final_dir)?;
+                if let Err(e) = std::fs::rename(&self.tmp_dir, &self.final_dir) {
+                    // Put the old output back rather than leave OUT absent.
+                    let _ = std::fs::rename(&old, &self.final_dir);
+                    return Err(Error::io("rename into place", &self.final_dir, e));
+                }
                 self.committed = true;
                 sync_dir(self.final_dir.parent().unwrap_or(Path::new("/")));
                 std::fs::remove_dir_all(&old).at("remove", &old)?;
@@ -795,6 +796,16 @@ impl DeferredSafetensorsWriter {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn staging_names_are_recognised_exactly() {
+        for n in [".out.gse-partial", ".out.gse-partial.12", ".out.gse-old.7", ".out.gse-old"] {
+            assert!(is_staging_name(n, "out"), "{n}");
+        }
+        for n in [".out.gse-partial.x", ".out.gse-partial.", ".outx.gse-partial", "out", ".out.gse-lock"] {
+            assert!(!is_staging_name(n, "out"), "{n}");
+        }
+    }
 
     #[test]
     fn header_is_padded_and_parses() {
