@@ -528,7 +528,9 @@ pub fn read_index(path: &Path) -> Result<Index> {
         weight_map.insert(k.clone(), f.to_string());
     }
     if wm.is_empty() {
-        return Err(bad("`weight_map` is empty: it names no tensor and no shard".into()));
+        return Err(bad(
+            "`weight_map` is empty: it names no tensor and no shard".into(),
+        ));
     }
     if let Some(dup) = duplicate_key_in(&text, wm.len()) {
         return Err(bad(format!("tensor `{dup}` appears twice in `weight_map`")));

@@ -179,8 +179,8 @@ unsafe fn remove_children(dirfd: libc::c_int, depth: usize) {
         return;
     }
     let mut buf = [0u64; 256]; // 2 KiB, 8-byte aligned for linux_dirent64
-    // Unlinking while reading may skip entries: read again from the start until a
-    // pass finds nothing, or removes nothing (bounded, in case of a racing writer).
+                               // Unlinking while reading may skip entries: read again from the start until a
+                               // pass finds nothing, or removes nothing (bounded, in case of a racing writer).
     for _pass in 0..64 {
         libc::lseek(dirfd, 0, libc::SEEK_SET);
         let (mut seen, mut removed) = (false, false);
@@ -204,7 +204,11 @@ unsafe fn remove_children(dirfd: libc::c_int, depth: usize) {
                 off += reclen.max(1);
                 let n0 = *name.cast::<u8>();
                 let n1 = *name.add(1).cast::<u8>();
-                let n2 = if n1 == 0 { 0 } else { *name.add(2).cast::<u8>() };
+                let n2 = if n1 == 0 {
+                    0
+                } else {
+                    *name.add(2).cast::<u8>()
+                };
                 if n0 == b'.' && (n1 == 0 || (n1 == b'.' && n2 == 0)) {
                     continue;
                 }
@@ -330,9 +334,8 @@ pub fn install() {
         }
         let mut bus: libc::sigaction = std::mem::zeroed();
         libc::sigemptyset(&mut bus.sa_mask);
-        bus.sa_sigaction = on_bus
-            as extern "C" fn(libc::c_int, *mut libc::siginfo_t, *mut libc::c_void)
-            as usize;
+        bus.sa_sigaction =
+            on_bus as extern "C" fn(libc::c_int, *mut libc::siginfo_t, *mut libc::c_void) as usize;
         bus.sa_flags = libc::SA_SIGINFO;
         let mut old: libc::sigaction = std::mem::zeroed();
         if libc::sigaction(libc::SIGBUS, &bus, &mut old) == 0 {

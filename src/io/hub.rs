@@ -57,7 +57,9 @@ fn valid_revision(rev: &str) -> bool {
         && !rev.starts_with('/')
         && !rev.contains('\\')
         && !rev.contains('\0')
-        && rev.split('/').all(|c| !c.is_empty() && c != "." && c != "..")
+        && rev
+            .split('/')
+            .all(|c| !c.is_empty() && c != "." && c != "..")
 }
 
 /// The snapshot directory of `id` at `revision`.

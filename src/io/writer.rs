@@ -80,11 +80,9 @@ fn marker_problem(dir: &Path) -> Option<String> {
     let p = dir.join(MARKER_FILE);
     let text = match crate::io::file::read(&p) {
         Ok(t) => t,
-        Err(Error::NotFound { .. }) => {
-            return Some(format!(
-                "it is a non-empty directory without a `{MARKER_FILE}` marker, so gse did not write it"
-            ))
-        }
+        Err(Error::NotFound { .. }) => return Some(format!(
+            "it is a non-empty directory without a `{MARKER_FILE}` marker, so gse did not write it"
+        )),
         Err(e) => return Some(format!("its marker is unreadable: {e}")),
     };
     let v: serde_json::Value = serde_json::from_slice(&text).unwrap_or_default();
@@ -799,10 +797,21 @@ mod tests {
 
     #[test]
     fn staging_names_are_recognised_exactly() {
-        for n in [".out.gse-partial", ".out.gse-partial.12", ".out.gse-old.7", ".out.gse-old"] {
+        for n in [
+            ".out.gse-partial",
+            ".out.gse-partial.12",
+            ".out.gse-old.7",
+            ".out.gse-old",
+        ] {
             assert!(is_staging_name(n, "out"), "{n}");
         }
-        for n in [".out.gse-partial.x", ".out.gse-partial.", ".outx.gse-partial", "out", ".out.gse-lock"] {
+        for n in [
+            ".out.gse-partial.x",
+            ".out.gse-partial.",
+            ".outx.gse-partial",
+            "out",
+            ".out.gse-lock",
+        ] {
             assert!(!is_staging_name(n, "out"), "{n}");
         }
     }

@@ -470,7 +470,10 @@ fn never_overwrites_inputs_and_writes_atomically() {
     assert!(e.contains("--force"), "{e}");
     // --force replaces only what gse wrote: not this directory, but a gse output.
     let e = merge(adapter, &out, &["--force"]).fails();
-    assert!(e.contains("refusing to replace") && out.join("old.txt").exists(), "{e}");
+    assert!(
+        e.contains("refusing to replace") && out.join("old.txt").exists(),
+        "{e}"
+    );
     std::fs::remove_dir_all(&out).unwrap();
     merge(adapter, &out, &[]).ok();
     write(&out.join("old.txt"), "old");

@@ -41,7 +41,9 @@ fn capped(mut c: Command) -> Command {
             Ok(())
         });
     }
-    c.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
+    c.stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
     c
 }
 
@@ -112,7 +114,12 @@ fn leftovers(dir: &Path) -> Vec<String> {
 fn mkfifo(p: &Path) {
     let c = CString::new(p.as_os_str().as_bytes()).unwrap();
     // SAFETY: valid path.
-    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0, "mkfifo {}", p.display());
+    assert_eq!(
+        unsafe { libc::mkfifo(c.as_ptr(), 0o644) },
+        0,
+        "mkfifo {}",
+        p.display()
+    );
 }
 
 /// A character device with the numbers of /dev/null (1, 3), made in a test directory.
@@ -120,7 +127,13 @@ fn mknod_null(p: &Path) {
     let c = CString::new(p.as_os_str().as_bytes()).unwrap();
     // SAFETY: valid path; the tests run as root.
     let rc = unsafe { libc::mknod(c.as_ptr(), libc::S_IFCHR | 0o666, libc::makedev(1, 3)) };
-    assert_eq!(rc, 0, "mknod {}: {}", p.display(), std::io::Error::last_os_error());
+    assert_eq!(
+        rc,
+        0,
+        "mknod {}: {}",
+        p.display(),
+        std::io::Error::last_os_error()
+    );
 }
 
 fn file_type(p: &Path) -> std::fs::FileType {
@@ -132,7 +145,16 @@ fn tiny_model(dir: &Path, name: &str, shards: usize) -> PathBuf {
     let n = shards.to_string();
     guarded(
         dir,
-        &["-q", "synth", "--model", "qwen3-vl-4b", "--shards", &n, "--out", name],
+        &[
+            "-q",
+            "synth",
+            "--model",
+            "qwen3-vl-4b",
+            "--shards",
+            &n,
+            "--out",
+            name,
+        ],
     )
     .ok();
     dir.join(name)
@@ -146,7 +168,11 @@ fn init_args<'a>(model: &'a Path, out: &'a Path, extra: &[&'a str]) -> Vec<&'a s
 
 /// A complete adapter: its marker, config and tensors are there and read back.
 fn assert_complete_adapter(cwd: &Path, out: &Path) {
-    assert!(out.join(".gse-output").is_file(), "no marker in {}", out.display());
+    assert!(
+        out.join(".gse-output").is_file(),
+        "no marker in {}",
+        out.display()
+    );
     assert!(out.join("adapter_config.json").is_file());
     let st = out.join("adapter_model.safetensors");
     guarded(cwd, &["inspect", s(&st)]).ok();
@@ -198,14 +224,24 @@ fn force_refuses_anything_gse_did_not_write() {
         }
         assert!(leftovers(t).is_empty(), "{:?}", leftovers(t));
     }
-    assert_eq!(std::fs::read_to_string(target_dir.join("keep.txt")).unwrap(), "precious");
-    assert_eq!(std::fs::read_to_string(foreign.join("notes.txt")).unwrap(), "not a gse output");
+    assert_eq!(
+        std::fs::read_to_string(target_dir.join("keep.txt")).unwrap(),
+        "precious"
+    );
+    assert_eq!(
+        std::fs::read_to_string(foreign.join("notes.txt")).unwrap(),
+        "not a gse output"
+    );
     assert_eq!(std::fs::read_dir(&target_dir).unwrap().count(), 1);
 
     // What gse wrote, it may replace.
     let out = t.join("out");
     guarded(t, &init_args(&model, &out, &["--target", ONE_TARGET])).ok();
-    guarded(t, &init_args(&model, &out, &["--target", ONE_TARGET, "--force"])).ok();
+    guarded(
+        t,
+        &init_args(&model, &out, &["--target", ONE_TARGET, "--force"]),
+    )
+    .ok();
     assert_complete_adapter(t, &out);
     assert!(leftovers(t).is_empty(), "{:?}", leftovers(t));
 }
@@ -218,14 +254,26 @@ fn output_markers_are_written_and_never_mirrored() {
     let marker = |verb: &str| {
         format!("{{\n  \"format\": \"gse-output\",\n  \"format_version\": 1,\n  \"verb\": \"{verb}\"\n}}\n")
     };
-    assert_eq!(std::fs::read_to_string(model.join(".gse-output")).unwrap(), marker("synth"));
+    assert_eq!(
+        std::fs::read_to_string(model.join(".gse-output")).unwrap(),
+        marker("synth")
+    );
     let a = t.join("a");
     guarded(t, &init_args(&model, &a, &["--target", ONE_TARGET])).ok();
-    assert_eq!(std::fs::read_to_string(a.join(".gse-output")).unwrap(), marker("init"));
-    assert!(!a.join("base/.gse-output").exists(), "the input's marker was copied into base/");
+    assert_eq!(
+        std::fs::read_to_string(a.join(".gse-output")).unwrap(),
+        marker("init")
+    );
+    assert!(
+        !a.join("base/.gse-output").exists(),
+        "the input's marker was copied into base/"
+    );
     let merged = t.join("merged");
     guarded(t, &["-q", "merge", s(&a), "--out", s(&merged)]).ok();
-    assert_eq!(std::fs::read_to_string(merged.join(".gse-output")).unwrap(), marker("merge"));
+    assert_eq!(
+        std::fs::read_to_string(merged.join(".gse-output")).unwrap(),
+        marker("merge")
+    );
     // A merged model used as an input: its marker is not a non-weight file either.
     let b = t.join("b");
     guarded(t, &init_args(&merged, &b, &["--target", ONE_TARGET])).ok();
@@ -249,9 +297,16 @@ fn a_held_lock_fails_the_second_run_at_once_naming_the_holder() {
     let out = t.join("out");
     let lock = t.join(".out.gse-lock");
     write(&lock, "pid 4242 on host elsewhere\n");
-    let held = std::fs::OpenOptions::new().read(true).write(true).open(&lock).unwrap();
+    let held = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(&lock)
+        .unwrap();
     // SAFETY: flock on an open descriptor.
-    assert_eq!(unsafe { libc::flock(held.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) }, 0);
+    assert_eq!(
+        unsafe { libc::flock(held.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) },
+        0
+    );
     // A stale staging directory: only the lock holder may reclaim it.
     write(&t.join(".out.gse-partial.1").join("junk"), "x");
     let e = fails_naming(
@@ -259,7 +314,10 @@ fn a_held_lock_fails_the_second_run_at_once_naming_the_holder() {
         &["pid 4242 on host elsewhere", s(&out), ".out.gse-lock"],
     );
     assert!(!e.contains(s(&model)), "the input is blamed:\n{e}");
-    assert!(t.join(".out.gse-partial.1/junk").exists(), "staging reclaimed without the lock");
+    assert!(
+        t.join(".out.gse-partial.1/junk").exists(),
+        "staging reclaimed without the lock"
+    );
     assert!(!out.exists());
     drop(held);
     // Released: the next run takes it, reclaims the stale staging, and cleans up.
@@ -312,7 +370,10 @@ fn hub_refs_cannot_escape_the_cache() {
     let cache = t.join("cache");
     let repo = cache.join("models--Org--M");
     let sha = "3".repeat(40);
-    write(&repo.join("snapshots").join(&sha).join("model.safetensors"), one_tensor_model());
+    write(
+        &repo.join("snapshots").join(&sha).join("model.safetensors"),
+        one_tensor_model(),
+    );
     let inspect = |rev: Option<&str>| {
         let mut c = gse_cmd(t);
         c.env("HF_HUB_CACHE", &cache).args(["inspect", "Org/M"]);
@@ -356,15 +417,24 @@ fn special_files_are_refused_without_hanging() {
     let m = t.join("fifo-model");
     std::fs::create_dir(&m).unwrap();
     mkfifo(&m.join("model.safetensors"));
-    fails_naming(guarded(t, &["inspect", s(&m)]), &["model.safetensors", "FIFO"]);
+    fails_naming(
+        guarded(t, &["inspect", s(&m)]),
+        &["model.safetensors", "FIFO"],
+    );
     // As the model itself.
     let f = t.join("bare.safetensors");
     mkfifo(&f);
     fails_naming(guarded(t, &["inspect", s(&f)]), &[s(&f), "FIFO"]);
-    fails_naming(guarded(t, &["inspect", "/dev/zero"]), &["/dev/zero", "character device"]);
+    fails_naming(
+        guarded(t, &["inspect", "/dev/zero"]),
+        &["/dev/zero", "character device"],
+    );
     let dev = t.join("dev.safetensors");
     mknod_null(&dev);
-    fails_naming(guarded(t, &["inspect", s(&dev)]), &[s(&dev), "character device"]);
+    fails_naming(
+        guarded(t, &["inspect", s(&dev)]),
+        &[s(&dev), "character device"],
+    );
     // As an adapter's config, and as `--stats FILE`.
     let model = tiny_model(t, "m", 1);
     let a = t.join("a");
@@ -372,7 +442,10 @@ fn special_files_are_refused_without_hanging() {
     // As `forward --out FILE`: a FIFO or a symlink there is never replaced.
     let q = "model.language_model.layers.0.self_attn.q_proj";
     let x: Vec<f32> = (0..2 * 64).map(|i| i as f32 / 64.0).collect();
-    write(&t.join("x.safetensors"), st_file(&[raw("x", "F32", &[2, 64], f32_bytes(&x))], None));
+    write(
+        &t.join("x.safetensors"),
+        st_file(&[raw("x", "F32", &[2, 64], f32_bytes(&x))], None),
+    );
     let fifo_out = t.join("y-fifo.safetensors");
     mkfifo(&fifo_out);
     let link_out = t.join("y-link.safetensors");
@@ -380,22 +453,62 @@ fn special_files_are_refused_without_hanging() {
     std::os::unix::fs::symlink(t.join("elsewhere"), &link_out).unwrap();
     for (p, what) in [(&fifo_out, "FIFO"), (&link_out, "symbolic link")] {
         let before = file_type(p);
-        let args = ["forward", s(&a), "--module", q, "--input", "x.safetensors", "--out", s(p)];
+        let args = [
+            "forward",
+            s(&a),
+            "--module",
+            q,
+            "--input",
+            "x.safetensors",
+            "--out",
+            s(p),
+        ];
         fails_naming(guarded(t, &args), &[s(p), what]);
         assert_eq!(file_type(p), before);
     }
-    assert_eq!(std::fs::read_to_string(t.join("elsewhere")).unwrap(), "not gse's");
-    guarded(t, &["forward", s(&a), "--module", q, "--input", "x.safetensors", "--out", "y.safetensors"]).ok();
+    assert_eq!(
+        std::fs::read_to_string(t.join("elsewhere")).unwrap(),
+        "not gse's"
+    );
+    guarded(
+        t,
+        &[
+            "forward",
+            s(&a),
+            "--module",
+            q,
+            "--input",
+            "x.safetensors",
+            "--out",
+            "y.safetensors",
+        ],
+    )
+    .ok();
     let stats = t.join("stats.json");
     mkfifo(&stats);
     fails_naming(
-        guarded(t, &["merge", s(&a), "--out", s(&t.join("o1")), "--routing", "stats", "--stats", s(&stats)]),
+        guarded(
+            t,
+            &[
+                "merge",
+                s(&a),
+                "--out",
+                s(&t.join("o1")),
+                "--routing",
+                "stats",
+                "--stats",
+                s(&stats),
+            ],
+        ),
         &[s(&stats), "FIFO"],
     );
     let cfg = a.join("adapter_config.json");
     std::fs::remove_file(&cfg).unwrap();
     mkfifo(&cfg);
-    fails_naming(guarded(t, &["merge", s(&a), "--out", s(&t.join("o2"))]), &[s(&cfg), "FIFO"]);
+    fails_naming(
+        guarded(t, &["merge", s(&a), "--out", s(&t.join("o2"))]),
+        &[s(&cfg), "FIFO"],
+    );
     assert!(!t.join("o1").exists() && !t.join("o2").exists());
     assert!(leftovers(t).is_empty(), "{:?}", leftovers(t));
 }
@@ -432,7 +545,10 @@ fn a_shard_truncated_during_a_run_is_reported_not_a_crash() {
         let child = spawn(t, &init_args(&model, &out, &["--threads", "1"]));
         let pid = child.id();
         if wait_mapped(pid, &shard) {
-            let f = std::fs::OpenOptions::new().write(true).open(&shard).unwrap();
+            let f = std::fs::OpenOptions::new()
+                .write(true)
+                .open(&shard)
+                .unwrap();
             f.set_len(4096).unwrap();
         }
         let (st, _, e) = finish(child, "init (truncated shard)");
@@ -445,7 +561,10 @@ fn a_shard_truncated_during_a_run_is_reported_not_a_crash() {
             continue;
         }
         assert_eq!(st.code(), Some(2), "{e}");
-        assert!(e.contains(s(&shard)) && e.contains("memory map faulted"), "{e}");
+        assert!(
+            e.contains(s(&shard)) && e.contains("memory map faulted"),
+            "{e}"
+        );
         assert!(!out.exists());
         faulted = true;
         break;
@@ -460,10 +579,12 @@ fn a_shard_truncated_during_a_run_is_reported_not_a_crash() {
 fn start_init_and_wait_for_staging(t: &Path, model: &Path, out: &Path) -> Child {
     let child = spawn(t, &init_args(model, out, &["--threads", "1"]));
     let start = Instant::now();
-    while !std::fs::read_dir(t)
-        .unwrap()
-        .any(|e| e.unwrap().file_name().to_string_lossy().contains(".out.gse-partial"))
-    {
+    while !std::fs::read_dir(t).unwrap().any(|e| {
+        e.unwrap()
+            .file_name()
+            .to_string_lossy()
+            .contains(".out.gse-partial")
+    }) {
         assert!(start.elapsed() < HANG, "no staging directory appeared");
         std::thread::sleep(Duration::from_millis(1));
     }
@@ -507,7 +628,11 @@ fn kill_9_leaves_the_output_absent_or_complete_and_the_next_run_reclaims() {
         // The next run takes the (unheld) lock, clears the dead run's staging, succeeds.
         guarded(t, &init_args(&model, &out, &["--target", ONE_TARGET])).ok();
         assert_complete_adapter(t, &out);
-        assert!(leftovers(t).is_empty(), "after {delay_ms} ms: {:?}", leftovers(t));
+        assert!(
+            leftovers(t).is_empty(),
+            "after {delay_ms} ms: {:?}",
+            leftovers(t)
+        );
         std::fs::remove_dir_all(&out).unwrap();
     }
 }
@@ -545,7 +670,10 @@ fn a_full_disk_leaves_no_partial_output() {
         &["small/.out.gse-partial"],
     );
     assert!(e.contains("No space left on device"), "{e}");
-    let left: Vec<_> = std::fs::read_dir(&small).unwrap().map(|e| e.unwrap().path()).collect();
+    let left: Vec<_> = std::fs::read_dir(&small)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
     assert!(left.is_empty(), "{left:?}");
 }
 
@@ -575,7 +703,12 @@ fn tiny_file() -> Vec<u8> {
     st_file(
         &[
             raw("a", "F32", &[2, 2], f32_bytes(&[1.0, 2.0, 3.0, 4.0])),
-            raw("b", "BF16", &[4], vec![0x80, 0x3f, 0, 0x40, 0x40, 0x40, 0x80, 0x40]),
+            raw(
+                "b",
+                "BF16",
+                &[4],
+                vec![0x80, 0x3f, 0, 0x40, 0x40, 0x40, 0x80, 0x40],
+            ),
         ],
         Some(&[("format", "pt")]),
     )
@@ -597,7 +730,12 @@ fn malformed_cases() -> Vec<Case> {
     let mut cases = Vec::new();
     let good = tiny_file();
     for cut in (0..good.len()).step_by(8) {
-        cases.push(case(&format!("truncated at byte {cut}"), vec![(M, good[..cut].to_vec())], M, None));
+        cases.push(case(
+            &format!("truncated at byte {cut}"),
+            vec![(M, good[..cut].to_vec())],
+            M,
+            None,
+        ));
     }
     let mut trailing = good.clone();
     trailing.extend_from_slice(b"junk");
@@ -643,13 +781,48 @@ fn malformed_cases() -> Vec<Case> {
     let shard = st_file(&[raw("a", "F32", &[2], f32_bytes(&[1.0, 2.0]))], None);
     let with_index = |idx: Vec<u8>| vec![(I, idx), (S1, shard.clone())];
     cases.push(case("index not JSON", with_index(b"{".to_vec()), I, None));
-    cases.push(case("index without weight_map", with_index(b"{}".to_vec()), I, None));
-    cases.push(case("index names a path", with_index(index(&format!("{{\"a\":\"../{S1}\"}}"))), I, Some("a")));
-    cases.push(case("index duplicate key", with_index(index(&format!("{{\"a\":\"{S1}\",\"a\":\"{S1}\"}}"))), I, Some("a")));
-    cases.push(case("index entry not a string", with_index(index("{\"a\":1}")), I, Some("a")));
-    cases.push(case("index names a missing shard", vec![(I, index("{\"a\":\"gone.safetensors\"}"))], "gone.safetensors", None));
-    cases.push(case("index names a tensor the shard lacks", with_index(index(&format!("{{\"a\":\"{S1}\",\"z\":\"{S1}\"}}"))), I, Some("z")));
-    cases.push(case("index misses a tensor", with_index(index("{}")), I, Some("a")));
+    cases.push(case(
+        "index without weight_map",
+        with_index(b"{}".to_vec()),
+        I,
+        None,
+    ));
+    cases.push(case(
+        "index names a path",
+        with_index(index(&format!("{{\"a\":\"../{S1}\"}}"))),
+        I,
+        Some("a"),
+    ));
+    cases.push(case(
+        "index duplicate key",
+        with_index(index(&format!("{{\"a\":\"{S1}\",\"a\":\"{S1}\"}}"))),
+        I,
+        Some("a"),
+    ));
+    cases.push(case(
+        "index entry not a string",
+        with_index(index("{\"a\":1}")),
+        I,
+        Some("a"),
+    ));
+    cases.push(case(
+        "index names a missing shard",
+        vec![(I, index("{\"a\":\"gone.safetensors\"}"))],
+        "gone.safetensors",
+        None,
+    ));
+    cases.push(case(
+        "index names a tensor the shard lacks",
+        with_index(index(&format!("{{\"a\":\"{S1}\",\"z\":\"{S1}\"}}"))),
+        I,
+        Some("z"),
+    ));
+    cases.push(case(
+        "index misses a tensor",
+        with_index(index("{}")),
+        I,
+        Some("a"),
+    ));
     cases
 }
 
@@ -670,11 +843,18 @@ fn malformed_checkpoints_fail_cleanly_naming_the_culprit() {
         }
         let run = guarded(t, &["inspect", s(&dir)]);
         if run.code != 2 {
-            panic!("case `{}`: exit {}\n{}{}", c.what, run.code, run.stdout, run.stderr);
+            panic!(
+                "case `{}`: exit {}\n{}{}",
+                c.what, run.code, run.stdout, run.stderr
+            );
         }
         let e = run.stderr.clone();
         for n in &names {
-            assert!(e.contains(n), "case `{}`: stderr does not name `{n}`:\n{e}", c.what);
+            assert!(
+                e.contains(n),
+                "case `{}`: stderr does not name `{n}`:\n{e}",
+                c.what
+            );
         }
         assert!(!e.contains("panicked"), "case `{}`:\n{e}", c.what);
     }
@@ -682,7 +862,10 @@ fn malformed_checkpoints_fail_cleanly_naming_the_culprit() {
     for i in [0, cases.len() / 2, cases.len() - 1] {
         let dir = t.join(format!("case{i}"));
         let out = t.join(format!("out{i}"));
-        fails_naming(guarded(t, &init_args(&dir, &out, &[])), &[&cases[i].culprit]);
+        fails_naming(
+            guarded(t, &init_args(&dir, &out, &[])),
+            &[&cases[i].culprit],
+        );
         assert!(!out.exists());
     }
     // Special files where weights are expected.
