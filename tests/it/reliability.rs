@@ -598,14 +598,29 @@ fn sigint_and_sigterm_leave_nothing_behind() {
     let model = tiny_model(t, "m", 1);
     let out = t.join("out");
     for sig in [libc::SIGINT, libc::SIGTERM] {
-        let child = start_init_and_wait_for_staging(t, &model, &out);
-        std::thread::sleep(Duration::from_millis(100));
-        // SAFETY: signalling our own child.
-        unsafe { libc::kill(child.id() as i32, sig) };
-        let (st, _, e) = finish(child, "init (signalled)");
-        assert_eq!(st.signal(), Some(sig), "status {st:?}:\n{e}");
-        assert!(leftovers(t).is_empty(), "signal {sig}: {:?}", leftovers(t));
-        assert!(!out.exists());
+        let mut signalled = false;
+        // A whole `init` of the tiny model takes well under a second: a run that
+        // finished before the signal arrived is retried with an earlier signal.
+        for delay_ms in [50u64, 10, 2, 0, 0] {
+            let child = start_init_and_wait_for_staging(t, &model, &out);
+            std::thread::sleep(Duration::from_millis(delay_ms));
+            // SAFETY: signalling our own child.
+            unsafe { libc::kill(child.id() as i32, sig) };
+            let (st, _, e) = finish(child, "init (signalled)");
+            assert!(leftovers(t).is_empty(), "signal {sig}: {:?}", leftovers(t));
+            if st.code() == Some(0) {
+                std::fs::remove_dir_all(&out).unwrap();
+                continue;
+            }
+            assert_eq!(st.signal(), Some(sig), "status {st:?}:\n{e}");
+            assert!(!out.exists());
+            signalled = true;
+            break;
+        }
+        assert!(
+            signalled,
+            "no run was still going when signal {sig} arrived"
+        );
     }
 }
 
