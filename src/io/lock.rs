@@ -52,21 +52,27 @@ impl DestLock {
     /// Takes the lock of `out` (named in messages) at `lock`, or fails at once.
     pub fn acquire(out: &Path, lock: &Path) -> Result<DestLock> {
         loop {
-            let mut file = std::fs::OpenOptions::new()
-                .read(true)
-                .write(true)
-                .create(true)
-                .truncate(false)
-                .mode(0o644)
-                .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_NOCTTY)
-                .open(lock)
-                .map_err(|e| match std::fs::symlink_metadata(lock) {
-                    Ok(md) if !md.is_file() => Error::NotRegular {
-                        path: lock.to_path_buf(),
-                        kind: crate::io::file::kind_of(&md),
-                    },
-                    _ => Error::io("create lock file", lock, e),
-                })?;
+            let open = |create_new: bool| {
+                std::fs::OpenOptions::new()
+                    .read(true)
+                    .write(true)
+                    .create_new(create_new)
+                    .mode(0o644)
+                    .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_NOCTTY)
+                    .open(lock)
+            };
+            // Knowing whether this run created the file lets a failure remove it again.
+            let (opened, created) = match open(true) {
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => (open(false), false),
+                other => (other, true),
+            };
+            let mut file = opened.map_err(|e| match std::fs::symlink_metadata(lock) {
+                Ok(md) if !md.is_file() => Error::NotRegular {
+                    path: lock.to_path_buf(),
+                    kind: crate::io::file::kind_of(&md),
+                },
+                _ => Error::io("create lock file", lock, e),
+            })?;
             let md = file.metadata().at("stat", lock)?;
             if !md.is_file() {
                 return Err(Error::NotRegular {
@@ -80,7 +86,13 @@ impl DestLock {
                 if e.raw_os_error() == Some(libc::EWOULDBLOCK) {
                     let mut text = String::new();
                     let _ = (&file).take(512).read_to_string(&mut text);
-                    let holder = match text.trim() {
+                    // The file is anyone's to write: show it without control characters.
+                    let text: String = text
+                        .trim()
+                        .chars()
+                        .map(|c| if c.is_control() { '?' } else { c })
+                        .collect();
+                    let holder = match text.as_str() {
                         "" => "a run that is just starting".to_string(),
                         t => t.to_string(),
                     };
@@ -89,6 +101,9 @@ impl DestLock {
                         lock: lock.to_path_buf(),
                         holder,
                     });
+                }
+                if created {
+                    let _ = std::fs::remove_file(lock);
                 }
                 return Err(Error::io("lock", lock, e));
             }
