@@ -1,22 +1,22 @@
 //! The `gse` binary: parse arguments, call the library, map the outcome to an exit
 //! code (0 ok, 1 a check failed, 2 usage, I/O or internal error).
+//!
+//! Before anything else it installs the signal handlers of `gse::io::guard`: SIGINT,
+//! SIGTERM and SIGHUP remove this run's staging and lock and then end the process
+//! with the conventional status; a SIGBUS in a memory-mapped input names the file,
+//! removes staging and exits 2.
 
 use std::process::ExitCode;
 
-use clap::Parser;
+use clap::{CommandFactory, FromArgMatches};
 
 /// Restores the default SIGPIPE action so `gse inspect … | head` ends quietly like
 /// other Unix tools instead of panicking in `println!` (Rust ignores SIGPIPE).
 #[cfg(unix)]
 fn reset_sigpipe() {
-    extern "C" {
-        fn signal(signum: i32, handler: usize) -> usize;
-    }
-    const SIGPIPE: i32 = 13; // the same on Linux and the BSDs/macOS
-    const SIG_DFL: usize = 0;
     // SAFETY: installing the default disposition for one signal, before any thread starts.
     unsafe {
-        signal(SIGPIPE, SIG_DFL);
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }
 
@@ -25,7 +25,12 @@ fn reset_sigpipe() {}
 
 fn main() -> ExitCode {
     reset_sigpipe();
-    let cli = gse::cli::Cli::parse();
+    gse::io::guard::install();
+    let matches = gse::cli::Cli::command().get_matches();
+    let cli = gse::cli::Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    if let Some(verb) = matches.subcommand_name() {
+        gse::io::writer::set_verb(verb);
+    }
     match gse::commands::run(cli) {
         Ok(gse::commands::Outcome::Ok) => ExitCode::SUCCESS,
         Ok(gse::commands::Outcome::CheckFailed) => ExitCode::from(1),

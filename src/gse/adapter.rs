@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, IoContext, Result};
+use crate::error::{Error, Result};
 use crate::gse::layout::ExpertLayout;
 use crate::io::checkpoint::Checkpoint;
 use crate::io::dtype::FloatDtype;
@@ -485,7 +485,7 @@ impl Adapter {
     /// naming the file and the tensor or field.
     pub fn open(dir: &Path) -> Result<Adapter> {
         let cfg_path = dir.join(CONFIG_FILE);
-        let text = std::fs::read_to_string(&cfg_path).at("open", &cfg_path)?;
+        let text = crate::io::file::read_to_string(&cfg_path)?;
         let bad_config = |reason: String| Error::BadConfig {
             path: cfg_path.clone(),
             reason,

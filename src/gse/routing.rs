@@ -10,7 +10,7 @@
 use std::collections::{HashMap, HashSet};
 use std::path::Path;
 
-use crate::error::{Error, IoContext, Result};
+use crate::error::{Error, Result};
 use crate::gse::adapter::AdapterConfig;
 use crate::gse::scales::expected_weight;
 
@@ -69,7 +69,7 @@ pub struct RoutingStats {
 impl RoutingStats {
     /// Reads and validates `path` against the adapter's targets and E.
     pub fn load(path: &Path, cfg: &AdapterConfig) -> Result<RoutingStats> {
-        let text = std::fs::read_to_string(path).at("read", path)?;
+        let text = crate::io::file::read_to_string(path)?;
         let bad = |reason: String| Error::BadConfig {
             path: path.to_path_buf(),
             reason,

@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, IoContext, Result};
+use crate::error::{Error, Result};
 use crate::gse::adapter::AdapterConfig;
 use crate::gse::init::{
     compute, warn_about, Assembler, InitSettings, RunSummary, TargetOutcome, TargetReport,
@@ -215,7 +215,7 @@ pub fn read_manifest(part: &Path) -> Result<Manifest> {
             part.display()
         )));
     }
-    let text = std::fs::read_to_string(&path).at("read", &path)?;
+    let text = crate::io::file::read_to_string(&path)?;
     let m: Manifest = serde_json::from_str(&text).map_err(|e| Error::BadConfig {
         path: path.clone(),
         reason: format!("not a gse shard manifest: {e}"),

@@ -12,6 +12,7 @@ mod hostile;
 mod init;
 mod layers;
 mod merge;
+mod reliability;
 mod shard;
 mod train;
 mod verify;

@@ -476,6 +476,15 @@ fn never_overwrites_inputs_and_writes_atomically() {
     write(&out.join("old.txt"), "old");
     let e = merge(adapter, &out, &[]).fails();
     assert!(e.contains("--force"), "{e}");
+    // --force replaces only what gse wrote: not this directory, but a gse output.
+    let e = merge(adapter, &out, &["--force"]).fails();
+    assert!(
+        e.contains("refusing to replace") && out.join("old.txt").exists(),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&out).unwrap();
+    merge(adapter, &out, &[]).ok();
+    write(&out.join("old.txt"), "old");
     merge(adapter, &out, &["--force"]).ok();
     assert!(!out.join("old.txt").exists() && out.join("config.json").exists());
     assert!(partial_leftovers(t.path()).is_empty());
@@ -562,6 +571,14 @@ fn ablations_verify_and_round_trip() {
     }
 }
 
+/// A tree's files but the `.gse-output` marker, which names the verb that wrote it.
+fn written(root: &Path) -> Vec<(String, Vec<u8>)> {
+    dir_contents(root)
+        .into_iter()
+        .filter(|(rel, _)| rel != ".gse-output")
+        .collect()
+}
+
 /// `gse export` writes exactly what the `merge` spellings write: `--format dense` is
 /// `merge`, `--format peft-lora --rank R` is `merge --to-lora R`, which says on stderr
 /// that it is an alias.
@@ -585,7 +602,7 @@ fn export_formats_equal_the_merge_spellings() {
         ],
     )
     .ok();
-    assert_eq!(dir_contents(&dense_m), dir_contents(&dense_e));
+    assert_eq!(written(&dense_m), written(&dense_e));
 
     let lora_m = d.join("lora-merge");
     let run = merge(adapter, &lora_m, &["--to-lora", "4"]);
@@ -608,7 +625,7 @@ fn export_formats_equal_the_merge_spellings() {
         s(&lora_e),
     ];
     gse(d, &args).ok();
-    assert_eq!(dir_contents(&lora_m), dir_contents(&lora_e));
+    assert_eq!(written(&lora_m), written(&lora_e));
 
     // peft-lora needs its rank; clap says so (exit 2).
     let e = gse(

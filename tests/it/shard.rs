@@ -27,8 +27,8 @@ fn shard_cmd(d: &Path, model: &Path, out: &str, shard: &str, extra: &[&str]) -> 
     c
 }
 
-/// Every file of a directory tree by relative path ([`dir_contents`]);
-/// `init_report.json` without its timing fields (`seconds`, `wall_seconds`,
+/// Every file of a directory tree by relative path ([`dir_contents`]) but the
+/// `.gse-output` marker; `init_report.json` without its timing fields (`seconds`, `wall_seconds`,
 /// `stage_seconds`).
 fn tree(root: &Path) -> Vec<(String, Vec<u8>)> {
     fn strip(v: &mut Value) {
@@ -43,6 +43,8 @@ fn tree(root: &Path) -> Vec<(String, Vec<u8>)> {
     }
     dir_contents(root)
         .into_iter()
+        // The output marker names the verb that wrote the directory (init or join).
+        .filter(|(rel, _)| rel != ".gse-output")
         .map(|(rel, bytes)| {
             if rel.ends_with("init_report.json") {
                 let mut v: Value = serde_json::from_slice(&bytes).unwrap();
