@@ -62,8 +62,9 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
         Err(_) => {}
         Ok(m) if !m.file_type().is_file() => {
             return Err(Error::Usage(format!(
-                "output `{}` exists and is not a regular file; gse replaces only files",
-                args.out.display()
+                "output `{}` is {}, not a regular file; gse replaces only files it can write",
+                args.out.display(),
+                crate::io::file::kind_of(&m)
             )))
         }
         Ok(_) if !args.force => {

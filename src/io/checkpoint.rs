@@ -370,9 +370,9 @@ impl Checkpoint {
     pub fn release(&self, t: &TensorInfo) {
         #[cfg(unix)]
         {
-            const PAGE: usize = 4096;
-            let start = t.range.start.div_ceil(PAGE) * PAGE;
-            let end = t.range.end / PAGE * PAGE;
+            let page = page_size();
+            let start = t.range.start.div_ceil(page) * page;
+            let end = t.range.end / page * page;
             if end > start {
                 let mmap = &self.shards[t.shard].mmap;
                 // SAFETY: MADV_DONTNEED on a read-only, file-backed private mapping only
@@ -731,4 +731,19 @@ fn list_dir(dir: &Path) -> Result<Vec<PathBuf>> {
         out.push(e.at("read directory", dir)?.path());
     }
     Ok(out)
+}
+
+/// The OS page size (4 KiB on x86-64, 16 or 64 KiB on some ARM kernels), for the
+/// page-aligned ranges of `madvise`.
+#[cfg(unix)]
+fn page_size() -> usize {
+    static PAGE: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *PAGE.get_or_init(|| {
+        // SAFETY: sysconf has no preconditions; a failure returns -1.
+        let p = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+        usize::try_from(p)
+            .ok()
+            .filter(|&p| p.is_power_of_two())
+            .unwrap_or(4096)
+    })
 }
