@@ -29,7 +29,7 @@ fn main() -> ExitCode {
     let matches = gse::cli::Cli::command().get_matches();
     let cli = gse::cli::Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     if let Some(verb) = matches.subcommand_name() {
-        gse::io::writer::set_verb(verb);
+        gse::io::staging::set_verb(verb);
     }
     match gse::commands::run(cli) {
         Ok(gse::commands::Outcome::Ok) => ExitCode::SUCCESS,

@@ -57,7 +57,7 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
         .map(|&v| v as f64)
         .collect();
 
-    crate::io::writer::refuse_overlap(&args.out, &[&args.input, &args.dir])?;
+    crate::io::staging::refuse_overlap(&args.out, &[&args.input, &args.dir])?;
     match std::fs::symlink_metadata(&args.out) {
         Err(_) => {}
         Ok(m) if !m.file_type().is_file() => {

@@ -15,7 +15,7 @@ use crate::export::Format;
 use crate::gse::adapter::{Adapter, Convention, BASE_DIR};
 use crate::gse::routing::Routing;
 use crate::io::checkpoint::Checkpoint;
-use crate::io::writer::Staging;
+use crate::io::staging::Staging;
 
 pub use crate::cli::settings::Context;
 

@@ -10,7 +10,8 @@ use crate::cli::settings::{train_config, train_plan};
 use crate::cli::TrainArgs;
 use crate::error::Error;
 use crate::io::checkpoint::Checkpoint;
-use crate::io::writer::{write_file, write_json, Staging};
+use crate::io::staging::Staging;
+use crate::io::writer::{write_file, write_json};
 use crate::lab::{
     log_csv, log_json, plot_svg, probe_gradients, train_variant, write_adapter, write_dataset,
     Backbone, Dataset, Head, ProbeRun, TrainConfig, VariantRun,

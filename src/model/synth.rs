@@ -18,7 +18,8 @@ use serde_json::Value;
 
 use crate::error::{Error, Result};
 use crate::io::dtype::FloatDtype;
-use crate::io::writer::{write_index, write_json, SafetensorsWriter, Staging};
+use crate::io::staging::Staging;
+use crate::io::writer::{write_index, write_json, SafetensorsWriter};
 use crate::io::TensorMeta;
 use crate::model::plan::is_linear_weight;
 use crate::model::qwen3_vl::Dims;

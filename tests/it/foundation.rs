@@ -14,7 +14,8 @@ use std::path::{Path, PathBuf};
 
 use crate::common::*;
 use gse::io::checkpoint::{Checkpoint, Source};
-use gse::io::writer::{write_mirror, SafetensorsWriter, Staging};
+use gse::io::staging::Staging;
+use gse::io::writer::{write_mirror, SafetensorsWriter};
 use gse::io::TensorMeta;
 use gse::model::plan::{Plan, TargetRule};
 use gse::model::qwen3_vl::Dims;
