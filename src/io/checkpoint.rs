@@ -631,7 +631,13 @@ fn describe_st_error(e: &safetensors::SafeTensorError, file: &[u8]) -> String {
             Some((t, end, have)) => format!(
                 "tensor `{t}` ends at byte {end} of the data section, but the file holds only {have} bytes of data (truncated file or out-of-bounds offsets)"
             ),
-            None => "the data offsets do not cover the data section exactly (truncated file or trailing bytes)".into(),
+            None => match data_trailer(file) {
+                Some((t, end, have)) => format!(
+                    "{} bytes follow the end of the last tensor `{t}` (byte {end} of a {have}-byte data section): trailing bytes, or a tensor missing from the header",
+                    have - end
+                ),
+                None => "the data offsets do not cover the data section exactly (truncated file or trailing bytes)".into(),
+            },
         },
         E::ValidationOverflow => match tensor_with_overflowing_shape(file) {
             Some(t) => format!("tensor `{t}` has a shape whose size overflows"),
@@ -657,6 +663,25 @@ fn data_overrun(file: &[u8]) -> Option<(String, usize, usize)> {
         })
         .filter(|&(_, end)| end > have)
         .max_by_key(|&(_, end)| end)
+        .map(|(name, end)| (name, end, have))
+}
+
+/// The tensor whose data ends last, its end and the data section's length, when the
+/// section is longer than every tensor's data (trailing bytes).
+fn data_trailer(file: &[u8]) -> Option<(String, usize, usize)> {
+    let n = u64::from_le_bytes(file.get(..8)?.try_into().ok()?) as usize;
+    let have = file.len().checked_sub(8usize.checked_add(n)?)?;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(file.get(8..8 + n)?).ok()?;
+    header
+        .into_iter()
+        .filter(|(name, _)| name != "__metadata__")
+        .filter_map(|(name, v)| {
+            let info: safetensors::tensor::TensorInfo = serde_json::from_value(v).ok()?;
+            Some((name, info.data_offsets.1))
+        })
+        .max_by_key(|&(_, end)| end)
+        .filter(|&(_, end)| end < have)
         .map(|(name, end)| (name, end, have))
 }
 

@@ -754,7 +754,8 @@ fn malformed_cases() -> Vec<Case> {
     }
     let mut trailing = good.clone();
     trailing.extend_from_slice(b"junk");
-    cases.push(case("trailing bytes", vec![(M, trailing)], M, None));
+    // The message names the last tensor, `b`, and the byte counts.
+    cases.push(case("trailing bytes", vec![(M, trailing)], M, Some("b")));
     let f32x = |name: &str, offsets: &str| {
         format!("\"{name}\":{{\"dtype\":\"F32\",\"shape\":[2],\"data_offsets\":{offsets}}}")
     };
