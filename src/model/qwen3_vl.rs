@@ -323,6 +323,11 @@ impl Dims {
 
     /// Writes these dimensions back into a copy of `cfg` (for a tiny checkpoint's config.json).
     pub fn apply_to_config(&self, cfg: &Value) -> Value {
+        let old_vocab = cfg
+            .get("text_config")
+            .and_then(|t| t.get("vocab_size"))
+            .and_then(Value::as_u64)
+            .map_or(self.vocab_size, |v| v as usize);
         let mut cfg = cfg.clone();
         let set = |obj: &mut Value, k: &str, v: usize| {
             if let Some(o) = obj.as_object_mut() {
@@ -343,13 +348,84 @@ impl Dims {
             }
         }
         if let Some(v) = cfg.get_mut("vision_config") {
+            // Vision heads of width 16 (transformers' vision rotary needs an even
+            // head_dim ≥ 4; the real towers use 64 or 72).
+            set(v, "num_heads", (self.vision_hidden_size / 16).max(1));
             set(v, "hidden_size", self.vision_hidden_size);
             set(v, "intermediate_size", self.vision_intermediate_size);
             set(v, "out_hidden_size", self.vision_out_hidden_size);
             set(v, "patch_size", self.patch_size);
             set(v, "num_position_embeddings", self.num_position_embeddings);
         }
+        if let Some(t) = cfg.get_mut("text_config") {
+            fit_mrope_section(t, self.head_dim);
+        }
+        // Special tokens (bos/eos, image/video, vision start/end) keep their distance
+        // from the end of the vocabulary, so they lie inside the shrunk one.
+        for key in SPECIAL_TOKEN_KEYS {
+            if let Some(v) = cfg.get_mut(*key) {
+                *v = shift_id(v, old_vocab, self.vocab_size);
+            }
+            if let Some(v) = cfg.get_mut("text_config").and_then(|t| t.get_mut(*key)) {
+                *v = shift_id(v, old_vocab, self.vocab_size);
+            }
+        }
         cfg
+    }
+}
+
+/// Config keys (top level or in `text_config`) that hold token ids.
+const SPECIAL_TOKEN_KEYS: &[&str] = &[
+    "bos_token_id",
+    "eos_token_id",
+    "pad_token_id",
+    "image_token_id",
+    "video_token_id",
+    "vision_start_token_id",
+    "vision_end_token_id",
+];
+
+/// A token id (or a list of them) of a vocabulary of `old_vocab` renumbered into the
+/// last ids of one of `vocab`; ids already below `vocab` stay.
+fn shift_id(v: &Value, old_vocab: usize, vocab: usize) -> Value {
+    if let Value::Array(a) = v {
+        return Value::Array(a.iter().map(|x| shift_id(x, old_vocab, vocab)).collect());
+    }
+    match v.as_u64() {
+        Some(id) if id as usize >= vocab && (id as usize) < old_vocab => {
+            Value::from(id as usize - (old_vocab - vocab))
+        }
+        _ => v.clone(),
+    }
+}
+
+/// Rescales `rope_scaling.mrope_section` (or `rope_parameters.mrope_section`) of a
+/// text config so that it sums to `head_dim / 2`, as transformers' multimodal rotary
+/// embedding requires: each section scaled, rounded down, the remainder given to the
+/// first (temporal) section. `[24, 20, 20]` at head_dim 128 becomes `[4, 2, 2]` at 16.
+fn fit_mrope_section(text: &mut Value, head_dim: usize) {
+    let half = head_dim / 2;
+    for key in ["rope_scaling", "rope_parameters"] {
+        let Some(sec) = text
+            .get_mut(key)
+            .and_then(|r| r.get_mut("mrope_section"))
+            .and_then(Value::as_array_mut)
+        else {
+            continue;
+        };
+        let old: Vec<usize> = sec
+            .iter()
+            .filter_map(Value::as_u64)
+            .map(|x| x as usize)
+            .collect();
+        let total: usize = old.iter().sum();
+        if old.len() != sec.len() || total == 0 || total == half {
+            continue;
+        }
+        let mut new: Vec<usize> = old.iter().map(|&x| x * half / total).collect();
+        let rest = half - new.iter().sum::<usize>();
+        new[0] += rest;
+        *sec = new.into_iter().map(Value::from).collect();
     }
 }
 
