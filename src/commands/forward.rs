@@ -36,21 +36,33 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
         return Err(Error::bad_safetensors(
             &args.input,
             format!(
-                "holds {} tensors; `gse forward` reads exactly one, [T, n]",
+                "holds {} tensors; `gse forward` reads exactly one, [..., n]",
                 input.tensors.len()
             ),
         ));
     }
     let xt = &input.tensors[0];
-    if xt.shape.len() != 2 || xt.shape[1] != layer.n {
+    // Any leading dimensions, as nn.Linear: [..., n] is that many tokens of n features.
+    if xt.shape.last() != Some(&layer.n) {
+        let mut expected = xt.shape.clone();
+        match expected.last_mut() {
+            Some(last) => *last = layer.n,
+            None => expected.push(layer.n),
+        }
         return Err(Error::Shape {
             tensor: xt.name.clone(),
             path: args.input.clone(),
-            expected: vec![xt.shape.first().copied().unwrap_or(0), layer.n],
+            expected,
             got: xt.shape.clone(),
         });
     }
-    let tokens = xt.shape[0];
+    let lead = &xt.shape[..xt.shape.len() - 1];
+    let tokens: usize = lead.iter().product();
+    let with_last = |last: usize| -> Vec<usize> {
+        let mut s = lead.to_vec();
+        s.push(last);
+        s
+    };
     let x: Vec<f64> = input
         .read_f32_finite(xt)?
         .iter()
@@ -70,22 +82,17 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
     let f32s =
         |v: &[f64]| -> Vec<u8> { v.iter().flat_map(|x| (*x as f32).to_le_bytes()).collect() };
     let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
-        ("y", Dtype::F32, vec![tokens, layer.m], f32s(&y)),
+        ("y", Dtype::F32, with_last(layer.m), f32s(&y)),
         (
             "topk_indices",
             Dtype::I64,
-            vec![tokens, k],
+            with_last(k),
             r.topk
                 .iter()
                 .flat_map(|&i| (i as i64).to_le_bytes())
                 .collect(),
         ),
-        (
-            "topk_weights",
-            Dtype::F32,
-            vec![tokens, k],
-            f32s(&r.weights),
-        ),
+        ("topk_weights", Dtype::F32, with_last(k), f32s(&r.weights)),
         ("f", Dtype::F32, vec![e], f32s(&r.f)),
         ("P", Dtype::F32, vec![e], f32s(&r.p_mean)),
         ("l_bal", Dtype::F32, vec![1], f32s(&[r.l_bal])),

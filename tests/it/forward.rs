@@ -425,3 +425,76 @@ fn user_errors_exit_2_and_name_the_problem() {
     assert!(err.contains("nowhere"), "{err}");
     assert!(!y.exists(), "no output after failures");
 }
+
+#[test]
+fn leading_dimensions_are_tokens_as_in_nn_linear() {
+    // [2, 5, n] and [n] inputs give the bytes of the [10, n] and [1, n] runs, with the
+    // leading dimensions kept in y and the top-k tensors.
+    let d = tmp();
+    let root = d.path();
+    let (_, adapter) = init(root, "f32", &[]);
+    let flat = root.join("flat.safetensors");
+    let x = inputs(&flat, 10, 64, 3);
+    let cube = root.join("cube.safetensors");
+    write(
+        &cube,
+        st_file(&[raw("x", "F32", &[2, 5, 64], f32_bytes(&x))], None),
+    );
+    let one = root.join("one.safetensors");
+    write(
+        &one,
+        st_file(&[raw("x", "F32", &[64], f32_bytes(&x[..64]))], None),
+    );
+    let one_row = root.join("one-row.safetensors");
+    write(
+        &one_row,
+        st_file(&[raw("x", "F32", &[1, 64], f32_bytes(&x[..64]))], None),
+    );
+    let (yf, yc, y1, y1r) = (
+        root.join("yf.safetensors"),
+        root.join("yc.safetensors"),
+        root.join("y1.safetensors"),
+        root.join("y1r.safetensors"),
+    );
+    forward(root, &adapter, GATE, &flat, &yf);
+    forward(root, &adapter, GATE, &cube, &yc);
+    forward(root, &adapter, GATE, &one, &y1);
+    forward(root, &adapter, GATE, &one_row, &y1r);
+    for name in ["y", "topk_indices", "topk_weights", "f", "P", "l_bal"] {
+        let (sf, bf) = read(&yf, name);
+        let (sc, bc) = read(&yc, name);
+        assert_eq!(bf, bc, "{name}");
+        if sf.len() == 2 {
+            assert_eq!(sc, vec![2, 5, sf[1]], "{name}");
+        } else {
+            assert_eq!(sc, sf, "{name}");
+        }
+        let (s1, b1) = read(&y1, name);
+        let (s1r, b1r) = read(&y1r, name);
+        assert_eq!(b1, b1r, "{name}");
+        if s1r.len() == 2 {
+            assert_eq!(s1, vec![s1r[1]], "{name}");
+        }
+    }
+    // The last dimension must still be n.
+    let bad = root.join("bad.safetensors");
+    write(
+        &bad,
+        st_file(&[raw("x", "F32", &[2, 5, 63], f32_bytes(&x[..630]))], None),
+    );
+    let err = gse(
+        root,
+        &[
+            "forward",
+            adapter.to_str().unwrap(),
+            "--module",
+            GATE,
+            "--input",
+            bad.to_str().unwrap(),
+            "--out",
+            root.join("yb.safetensors").to_str().unwrap(),
+        ],
+    )
+    .fails();
+    assert!(err.contains("[2, 5, 64]"), "{err}");
+}
