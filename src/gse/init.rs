@@ -352,6 +352,9 @@ pub fn run(
     )?;
     let tw = Instant::now();
     let base_bytes = mirror.finish()?;
+    if !matches!(ck.source, crate::io::checkpoint::Source::File(_)) {
+        crate::model::modules::copy_module_folders(&ck.dir, &base_dir)?;
+    }
     let adapter_bytes = adapter.finish(Some(crate::gse::adapter::file_metadata()))?;
     write_s += tw.elapsed().as_secs_f64();
     bar.finish_and_clear();

@@ -1,0 +1,102 @@
+//! The subfolders a model directory's loaders need besides its weight files: the
+//! module folders of a sentence-transformers model (`1_Pooling/`, `2_Normalize/`, …),
+//! named by the `path` entries of its `modules.json`. A writer that mirrors a model
+//! (`init`'s `base/`, `merge`'s output) copies them byte for byte after the weights and
+//! the top-level non-weight files, so the output loads like the input.
+//!
+//! Only folders `modules.json` names are copied (never other subdirectories such as
+//! `onnx/`, which hold other weight formats that gse would not update); a name that
+//! leaves the directory (absolute, or with `..`) or is not a directory is skipped.
+
+use std::path::{Component, Path, PathBuf};
+
+use crate::error::{IoContext, Result};
+
+/// The module folders named by `dir/modules.json` that exist under `dir`, in file order.
+pub fn module_folders(dir: &Path) -> Result<Vec<PathBuf>> {
+    let p = dir.join("modules.json");
+    if !p.is_file() {
+        return Ok(Vec::new());
+    }
+    let text = std::fs::read_to_string(&p).at("read", &p)?;
+    let Ok(serde_json::Value::Array(items)) = serde_json::from_str::<serde_json::Value>(&text)
+    else {
+        return Ok(Vec::new());
+    };
+    let mut out = Vec::new();
+    for item in items {
+        let Some(rel) = item.get("path").and_then(|v| v.as_str()) else {
+            continue;
+        };
+        let rel = Path::new(rel);
+        let inside = !rel.as_os_str().is_empty()
+            && rel.components().all(|c| matches!(c, Component::Normal(_)));
+        if inside && dir.join(rel).is_dir() && !out.contains(&rel.to_path_buf()) {
+            out.push(rel.to_path_buf());
+        }
+    }
+    Ok(out)
+}
+
+/// Copies the module folders of the model directory `src` into `dest` (recursively,
+/// regular files only, each a new file). Returns the folders copied.
+pub fn copy_module_folders(src: &Path, dest: &Path) -> Result<Vec<PathBuf>> {
+    let folders = module_folders(src)?;
+    for rel in &folders {
+        copy_tree(&src.join(rel), &dest.join(rel))?;
+    }
+    Ok(folders)
+}
+
+fn copy_tree(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to).at("create directory", to)?;
+    for entry in std::fs::read_dir(from).at("read directory", from)? {
+        let entry = entry.at("read directory", from)?;
+        let p = entry.path();
+        let ty = entry.file_type().at("stat", &p)?;
+        if ty.is_dir() {
+            copy_tree(&p, &to.join(entry.file_name()))?;
+        } else if ty.is_file() {
+            std::fs::copy(&p, to.join(entry.file_name())).at("copy", &p)?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_named_folders_inside_the_directory_are_copied() {
+        let d = std::env::temp_dir().join(format!("gse-modules-{}", std::process::id()));
+        let (src, dest) = (d.join("src"), d.join("dest"));
+        std::fs::create_dir_all(src.join("1_Pooling/sub")).unwrap();
+        std::fs::create_dir_all(src.join("onnx")).unwrap();
+        std::fs::create_dir_all(&dest).unwrap();
+        std::fs::write(
+            src.join("1_Pooling/config.json"),
+            b"{\"pooling_mode_mean_tokens\": true}",
+        )
+        .unwrap();
+        std::fs::write(src.join("1_Pooling/sub/x"), b"x").unwrap();
+        std::fs::write(src.join("onnx/model.onnx"), b"big").unwrap();
+        std::fs::write(
+            src.join("modules.json"),
+            br#"[{"idx":0,"name":"0","path":"","type":"sentence_transformers.models.Transformer"},
+                 {"idx":1,"name":"1","path":"1_Pooling","type":"sentence_transformers.models.Pooling"},
+                 {"idx":2,"name":"2","path":"../escape","type":"x"},
+                 {"idx":3,"name":"3","path":"2_Normalize","type":"sentence_transformers.models.Normalize"}]"#,
+        )
+        .unwrap();
+        let copied = copy_module_folders(&src, &dest).unwrap();
+        assert_eq!(copied, vec![PathBuf::from("1_Pooling")]);
+        assert_eq!(
+            std::fs::read(dest.join("1_Pooling/config.json")).unwrap(),
+            std::fs::read(src.join("1_Pooling/config.json")).unwrap()
+        );
+        assert_eq!(std::fs::read(dest.join("1_Pooling/sub/x")).unwrap(), b"x");
+        assert!(!dest.join("onnx").exists());
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+}
