@@ -16,6 +16,7 @@ impl From<&crate::cli::TargetArgs> for TargetRule {
             rank: a.rank,
             include: a.targets.clone(),
             exclude: a.excludes.clone(),
+            include_routers: a.include_routers,
         }
     }
 }

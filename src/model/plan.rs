@@ -23,6 +23,8 @@ pub struct TargetRule {
     pub rank: usize,
     pub include: Vec<String>,
     pub exclude: Vec<String>,
+    /// Also take MoE routers ([`is_moe_router`]); PEFT's `all-linear` does not.
+    pub include_routers: bool,
 }
 
 /// One target weight `P.weight` of shape `[out, in]`.
@@ -87,6 +89,18 @@ pub fn is_linear_weight(t: &TensorMeta) -> bool {
         && !module.split('.').any(|c| c == "lm_head")
 }
 
+/// Whether this 2-D weight is an MoE router (`….mlp.gate.weight`, the `gate` of a
+/// sparse block). In transformers 5.x the Qwen3-VL-MoE router is a
+/// `Qwen3VLMoeTextTopKRouter`, not an `nn.Linear`: PEFT's `all-linear` does not select
+/// it and a LoRA on it does not load, so the plan leaves routers out unless
+/// [`TargetRule::include_routers`] (`--include-routers`).
+pub fn is_moe_router(t: &TensorMeta) -> bool {
+    t.name
+        .strip_suffix(".weight")
+        .and_then(|m| m.rsplit('.').next())
+        == Some("gate")
+}
+
 impl Plan {
     /// Resolves `rule` against `tensors` (in storage order; the plan keeps that order).
     pub fn resolve<'a>(
@@ -97,7 +111,7 @@ impl Plan {
         let exclude = compile(&rule.exclude)?;
         let mut plan = Plan::default();
         for t in tensors {
-            if !is_linear_weight(t) {
+            if !is_linear_weight(t) || (is_moe_router(t) && !rule.include_routers) {
                 continue;
             }
             let module = t.name.strip_suffix(".weight").unwrap_or(&t.name);

@@ -286,19 +286,21 @@ fn gate_fails_over_the_limit_and_passes_under_it() {
 #[test]
 fn all_five_configs() {
     // Targets by hand: vision blocks × 4 (qkv, proj, fc1, fc2) + 2 (merger) + 2 per
-    // deepstack merger + text layers × (4 attention + dense MLP 3 | MoE router 1).
+    // deepstack merger + text layers × (4 attention + dense MLP 3 | MoE: none, the
+    // router mlp.gate is not an nn.Linear in transformers 5.x, so PEFT's all-linear
+    // and gse leave it out unless --include-routers).
     //   2B:  depth 24, 3 deepstack, 28 dense layers: 96 + 2 + 6 + 28·7 = 300
     //   4B:  depth 24, 3 deepstack, 36 dense layers: 96 + 2 + 6 + 36·7 = 356
     //   8B:  depth 27, 3 deepstack, 36 dense layers: 108 + 2 + 6 + 36·7 = 368
     //   32B: depth 27, 3 deepstack, 64 dense layers: 108 + 2 + 6 + 64·7 = 564
     //   30B-A3B: depth 27, 3 deepstack, 48 MoE layers (decoder_sparse_step 1, no
-    //     mlp_only_layers): 108 + 2 + 6 + 48·(4 + 1) = 356
+    //     mlp_only_layers): 108 + 2 + 6 + 48·4 = 308 (PEFT's all-linear count)
     for (model, targets) in [
         ("Qwen3-VL-2B-Instruct", 300),
         ("Qwen3-VL-4B-Instruct", 356),
         ("Qwen3-VL-8B-Instruct", 368),
         ("Qwen3-VL-32B-Instruct", 564),
-        ("Qwen3-VL-30B-A3B-Instruct", 356),
+        ("Qwen3-VL-30B-A3B-Instruct", 308),
     ] {
         let v = json_of(&["budget", &config(model), "--action-head", "oft"]);
         assert_eq!(int(&v, "targets"), targets, "{model}");
@@ -314,10 +316,19 @@ fn all_five_configs() {
             int(&v, "base_params") + int(&v, "trainable_params")
         );
     }
-    // 30B-A3B: the fused 3-D expert tensors are no linear layers; the router
-    // mlp.gate.weight [128 experts, H = 2048] of each of the 48 layers is a target:
+    // 30B-A3B: the fused 3-D expert tensors are no linear layers, and the routers
+    // are left out by default; with --include-routers the router mlp.gate.weight
+    // [128 experts, H = 2048] of each of the 48 layers is a target (356 in all):
     // adapter 48·16·(128 + 2048) = 1,671,168, router 48·7·2048 = 688,128.
     let v = json_of(&["budget", &config("Qwen3-VL-30B-A3B-Instruct")]);
+    let rows = v["by_kind"].as_array().unwrap();
+    assert!(rows.iter().all(|r| r["kind"] != "text.mlp.gate"));
+    let v = json_of(&[
+        "budget",
+        &config("Qwen3-VL-30B-A3B-Instruct"),
+        "--include-routers",
+    ]);
+    assert_eq!(int(&v, "targets"), 356);
     let rows = v["by_kind"].as_array().unwrap();
     assert!(rows
         .iter()
@@ -399,7 +410,7 @@ fn usage_errors_exit_2() {
         (vec!["--generalized", "8"], "pass `--top-k 0`"),
         (
             vec!["--action-head", "oft", "--action-dim", "0"],
-            "`--action-dim`",
+            "--action-dim",
         ),
         (
             vec!["--revision", "main"],

@@ -1369,6 +1369,7 @@ fn tiny_plan_and_target_exclude_narrowing() {
                 rank,
                 include: include.iter().map(|s| s.to_string()).collect(),
                 exclude: exclude.iter().map(|s| s.to_string()).collect(),
+                include_routers: false,
             },
         )
     };
@@ -1612,9 +1613,24 @@ fn synth_writes_configs_from_the_tiny_dims() {
     let gen: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("generation_config.json")).unwrap())
             .unwrap();
+    // Special tokens keep their distance from the end of the vocabulary (151936 → 512),
+    // so they lie inside it; vision heads of width 16; M-RoPE sections sum to head_dim/2.
     assert_eq!(
         (gen["bos_token_id"].as_u64(), gen["eos_token_id"].as_u64()),
-        (Some(151643), Some(151645))
+        (Some(151643 - 151424), Some(151645 - 151424))
+    );
+    for (key, id) in [
+        ("image_token_id", 151655u64),
+        ("video_token_id", 151656),
+        ("vision_start_token_id", 151652),
+        ("vision_end_token_id", 151653),
+    ] {
+        assert_eq!(cfg[key].as_u64(), Some(id - 151424), "{key}");
+    }
+    assert_eq!(cfg["vision_config"]["num_heads"], 2);
+    assert_eq!(
+        tc["rope_scaling"]["mrope_section"],
+        serde_json::json!([4, 2, 2])
     );
 }
 
