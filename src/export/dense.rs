@@ -7,6 +7,14 @@
 //! byte. The weights `ω` come from a [`Routing`] ([`crate::gse::routing`]): routing is
 //! input-dependent, so a merge of routed experts reproduces the layer only in
 //! expectation (docs/merge.md).
+//!
+//! Dtypes: the output is one dtype throughout, the one its `config.json` declares.
+//! `--dtype same` keeps each target's dtype in `DIR/base`, except that `W̃0` stored
+//! wider than the model (`init --base-dtype f32`) is rounded back to the dtype
+//! `config.json` declares (`torch_dtype`/`dtype`), so the merged model is what it says
+//! it is. `--dtype D` writes **every** float tensor in `D` (non-targets converted:
+//! exactly when widening, rounded once when narrowing) and sets `config.json`'s
+//! `torch_dtype`/`dtype` to `D`.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -78,9 +86,22 @@ pub fn merge_checkpoint(
     let start = Instant::now();
     let cfg = &adapter.config;
     let targets = locate_targets(cfg, base)?;
+    let config = base.config()?;
+    let declared = config.as_ref().and_then(declared_dtype);
+    // The dtype of a target under `same`: base/'s, or the declared one for a W̃0 that
+    // init stored wider than the model.
+    let same = |t: &TensorInfo| -> Result<FloatDtype> {
+        let bdt = base.float_dtype(t)?;
+        Ok(match declared {
+            Some(d) if cfg.base_dtype == "f32" && bdt == FloatDtype::F32 => d,
+            _ => bdt,
+        })
+    };
     let out_dtype = |t: &TensorInfo| -> Dtype {
+        let float = FloatDtype::from_safetensors(t.dtype).is_some();
         match (targets.contains_key(&t.name), set.dtype) {
-            (true, Some(d)) => d.to_safetensors(),
+            (_, Some(d)) if float => d.to_safetensors(),
+            (true, None) => same(t).map(FloatDtype::to_safetensors).unwrap_or(t.dtype),
             _ => t.dtype,
         }
     };
@@ -98,12 +119,19 @@ pub fn merge_checkpoint(
         |_, &i| -> Result<Option<Vec<u8>>> {
             let tb = &base.tensors[i];
             let Some((module, [m, n])) = targets.get(&tb.name) else {
-                return Ok(None);
+                // A non-target float tensor in another dtype than `--dtype`: converted.
+                return Ok(match (set.dtype, FloatDtype::from_safetensors(tb.dtype)) {
+                    (Some(d), Some(src)) if d != src => Some(d.encode(&src.decode(base.bytes(tb)))),
+                    _ => None,
+                });
             };
             let (m, n) = (*m, *n);
             let f = adapter.finite_factors(module, m, n)?;
             let sum = ExpertSum::new(cfg, &f, &set.routing.weights(cfg, module));
-            let odt = set.dtype.unwrap_or(base.float_dtype(tb)?);
+            let odt = match set.dtype {
+                Some(d) => d,
+                None => same(tb)?,
+            };
             let mut out = Vec::with_capacity(m * n * odt.size());
             fold_blocks(base, tb, &sum, m, n, |r0, _, blk| {
                 let at = out.len();
@@ -135,7 +163,12 @@ pub fn merge_checkpoint(
         },
     )?;
     let written = mirror.finish()?;
+    crate::model::modules::copy_module_folders(&base.dir, out_dir)?;
     bar.finish_and_clear();
+    if let (Some(d), Some(mut c)) = (set.dtype, config) {
+        set_declared_dtype(&mut c, d);
+        crate::io::writer::write_json(&out_dir.join("config.json"), &c)?;
+    }
     Ok(MergeSummary {
         targets: targets.len(),
         tensors: base.tensors.len(),
@@ -143,4 +176,52 @@ pub fn merge_checkpoint(
         bytes_written: written,
         wall_seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// The dtype a `config.json` declares: `torch_dtype` or `dtype`, top level first, then
+/// `text_config`.
+pub fn declared_dtype(cfg: &serde_json::Value) -> Option<FloatDtype> {
+    let name = |v: &serde_json::Value| {
+        ["torch_dtype", "dtype"]
+            .iter()
+            .find_map(|k| v.get(*k).and_then(|x| x.as_str()).map(str::to_string))
+    };
+    let n = name(cfg).or_else(|| cfg.get("text_config").and_then(name))?;
+    match n.as_str() {
+        "bfloat16" => Some(FloatDtype::Bf16),
+        "float16" => Some(FloatDtype::F16),
+        "float32" => Some(FloatDtype::F32),
+        _ => None,
+    }
+}
+
+/// Sets every `torch_dtype`/`dtype` field (top level, `text_config`, `vision_config`)
+/// of a config to `d`; the top level gets `torch_dtype` when it has neither.
+fn set_declared_dtype(cfg: &mut serde_json::Value, d: FloatDtype) {
+    let name = match d {
+        FloatDtype::Bf16 => "bfloat16",
+        FloatDtype::F16 => "float16",
+        FloatDtype::F32 => "float32",
+    };
+    let mut any_top = false;
+    for section in [None, Some("text_config"), Some("vision_config")] {
+        let obj = match section {
+            None => Some(&mut *cfg),
+            Some(s) => cfg.get_mut(s),
+        };
+        let Some(obj) = obj.and_then(|o| o.as_object_mut()) else {
+            continue;
+        };
+        for k in ["torch_dtype", "dtype"] {
+            if obj.contains_key(k) {
+                obj.insert(k.to_string(), name.into());
+                any_top |= section.is_none();
+            }
+        }
+    }
+    if !any_top {
+        if let Some(o) = cfg.as_object_mut() {
+            o.insert("torch_dtype".into(), name.into());
+        }
+    }
 }

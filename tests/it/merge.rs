@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use crate::common::*;
+use gse::io::checkpoint::Checkpoint;
 use serde_json::{json, Value};
 
 /// The shared fixture (tests/common): bf16 model in 2 shards and its paper-convention
@@ -143,25 +144,56 @@ fn f32_round_trip_and_f32_backbone_round_trip_to_f32_rounding() {
         );
         assert!(f(v, "rel_fro_to_w0") < 1e-6, "{m}: {v}");
     }
-    // A bf16 checkpoint whose W̃0 init stored in f32: `same` writes f32 targets and the
-    // round trip is exact to f32 rounding.
+    // A bf16 checkpoint whose W̃0 init stored in f32: `same` writes the targets in the
+    // dtype config.json declares (bf16), rounded once, so the merged checkpoint is
+    // one dtype throughout, as its config says (issue 10, item 7).
     let (model, _) = fixture();
     let a = t.path().join("f32-base");
     init(model, &a, &["--base-dtype", "f32"]);
     let o = t.path().join("o-same");
     merge(&a, &o, &[]).ok();
     let rep = check_merge(&a, &o, model, &["uniform"]);
+    assert_mirror(&rep, model, &o);
     for (m, v) in targets(&rep) {
         assert_eq!(
             (v["base_dtype"].as_str(), v["out_dtype"].as_str()),
-            (Some("F32"), Some("F32"))
+            (Some("F32"), Some("BF16"))
         );
+        assert!(
+            f(v, "single") <= 1.0 && f(v, "roundtrip") <= 1.0 && f(v, "nearest") <= 1.0,
+            "{m}: {v}"
+        );
+    }
+    // `--dtype f32`: every float tensor F32 (non-targets widened exactly), config.json
+    // says float32; the targets' round trip is exact to f32 rounding.
+    let of = t.path().join("o-f32");
+    merge(&a, &of, &["--dtype", "f32"]).ok();
+    let rep = check_merge(&a, &of, model, &["uniform"]);
+    for (m, v) in targets(&rep) {
+        assert_eq!(v["out_dtype"], "F32");
         assert!(
             f(v, "roundtrip") <= 1.0 && f(v, "nearest") <= 1.0,
             "{m}: {v}"
         );
         assert!(f(v, "rel_fro_to_w0") < 1e-6, "{m}: {v}");
     }
+    let merged = Checkpoint::open(of.to_str().unwrap(), None).unwrap();
+    let orig = Checkpoint::open(model.to_str().unwrap(), None).unwrap();
+    for t in &merged.tensors {
+        assert_eq!(t.dtype, safetensors::Dtype::F32, "{}", t.name);
+        if !t.name.contains("proj") && !t.name.contains("qkv") && !t.name.contains("linear_fc") {
+            let o = orig.require(&t.name).unwrap();
+            assert_eq!(
+                merged.read_f32(t).unwrap(),
+                orig.read_f32(o).unwrap(),
+                "{}",
+                t.name
+            );
+        }
+    }
+    let cfg: Value =
+        serde_json::from_str(&std::fs::read_to_string(of.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["torch_dtype"], "float32");
     // `--dtype bf16` rounds once to bf16: the bound has ½ulp_f32(W̃0) + ½ulp_bf16(y).
     let ob = t.path().join("o-bf16");
     merge(&a, &ob, &["--dtype", "bf16"]).ok();
@@ -337,8 +369,21 @@ fn to_lora_reloads_as_w0_plus_scaled_ba() {
         (Some(128), Some(128))
     );
     assert_eq!(cfg["bias"], "none");
-    assert_eq!(cfg["task_type"], "CAUSAL_LM");
-    assert_eq!(cfg["base_model_name_or_path"], s(model));
+    // A Qwen3-VL has no PEFT task type; AutoPeftModel builds it from `auto_mapping`.
+    assert_eq!(cfg["task_type"], Value::Null);
+    assert_eq!(
+        cfg["auto_mapping"],
+        json!({"base_model_class": "Qwen3VLForConditionalGeneration", "parent_library": "transformers"})
+    );
+    assert_eq!(
+        cfg["base_model_name_or_path"],
+        std::path::absolute(model).unwrap().to_str().unwrap()
+    );
+    assert!(cfg.get("exported_by").is_none());
+    assert!(rep["metadata"]["exported_by"]
+        .as_str()
+        .unwrap()
+        .starts_with("gse "));
     let acfg: Value = serde_json::from_str(
         &std::fs::read_to_string(adapter.join("adapter_config.json")).unwrap(),
     )
