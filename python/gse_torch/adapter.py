@@ -34,6 +34,7 @@ from .format import (
     CONFIG_FILE,
     FILE_METADATA,
     KEY_SUFFIXES,
+    INIT_MODEL_FILE,
     MODEL_FILE,
     ROUTING_STATS_FILE,
     ST_DTYPES,
@@ -394,6 +395,12 @@ def save_adapter(model: nn.Module, out_dir, *, init_dir=None, base: str = "copy"
         if stats:
             write_atomic_text(tmp / ROUTING_STATS_FILE, json.dumps(stats, indent=2) + "\n")
         _copy_tree(idir / BASE_DIR, tmp / BASE_DIR, base)
+        # The initial factors: the init's own file, or (init_dir itself trained) its copy.
+        first = idir / INIT_MODEL_FILE if (idir / INIT_MODEL_FILE).is_file() else mpath
+        if base == "hardlink":
+            os.link(first, tmp / INIT_MODEL_FILE)
+        else:
+            _copy_file(first, tmp / INIT_MODEL_FILE)
         if out.exists():
             raise FileExistsError(f"output directory `{out}` appeared while saving")
         os.rename(tmp, out)

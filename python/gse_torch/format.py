@@ -26,6 +26,10 @@ CONFIG_FILE = "adapter_config.json"
 MODEL_FILE = "adapter_model.safetensors"
 BASE_DIR = "base"
 ROUTING_STATS_FILE = "routing_stats.json"
+# A trained directory's byte-for-byte copy of its init's adapter_model.safetensors:
+# the initial factors the LoRA export subtracts (formats/gse-adapter.md).
+INIT_MODEL_FILE = "init_adapter_model.safetensors"
+PEFT_TYPE = "GSE"
 FORMAT = "gse"
 FILE_METADATA = {"format": "gse", "format_version": "1"}
 

@@ -13,13 +13,9 @@ import gse_torch  # registers GSE with peft
 from .helpers import load_hf_model
 
 
-def _with_peft_type(init, tmp_path):
-    """The directory as gse would write it with the proposed `"peft_type": "GSE"` field."""
+def _copy(init, tmp_path):
     d = tmp_path / "adapter"
     shutil.copytree(init, d)
-    cfg = json.loads((d / "adapter_config.json").read_text())
-    cfg["peft_type"] = "GSE"
-    (d / "adapter_config.json").write_text(json.dumps(cfg, indent=2) + "\n")
     return d
 
 
@@ -33,10 +29,14 @@ def _same_logits(model_dir, init, peft_model):
         assert torch.equal(peft_model(input_ids=ids).logits, ref(input_ids=ids).logits)
 
 
-def test_from_pretrained_with_peft_type(model_dir, init_paper, tmp_path):
+def test_gse_writes_peft_type(init_paper):
+    assert json.loads((init_paper / "adapter_config.json").read_text())["peft_type"] == "GSE"
+
+
+def test_from_pretrained_on_a_gse_directory(model_dir, init_paper):
     from peft import PeftModel
 
-    d = _with_peft_type(init_paper, tmp_path)
+    d = init_paper
     pm = PeftModel.from_pretrained(load_hf_model(model_dir), str(d), strict_adapter_check="error")
     layers = gse_torch.gse_layers(pm)
     assert len(layers) == len(json.loads((d / "adapter_config.json").read_text())["target_modules"])
@@ -47,23 +47,31 @@ def test_from_pretrained_with_peft_type(model_dir, init_paper, tmp_path):
     assert names and all(".gse." in n for n in names)
 
 
-def test_from_pretrained_today_needs_an_explicit_config(model_dir, init_paper):
-    """Without `peft_type` in the file (gse today) PEFT cannot pick the method, but
-    an explicit GSEConfig works."""
-    from peft import PeftModel
+def test_without_gse_torch_peft_names_the_method(model_dir, init_paper):
+    """In a fresh interpreter without `import gse_torch`, PEFT does not know the
+    method: its error is the KeyError of the name `GSE` (formats/gse-adapter.md says
+    what to import)."""
+    import subprocess
+    import sys
 
-    with pytest.raises(KeyError, match="peft_type"):
-        PeftModel.from_pretrained(load_hf_model(model_dir), str(init_paper))
-    GSEConfig, _ = gse_torch.register_peft()
-    cfg = GSEConfig.from_pretrained(str(init_paper))
-    pm = PeftModel.from_pretrained(load_hf_model(model_dir), str(init_paper), config=cfg)
-    _same_logits(model_dir, init_paper, pm)
+    code = (
+        "import torch\n"
+        "from transformers import Qwen3VLForConditionalGeneration\n"
+        "from peft import PeftModel\n"
+        f"m = Qwen3VLForConditionalGeneration.from_pretrained({str(model_dir)!r})\n"
+        "try:\n"
+        f"    PeftModel.from_pretrained(m, {str(init_paper)!r})\n"
+        "except KeyError as e:\n"
+        "    print('KeyError', e)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert "KeyError 'GSE'" in proc.stdout, proc.stdout + proc.stderr
 
 
 def test_unknown_version_is_rejected_through_peft(model_dir, init_paper, tmp_path):
     from peft import PeftModel
 
-    d = _with_peft_type(init_paper, tmp_path)
+    d = _copy(init_paper, tmp_path)
     cfg = json.loads((d / "adapter_config.json").read_text())
     cfg["format_version"] = 2
     (d / "adapter_config.json").write_text(json.dumps(cfg))

@@ -32,6 +32,9 @@ pub const CONFIG_FILE: &str = "adapter_config.json";
 pub const MODEL_FILE: &str = "adapter_model.safetensors";
 pub const BASE_DIR: &str = "base";
 pub const REPORT_FILE: &str = "init_report.json";
+/// A trained directory's copy of its init's `adapter_model.safetensors` (the initial
+/// factors, byte for byte), which the LoRA export subtracts (formats/gse-adapter.md).
+pub const INIT_MODEL_FILE: &str = "init_adapter_model.safetensors";
 
 /// The public PyTorch code's constants (docs/gse-math.md, convention `reference`).
 pub const REFERENCE_RHO: f64 = 10.0;
@@ -73,6 +76,10 @@ pub struct SvdSettings {
 /// `adapter_config.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct AdapterConfig {
+    /// `"GSE"`: the PEFT method name (`gse_torch` registers it with PEFT, so
+    /// `PeftModel.from_pretrained` loads the directory). gse itself ignores it.
+    #[serde(default = "peft_type")]
+    pub peft_type: String,
     pub format: String,
     pub format_version: u32,
     pub gse_version: String,
@@ -112,6 +119,13 @@ fn yes() -> bool {
     true
 }
 
+/// The PEFT method name written into every gse `adapter_config.json`.
+pub const PEFT_TYPE: &str = "GSE";
+
+fn peft_type() -> String {
+    PEFT_TYPE.into()
+}
+
 /// What defines an adapter before its targets are known: the method's choices.
 /// [`AdapterConfig::new`] derives every other field from it, so `gse init` and the
 /// reference lab write configs by one rule.
@@ -138,6 +152,7 @@ impl AdapterConfig {
         let l = &spec.layout;
         let reference = spec.convention == Convention::Reference;
         AdapterConfig {
+            peft_type: PEFT_TYPE.into(),
             format: FORMAT.into(),
             format_version: FORMAT_VERSION,
             gse_version: env!("CARGO_PKG_VERSION").into(),
@@ -419,6 +434,64 @@ impl Adapter {
 }
 
 impl Adapter {
+    /// The factors this adapter started from: the `gse init` directory `init` when
+    /// given (or that directory's own `INIT_MODEL_FILE` when it is itself trained), else
+    /// this directory's `INIT_MODEL_FILE`, else `None` for an adapter at init (its own
+    /// factors are the initial ones). A trained adapter with neither is an error.
+    /// The init must have the same targets and expert layout.
+    pub fn initial(&self, init: Option<&Path>) -> Result<Option<Adapter>> {
+        let found = match init {
+            Some(dir) => {
+                let a = Adapter::open(dir)?;
+                if a.config.at_init {
+                    a
+                } else {
+                    a.own_init()?.ok_or_else(|| Error::Usage(format!(
+                        "`{}` is a trained adapter without `{INIT_MODEL_FILE}`: `--init` names the `gse init` directory",
+                        dir.display()
+                    )))?
+                }
+            }
+            None => match self.own_init()? {
+                Some(a) => a,
+                None if self.config.at_init => return Ok(None),
+                None => {
+                    return Err(Error::Usage(format!(
+                        "`{}` is a trained adapter (`at_init: false`) without `{INIT_MODEL_FILE}`, so its initial factors are unknown\nhint: pass `--init INIT`, the `gse init` directory it was trained from",
+                        self.dir.display()
+                    )))
+                }
+            },
+        };
+        let (a, b) = (&found.config, &self.config);
+        if a.target_modules != b.target_modules || a.layout() != b.layout() {
+            return Err(Error::BadConfig {
+                path: found.dir.join(CONFIG_FILE),
+                reason: format!(
+                    "the init's targets or expert layout differ from `{}`'s",
+                    self.dir.display()
+                ),
+            });
+        }
+        Ok(Some(found))
+    }
+
+    /// `DIR/INIT_MODEL_FILE` opened with this config marked at init, if present.
+    fn own_init(&self) -> Result<Option<Adapter>> {
+        let p = self.dir.join(INIT_MODEL_FILE);
+        if !p.is_file() {
+            return Ok(None);
+        }
+        let tensors = Checkpoint::open(&p.to_string_lossy(), None)?;
+        let mut config = self.config.clone();
+        config.at_init = true;
+        Ok(Some(Adapter {
+            dir: self.dir.clone(),
+            config,
+            tensors,
+        }))
+    }
+
     /// [`Adapter::factors`], rejecting the first non-finite value, naming its tensor.
     pub fn finite_factors(&self, module: &str, m: usize, n: usize) -> Result<TargetFactors> {
         let f = self.factors(module, m, n)?;

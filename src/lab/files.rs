@@ -185,23 +185,29 @@ pub fn write_adapter(
     };
     let targets = run.model.layers().map(|l| l.module.clone()).collect();
     let config = AdapterConfig::new(&spec, targets, false);
-    let mut tensors = Vec::new();
     let mut base: std::collections::HashMap<String, Vec<u8>> = std::collections::HashMap::new();
     let f32s = |v: &mut dyn Iterator<Item = f64>| -> Vec<f32> { v.map(|x| x as f32).collect() };
-    for (l, sigma) in run.model.layers().zip(&run.sigma) {
-        let factors = crate::gse::adapter::TargetFactors {
-            module: l.module.clone(),
-            m: l.m,
-            n: l.n,
-            gen_a: f32s(&mut l.generalized.iter().flat_map(|x| x.a.iter().copied())),
-            gen_b: f32s(&mut l.generalized.iter().flat_map(|x| x.b.iter().copied())),
-            spec_a: f32s(&mut l.specialized.iter().flat_map(|x| x.a.iter().copied())),
-            spec_b: f32s(&mut l.specialized.iter().flat_map(|x| x.b.iter().copied())),
-            router: f32s(&mut l.router.iter().copied()),
-            scaling: f32s(&mut l.generalized.iter().chain(&l.specialized).map(|x| x.scale)),
-            sigma: f32s(&mut sigma.iter().copied()),
-        };
-        tensors.extend(factors.encode(&config));
+    let encode = |model: &crate::lab::model::Model| {
+        let mut tensors = Vec::new();
+        for (l, sigma) in model.layers().zip(&run.sigma) {
+            let factors = crate::gse::adapter::TargetFactors {
+                module: l.module.clone(),
+                m: l.m,
+                n: l.n,
+                gen_a: f32s(&mut l.generalized.iter().flat_map(|x| x.a.iter().copied())),
+                gen_b: f32s(&mut l.generalized.iter().flat_map(|x| x.b.iter().copied())),
+                spec_a: f32s(&mut l.specialized.iter().flat_map(|x| x.a.iter().copied())),
+                spec_b: f32s(&mut l.specialized.iter().flat_map(|x| x.b.iter().copied())),
+                router: f32s(&mut l.router.iter().copied()),
+                scaling: f32s(&mut l.generalized.iter().chain(&l.specialized).map(|x| x.scale)),
+                sigma: f32s(&mut sigma.iter().copied()),
+            };
+            tensors.extend(factors.encode(&config));
+        }
+        tensors
+    };
+    let tensors = encode(&run.model);
+    for l in run.model.layers() {
         base.insert(
             format!("{}.weight", l.module),
             f32_bytes(l.base.iter().copied()),
@@ -211,6 +217,12 @@ pub fn write_adapter(
         &dir.join(crate::gse::adapter::MODEL_FILE),
         Some(crate::gse::adapter::file_metadata()),
         &tensors,
+    )?;
+    // The initial factors, for the LoRA export's ΔW (formats/gse-adapter.md).
+    crate::io::writer::write_safetensors(
+        &dir.join(crate::gse::adapter::INIT_MODEL_FILE),
+        Some(crate::gse::adapter::file_metadata()),
+        &encode(&run.init_model),
     )?;
     crate::io::writer::write_mirror(
         ck,

@@ -36,6 +36,9 @@ pub struct VariantRun {
     /// Routing on the training split after the last step.
     pub final_train: Eval,
     pub model: Model,
+    /// The model as built, before the first step (the initial factors, which a trained
+    /// adapter directory keeps for the LoRA export).
+    pub init_model: Model,
     pub seconds: f64,
 }
 
@@ -130,6 +133,7 @@ pub fn train_variant(
     let start = std::time::Instant::now();
     let vm = build_variant(backbone, variant, &cfg.shape, head, cfg.seed)?;
     let mut model = vm.model;
+    let init_model = model.clone();
     let alpha = if variant == Variant::Alpha0 {
         0.0
     } else {
@@ -197,6 +201,7 @@ pub fn train_variant(
         evals,
         final_train,
         model,
+        init_model,
         seconds: start.elapsed().as_secs_f64(),
     })
 }
