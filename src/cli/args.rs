@@ -72,6 +72,10 @@ pub struct TargetArgs {
     /// Drop modules whose path matches REGEX (repeatable)
     #[arg(long = "exclude", value_name = "REGEX")]
     pub excludes: Vec<String>,
+    /// Also adapt MoE routers (`mlp.gate`), which PEFT's all-linear leaves out (in
+    /// transformers 5.x they are not nn.Linear; a LoRA export skips them)
+    #[arg(long)]
+    pub include_routers: bool,
 }
 
 /// The expert layout: r = G·r_g + E·d.
@@ -102,8 +106,10 @@ pub enum Command {
     Verify(VerifyArgs),
     /// Fold the experts back into a dense checkpoint (`--to-lora R`: `gse export --format peft-lora`)
     Merge(MergeArgs),
-    /// Write an adapter in another format: a dense checkpoint or a PEFT LoRA adapter
+    /// Write an adapter in another format: a dense checkpoint, a PEFT LoRA adapter, or the public VLA-GSE code's state dict
     Export(ExportArgs),
+    /// Read a trained checkpoint of another format (the public VLA-GSE code's) back into a gse adapter directory
+    Import(ImportArgs),
     /// Run one target's GSE layer on a batch of inputs and write golden vectors
     Forward(ForwardArgs),
     /// Reference training run of GSE and baselines on a synthetic multi-skill task
@@ -339,16 +345,24 @@ pub struct MergeArgs {
     /// Routing statistics (JSON: module path → E weights summing to 1) for --routing stats
     #[arg(long, value_name = "FILE", required_if_eq("routing", "stats"))]
     pub stats: Option<PathBuf>,
-    /// Storage dtype of the merged target weights (same: their dtype in DIR/base); other tensors are copied as they are
+    /// Storage dtype of the merged checkpoint (same: the targets' dtype in DIR/base, a wider W̃0 rounded to the dtype config.json declares; f32/bf16: every float tensor, config.json updated)
     #[arg(long, value_enum, default_value_t = MergeDtypeArg::Same, conflicts_with = "to_lora")]
     pub dtype: MergeDtypeArg,
-    /// Export ΔW = W_merged − W0 as a PEFT LoRA adapter of this rank on the original model
+    /// Export ΔW (the experts' change since init, rank ≤ 2r) as a PEFT LoRA adapter of this rank on the original model
     /// (the same as `gse export --format peft-lora --rank RANK`)
     #[arg(long, value_name = "RANK", value_parser = positive())]
     pub to_lora: Option<usize>,
     /// The original checkpoint (default: `base_model` of adapter_config.json)
     #[arg(long, value_name = "MODEL", requires = "to_lora")]
     pub base_model: Option<String>,
+    /// Initial factors for the LoRA export's ΔW (a `gse init` directory; default: the
+    /// trained directory's init_adapter_model.safetensors, or the adapter's own at init)
+    #[arg(long, value_name = "INIT", requires = "to_lora")]
+    pub init: Option<PathBuf>,
+    /// `base_model_name_or_path` written into the LoRA adapter_config.json (default:
+    /// the hub id when the original model was one, else its absolute path)
+    #[arg(long, value_name = "NAME", requires = "to_lora")]
+    pub base_model_name: Option<String>,
     /// Replace an existing output directory
     #[arg(long)]
     pub force: bool,
@@ -360,6 +374,38 @@ pub enum ExportFormatArg {
     Dense,
     /// A PEFT LoRA adapter of rank --rank on the original checkpoint
     PeftLora,
+    /// One safetensors file in the state-dict layout of the public VLA-GSE code
+    /// (`…base_layer.weight`, `…lora_A.default.{e}.weight`, …; formats/vla-gse.md)
+    VlaGse,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ImportFormatArg {
+    /// A safetensors state dict in the public VLA-GSE code's layout (formats/vla-gse.md)
+    VlaGse,
+}
+
+#[derive(Debug, Args)]
+pub struct ImportArgs {
+    /// The trained checkpoint (safetensors; convert a `.pt` with `gse_torch.vla_gse.pt_to_safetensors`)
+    #[arg(value_name = "FILE")]
+    pub file: PathBuf,
+    /// Input format
+    #[arg(long, value_enum, value_name = "FORMAT")]
+    pub format: ImportFormatArg,
+    /// The `gse init` directory the training started from (config, key layout, base/)
+    #[arg(long, value_name = "ADAPTER")]
+    pub init: PathBuf,
+    /// Key prefix before the module paths (default `model.`, as `get_gse_model` names them;
+    /// the VLA training checkpoints use `qwen_vl_interface.model.`)
+    #[arg(long, value_name = "P", default_value = "model.")]
+    pub prefix: String,
+    /// Output adapter directory
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Replace an existing output directory
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Debug, Args)]
@@ -388,6 +434,17 @@ pub struct ExportArgs {
     /// The original checkpoint (peft-lora; default: `base_model` of adapter_config.json)
     #[arg(long, value_name = "MODEL")]
     pub base_model: Option<String>,
+    /// Initial factors for the LoRA export's ΔW (a `gse init` directory; default: the
+    /// trained directory's init_adapter_model.safetensors, or the adapter's own at init)
+    #[arg(long, value_name = "INIT")]
+    pub init: Option<PathBuf>,
+    /// `base_model_name_or_path` written into the LoRA adapter_config.json (default:
+    /// the hub id when the original model was one, else its absolute path)
+    #[arg(long, value_name = "NAME")]
+    pub base_model_name: Option<String>,
+    /// Key prefix before the module paths (vla-gse; default `model.`, as `get_gse_model` names them)
+    #[arg(long, value_name = "P", default_value = "model.")]
+    pub prefix: String,
     /// Replace an existing output directory
     #[arg(long)]
     pub force: bool,
@@ -401,7 +458,7 @@ pub struct ForwardArgs {
     /// Module path P of the target (`P.weight`)
     #[arg(long, value_name = "P")]
     pub module: String,
-    /// safetensors file holding one f32 tensor [T, n]
+    /// safetensors file holding one f32 tensor [..., n] (any leading dimensions, as nn.Linear)
     #[arg(long, value_name = "X.safetensors")]
     pub input: PathBuf,
     /// Output safetensors file (y, topk_indices, topk_weights, f, P, l_bal)

@@ -187,6 +187,12 @@ pub struct ExportRequest<'a> {
     pub dtype: Option<FloatDtype>,
     /// The original checkpoint (peft-lora).
     pub base_model: Option<&'a str>,
+    /// Initial factors (peft-lora).
+    pub init: Option<&'a Path>,
+    /// `base_model_name_or_path` (peft-lora).
+    pub base_model_name: Option<&'a str>,
+    /// Key prefix (vla-gse).
+    pub prefix: &'a str,
 }
 
 impl<'a> From<&'a MergeArgs> for ExportRequest<'a> {
@@ -205,6 +211,9 @@ impl<'a> From<&'a MergeArgs> for ExportRequest<'a> {
             stats: a.stats.as_deref(),
             dtype: merge_dtype(a.dtype),
             base_model: a.base_model.as_deref(),
+            init: a.init.as_deref(),
+            base_model_name: a.base_model_name.as_deref(),
+            prefix: "model.",
         }
     }
 }
@@ -218,12 +227,16 @@ impl<'a> From<&'a ExportArgs> for ExportRequest<'a> {
             format: match a.format {
                 ExportFormatArg::Dense => Format::Dense,
                 ExportFormatArg::PeftLora => Format::PeftLora,
+                ExportFormatArg::VlaGse => Format::VlaGse,
             },
             rank: a.rank,
             routing: a.routing,
             stats: a.stats.as_deref(),
             dtype: merge_dtype(a.dtype),
             base_model: a.base_model.as_deref(),
+            init: a.init.as_deref(),
+            base_model_name: a.base_model_name.as_deref(),
+            prefix: &a.prefix,
         }
     }
 }

@@ -14,7 +14,7 @@ use crate::export::peft_lora::LoraSettings;
 use crate::export::Format;
 use crate::gse::adapter::{Adapter, Convention, BASE_DIR};
 use crate::gse::routing::Routing;
-use crate::io::checkpoint::Checkpoint;
+use crate::io::checkpoint::{Checkpoint, Source};
 use crate::io::writer::Staging;
 
 pub use crate::cli::settings::Context;
@@ -22,6 +22,7 @@ pub use crate::cli::settings::Context;
 pub mod budget;
 pub mod export;
 pub mod forward;
+pub mod import;
 pub mod init;
 pub mod inspect;
 pub mod merge;
@@ -46,6 +47,7 @@ pub fn run(cli: Cli) -> crate::Result<Outcome> {
         Command::Verify(a) => verify::run(&ctx, a),
         Command::Merge(a) => merge::run(&ctx, a),
         Command::Export(a) => export::run(&ctx, a),
+        Command::Import(a) => import::run(&ctx, a),
         Command::Forward(a) => forward::run(&ctx, a),
         Command::Train(a) => train::run(&ctx, a),
     }
@@ -104,6 +106,39 @@ pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> 
         );
     }
 
+    if req.format == Format::VlaGse {
+        crate::io::writer::refuse_overlap(req.out, &[req.dir, &base_dir])?;
+        if req.out.exists() && !req.force {
+            return Err(Error::Usage(format!(
+                "`{}` exists (pass `--force` to replace it)",
+                req.out.display()
+            )));
+        }
+        let (keys, bytes) =
+            crate::export::vla_gse::export_vla_gse(&adapter, &base, req.prefix, req.out)?;
+        if ctx.json {
+            print_json(&json!({
+                "schema": 1,
+                "mode": "file",
+                "format": req.format.name(),
+                "out": req.out,
+                "prefix": req.prefix,
+                "targets": cfg.target_modules.len(),
+                "keys": keys,
+                "bytes_written": bytes,
+            }));
+        } else {
+            ctx.reporter.info(&format!(
+                "wrote {} targets as {keys} VLA-GSE state-dict keys (prefix `{}`) into `{}` ({})",
+                cfg.target_modules.len(),
+                req.prefix,
+                req.out.display(),
+                human_bytes(bytes)
+            ));
+        }
+        return Ok(Outcome::Ok);
+    }
+
     if req.format == Format::PeftLora {
         let rank = req
             .rank
@@ -114,14 +149,31 @@ pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> 
             .unwrap_or_else(|| cfg.base_model.clone());
         let original = Checkpoint::open(&spec, None)?;
         let orig_path = original.display_path();
+        let name = match (req.base_model_name, &original.source) {
+            (Some(n), _) => n.to_string(),
+            (None, Source::Hub { id, .. }) => id.clone(),
+            (None, _) => std::path::absolute(&spec)
+                .map_err(|e| Error::io("resolve", Path::new(&spec), e))?
+                .to_string_lossy()
+                .into_owned(),
+        };
+        let model_config = original.config()?;
+        let initial = adapter.initial(req.init)?;
+        let routing_name = routing.name();
         let set = LoraSettings {
             routing,
             rank,
-            seed: ctx.seed,
-            base_model_name: &spec,
+            base_model_name: &name,
+            model_config: model_config.as_ref(),
+            init: initial.as_ref().unwrap_or(&adapter),
+            exported_by: format!(
+                "gse {} export --format peft-lora --rank {rank} --routing {routing_name}",
+                env!("CARGO_PKG_VERSION")
+            ),
             svd_tol: LORA_SVD_TOL,
         };
-        let inputs: [&Path; 4] = [req.dir, &base_dir, &orig_path, &original.dir];
+        let init_path = set.init.tensors.display_path();
+        let inputs: [&Path; 5] = [req.dir, &base_dir, &orig_path, &original.dir, &init_path];
         let (out, summary) = staged(req.out, &inputs, req.force, |dir| {
             crate::export::peft_lora::export_lora(
                 &adapter,
@@ -141,6 +193,7 @@ pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> 
                 "out": out,
                 "routing": set.routing.name(),
                 "base_model": spec,
+                "base_model_name_or_path": name,
                 "summary": summary,
             }));
         } else {

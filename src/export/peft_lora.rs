@@ -1,27 +1,34 @@
-//! The PEFT LoRA export: `ΔW = W_merged − W0` of every target (f64, unrounded merge)
-//! against the original `W0`, its truncated SVD `U_R Σ_R V_Rᵀ` (certified,
-//! [`crate::svd`]), written as PEFT's `lora_A = Σ_R^{1/2} V_Rᵀ` `[R, n]`,
-//! `lora_B = U_R Σ_R^{1/2}` `[m, R]` with `lora_alpha = r = R` (scaling 1), in f32
-//! (formats/peft-lora.md).
+//! The PEFT LoRA export, following PEFT's PiSSA → LoRA conversion: the change of the
+//! folded experts since init,
+//!
+//! `ΔW = Σ_e ω_e s_e B_e A_e − Σ_e c_e s⁰_e B⁰_e A⁰_e`
+//!
+//! (ω the merge's routing weights of the trained factors, `c_e` the residual weights
+//! init subtracted from W0 with the initial factors `B⁰, A⁰, s⁰`: `W0 = W̃0 + W_res`
+//! before rounding), so loaded on the original W0 the adapter computes the merged
+//! weight without W̃0's rounding noise; it is exactly zero for an untrained adapter
+//! under uniform routing (paper convention) and of rank ≤ 2r. Its truncated SVD
+//! `U_R Σ_R V_Rᵀ` (certified, [`crate::svd`]) is written as PEFT's
+//! `lora_A = Σ_R^{1/2} V_Rᵀ` `[R, n]`, `lora_B = U_R Σ_R^{1/2}` `[m, R]` with
+//! `lora_alpha = r = R` (scaling 1), in f32 (formats/peft-lora.md).
 
 use std::collections::HashMap;
 use std::path::Path;
 use std::time::Instant;
 
-use faer::{Accum, Mat, MatMut, MatRef, Par};
+use faer::{Accum, Mat, MatMut, Par};
 use safetensors::Dtype;
 use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::gse::adapter::Adapter;
-use crate::gse::fold::{fold_blocks, rows_per_block, ExpertSum};
+use crate::gse::fold::{rows_per_block, ExpertSum};
 use crate::gse::routing::Routing;
+use crate::gse::scales::residual_weight;
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
 use crate::io::TensorMeta;
-use crate::svd::{SvdMethod, SvdOptions};
 use crate::util::progress::Reporter;
-use crate::util::rng::Rng;
 
 use super::dense::locate_targets;
 
@@ -62,13 +69,62 @@ pub struct LoraSummary {
 pub struct LoraSettings<'a> {
     pub routing: Routing,
     pub rank: usize,
-    pub seed: u64,
     /// Written to `base_model_name_or_path`.
     pub base_model_name: &'a str,
+    /// The original model's `config.json` (its `architectures` give `task_type`).
+    pub model_config: Option<&'a serde_json::Value>,
+    /// The factors at init (`adapter_model.safetensors` of the init, or the trained
+    /// directory's copy of it); the adapter's own when it is at init.
+    pub init: &'a Adapter,
+    /// Provenance, written to the safetensors `__metadata__` (PEFT does not read it).
+    pub exported_by: String,
     pub svd_tol: f64,
 }
 
-/// Exports `ΔW = W_merged − W0` of every target as a PEFT LoRA adapter into `out_dir`
+/// PEFT's task type for a model whose `config.json` has `architectures`, and the
+/// `auto_mapping` PEFT's `AutoPeftModel` builds the base model from when there is none:
+/// `…ForCausalLM` → `CAUSAL_LM`, `…ForSequenceClassification` → `SEQ_CLS`,
+/// `…ForTokenClassification` → `TOKEN_CLS`, `…ForQuestionAnswering` → `QUESTION_ANS`,
+/// an encoder-decoder's `…ForConditionalGeneration` → `SEQ_2_SEQ_LM`. Anything else
+/// (a bare encoder such as `BertModel`, a vision-language
+/// `Qwen3VLForConditionalGeneration`) has no PEFT task type that fits: `task_type` is
+/// `null`, so `PeftModel.from_pretrained` builds a plain `PeftModel`, and
+/// `auto_mapping` names the architecture for `AutoPeftModel`.
+pub fn task_type(
+    config: Option<&serde_json::Value>,
+) -> (Option<&'static str>, Option<serde_json::Value>) {
+    let Some(cfg) = config else {
+        return (None, None);
+    };
+    let arch = cfg
+        .get("architectures")
+        .and_then(|a| a.as_array())
+        .and_then(|a| a.first())
+        .and_then(|a| a.as_str());
+    let Some(arch) = arch else {
+        return (None, None);
+    };
+    let enc_dec = cfg.get("is_encoder_decoder").and_then(|v| v.as_bool()) == Some(true);
+    let t = if arch.ends_with("ForCausalLM") {
+        Some("CAUSAL_LM")
+    } else if arch.ends_with("ForSequenceClassification") {
+        Some("SEQ_CLS")
+    } else if arch.ends_with("ForTokenClassification") {
+        Some("TOKEN_CLS")
+    } else if arch.ends_with("ForQuestionAnswering") {
+        Some("QUESTION_ANS")
+    } else if enc_dec && arch.ends_with("ForConditionalGeneration") {
+        Some("SEQ_2_SEQ_LM")
+    } else {
+        None
+    };
+    let auto = t
+        .is_none()
+        .then(|| serde_json::json!({"base_model_class": arch, "parent_library": "transformers"}));
+    (t, auto)
+}
+
+/// Exports the change `ΔW` of every target since init (module docs) as a PEFT LoRA adapter into `out_dir`
 /// (a staging directory): `adapter_model.safetensors` and `adapter_config.json`.
 pub fn export_lora(
     adapter: &Adapter,
@@ -91,6 +147,22 @@ pub fn export_lora(
         .filter(|tb| targets.contains_key(&tb.name))
         .map(|tb| Ok((tb, original.require(&tb.name)?)))
         .collect::<Result<_>>()?;
+    // MoE routers (adapted under `init --include-routers`) are not nn.Linear modules in
+    // transformers 5.x, so PEFT cannot load a LoRA on them: they are left out, said once.
+    let (routers, items): (Vec<_>, Vec<_>) = items.into_iter().partition(|(tb, _)| {
+        crate::model::plan::is_moe_router(&TensorMeta {
+            name: tb.name.clone(),
+            dtype: tb.dtype,
+            shape: tb.shape.clone(),
+        })
+    });
+    if let Some((first, _)) = routers.first() {
+        rep.warn(&format!(
+            "{} MoE router targets (e.g. `{}`) are left out of the LoRA export: PEFT cannot load a LoRA on a router; their change is not exported",
+            routers.len(),
+            first.name
+        ));
+    }
     let mut specs = Vec::with_capacity(2 * items.len());
     for &(tb, to) in &items {
         if to.shape != tb.shape {
@@ -117,9 +189,12 @@ pub fn export_lora(
     let mut writer = crate::io::writer::SafetensorsWriter::create(
         &model_path,
         Some(
-            [("format".to_string(), "pt".to_string())]
-                .into_iter()
-                .collect(),
+            [
+                ("format".to_string(), "pt".to_string()),
+                ("exported_by".to_string(), set.exported_by.clone()),
+            ]
+            .into_iter()
+            .collect(),
         ),
         specs,
     )?;
@@ -130,7 +205,7 @@ pub fn export_lora(
         &items,
         threads,
         2 * threads,
-        |_, &(tb, to)| lora_target(adapter, base, original, set, tb, to, &targets),
+        |_, &(tb, to)| lora_target(adapter, original, set, tb, to, &targets),
         |_, &(tb, to), (a, b, report)| {
             base.release(tb);
             original.release(to);
@@ -151,9 +226,11 @@ pub fn export_lora(
     let written = writer.finish()?;
     bar.finish_and_clear();
     let target_modules: Vec<&str> = reports.iter().map(|t| t.module.as_str()).collect();
+    let (task, auto_mapping) = task_type(set.model_config);
     let config = serde_json::json!({
         "peft_type": "LORA",
-        "task_type": "CAUSAL_LM",
+        "task_type": task,
+        "auto_mapping": auto_mapping,
         "base_model_name_or_path": set.base_model_name,
         "revision": null,
         "r": r,
@@ -171,7 +248,6 @@ pub fn export_lora(
         "layers_pattern": null,
         "rank_pattern": {},
         "alpha_pattern": {},
-        "exported_by": format!("gse {} merge --to-lora {r} --routing {}", env!("CARGO_PKG_VERSION"), set.routing.name()),
     });
     crate::io::writer::write_json(&out_dir.join("adapter_config.json"), &config)?;
     let max_rel_error = reports.iter().map(|t| t.rel_error).fold(0.0, f64::max);
@@ -187,7 +263,6 @@ pub fn export_lora(
 /// One target of [`export_lora`]: `(lora_A [R, n], lora_B [m, R], report)`.
 fn lora_target(
     adapter: &Adapter,
-    base: &Checkpoint,
     original: &Checkpoint,
     set: &LoraSettings,
     tb: &TensorInfo,
@@ -198,36 +273,61 @@ fn lora_target(
     let (module, [m, n]) = &targets[&tb.name];
     let (m, n, r) = (*m, *n, set.rank);
     let f = adapter.finite_factors(module, m, n)?;
-    let sum = ExpertSum::new(cfg, &f, &set.routing.weights(cfg, module));
-    let w0 = original.read_f32_finite(to)?;
-    // ΔW in f64 per block, kept as f32 for the SVD.
-    let mut dw = vec![0f32; m * n];
-    let (mut dsq, mut w0sq) = (0f64, 0f64);
-    fold_blocks(base, tb, &sum, m, n, |r0, nr, blk| {
-        let w = &w0[r0 * n..(r0 + nr) * n];
-        for ((d, x), w) in dw[r0 * n..(r0 + nr) * n].iter_mut().zip(blk).zip(w) {
-            let v = x - *w as f64;
-            dsq += v * v;
-            w0sq += (*w as f64) * (*w as f64);
-            *d = v as f32;
-        }
-        Ok(())
-    })?;
-    let k = r.min(m.min(n));
-    let opts = SvdOptions {
-        rank: k,
-        tol: set.svd_tol,
-        seed: Rng::for_tensor(set.seed, &tb.name, "lora-svd").next_u64(),
-        method: SvdMethod::Truncated,
-        ..SvdOptions::default()
+    let trained = ExpertSum::new(cfg, &f, &set.routing.weights(cfg, module));
+    let icfg = &set.init.config;
+    let f0 = set.init.finite_factors(module, m, n)?;
+    let coef: Vec<f64> = (0..icfg.num_experts)
+        .map(|e| residual_weight(icfg, e))
+        .collect();
+    let init = ExpertSum::new(icfg, &f0, &coef);
+    let delta = DeltaRows {
+        trained: &trained,
+        init: &init,
+        n,
     };
-    let svd = crate::svd::svd(MatRef::from_row_major_slice(&dw, m, n), &opts).map_err(|e| {
-        Error::Svd {
-            tensor: tb.name.clone(),
-            reason: e.to_string(),
+    let w0 = original.read_f32_finite(to)?;
+    let w0sq: f64 = w0.iter().map(|w| (*w as f64) * (*w as f64)).sum();
+    drop(w0);
+    // ‖ΔW‖_F from ΔW's rows in f64 (exactly 0 when the factors are the initial ones:
+    // the same products in the same order).
+    let mut dsq = 0f64;
+    delta.each(m, |_, _, blk| dsq += blk.iter().map(|x| x * x).sum::<f64>());
+    // ΔW = L Rᵀ exactly: L = [(ω s B)ᵀᵀ | −(c s⁰ B⁰)ᵀᵀ] (m × q), R = [Aᵀ | A⁰ᵀ] (n × q),
+    // q ≤ 2r; its SVD from the factors is exact to f64 rounding (crate::svd::product_svd).
+    let (at1, bwt1) = trained.factors();
+    let (at0, bwt0) = init.factors();
+    let (q1, q0) = (at1.ncols(), at0.ncols());
+    let lf = Mat::<f64>::from_fn(m, q1 + q0, |i, c| {
+        if c < q1 {
+            bwt1[(c, i)]
+        } else {
+            -bwt0[(c - q1, i)]
         }
+    });
+    let rf = Mat::<f64>::from_fn(n, q1 + q0, |j, c| {
+        if c < q1 {
+            at1[(j, c)]
+        } else {
+            at0[(j, c - q1)]
+        }
+    });
+    let mut svd = crate::svd::product_svd(lf.as_ref(), rf.as_ref()).map_err(|e| Error::Svd {
+        tensor: tb.name.clone(),
+        reason: e.to_string(),
     })?;
-    drop(dw);
+    // Triplets at the f64 rounding level of the product (‖L‖·‖R‖·q·2⁻⁵²) are noise, and
+    // a ΔW that is exactly zero keeps none: the export of an untrained adapter is zero.
+    let fro = |x: &Mat<f64>| x.norm_l2();
+    let floor = fro(&lf) * fro(&rf) * (q1 + q0).max(1) as f64 * f64::EPSILON;
+    let k = if dsq == 0.0 {
+        0
+    } else {
+        (0..r.min(svd.s.len()))
+            .take_while(|&c| svd.s[c] > floor)
+            .count()
+    };
+    svd.residuals.truncate(k);
+    svd.converged = svd.residuals.iter().all(|&x| x <= set.svd_tol);
     let mut a = vec![0f32; r * n];
     let mut b = vec![0f32; m * r];
     for c in 0..k {
@@ -242,10 +342,9 @@ fn lora_target(
     // ‖ΔW − B·A‖_F with the stored (f32) factors, ΔW recomputed in f64.
     let at = Mat::<f64>::from_fn(n, k, |j, c| a[c * n + j] as f64);
     let bt = Mat::<f64>::from_fn(k, m, |c, row| b[row * r + c] as f64);
-    let rows = rows_per_block(m, n);
-    let mut ba = vec![0f64; rows * n];
+    let mut ba = vec![0f64; rows_per_block(m, n) * n];
     let mut esq = 0f64;
-    fold_blocks(base, tb, &sum, m, n, |r0, nr, blk| {
+    delta.each(m, |r0, nr, blk| {
         let ba = &mut ba[..nr * n];
         if k == 0 {
             ba.fill(0.0);
@@ -259,13 +358,11 @@ fn lora_target(
                 Par::Seq,
             );
         }
-        let w = &w0[r0 * n..(r0 + nr) * n];
-        for ((x, w), p) in blk.iter().zip(w).zip(ba.iter()) {
-            let e = (x - *w as f64) - p;
+        for (x, p) in blk.iter().zip(ba.iter()) {
+            let e = x - p;
             esq += e * e;
         }
-        Ok(())
-    })?;
+    });
     let err = esq.sqrt();
     let report = LoraTarget {
         module: module.clone(),
@@ -278,4 +375,31 @@ fn lora_target(
         svd_converged: svd.converged,
     };
     Ok((a, b, report))
+}
+
+/// `ΔW = trained − init` (two expert sums), row block by row block in f64.
+struct DeltaRows<'a> {
+    trained: &'a ExpertSum,
+    init: &'a ExpertSum,
+    n: usize,
+}
+
+impl DeltaRows<'_> {
+    fn each(&self, m: usize, mut f: impl FnMut(usize, usize, &[f64])) {
+        let n = self.n;
+        let rows = rows_per_block(m, n);
+        let (mut a, mut b) = (vec![0f64; rows * n], vec![0f64; rows * n]);
+        let mut r0 = 0;
+        while r0 < m {
+            let nr = rows.min(m - r0);
+            let (a, b) = (&mut a[..nr * n], &mut b[..nr * n]);
+            self.trained.rows(r0, nr, a);
+            self.init.rows(r0, nr, b);
+            for (x, y) in a.iter_mut().zip(b.iter()) {
+                *x -= *y;
+            }
+            f(r0, nr, a);
+            r0 += nr;
+        }
+    }
 }

@@ -53,6 +53,12 @@ impl ExpertSum {
         ExpertSum { m, n, at, bwt }
     }
 
+    /// The stacked factors: `Aᵀ` (n × r') and `(coef·s·B)ᵀ` (r' × m); the sum is
+    /// `((coef·s·B)ᵀ)ᵀ · (Aᵀ)ᵀ`.
+    pub fn factors(&self) -> (faer::MatRef<'_, f64>, faer::MatRef<'_, f64>) {
+        (self.at.as_ref(), self.bwt.as_ref())
+    }
+
     /// Rank of the stacked product (0 when every coefficient is zero).
     pub fn rank(&self) -> usize {
         self.at.ncols()

@@ -188,6 +188,132 @@ pub fn svd(w: MatRef<'_, f32>, opts: &SvdOptions) -> Result<Svd, SvdError> {
     Ok(out)
 }
 
+/// The SVD of a matrix given as a product of factors, `W = L Rᵀ` (`L` m × q, `R`
+/// n × q), in f64 and exact up to its rounding: thin Householder QR of both factors
+/// (`L = Q_L T_L`, `R = Q_R T_R`), the dense SVD of the q × q core
+/// `T_L T_Rᵀ = U' Σ V'ᵀ`, then `U = Q_L U'`, `V = Q_R V'`; O((m + n)·q²), no pass over a
+/// dense `W`. When `q > min(m, n)` the product is formed (it is then small) and its
+/// dense SVD taken. Returns all `min(q, m, n)` triplets, σ non-increasing, residuals
+/// `max(‖W vᵢ − σᵢ uᵢ‖, ‖Wᵀ uᵢ − σᵢ vᵢ‖)/σ₁` evaluated through the factors.
+pub fn product_svd(l: MatRef<'_, f64>, r: MatRef<'_, f64>) -> Result<Svd, SvdError> {
+    let (m, q) = l.shape();
+    let n = r.nrows();
+    assert_eq!(r.ncols(), q, "factors of different inner size");
+    for (which, f) in [(0, l), (1, r)] {
+        for j in 0..f.ncols() {
+            for i in 0..f.nrows() {
+                if !f[(i, j)].is_finite() {
+                    let (row, col) = if which == 0 { (i, j) } else { (j, i) };
+                    return Err(SvdError::NonFinite { row, col });
+                }
+            }
+        }
+    }
+    let (s, u, v) = if q == 0 {
+        (Vec::new(), Mat::zeros(m, 0), Mat::zeros(n, 0))
+    } else if q <= m.min(n) {
+        let (ql, tl) = thin_qr(l);
+        let (qr_, tr) = thin_qr(r);
+        let mut core = Mat::<f64>::zeros(q, q);
+        matmul(
+            core.as_mut(),
+            Accum::Replace,
+            tl.as_ref(),
+            tr.transpose(),
+            1.0,
+            PAR,
+        );
+        let DenseSvd { s, u: cu, v: cv } = dense_svd(core.as_ref(), true, true)?;
+        let (cu, cv) = (
+            cu.unwrap_or_else(|| Mat::zeros(q, q)),
+            cv.unwrap_or_else(|| Mat::zeros(q, q)),
+        );
+        let mut u = Mat::<f64>::zeros(m, q);
+        let mut v = Mat::<f64>::zeros(n, q);
+        matmul(
+            u.as_mut(),
+            Accum::Replace,
+            ql.as_ref(),
+            cu.as_ref(),
+            1.0,
+            PAR,
+        );
+        matmul(
+            v.as_mut(),
+            Accum::Replace,
+            qr_.as_ref(),
+            cv.as_ref(),
+            1.0,
+            PAR,
+        );
+        (s, u, v)
+    } else {
+        let mut w = Mat::<f64>::zeros(m, n);
+        matmul(w.as_mut(), Accum::Replace, l, r.transpose(), 1.0, PAR);
+        let DenseSvd { s, u, v } = dense_svd(w.as_ref(), true, true)?;
+        let k = s.len();
+        (
+            s,
+            u.unwrap_or_else(|| Mat::zeros(m, k)),
+            v.unwrap_or_else(|| Mat::zeros(n, k)),
+        )
+    };
+    let (mut u, mut v) = (u, v);
+    normalize_signs(u.as_mut(), v.as_mut());
+    // Residuals through the factors: W v = L (Rᵀ v), Wᵀ u = R (Lᵀ u).
+    let k = s.len();
+    let s1 = s.first().copied().unwrap_or(0.0);
+    let mut t = Mat::<f64>::zeros(q, k);
+    let mut wv = Mat::<f64>::zeros(m, k);
+    let mut wtu = Mat::<f64>::zeros(n, k);
+    matmul(
+        t.as_mut(),
+        Accum::Replace,
+        r.transpose(),
+        v.as_ref(),
+        1.0,
+        PAR,
+    );
+    matmul(wv.as_mut(), Accum::Replace, l, t.as_ref(), 1.0, PAR);
+    matmul(
+        t.as_mut(),
+        Accum::Replace,
+        l.transpose(),
+        u.as_ref(),
+        1.0,
+        PAR,
+    );
+    matmul(wtu.as_mut(), Accum::Replace, r, t.as_ref(), 1.0, PAR);
+    let residuals = (0..k)
+        .map(|c| {
+            let a: f64 = (0..m)
+                .map(|i| (wv[(i, c)] - s[c] * u[(i, c)]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            let b: f64 = (0..n)
+                .map(|j| (wtu[(j, c)] - s[c] * v[(j, c)]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            let e = a.max(b);
+            if s1 > 0.0 {
+                e / s1
+            } else if e == 0.0 {
+                0.0
+            } else {
+                f64::INFINITY
+            }
+        })
+        .collect();
+    Ok(Svd {
+        s,
+        u,
+        v,
+        residuals,
+        passes: 0,
+        converged: true,
+    })
+}
+
 /// Certificate residuals of given triplets: `max(‖W vᵢ − sᵢ uᵢ‖₂, ‖Wᵀ uᵢ − sᵢ vᵢ‖₂) / σ₁`
 /// with `σ₁ = maxᵢ sᵢ`, accumulated in f64 (W's f32 entries are exact in f64) in one
 /// read of `W` (row or column blocks, whichever is contiguous). When `σ₁ = 0` a zero

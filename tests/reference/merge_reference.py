@@ -110,6 +110,14 @@ def weights(cfg, routing, stats, module):
     return w
 
 
+def residual_weights(cfg):
+    """The weights c_e of W_res = Σ c_e s_e B_e A_e that init subtracted from W0."""
+    g, e, _, _ = experts(cfg)
+    if cfg["convention"] == "reference":
+        return [cfg.get("init_cof", 1.0)] * (g + e)
+    return [1.0 / g if g else 0.0] * g + [1.0 / e if e else 0.0] * e
+
+
 def folded(adapter_tensors, cfg, module, wt, omega):
     """W̃0 + Σ_e ω_e s_e B_e A_e in f64."""
     g, e, rg, d = experts(cfg)
@@ -210,6 +218,8 @@ def check_lora(lora, adapter, original, routing, rest):
         lcfg = json.load(f)
     lt, meta = read_st(os.path.join(lora, "adapter_model.safetensors"))
     r, alpha = lcfg["r"], lcfg["lora_alpha"]
+    init_file = os.path.join(adapter, "init_adapter_model.safetensors")
+    init_at = read_st(init_file)[0] if os.path.exists(init_file) else at
     report = {"config": lcfg, "metadata": meta, "keys": list(lt), "targets": {}}
     for module in cfg["target_modules"]:
         name = f"{module}.weight"
@@ -220,7 +230,14 @@ def check_lora(lora, adapter, original, routing, rest):
         bdt, bsh, braw = lt[f"base_model.model.{module}.lora_B.weight"]
         a, b = decode(adt, ash, araw), decode(bdt, bsh, braw)
         recon = w0 + (alpha / r) * (b @ a)
-        dw = wf - w0
+        # PEFT's PiSSA→LoRA rule: ΔW = Σ ω s B A − Σ c s⁰ B⁰ A⁰ (the experts' change since
+        # init; c the residual weights init subtracted), so W0 + ΔW is the merge without
+        # W̃0's rounding.
+        zero = np.zeros_like(w0)
+        dw = folded(at, cfg, module, zero, weights(cfg, routing, stats, module)) - folded(
+            init_at, cfg, module, zero, residual_weights(cfg)
+        )
+        wf = w0 + dw
         dn = np.linalg.norm(dw)
         sv = np.linalg.svd(dw, compute_uv=False)
         report["targets"][module] = {

@@ -1,0 +1,372 @@
+//! The state dict of the public VLA-GSE code (`VLA_GSE/gse_peft/gse/{layer,model}.py`,
+//! formats/vla-gse.md): `gse export --format vla-gse` writes it, `gse import --format
+//! vla-gse` reads a trained one back into a gse adapter directory.
+//!
+//! For a target `P` (`[m, n]`) with `G` generalized experts of rank `r_g` and `E`
+//! specialized ones of rank `d`, under a key prefix `X` (`model.` for `get_gse_model`):
+//!
+//! | key | shape | from gse |
+//! |---|---|---|
+//! | `X P.base_layer.weight` (`.bias`) | `[m, n]` (`[m]`) | `base/`: `W̃0` (and the bias) |
+//! | `X P.lora_A.default.{e}.weight` | `[r_e, n]` | expert e's `A` (generalized first) |
+//! | `X P.lora_B.default.{e}.weight` | `[m, r_e]` | expert e's `B` |
+//! | `X P.lora_gating.default.weight` | `[E, n]` | the router `W_z` |
+//! | `X P.moe_layer.default.generalized_experts.{j}.{lora_A,lora_B}.weight` | | aliases of e = j |
+//! | `X P.moe_layer.default.specialized_experts.{i}.{lora_A,lora_B}.weight` | | aliases of e = G + i |
+//! | `X P.moe_layer.default.{generalized,specialized}_experts.{j}.scaling` | `[]` F32 | `s_e` |
+//! | `X P.moe_layer.default.gate.weight` | `[E, n]` | alias of the router |
+//!
+//! That code's expert computes `B(A x)·scaling` and averages the generalized ones
+//! (1/G), exactly gse's `s_e B_e A_e`, so the values move unchanged: the export copies
+//! the stored bytes (the adapter's dtype, `W̃0` in `base/`'s), and the import converts
+//! only where the file's dtype differs from the init's (rounded once, nearest-even).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use crate::error::{Error, IoContext, Result};
+use crate::gse::adapter::{
+    file_metadata, Adapter, AdapterConfig, Keys, BASE_DIR, CONFIG_FILE, INIT_MODEL_FILE, MODEL_FILE,
+};
+use crate::io::checkpoint::{Checkpoint, TensorInfo};
+use crate::io::dtype::FloatDtype;
+use crate::io::writer::SafetensorsWriter;
+use crate::io::TensorMeta;
+use safetensors::Dtype;
+
+/// Where a key's bytes come from.
+enum Part {
+    /// A whole tensor of `base/`.
+    Base(String),
+    /// Bytes `range` of an adapter tensor.
+    Adapter(String, std::ops::Range<usize>),
+}
+
+/// The keys of one target in order, with their shapes, dtypes and sources.
+fn target_entries(
+    cfg: &AdapterConfig,
+    prefix: &str,
+    module: &str,
+    base: &Checkpoint,
+    adapter: &Checkpoint,
+) -> Result<Vec<(TensorMeta, Part)>> {
+    let k = Keys::new(module);
+    let weight = base.require(&format!("{module}.weight"))?;
+    let (m, n) = (weight.shape[0], weight.shape[1]);
+    let x = format!("{prefix}{module}");
+    let mut out = Vec::new();
+    let meta = |name: String, dtype: Dtype, shape: Vec<usize>| TensorMeta { name, dtype, shape };
+    out.push((
+        meta(
+            format!("{x}.base_layer.weight"),
+            weight.dtype,
+            weight.shape.clone(),
+        ),
+        Part::Base(weight.name.clone()),
+    ));
+    if let Some(b) = base.get(&format!("{module}.bias")) {
+        out.push((
+            meta(format!("{x}.base_layer.bias"), b.dtype, b.shape.clone()),
+            Part::Base(b.name.clone()),
+        ));
+    }
+    let (g, e) = (cfg.num_generalized_experts, cfg.num_specialized_experts);
+    let (rg, d) = (cfg.generalized_rank, cfg.specialized_rank);
+    let dt = adapter.require(&k.gen_a)?.dtype;
+    let sz = FloatDtype::from_safetensors(dt)
+        .map(FloatDtype::size)
+        .ok_or_else(|| Error::Usage(format!("`{}` is not a float tensor", k.gen_a)))?;
+    // (key of the stacked tensor, first expert, rank) per expert e.
+    let expert = |e_: usize| -> (&str, &str, usize, usize) {
+        if e_ < g {
+            (&k.gen_a, &k.gen_b, e_, rg)
+        } else {
+            (&k.spec_a, &k.spec_b, e_ - g, d)
+        }
+    };
+    let a_part = |e_: usize| {
+        let (a, _, j, r) = expert(e_);
+        Part::Adapter(a.to_string(), j * r * n * sz..(j + 1) * r * n * sz)
+    };
+    let b_part = |e_: usize| {
+        let (_, b, j, r) = expert(e_);
+        Part::Adapter(b.to_string(), j * m * r * sz..(j + 1) * m * r * sz)
+    };
+    let rank = |e_: usize| expert(e_).3;
+    for e_ in 0..g + e {
+        out.push((
+            meta(
+                format!("{x}.lora_A.default.{e_}.weight"),
+                dt,
+                vec![rank(e_), n],
+            ),
+            a_part(e_),
+        ));
+    }
+    for e_ in 0..g + e {
+        out.push((
+            meta(
+                format!("{x}.lora_B.default.{e_}.weight"),
+                dt,
+                vec![m, rank(e_)],
+            ),
+            b_part(e_),
+        ));
+    }
+    let router = || Part::Adapter(k.router.clone(), 0..e * n * sz);
+    if e > 0 {
+        out.push((
+            meta(format!("{x}.lora_gating.default.weight"), dt, vec![e, n]),
+            router(),
+        ));
+    }
+    for e_ in 0..g + e {
+        let (kind, j) = if e_ < g {
+            ("generalized", e_)
+        } else {
+            ("specialized", e_ - g)
+        };
+        let p = format!("{x}.moe_layer.default.{kind}_experts.{j}");
+        out.push((
+            meta(format!("{p}.lora_A.weight"), dt, vec![rank(e_), n]),
+            a_part(e_),
+        ));
+        out.push((
+            meta(format!("{p}.lora_B.weight"), dt, vec![m, rank(e_)]),
+            b_part(e_),
+        ));
+        out.push((
+            meta(format!("{p}.scaling"), Dtype::F32, vec![]),
+            Part::Adapter(k.scaling.clone(), 4 * e_..4 * e_ + 4),
+        ));
+    }
+    if e > 0 {
+        out.push((
+            meta(format!("{x}.moe_layer.default.gate.weight"), dt, vec![e, n]),
+            router(),
+        ));
+    }
+    Ok(out)
+}
+
+/// Writes `adapter` (with its `base/`) as one safetensors file `out` in the VLA-GSE
+/// layout under `prefix`: built as `.NAME.gse-partial` beside `out`, renamed into place.
+/// Returns the number of keys and the bytes of tensor data written.
+pub fn export_vla_gse(
+    adapter: &Adapter,
+    base: &Checkpoint,
+    prefix: &str,
+    out: &Path,
+) -> Result<(usize, u64)> {
+    let cfg = &adapter.config;
+    let mut entries = Vec::new();
+    for module in &cfg.target_modules {
+        entries.extend(target_entries(cfg, prefix, module, base, &adapter.tensors)?);
+    }
+    let name = out
+        .file_name()
+        .ok_or_else(|| Error::Usage(format!("`{}` is not a file name", out.display())))?
+        .to_string_lossy()
+        .into_owned();
+    let tmp = out.with_file_name(format!(".{name}.gse-partial"));
+    let metadata: HashMap<String, String> = [
+        ("format".to_string(), "pt".to_string()),
+        ("layout".to_string(), "vla-gse".to_string()),
+        (
+            "exported_by".to_string(),
+            format!("gse {}", env!("CARGO_PKG_VERSION")),
+        ),
+    ]
+    .into_iter()
+    .collect();
+    let result = (|| {
+        let specs = entries.iter().map(|(m, _)| m.clone()).collect();
+        let mut w = SafetensorsWriter::create(&tmp, Some(metadata), specs)?;
+        for (meta, part) in &entries {
+            let bytes = match part {
+                Part::Base(t) => base.bytes(base.require(t)?),
+                Part::Adapter(t, r) => {
+                    &adapter.tensors.bytes(adapter.tensors.require(t)?)[r.clone()]
+                }
+            };
+            w.write(&meta.name, bytes)?;
+        }
+        let written = w.finish()?;
+        std::fs::rename(&tmp, out).at("rename into place", out)?;
+        Ok((entries.len(), written))
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// What an import found.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct ImportSummary {
+    pub targets: usize,
+    /// GSE keys of the file read (primary keys, aliases and buffers).
+    pub keys_read: usize,
+    /// Keys of the file that are not GSE keys of a target (the rest of the model).
+    pub keys_ignored: usize,
+    /// Tensors converted from another dtype than the init's.
+    pub converted: usize,
+}
+
+/// Reads a trained VLA-GSE state dict `file` over the `gse init` directory `init` into
+/// the staging directory `out_dir`: `adapter_config.json` (the init's, `at_init:
+/// false`), `adapter_model.safetensors` (the init's keys, order, shapes and dtypes,
+/// the trained values), `base/` and `init_adapter_model.safetensors` copied from the
+/// init. Aliases must equal their primary keys; `base_layer.weight` must equal
+/// `base/`'s `W̃0` (it is frozen in training).
+pub fn import_vla_gse(
+    file: &Checkpoint,
+    init: &Adapter,
+    prefix: &str,
+    out_dir: &Path,
+) -> Result<ImportSummary> {
+    let cfg = &init.config;
+    let base = Checkpoint::open(&init.dir.join(BASE_DIR).to_string_lossy(), None)?;
+    let src = |t: &TensorInfo| file.shard_path(t).to_path_buf();
+    let mut used = std::collections::HashSet::new();
+    let mut summary = ImportSummary {
+        targets: cfg.target_modules.len(),
+        ..Default::default()
+    };
+    // Expected bytes of each adapter tensor, filled per key range.
+    let mut bufs: HashMap<String, Vec<u8>> = HashMap::new();
+    for module in &cfg.target_modules {
+        for (meta, part) in target_entries(cfg, prefix, module, &base, &init.tensors)? {
+            let Some(t) = file.get(&meta.name) else {
+                let optional =
+                    meta.name.contains(".moe_layer.") || meta.name.contains(".base_layer.");
+                if optional {
+                    continue;
+                }
+                return Err(Error::Usage(format!(
+                    "`{}` has no tensor `{}` (key prefix `{prefix}`: see `--prefix`)",
+                    file.display_path().display(),
+                    meta.name
+                )));
+            };
+            used.insert(meta.name.clone());
+            summary.keys_read += 1;
+            let want = if meta.shape.is_empty() {
+                vec![1]
+            } else {
+                meta.shape.clone()
+            };
+            let got = if t.shape.is_empty() {
+                vec![1]
+            } else {
+                t.shape.clone()
+            };
+            if want != got {
+                return Err(Error::Shape {
+                    tensor: meta.name.clone(),
+                    path: src(t),
+                    expected: meta.shape.clone(),
+                    got: t.shape.clone(),
+                });
+            }
+            let fdt = file.float_dtype(t)?;
+            let bytes: Vec<u8> = if t.dtype == meta.dtype {
+                file.bytes(t).to_vec()
+            } else {
+                let dt = FloatDtype::from_safetensors(meta.dtype)
+                    .ok_or_else(|| Error::Usage(format!("`{}`: not a float tensor", meta.name)))?;
+                summary.converted += 1;
+                dt.encode(&fdt.decode(file.bytes(t)))
+            };
+            if let Some((i, v)) = fdt
+                .decode(file.bytes(t))
+                .iter()
+                .enumerate()
+                .find(|(_, v)| !v.is_finite())
+            {
+                return Err(Error::NonFinite {
+                    tensor: meta.name.clone(),
+                    path: src(t),
+                    index: i,
+                    value: *v,
+                });
+            }
+            match part {
+                Part::Base(name) => {
+                    let bt = base.require(&name)?;
+                    // In another dtype the copy cannot be compared bit for bit.
+                    if t.dtype == bt.dtype && bytes != base.bytes(bt) {
+                        return Err(Error::Numeric {
+                            tensor: meta.name.clone(),
+                            reason: format!(
+                                "differs from `{name}` of `{}`: the base layer is frozen in training, so this checkpoint was not trained from that init",
+                                init.dir.join(BASE_DIR).display()
+                            ),
+                        });
+                    }
+                }
+                Part::Adapter(key, range) => {
+                    let full = init.tensors.bytes(init.tensors.require(&key)?);
+                    let buf = bufs.entry(key.clone()).or_insert_with(|| full.to_vec());
+                    let alias =
+                        meta.name.contains(".moe_layer.") && !meta.name.ends_with(".scaling");
+                    if alias {
+                        if buf[range.clone()] != bytes[..] {
+                            return Err(Error::Numeric {
+                                tensor: meta.name.clone(),
+                                reason: "an alias differs from its primary key (`lora_A/lora_B.default.{e}`, `lora_gating.default`)".into(),
+                            });
+                        }
+                    } else {
+                        buf[range].copy_from_slice(&bytes);
+                    }
+                }
+            }
+        }
+    }
+    summary.keys_ignored = file.tensors.len() - used.len();
+    // adapter_model.safetensors: the init's header, the new values.
+    let specs: Vec<TensorMeta> = init.tensors.metas();
+    let mut w = SafetensorsWriter::create(
+        &out_dir.join(MODEL_FILE),
+        Some(file_metadata()),
+        specs.clone(),
+    )?;
+    for s in &specs {
+        match bufs.get(&s.name) {
+            Some(b) => w.write(&s.name, b)?,
+            None => w.write(&s.name, init.tensors.bytes(init.tensors.require(&s.name)?))?,
+        }
+    }
+    w.finish()?;
+    let mut trained = cfg.clone();
+    trained.at_init = false;
+    crate::io::writer::write_json(
+        &out_dir.join(CONFIG_FILE),
+        &serde_json::to_value(&trained).unwrap_or_default(),
+    )?;
+    let init_model = if init.dir.join(INIT_MODEL_FILE).is_file() {
+        init.dir.join(INIT_MODEL_FILE)
+    } else {
+        init.dir.join(MODEL_FILE)
+    };
+    std::fs::copy(&init_model, out_dir.join(INIT_MODEL_FILE)).at("copy", &init_model)?;
+    copy_tree(&init.dir.join(BASE_DIR), &out_dir.join(BASE_DIR))?;
+    Ok(summary)
+}
+
+/// Copies a directory tree (files and subdirectories), each file a new inode.
+pub fn copy_tree(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to).at("create directory", to)?;
+    for entry in std::fs::read_dir(from).at("read directory", from)? {
+        let entry = entry.at("read directory", from)?;
+        let p = entry.path();
+        let ty = entry.file_type().at("stat", &p)?;
+        if ty.is_dir() {
+            copy_tree(&p, &to.join(entry.file_name()))?;
+        } else if ty.is_file() {
+            std::fs::copy(&p, to.join(entry.file_name())).at("copy", &p)?;
+        }
+    }
+    Ok(())
+}
