@@ -1,7 +1,7 @@
 //! The command line: what the user typed ([`args`], the clap definitions; doc comments
 //! are the help text) and what it means ([`settings`]: every flag resolved into the
 //! plain values the library takes, with the checks clap cannot express). Verbs in
-//! `crate::commands` only orchestrate.
+//! `commands` only orchestrate.
 mod args;
 pub mod settings;
 

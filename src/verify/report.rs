@@ -226,7 +226,7 @@ mod tests {
         let spec = include_str!("../../formats/verify-json.md");
         let mut documented: Vec<String> = spec
             .lines()
-            .filter(|l| l.starts_with("| `"))
+            .filter(|l| l.starts_with("| `") && !l.starts_with("| `check` |"))
             .take_while(|l| !l.starts_with("| `ok`"))
             .flat_map(|l| {
                 let first = l.split('|').nth(1).unwrap_or("");

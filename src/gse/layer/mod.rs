@@ -15,7 +15,7 @@
 //!
 //! No dense per-expert weight is ever formed: `A` is applied first (`[T, r]`), then
 //! `B`. Ranks may differ between experts (the budget-matched baselines of
-//! `crate::lab` need that); a layer read from a gse adapter has the format's
+//! `lab` need that); a layer read from a gse adapter has the format's
 //! uniform ranks. Selection compares logits, which orders the experts exactly as
 //! the probabilities do (softmax is strictly increasing).
 //!
