@@ -3,8 +3,8 @@
 //! gse that existed before the layering refactor (issue 9), which had to leave every
 //! output byte-identical; a change that moves one of them on purpose updates the
 //! table and says why in CHANGELOG.md. `init_report.json` is left out (it holds
-//! timings); JSON files that record their own directory are hashed with that
-//! directory replaced by `<tmp>`.
+//! timings), and `train_log.json` is hashed without its `seconds` fields; JSON files
+//! that record their own directory are hashed with that directory replaced by `<tmp>`.
 //!
 //! Digests are of one CPU type: faer picks SIMD kernels at run time, so the SVD's
 //! last bits may differ on another (docs/ARCHITECTURE.md, "What is reproducible").
@@ -39,6 +39,18 @@ fn files(root: &Path, dir: &Path, out: &mut Vec<(String, Vec<u8>)>) {
             let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
             out.push((rel, std::fs::read(&p).unwrap()));
         }
+    }
+}
+
+/// Removes every `seconds` field (timings) of a JSON value, recursively.
+fn drop_seconds(v: &mut serde_json::Value) {
+    match v {
+        serde_json::Value::Object(o) => {
+            o.remove("seconds");
+            o.values_mut().for_each(drop_seconds);
+        }
+        serde_json::Value::Array(a) => a.iter_mut().for_each(drop_seconds),
+        _ => {}
     }
 }
 
@@ -166,7 +178,15 @@ fn outputs_are_pinned() {
         .iter()
         .filter(|(rel, _)| !rel.ends_with("init_report.json") && rel != "x.safetensors")
         .map(|(rel, bytes)| {
-            let bytes = if rel.ends_with(".json") {
+            let bytes = if rel.ends_with("train_log.json") {
+                // Its `seconds` fields are wall-clock timings: hashed without them.
+                let mut v: serde_json::Value = serde_json::from_slice(bytes).unwrap();
+                drop_seconds(&mut v);
+                serde_json::to_string(&v)
+                    .unwrap()
+                    .replace(&prefix, "<tmp>")
+                    .into_bytes()
+            } else if rel.ends_with(".json") {
                 String::from_utf8(bytes.clone())
                     .unwrap()
                     .replace(&prefix, "<tmp>")
@@ -188,89 +208,93 @@ fn outputs_are_pinned() {
 }
 
 const PINNED: &str = "
-38c6b5f68d3a2983 a/adapter_config.json
+84c845fca556d14a a/adapter_config.json
 d1a4c9685c2bdb86 a/adapter_model.safetensors
-247eae1143e93126 a/base/config.json
-99f67b543c7d1c18 a/base/generation_config.json
+baf654c7f109b56f a/base/config.json
+dbbe52da0c251a57 a/base/generation_config.json
 3e6ec6ae946c7331 a/base/model.safetensors
-557689e9f4208aeb ab/adapter_config.json
+d16f9820203684c8 ab/adapter_config.json
 313004412e6f5839 ab/adapter_model.safetensors
-247eae1143e93126 ab/base/config.json
-99f67b543c7d1c18 ab/base/generation_config.json
+baf654c7f109b56f ab/base/config.json
+dbbe52da0c251a57 ab/base/generation_config.json
 86468ede5a811310 ab/base/model.safetensors
-86392f04ddcb5acc af/adapter_config.json
+d4fac7c6aa593a98 af/adapter_config.json
 56301133c88325ed af/adapter_model.safetensors
-e9b190341b13176d af/base/config.json
-99f67b543c7d1c18 af/base/generation_config.json
+8eaf45168f284910 af/base/config.json
+dbbe52da0c251a57 af/base/generation_config.json
 2f228f9a1665d563 af/base/model-00001-of-00002.safetensors
 e3f374b8445de460 af/base/model-00002-of-00002.safetensors
 3d6da6d1764920bd af/base/model.safetensors.index.json
-48fa91c12f98bfe2 amoe/adapter_config.json
-370c2bdfc8659956 amoe/adapter_model.safetensors
-505fc36f6575231a amoe/base/config.json
-99f67b543c7d1c18 amoe/base/generation_config.json
-0e1aa6a2030d38c3 amoe/base/model.safetensors
-3ac5baa845dd3b57 la/adapter_config.json
-874b3644837b1d73 la/adapter_model.safetensors
-247eae1143e93126 m4/config.json
-99f67b543c7d1c18 m4/generation_config.json
+0d0f39179289a912 amoe/adapter_config.json
+5cf310b0efb23873 amoe/adapter_model.safetensors
+d4c67f62007718e9 amoe/base/config.json
+dbbe52da0c251a57 amoe/base/generation_config.json
+0cc9b04170d1a4c5 amoe/base/model.safetensors
+e3ba91348365d62e la/adapter_config.json
+b071aba2b642fd49 la/adapter_model.safetensors
+baf654c7f109b56f m4/config.json
+dbbe52da0c251a57 m4/generation_config.json
 ca44ec32183abd80 m4/model.safetensors
-e9b190341b13176d m4f/config.json
-99f67b543c7d1c18 m4f/generation_config.json
+8eaf45168f284910 m4f/config.json
+dbbe52da0c251a57 m4f/generation_config.json
 6d17b583911e2408 m4f/model-00001-of-00002.safetensors
 daaedfd439e69c68 m4f/model-00002-of-00002.safetensors
 3d6da6d1764920bd m4f/model.safetensors.index.json
-247eae1143e93126 ma/config.json
-99f67b543c7d1c18 ma/generation_config.json
+baf654c7f109b56f ma/config.json
+dbbe52da0c251a57 ma/generation_config.json
 4df5d00f30353978 ma/model.safetensors
-e9b190341b13176d maf/config.json
-99f67b543c7d1c18 maf/generation_config.json
+5a37f6a14e3658bc maf/config.json
+dbbe52da0c251a57 maf/generation_config.json
 60269b595d9e1017 maf/model-00001-of-00002.safetensors
 a0c26f9d7f143223 maf/model-00002-of-00002.safetensors
 3d6da6d1764920bd maf/model.safetensors.index.json
-505fc36f6575231a mmoe/config.json
-99f67b543c7d1c18 mmoe/generation_config.json
-bed3e4972f356171 mmoe/model.safetensors
-505fc36f6575231a moe/config.json
-99f67b543c7d1c18 moe/generation_config.json
+d4c67f62007718e9 mmoe/config.json
+dbbe52da0c251a57 mmoe/generation_config.json
+6df830f83442b851 mmoe/model.safetensors
+d4c67f62007718e9 moe/config.json
+dbbe52da0c251a57 moe/generation_config.json
 cc47eda4d8ff6b54 moe/model.safetensors
 d081d39dc76632e3 t/dataset.json
 1371a57dbb2a9e88 t/dataset.safetensors
 e2445c6501e6f29a t/gradient_probe.json
-e9b190341b13176d t/model/config.json
-99f67b543c7d1c18 t/model/generation_config.json
+8eaf45168f284910 t/model/config.json
+dbbe52da0c251a57 t/model/generation_config.json
 1366ce908f1ee4e2 t/model/model.safetensors
-ab16f6ac8340221c t2/adapters/alpha-0/adapter_config.json
+ac509371819f94d1 t2/adapters/alpha-0/adapter_config.json
 648e4539271009d2 t2/adapters/alpha-0/adapter_model.safetensors
-e9b190341b13176d t2/adapters/alpha-0/base/config.json
-99f67b543c7d1c18 t2/adapters/alpha-0/base/generation_config.json
+8eaf45168f284910 t2/adapters/alpha-0/base/config.json
+dbbe52da0c251a57 t2/adapters/alpha-0/base/generation_config.json
 7ea65c4017eb07f6 t2/adapters/alpha-0/base/model.safetensors
+e9b97f618b9f7d72 t2/adapters/alpha-0/init_adapter_model.safetensors
 565e24e5ee36d79b t2/adapters/alpha-0/routing_stats.json
-000984d6e8c2405d t2/adapters/constant-scaling/adapter_config.json
+1f10a33a99877131 t2/adapters/constant-scaling/adapter_config.json
 4690ae2e7065fd58 t2/adapters/constant-scaling/adapter_model.safetensors
-e9b190341b13176d t2/adapters/constant-scaling/base/config.json
-99f67b543c7d1c18 t2/adapters/constant-scaling/base/generation_config.json
+8eaf45168f284910 t2/adapters/constant-scaling/base/config.json
+dbbe52da0c251a57 t2/adapters/constant-scaling/base/generation_config.json
 7ea65c4017eb07f6 t2/adapters/constant-scaling/base/model.safetensors
+6e0a49811fae0a18 t2/adapters/constant-scaling/init_adapter_model.safetensors
 0a1d4400d3998b38 t2/adapters/constant-scaling/routing_stats.json
-ab16f6ac8340221c t2/adapters/gse/adapter_config.json
+ac509371819f94d1 t2/adapters/gse/adapter_config.json
 385458cc3c78b39d t2/adapters/gse/adapter_model.safetensors
-e9b190341b13176d t2/adapters/gse/base/config.json
-99f67b543c7d1c18 t2/adapters/gse/base/generation_config.json
+8eaf45168f284910 t2/adapters/gse/base/config.json
+dbbe52da0c251a57 t2/adapters/gse/base/generation_config.json
 7ea65c4017eb07f6 t2/adapters/gse/base/model.safetensors
+e9b97f618b9f7d72 t2/adapters/gse/init_adapter_model.safetensors
 87be665f94ba54f6 t2/adapters/gse/routing_stats.json
-5ceaf500c5252d8c t2/adapters/no-svd/adapter_config.json
+7b24b086f1b77e0d t2/adapters/no-svd/adapter_config.json
 0331d2e6c3b116cd t2/adapters/no-svd/adapter_model.safetensors
-e9b190341b13176d t2/adapters/no-svd/base/config.json
-99f67b543c7d1c18 t2/adapters/no-svd/base/generation_config.json
+8eaf45168f284910 t2/adapters/no-svd/base/config.json
+dbbe52da0c251a57 t2/adapters/no-svd/base/generation_config.json
 1366ce908f1ee4e2 t2/adapters/no-svd/base/model.safetensors
+2d4c205520830bf5 t2/adapters/no-svd/init_adapter_model.safetensors
 e8c6d5ec1fbcf54c t2/adapters/no-svd/routing_stats.json
 5b717a68cc825e38 t2/curves.svg
 a46e525e62645808 t2/dataset.json
 5faf8e6fd688275b t2/dataset.safetensors
-e9b190341b13176d t2/model/config.json
-99f67b543c7d1c18 t2/model/generation_config.json
+8eaf45168f284910 t2/model/config.json
+dbbe52da0c251a57 t2/model/generation_config.json
 1366ce908f1ee4e2 t2/model/model.safetensors
 11552addb8bdf671 t2/train_log.csv
-80b95ada035d99a4 t2/train_log.json
+a5112e22e79f370a t2/train_log.json
 309c9e8c5461d3a1 y.safetensors
 ";

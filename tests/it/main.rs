@@ -10,5 +10,6 @@ mod foundation;
 mod init;
 mod layers;
 mod merge;
+mod torch;
 mod train;
 mod verify;
