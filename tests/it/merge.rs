@@ -598,3 +598,69 @@ fn ablations_verify_and_round_trip() {
         }
     }
 }
+
+#[test]
+fn lora_base_model_name_is_the_hub_id_or_the_flag() {
+    // The original model as a hub id in an offline cache (refs/main → a snapshot of
+    // symlinks into blobs, as huggingface_hub lays it out): the LoRA config names the
+    // hub id, not the snapshot path; --base-model-name overrides either.
+    let (model, _) = fixture();
+    let t = tmp();
+    let cache = t.path().join("cache");
+    let sha = "3333333333333333333333333333333333333333";
+    let repo = cache.join("models--Org--Tiny");
+    let snap = repo.join("snapshots").join(sha);
+    std::fs::create_dir_all(&snap).unwrap();
+    std::fs::create_dir_all(repo.join("blobs")).unwrap();
+    std::fs::create_dir_all(repo.join("refs")).unwrap();
+    std::fs::write(repo.join("refs/main"), sha).unwrap();
+    for e in std::fs::read_dir(model).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_file() {
+            let name = p.file_name().unwrap().to_owned();
+            let blob = repo.join("blobs").join(&name);
+            std::fs::copy(&p, &blob).unwrap();
+            std::os::unix::fs::symlink(Path::new("../../blobs").join(&name), snap.join(&name))
+                .unwrap();
+        }
+    }
+    let run = |args: &[&str]| {
+        let mut c = gse_cmd(t.path());
+        c.env("HF_HUB_CACHE", &cache).args(args);
+        run_cmd(c)
+    };
+    let a = t.path().join("a");
+    run(&[
+        "-q",
+        "init",
+        "Org/Tiny",
+        "--out",
+        s(&a),
+        "--target",
+        r"layers\.0\.mlp\.up_proj$",
+    ])
+    .ok();
+    for (extra, want) in [
+        (vec![], "Org/Tiny"),
+        (vec!["--base-model-name", "me/renamed"], "me/renamed"),
+    ] {
+        let o = t.path().join(format!("lora-{}", want.replace('/', "-")));
+        let mut args = vec![
+            "-q",
+            "export",
+            s(&a),
+            "--format",
+            "peft-lora",
+            "--rank",
+            "4",
+            "--out",
+            s(&o),
+        ];
+        args.extend(extra);
+        run(&args).ok();
+        let cfg: Value =
+            serde_json::from_str(&std::fs::read_to_string(o.join("adapter_config.json")).unwrap())
+                .unwrap();
+        assert_eq!(cfg["base_model_name_or_path"], want);
+    }
+}
