@@ -61,6 +61,8 @@ def test_keys_and_values(gse, init_paper, tmp_path):
         assert torch.equal(sd[f"{x}.moe_layer.default.gate.weight"], ad[f"{P}.gse.router.weight"])
     per_target = 1 + 2 * (G + E) + 1 + 3 * (G + E) + 1
     assert len(sd) == per_target * len(cfg["target_modules"]) + n_bias
+    # The count the public code's GSEModel has on the 4B layout (356 targets, 104 biases).
+    assert len(sd) == 15_412 and n_bias == 104
     # The prefix of the VLA training checkpoints.
     sd2 = export(gse, init_paper, tmp_path / "w.safetensors", "--prefix", "qwen_vl_interface.model.")
     assert sorted(sd2) == sorted("qwen_vl_interface." + key for key in sd)
@@ -165,6 +167,8 @@ def test_pt_checkpoint_goes_through_gse_torch(gse, init_paper, trained_dir, tmp_
     state["qwen_vl_interface.model.lm_head.weight"] = torch.zeros(3, 3)
     pt = tmp_path / "ckpt.pt"
     torch.save({"state_dict": state}, pt)
+    proc = gse.run("import", pt, "--format", "vla-gse", "--init", init_paper, "--out", tmp_path / "x", check=False)
+    assert proc.returncode == 2 and "pt_to_safetensors" in proc.stderr
     st = pt_to_safetensors(pt, tmp_path / "ckpt.safetensors")
     out = tmp_path / "imported"
     gse.run("import", st, "--format", "vla-gse", "--init", init_paper, "--prefix", "qwen_vl_interface.model.",

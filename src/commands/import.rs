@@ -11,6 +11,14 @@ use crate::io::checkpoint::Checkpoint;
 
 pub fn run(ctx: &Context, args: ImportArgs) -> crate::Result<Outcome> {
     let ImportFormatArg::VlaGse = args.format;
+    let ext = args.file.extension().and_then(|e| e.to_str()).unwrap_or("");
+    if matches!(ext, "pt" | "pth" | "bin" | "ckpt") {
+        return Err(crate::error::Error::Usage(format!(
+            "`{}` is a torch.save file; gse reads safetensors\nhint: python -c \"from gse_torch.vla_gse import pt_to_safetensors; pt_to_safetensors('{}', 'ckpt.safetensors')\" (drops the alias keys), then import ckpt.safetensors",
+            args.file.display(),
+            args.file.display()
+        )));
+    }
     let init = Adapter::open(&args.init)?;
     let file = Checkpoint::open(&args.file.to_string_lossy(), None)?;
     let (out, summary) = staged(&args.out, &[&args.file, &args.init], args.force, |dir| {

@@ -74,7 +74,7 @@ const LORA_SVD_TOL: f64 = 1e-5;
 /// and `gse merge` (open the adapter and its backbone, say what a merge of routed
 /// experts means, stage, run the format's writer, commit, report).
 pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> {
-    let adapter = Adapter::open(&req.dir)?;
+    let adapter = Adapter::open(req.dir)?;
     let cfg = &adapter.config;
     let routing = settings::routing(req.routing, req.stats, cfg)?;
     let base_dir = req.dir.join(BASE_DIR);
