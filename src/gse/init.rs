@@ -405,6 +405,12 @@ impl<'a> Assembler<'a> {
     pub fn finish(mut self) -> Result<(RunSummary, AdapterConfig)> {
         let tw = Instant::now();
         let base_bytes = self.mirror.finish()?;
+        if !matches!(self.ck.source, crate::io::checkpoint::Source::File(_)) {
+            crate::model::modules::copy_module_folders(
+                &self.ck.dir,
+                &self.dir.join(crate::gse::adapter::BASE_DIR),
+            )?;
+        }
         let adapter_bytes = self
             .adapter
             .finish(Some(crate::gse::adapter::file_metadata()))?;

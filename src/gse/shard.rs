@@ -62,6 +62,9 @@ pub struct Manifest {
     pub rank: usize,
     pub include: Vec<String>,
     pub exclude: Vec<String>,
+    /// `--include-routers`.
+    #[serde(default)]
+    pub include_routers: bool,
     /// The adapter config the flags resolved to (`target_modules` empty).
     pub config: AdapterConfig,
     /// Targets of the whole plan.
@@ -195,6 +198,7 @@ pub fn run_shard(
         rank: rule.rank,
         include: rule.include.clone(),
         exclude: rule.exclude.clone(),
+        include_routers: rule.include_routers,
         config: settings.config.clone(),
         plan_targets: plan.targets.len(),
         targets: reports,
@@ -301,6 +305,7 @@ pub fn join(
         rank: m0.rank,
         include: m0.include.clone(),
         exclude: m0.exclude.clone(),
+        include_routers: m0.include_routers,
     };
     let plan = Plan::resolve(&ck.metas(), &rule)?;
     let settings = InitSettings::from_config(&m0.config);

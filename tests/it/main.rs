@@ -14,5 +14,6 @@ mod layers;
 mod merge;
 mod reliability;
 mod shard;
+mod torch;
 mod train;
 mod verify;
