@@ -29,7 +29,9 @@ ROUTING_STATS_FILE = "routing_stats.json"
 # A trained directory's byte-for-byte copy of its init's adapter_model.safetensors:
 # the initial factors the LoRA export subtracts (formats/gse-adapter.md).
 INIT_MODEL_FILE = "init_adapter_model.safetensors"
-PEFT_TYPE = "GSE"
+# The PEFT method name, after the package: PEFT without `import gse_torch` fails with
+# `KeyError: 'GSE_TORCH'`, an error that names what is missing.
+PEFT_TYPE = "GSE_TORCH"
 FORMAT = "gse"
 FILE_METADATA = {"format": "gse", "format_version": "1"}
 

@@ -2,13 +2,13 @@
 
 After ``gse_torch.register_peft()`` (called by ``import gse_torch`` when peft is
 installed), a gse adapter directory whose ``adapter_config.json`` carries
-``"peft_type": "GSE"`` loads through PEFT's ordinary entry point. The layers are
+``"peft_type": "GSE_TORCH"`` loads through PEFT's ordinary entry point. The layers are
 built by :func:`gse_torch.load_adapter` (``W̃0`` from ``base/``, factors from
 ``adapter_model.safetensors``); PEFT's own state-dict pass then maps the file's keys
 ``P.gse.*`` onto ``base_model.model.P.gse.*`` and sets the same values again.
 
 peft 0.22's ``register_peft_method`` only accepts names that are members of the
-``PeftType`` enum, and ``GSE`` is not one, so this module adds the member to the
+``PeftType`` enum, and ``GSE_TORCH`` is not one, so this module adds the member to the
 enum first (Python's enum has no public way to do that: ``_add_member_`` where the
 interpreter has it, else the member maps directly). Only local directories are
 supported (the loader needs ``base/``). Saving goes through
@@ -20,7 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
-PEFT_TYPE = "GSE"
+from .format import PEFT_TYPE
+
 PREFIX = "gse."
 
 

@@ -30,7 +30,7 @@ def _same_logits(model_dir, init, peft_model):
 
 
 def test_gse_writes_peft_type(init_paper):
-    assert json.loads((init_paper / "adapter_config.json").read_text())["peft_type"] == "GSE"
+    assert json.loads((init_paper / "adapter_config.json").read_text())["peft_type"] == "GSE_TORCH"
 
 
 def test_from_pretrained_on_a_gse_directory(model_dir, init_paper):
@@ -65,7 +65,7 @@ def test_without_gse_torch_peft_names_the_method(model_dir, init_paper):
         "    print('KeyError', e)\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert "KeyError 'GSE'" in proc.stdout, proc.stdout + proc.stderr
+    assert "KeyError 'GSE_TORCH'" in proc.stdout, proc.stdout + proc.stderr
 
 
 def test_unknown_version_is_rejected_through_peft(model_dir, init_paper, tmp_path):

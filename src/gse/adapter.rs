@@ -76,8 +76,9 @@ pub struct SvdSettings {
 /// `adapter_config.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct AdapterConfig {
-    /// `"GSE"`: the PEFT method name (`gse_torch` registers it with PEFT, so
-    /// `PeftModel.from_pretrained` loads the directory). gse itself ignores it.
+    /// `"GSE_TORCH"`: the PEFT method name (`gse_torch` registers it with PEFT, so
+    /// `PeftModel.from_pretrained` loads the directory; without the import PEFT's
+    /// `KeyError: 'GSE_TORCH'` names the package). gse itself ignores it.
     #[serde(default = "peft_type")]
     pub peft_type: String,
     pub format: String,
@@ -120,7 +121,7 @@ fn yes() -> bool {
 }
 
 /// The PEFT method name written into every gse `adapter_config.json`.
-pub const PEFT_TYPE: &str = "GSE";
+pub const PEFT_TYPE: &str = "GSE_TORCH";
 
 fn peft_type() -> String {
     PEFT_TYPE.into()

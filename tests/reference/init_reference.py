@@ -273,7 +273,7 @@ def check_config(c, cfg, ck, args):
         if not c.check(k in cfg and isinstance(cfg[k], ty), f"adapter_config.json: `{k}` missing or not {ty}"):
             raise Usage("adapter_config.json is unusable")
     c.check(cfg["format"] == "gse" and cfg["format_version"] == 1, "adapter_config.json: not format `gse` version 1")
-    c.check(cfg["peft_type"] == "GSE", "adapter_config.json: `peft_type` is not `GSE`")
+    c.check(cfg["peft_type"] == "GSE_TORCH", "adapter_config.json: `peft_type` is not `GSE_TORCH`")
     G, E = cfg["num_generalized_experts"], cfg["num_specialized_experts"]
     rg, d, r = cfg["generalized_rank"], cfg["specialized_rank"], cfg["rank"]
     c.check(cfg["num_experts"] == G + E, "num_experts != G + E")
