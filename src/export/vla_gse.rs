@@ -351,22 +351,6 @@ pub fn import_vla_gse(
         init.dir.join(MODEL_FILE)
     };
     std::fs::copy(&init_model, out_dir.join(INIT_MODEL_FILE)).at("copy", &init_model)?;
-    copy_tree(&init.dir.join(BASE_DIR), &out_dir.join(BASE_DIR))?;
+    crate::io::writer::copy_tree(&init.dir.join(BASE_DIR), &out_dir.join(BASE_DIR))?;
     Ok(summary)
-}
-
-/// Copies a directory tree (files and subdirectories), each file a new inode.
-pub fn copy_tree(from: &Path, to: &Path) -> Result<()> {
-    std::fs::create_dir_all(to).at("create directory", to)?;
-    for entry in std::fs::read_dir(from).at("read directory", from)? {
-        let entry = entry.at("read directory", from)?;
-        let p = entry.path();
-        let ty = entry.file_type().at("stat", &p)?;
-        if ty.is_dir() {
-            copy_tree(&p, &to.join(entry.file_name()))?;
-        } else if ty.is_file() {
-            std::fs::copy(&p, to.join(entry.file_name())).at("copy", &p)?;
-        }
-    }
-    Ok(())
 }

@@ -647,20 +647,28 @@ fn describe_st_error(e: &safetensors::SafeTensorError, file: &[u8]) -> String {
     }
 }
 
-/// The tensor that ends furthest past the data section, with its end offset and the
-/// data section's length (the safetensors crate reports the fault without the name).
-fn data_overrun(file: &[u8]) -> Option<(String, usize, usize)> {
+/// Every tensor's name and data end offset, and the data section's length.
+fn tensor_ends(file: &[u8]) -> Option<(Vec<(String, usize)>, usize)> {
     let n = u64::from_le_bytes(file.get(..8)?.try_into().ok()?) as usize;
     let have = file.len().checked_sub(8usize.checked_add(n)?)?;
     let header: serde_json::Map<String, serde_json::Value> =
         serde_json::from_slice(file.get(8..8 + n)?).ok()?;
-    header
+    let ends = header
         .into_iter()
         .filter(|(name, _)| name != "__metadata__")
         .filter_map(|(name, v)| {
             let info: safetensors::tensor::TensorInfo = serde_json::from_value(v).ok()?;
             Some((name, info.data_offsets.1))
         })
+        .collect();
+    Some((ends, have))
+}
+
+/// The tensor that ends furthest past the data section, with its end offset and the
+/// data section's length (the safetensors crate reports the fault without the name).
+fn data_overrun(file: &[u8]) -> Option<(String, usize, usize)> {
+    let (ends, have) = tensor_ends(file)?;
+    ends.into_iter()
         .filter(|&(_, end)| end > have)
         .max_by_key(|&(_, end)| end)
         .map(|(name, end)| (name, end, have))
@@ -669,17 +677,8 @@ fn data_overrun(file: &[u8]) -> Option<(String, usize, usize)> {
 /// The tensor whose data ends last, its end and the data section's length, when the
 /// section is longer than every tensor's data (trailing bytes).
 fn data_trailer(file: &[u8]) -> Option<(String, usize, usize)> {
-    let n = u64::from_le_bytes(file.get(..8)?.try_into().ok()?) as usize;
-    let have = file.len().checked_sub(8usize.checked_add(n)?)?;
-    let header: serde_json::Map<String, serde_json::Value> =
-        serde_json::from_slice(file.get(8..8 + n)?).ok()?;
-    header
-        .into_iter()
-        .filter(|(name, _)| name != "__metadata__")
-        .filter_map(|(name, v)| {
-            let info: safetensors::tensor::TensorInfo = serde_json::from_value(v).ok()?;
-            Some((name, info.data_offsets.1))
-        })
+    let (ends, have) = tensor_ends(file)?;
+    ends.into_iter()
         .max_by_key(|&(_, end)| end)
         .filter(|&(_, end)| end < have)
         .map(|(name, end)| (name, end, have))

@@ -448,6 +448,23 @@ impl DeferredSafetensorsWriter {
     }
 }
 
+/// Copies a directory tree (files and subdirectories), each file a new inode; other
+/// kinds of entry (symlinks, special files) are skipped.
+pub fn copy_tree(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to).at("create directory", to)?;
+    for entry in std::fs::read_dir(from).at("read directory", from)? {
+        let entry = entry.at("read directory", from)?;
+        let p = entry.path();
+        let ty = entry.file_type().at("stat", &p)?;
+        if ty.is_dir() {
+            copy_tree(&p, &to.join(entry.file_name()))?;
+        } else if ty.is_file() {
+            std::fs::copy(&p, to.join(entry.file_name())).at("copy", &p)?;
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

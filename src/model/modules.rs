@@ -43,24 +43,9 @@ pub fn module_folders(dir: &Path) -> Result<Vec<PathBuf>> {
 pub fn copy_module_folders(src: &Path, dest: &Path) -> Result<Vec<PathBuf>> {
     let folders = module_folders(src)?;
     for rel in &folders {
-        copy_tree(&src.join(rel), &dest.join(rel))?;
+        crate::io::writer::copy_tree(&src.join(rel), &dest.join(rel))?;
     }
     Ok(folders)
-}
-
-fn copy_tree(from: &Path, to: &Path) -> Result<()> {
-    std::fs::create_dir_all(to).at("create directory", to)?;
-    for entry in std::fs::read_dir(from).at("read directory", from)? {
-        let entry = entry.at("read directory", from)?;
-        let p = entry.path();
-        let ty = entry.file_type().at("stat", &p)?;
-        if ty.is_dir() {
-            copy_tree(&p, &to.join(entry.file_name()))?;
-        } else if ty.is_file() {
-            std::fs::copy(&p, to.join(entry.file_name())).at("copy", &p)?;
-        }
-    }
-    Ok(())
 }
 
 #[cfg(test)]
