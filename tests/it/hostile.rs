@@ -309,3 +309,31 @@ fn an_action_head_sized_from_a_config_that_contradicts_the_tensors_is_refused() 
         "{e}"
     );
 }
+
+#[test]
+fn train_blocks_beyond_the_checkpoint_says_how_many_there_are() {
+    let t = tmp();
+    let d = t.path();
+    let model = d.join("m");
+    synth(&model, "f32", 1, 1, 1);
+    let e = gse(
+        d,
+        &[
+            "train",
+            "--model",
+            s(&model),
+            "--out",
+            "run",
+            "--blocks",
+            "1000",
+        ],
+    )
+    .fails();
+    // The tiny 4B has the real model's 36 text layers.
+    assert!(
+        e.contains("`--blocks` 1000") && e.contains("has 36 text layers"),
+        "{e}"
+    );
+    assert!(!e.contains("not found"), "{e}");
+    assert!(!d.join("run").exists());
+}
