@@ -13,6 +13,7 @@ use faer::{Accum, Mat, MatMut, Par};
 
 use crate::error::{Error, Result};
 use crate::gse::adapter::{AdapterConfig, TargetFactors};
+use crate::gse::exact::{certain, error_bound};
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
 
@@ -23,6 +24,11 @@ pub struct ExpertSum {
     n: usize,
     at: Mat<f64>,
     bwt: Mat<f64>,
+    /// Per stacked column k: `w_k = fl(coef·s)`, the stored `B[:, k]` (`bt`, `r' × m`),
+    /// and `max_j |A[k, j]|`: what the exact rounding of W̃0 needs (`crate::gse::exact`).
+    w: Vec<f64>,
+    bt: Vec<f32>,
+    amax: Vec<f64>,
 }
 
 impl ExpertSum {
@@ -34,6 +40,7 @@ impl ExpertSum {
         let r: usize = used.iter().map(|&e| layout.slice(e).1).sum();
         let mut at = Mat::<f64>::zeros(n, r);
         let mut bwt = Mat::<f64>::zeros(r, m);
+        let (mut ws, mut bt, mut amax) = (Vec::with_capacity(r), vec![0f32; r * m], Vec::new());
         let mut col = 0;
         for &e in &used {
             let (a, b, s) = f.expert(cfg, e);
@@ -41,16 +48,64 @@ impl ExpertSum {
             // (coef·s) first, then ·B.
             let w = coef[e] * s as f64;
             for c in 0..rk {
+                let mut mx = 0f64;
                 for j in 0..n {
                     at[(j, col)] = a[c * n + j] as f64;
+                    mx = mx.max((a[c * n + j] as f64).abs());
                 }
                 for i in 0..m {
                     bwt[(col, i)] = w * b[i * rk + c] as f64;
+                    bt[col * m + i] = b[i * rk + c];
                 }
+                ws.push(w);
+                amax.push(mx);
                 col += 1;
             }
         }
-        ExpertSum { m, n, at, bwt }
+        ExpertSum {
+            m,
+            n,
+            at,
+            bwt,
+            w: ws,
+            bt,
+            amax,
+        }
+    }
+
+    /// Per row i of `r0 .. r0 + nr`: `Σ_k |fl(w_k b_ik)|·max_j |a_kj|·(1 + 2⁻⁵²)`, an upper
+    /// bound of `Σ_k |w_k b_ik a_kj|` for every column j.
+    fn row_bounds(&self, r0: usize, nr: usize, out: &mut Vec<f64>) {
+        out.clear();
+        out.extend((r0..r0 + nr).map(|i| {
+            let s: f64 = (0..self.rank())
+                .map(|k| self.bwt[(k, i)].abs() * self.amax[k])
+                .sum();
+            s * (1.0 + f64::EPSILON) * (1.0 + f64::EPSILON)
+        }));
+    }
+
+    /// Absolute error the products may lose to underflow: every one of the
+    /// `2r' + 1` operations of an element errs by at most 2⁻¹⁰⁷⁵ times a factor below
+    /// `1 + max |A|`.
+    fn underflow_bound(&self) -> f64 {
+        let amax = self.amax.iter().copied().fold(0.0, f64::max);
+        (2 * self.rank() + 3) as f64 * 2f64.powi(-1070) * (1.0 + amax)
+    }
+
+    /// `W0_ij − Σ_k w_k b_ik a_kj`, exactly, rounded to odd in f64.
+    fn exact_entry(&self, i: usize, j: usize, w0: f32) -> f64 {
+        let mut s = crate::gse::exact::ExactSum::default();
+        s.add_f64(w0 as f64);
+        for k in 0..self.rank() {
+            s.add_product(
+                -1.0,
+                self.w[k],
+                self.bt[k * self.m + i],
+                self.at[(j, k)] as f32,
+            );
+        }
+        s.round_to_odd()
     }
 
     /// The stacked factors: `Aᵀ` (n × r') and `(coef·s·B)ᵀ` (r' × m); the sum is
@@ -89,10 +144,12 @@ pub fn rows_per_block(m: usize, n: usize) -> usize {
     (1usize << 20).div_ceil(n.max(1)).clamp(1, m.max(1))
 }
 
-/// `W̃0 = round_dt(W0 − Σ_e c_e s_e B_e A_e)` of one target (`w0` `[m, n]` row-major
+/// `W̃0 = RN_dt(W0 − Σ_e c_e s_e B_e A_e)` of one target (`w0` `[m, n]` row-major
 /// f32), encoded in `dt`: the backbone init writes, with `c_e` = the residual weights.
-/// A value beyond `dt`'s range is an error giving its element index (the caller names
-/// the tensor), never an infinity written into a checkpoint.
+/// The rounding is of the exact value (`crate::gse::exact`): the f64 product where it
+/// certainly rounds the same, an exact sum elsewhere. A value beyond `dt`'s range is
+/// an error giving its element index (the caller names the tensor), never an infinity
+/// written into a checkpoint.
 pub fn backbone(
     w0: &[f32],
     sum: &ExpertSum,
@@ -102,14 +159,29 @@ pub fn backbone(
     let rows = rows_per_block(m, n);
     let max = dt.max_finite();
     let mut buf = vec![0f64; rows * n];
+    let mut bounds = Vec::with_capacity(rows);
     let mut out = Vec::with_capacity(m * n * dt.size());
+    let (r, tiny) = (sum.rank(), sum.underflow_bound());
     let mut r0 = 0;
     while r0 < m {
         let nr = rows.min(m - r0);
         let blk = &mut buf[..nr * n];
         sum.rows(r0, nr, blk);
-        for (x, w) in blk.iter_mut().zip(&w0[r0 * n..(r0 + nr) * n]) {
-            *x = *w as f64 - *x;
+        sum.row_bounds(r0, nr, &mut bounds);
+        for (i, (row, w0row)) in blk
+            .chunks_exact_mut(n)
+            .zip(w0[r0 * n..(r0 + nr) * n].chunks_exact(n))
+            .enumerate()
+        {
+            let ri = bounds[i];
+            for (j, (x, &w)) in row.iter_mut().zip(w0row).enumerate() {
+                let xh = w as f64 - *x;
+                *x = if r == 0 || certain(dt, xh, error_bound(xh, r, ri, tiny)) {
+                    xh
+                } else {
+                    sum.exact_entry(r0 + i, j, w)
+                };
+            }
         }
         if let Some(k) = blk.iter().position(|x| x.is_nan() || x.abs() > max) {
             return Err(format!(
@@ -198,5 +270,66 @@ mod tests {
         assert_eq!(s.rank(), 1);
         s.rows(0, 2, &mut out);
         assert_eq!(out, vec![4.0, 0.0, -4.0, 8.0, 0.0, -8.0]);
+    }
+
+    fn one_by_one(cfg: &AdapterConfig, a: f32, b: f32, s: f32) -> TargetFactors {
+        TargetFactors {
+            module: "a".into(),
+            m: 1,
+            n: 1,
+            gen_a: vec![a],
+            gen_b: vec![b],
+            spec_a: vec![0.0],
+            spec_b: vec![0.0],
+            router: vec![0.0; cfg.num_specialized_experts],
+            scaling: vec![s, 1.0],
+            sigma: vec![0.0; 2],
+        }
+    }
+
+    #[test]
+    fn backbone_rounds_the_exact_value_where_f64_lands_on_a_midpoint() {
+        let c = cfg(1, 1, 1);
+        // W0 = 1 + 2⁻⁸ is the bf16 midpoint between 1 and 1 + 2⁻⁷. The expert gives
+        // s·b·a = 1·(−2⁻³⁰)·2⁻³⁰ = −2⁻⁶⁰, so x = W0 + 2⁻⁶⁰, just above the midpoint:
+        // RN_bf16(x) = 1 + 2⁻⁷ = 0x3F81. In f64, 1 + 2⁻⁸ + 2⁻⁶⁰ is 1 + 2⁻⁸ (the
+        // midpoint), whose nearest-even rounding is 1.0 = 0x3F80: the old answer.
+        let f = one_by_one(&c, 2f32.powi(-30), -(2f32.powi(-30)), 1.0);
+        let sum = ExpertSum::new(&c, &f, &[1.0, 0.0]);
+        let w0 = [1.0f32 + 2f32.powi(-8)];
+        let out = backbone(&w0, &sum, FloatDtype::Bf16).unwrap();
+        assert_eq!(out, 0x3F81u16.to_le_bytes());
+        // The same expert with the opposite sign: x = W0 − 2⁻⁶⁰ rounds down to 1.0.
+        let f = one_by_one(&c, 2f32.powi(-30), 2f32.powi(-30), 1.0);
+        let sum = ExpertSum::new(&c, &f, &[1.0, 0.0]);
+        assert_eq!(
+            backbone(&w0, &sum, FloatDtype::Bf16).unwrap(),
+            0x3F80u16.to_le_bytes()
+        );
+    }
+
+    #[test]
+    fn backbone_rounds_the_exact_value_of_a_sum_f64_cannot_hold() {
+        // f32 base, G = 1, E = 1 with both experts weighted 1 (coefficients 1, 1):
+        // s_g·b·a = −2⁻²⁴ and s_1·b·a = −2⁻⁸⁰, so x = 1 + 2⁻²⁴ + 2⁻⁸⁰, above the f32
+        // midpoint 1 + 2⁻²⁴: RN_f32(x) = 1 + 2⁻²³. The f64 sum −2⁻²⁴ − 2⁻⁸⁰ rounds to
+        // −2⁻²⁴, and 1 + 2⁻²⁴ would round to even, 1.0.
+        let c = cfg(1, 1, 1);
+        let mut f = one_by_one(&c, 2f32.powi(-12), -(2f32.powi(-12)), 1.0);
+        f.spec_a = vec![2f32.powi(-40)];
+        f.spec_b = vec![-(2f32.powi(-40))];
+        let sum = ExpertSum::new(&c, &f, &[1.0, 1.0]);
+        let out = backbone(&[1.0], &sum, FloatDtype::F32).unwrap();
+        assert_eq!(out, (1.0f32 + 2f32.powi(-23)).to_le_bytes());
+        // An exact zero stays +0; a tiny negative remainder is −0 (RN of a negative).
+        let f = one_by_one(&c, 1.0, 0.5, 1.0);
+        let sum = ExpertSum::new(&c, &f, &[1.0, 0.0]);
+        assert_eq!(backbone(&[0.5], &sum, FloatDtype::Bf16).unwrap(), [0, 0]);
+        let f = one_by_one(&c, 2f32.powi(-100), 2f32.powi(-100), 1.0);
+        let sum = ExpertSum::new(&c, &f, &[1.0, 0.0]);
+        assert_eq!(
+            backbone(&[0.0], &sum, FloatDtype::Bf16).unwrap(),
+            0x8000u16.to_le_bytes()
+        );
     }
 }

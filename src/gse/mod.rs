@@ -7,13 +7,15 @@
 //! - [`factors`]: one target's experts from its SVD, with the storage rounding as a
 //!   parameter (init rounds, the lab keeps f64);
 //! - [`fold`]: `Σ_e c_e s_e B_e A_e`, the backbone `W̃0` init writes and the folded
-//!   weight merge and verify compute, in one product order;
+//!   weight merge and verify compute, in one product order; [`exact`]: the exact
+//!   rounding of `W̃0` that makes it independent of that order;
 //! - [`routing`]: expert weights of a fold, `routing_stats.json`;
 //! - [`layer`]: the GSE layer's forward and backward pass;
 //! - [`init`]: the streaming init over a checkpoint; [`shard`]: the same init split
 //!   over many machines and joined; [`budget`]: parameter counts.
 pub mod adapter;
 pub mod budget;
+pub mod exact;
 pub mod factors;
 pub mod fold;
 pub mod init;
