@@ -192,7 +192,8 @@ pub fn error_bound(xh: f64, r: usize, row_abs: f64, tiny: f64) -> f64 {
 #[inline]
 pub fn certain(dt: FloatDtype, xh: f64, beta: f64) -> bool {
     let a = xh.abs();
-    if !(a > beta) || !a.is_finite() || a < 1e-290 {
+    // NaN β or x̂ fail every comparison: refused, as is anything near zero.
+    if a.is_nan() || beta.is_nan() || a <= beta || !a.is_finite() || a < 1e-290 {
         return false;
     }
     let (precision, min_exp) = match dt {
@@ -203,7 +204,7 @@ pub fn certain(dt: FloatDtype, xh: f64, beta: f64) -> bool {
     let e = ((a.to_bits() >> 52) as i32) - 1023; // a ∈ [2^e, 2^(e+1)), a normal f64
     let qe = e.max(min_exp) - (precision - 1);
     let q = pow2(qe);
-    if !(beta < 0.25 * q) {
+    if beta >= 0.25 * q {
         return false;
     }
     let t = a * pow2(-qe);
