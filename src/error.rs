@@ -117,6 +117,13 @@ pub enum Error {
     #[error("hub reference `{path}` is invalid: {reason}")]
     BadRef { path: PathBuf, reason: String },
 
+    #[error("`{path}` is not the checkpoint `{config}` was initialized from: {reason}")]
+    NotTheOriginal {
+        path: PathBuf,
+        config: PathBuf,
+        reason: String,
+    },
+
     #[error("{0}")]
     Usage(String),
 

@@ -299,6 +299,11 @@ pub struct InitArgs {
     /// Job or a SLURM array) into a part that `gse join` assembles
     #[arg(long, value_name = "I/N")]
     pub shard: Option<String>,
+    /// Write the adapter without `base/`: `adapter_config.json` records MODEL (hub id or
+    /// absolute path) and a hash of each tensor, and verify, merge, export and gse_torch
+    /// rebuild W̃0 from it, byte for byte as init would have written it
+    #[arg(long)]
+    pub no_base: bool,
     /// Replace an existing output directory
     #[arg(long)]
     pub force: bool,

@@ -7,15 +7,15 @@ use serde_json::json;
 use super::{print_json, Context, Outcome};
 use crate::cli::ForwardArgs;
 use crate::error::Error;
-use crate::gse::adapter::{Adapter, BASE_DIR};
+use crate::gse::adapter::Adapter;
+use crate::gse::backbone::Backbone;
 use crate::gse::layer::GseLayer;
 use crate::io::checkpoint::Checkpoint;
 use crate::io::TensorMeta;
 
 pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
     let adapter = Adapter::open(&args.dir)?;
-    let base_dir = args.dir.join(BASE_DIR);
-    let base = Checkpoint::open(&base_dir.to_string_lossy(), None)?;
+    let base = Backbone::open(&adapter, None)?;
     if !adapter.config.target_modules.contains(&args.module) {
         let known = &adapter.config.target_modules;
         return Err(Error::Usage(format!(

@@ -7,6 +7,7 @@ use super::{human_bytes, print_json, staged, Context, Outcome};
 use crate::cli::settings::{self, init_spec};
 use crate::cli::InitArgs;
 use crate::error::Error;
+use crate::gse::adapter::{OriginalRecord, HASH};
 use crate::gse::init::InitSettings;
 use crate::io::checkpoint::Checkpoint;
 use crate::model::plan::{Plan, TargetRule};
@@ -23,7 +24,17 @@ pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
             plan.skipped.len()
         )));
     }
-    let settings = InitSettings::new(&spec);
+    let mut settings = InitSettings::new(&spec);
+    if args.no_base {
+        let (source, revision) = ck.provenance()?;
+        settings.config.original = Some(OriginalRecord {
+            source,
+            revision,
+            hash: HASH.into(),
+            skipped: Vec::new(),
+            tensors: Default::default(),
+        });
+    }
     let input_path = ck.display_path();
     if let Some(value) = &args.shard {
         let (index, shards) = settings::shard(value, |k| std::env::var(k).ok())?;

@@ -12,9 +12,10 @@ use crate::error::Error;
 use crate::export::dense::MergeSettings;
 use crate::export::peft_lora::LoraSettings;
 use crate::export::Format;
-use crate::gse::adapter::{Adapter, Convention, BASE_DIR};
+use crate::gse::adapter::{Adapter, Convention};
+use crate::gse::backbone::Backbone;
 use crate::gse::routing::Routing;
-use crate::io::checkpoint::{Checkpoint, Source};
+use crate::io::checkpoint::Checkpoint;
 use crate::io::staging::Staging;
 
 pub use crate::cli::settings::Context;
@@ -79,11 +80,9 @@ pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> 
     let adapter = Adapter::open(req.dir)?;
     let cfg = &adapter.config;
     let routing = settings::routing(req.routing, req.stats, cfg)?;
-    let base_dir = req.dir.join(BASE_DIR);
-    if !base_dir.is_dir() {
-        return Err(Error::NotFound { path: base_dir });
-    }
-    let base = Checkpoint::open(&base_dir.to_string_lossy(), None)?;
+    let backbone = Backbone::open(&adapter, req.base_model.map(|b| (b, None)))?;
+    let base = backbone.tensors();
+    let base_dir = backbone.dir();
 
     // What a merge of routed experts means, said once.
     let (g, e) = (cfg.num_generalized_experts, cfg.num_specialized_experts);
@@ -117,7 +116,7 @@ pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> 
             )));
         }
         let (keys, bytes) =
-            crate::export::vla_gse::export_vla_gse(&adapter, &base, req.prefix, req.out)?;
+            crate::export::vla_gse::export_vla_gse(&adapter, &backbone, req.prefix, req.out)?;
         if ctx.json {
             print_json(&json!({
                 "schema": 1,
@@ -151,13 +150,9 @@ pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> 
             .unwrap_or_else(|| cfg.base_model.clone());
         let original = Checkpoint::open(&spec, None)?;
         let orig_path = original.display_path();
-        let name = match (req.base_model_name, &original.source) {
-            (Some(n), _) => n.to_string(),
-            (None, Source::Hub { id, .. }) => id.clone(),
-            (None, _) => std::path::absolute(&spec)
-                .map_err(|e| Error::io("resolve", Path::new(&spec), e))?
-                .to_string_lossy()
-                .into_owned(),
+        let name = match req.base_model_name {
+            Some(n) => n.to_string(),
+            None => original.provenance()?.0,
         };
         let model_config = original.config()?;
         let initial = adapter.initial(req.init)?;
@@ -179,7 +174,7 @@ pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> 
         let (out, summary) = staged(req.out, &inputs, req.force, |dir| {
             crate::export::peft_lora::export_lora(
                 &adapter,
-                &base,
+                base,
                 &original,
                 &set,
                 dir,
@@ -228,7 +223,7 @@ pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> 
     let (out, summary) = staged(req.out, &[req.dir, &base_dir], req.force, |dir| {
         crate::export::dense::merge_checkpoint(
             &adapter,
-            &base,
+            &backbone,
             &set,
             dir,
             ctx.threads,

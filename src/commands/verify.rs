@@ -5,18 +5,18 @@ use std::collections::BTreeMap;
 
 use super::{print_json, thousands, Context, Outcome};
 use crate::cli::VerifyArgs;
-use crate::error::Error;
-use crate::gse::adapter::{Adapter, BASE_DIR};
+use crate::gse::adapter::Adapter;
+use crate::gse::backbone::Backbone;
 use crate::io::checkpoint::Checkpoint;
 use crate::verify::{Failure, Report, VerifyOptions};
 
 pub fn run(ctx: &Context, args: VerifyArgs) -> crate::Result<Outcome> {
     let adapter = Adapter::open(&args.dir)?;
-    let base_dir = args.dir.join(BASE_DIR);
-    if !base_dir.is_dir() {
-        return Err(Error::NotFound { path: base_dir });
-    }
-    let base = Checkpoint::open(&base_dir.to_string_lossy(), None)?;
+    // A directory without `base/` rebuilds W̃0 from the model it is verified against.
+    let base = Backbone::open(
+        &adapter,
+        Some((args.base_model.as_str(), args.revision.as_deref())),
+    )?;
     let original = Checkpoint::open(&args.base_model, args.revision.as_deref())?;
     if adapter.config.base_model != args.base_model {
         ctx.reporter.debug(&format!(

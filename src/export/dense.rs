@@ -25,6 +25,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::gse::adapter::{Adapter, AdapterConfig};
+use crate::gse::backbone::Backbone;
 use crate::gse::fold::{fold_blocks, ExpertSum};
 use crate::gse::routing::Routing;
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
@@ -72,12 +73,13 @@ pub struct MergeSummary {
     pub wall_seconds: f64,
 }
 
-/// Merges every target of `adapter` into a mirror of `base` (= `DIR/base`) written
+/// Merges every target of `adapter` into a mirror of its backbone (`DIR/base`, or the
+/// original it is rebuilt from: `crate::gse::backbone`) written
 /// into `out_dir` (a staging directory the caller commits). Non-target tensors are
 /// copied byte for byte; tensors stream through the ordered worker pool.
 pub fn merge_checkpoint(
     adapter: &Adapter,
-    base: &Checkpoint,
+    backbone: &Backbone,
     set: &MergeSettings,
     out_dir: &Path,
     threads: usize,
@@ -85,24 +87,26 @@ pub fn merge_checkpoint(
 ) -> Result<MergeSummary> {
     let start = Instant::now();
     let cfg = &adapter.config;
+    let base = backbone.tensors();
     let targets = locate_targets(cfg, base)?;
     let config = base.config()?;
     let declared = config.as_ref().and_then(declared_dtype);
     // The dtype of a target under `same`: base/'s, or the declared one for a W̃0 that
     // init stored wider than the model.
     let same = |t: &TensorInfo| -> Result<FloatDtype> {
-        let bdt = base.float_dtype(t)?;
+        let bdt = backbone.float_dtype(t)?;
         Ok(match declared {
             Some(d) if cfg.base_dtype == "f32" && bdt == FloatDtype::F32 => d,
             _ => bdt,
         })
     };
     let out_dtype = |t: &TensorInfo| -> Dtype {
-        let float = FloatDtype::from_safetensors(t.dtype).is_some();
+        let have = backbone.st_dtype(t);
+        let float = FloatDtype::from_safetensors(have).is_some();
         match (targets.contains_key(&t.name), set.dtype) {
             (_, Some(d)) if float => d.to_safetensors(),
-            (true, None) => same(t).map(FloatDtype::to_safetensors).unwrap_or(t.dtype),
-            _ => t.dtype,
+            (true, None) => same(t).map(FloatDtype::to_safetensors).unwrap_or(have),
+            _ => have,
         }
     };
     let mut mirror = crate::io::writer::MirrorWriter::new(base, out_dir, out_dtype);
@@ -120,10 +124,17 @@ pub fn merge_checkpoint(
             let tb = &base.tensors[i];
             let Some((module, [m, n])) = targets.get(&tb.name) else {
                 // A non-target float tensor in another dtype than `--dtype`: converted.
-                return Ok(match (set.dtype, FloatDtype::from_safetensors(tb.dtype)) {
-                    (Some(d), Some(src)) if d != src => Some(d.encode(&src.decode(base.bytes(tb)))),
-                    _ => None,
-                });
+                return Ok(
+                    match (
+                        set.dtype,
+                        FloatDtype::from_safetensors(backbone.st_dtype(tb)),
+                    ) {
+                        (Some(d), Some(src)) if d != src => {
+                            Some(d.encode(&src.decode(&backbone.bytes(tb)?)))
+                        }
+                        _ => None,
+                    },
+                );
             };
             let (m, n) = (*m, *n);
             let f = adapter.finite_factors(module, m, n)?;
@@ -133,31 +144,40 @@ pub fn merge_checkpoint(
                 None => same(tb)?,
             };
             let mut out = Vec::with_capacity(m * n * odt.size());
-            fold_blocks(base, tb, &sum, m, n, |r0, _, blk| {
-                let at = out.len();
-                odt.encode_f64_into(blk, &mut out);
-                let back = odt.decode(&out[at..]);
-                if let Some((k, _)) = back.iter().enumerate().find(|(_, x)| !x.is_finite()) {
-                    return Err(Error::Numeric {
-                        tensor: tb.name.clone(),
-                        reason: format!(
-                            "merged element {} ({}) overflows {odt}",
-                            r0 * n + k,
-                            blk[k]
-                        ),
-                    });
-                }
-                Ok(())
-            })?;
+            let w = backbone.bytes(tb)?;
+            let origin = (tb.name.as_str(), base.shard_path(tb));
+            fold_blocks(
+                (&w, backbone.float_dtype(tb)?),
+                origin,
+                &sum,
+                m,
+                n,
+                |r0, _, blk| {
+                    let at = out.len();
+                    odt.encode_f64_into(blk, &mut out);
+                    let back = odt.decode(&out[at..]);
+                    if let Some((k, _)) = back.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+                        return Err(Error::Numeric {
+                            tensor: tb.name.clone(),
+                            reason: format!(
+                                "merged element {} ({}) overflows {odt}",
+                                r0 * n + k,
+                                blk[k]
+                            ),
+                        });
+                    }
+                    Ok(())
+                },
+            )?;
             Ok(Some(out))
         },
         |_, &i, bytes| {
             let t = &base.tensors[i];
             match bytes {
                 Some(b) => mirror.write(t, &b)?,
-                None => mirror.write(t, base.bytes(t))?,
+                None => mirror.write(t, &backbone.bytes(t)?)?,
             }
-            base.release(t);
+            backbone.release(t);
             bar.inc(t.range.len() as u64);
             Ok(())
         },

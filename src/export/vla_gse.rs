@@ -28,6 +28,7 @@ use crate::error::{Error, IoContext, Result};
 use crate::gse::adapter::{
     file_metadata, Adapter, AdapterConfig, Keys, BASE_DIR, CONFIG_FILE, INIT_MODEL_FILE, MODEL_FILE,
 };
+use crate::gse::backbone::Backbone;
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
 use crate::io::writer::SafetensorsWriter;
@@ -47,10 +48,11 @@ fn target_entries(
     cfg: &AdapterConfig,
     prefix: &str,
     module: &str,
-    base: &Checkpoint,
+    backbone: &Backbone,
     adapter: &Checkpoint,
 ) -> Result<Vec<(TensorMeta, Part)>> {
     let k = Keys::new(module);
+    let base = backbone.tensors();
     let weight = base.require(&format!("{module}.weight"))?;
     let (m, n) = (weight.shape[0], weight.shape[1]);
     let x = format!("{prefix}{module}");
@@ -59,7 +61,7 @@ fn target_entries(
     out.push((
         meta(
             format!("{x}.base_layer.weight"),
-            weight.dtype,
+            backbone.st_dtype(weight),
             weight.shape.clone(),
         ),
         Part::Base(weight.name.clone()),
@@ -154,7 +156,7 @@ fn target_entries(
 /// Returns the number of keys and the bytes of tensor data written.
 pub fn export_vla_gse(
     adapter: &Adapter,
-    base: &Checkpoint,
+    base: &Backbone,
     prefix: &str,
     out: &Path,
 ) -> Result<(usize, u64)> {
@@ -184,12 +186,12 @@ pub fn export_vla_gse(
         let mut w = SafetensorsWriter::create(&tmp, Some(metadata), specs)?;
         for (meta, part) in &entries {
             let bytes = match part {
-                Part::Base(t) => base.bytes(base.require(t)?),
-                Part::Adapter(t, r) => {
-                    &adapter.tensors.bytes(adapter.tensors.require(t)?)[r.clone()]
-                }
+                Part::Base(t) => base.bytes(base.tensors().require(t)?)?,
+                Part::Adapter(t, r) => std::borrow::Cow::Borrowed(
+                    &adapter.tensors.bytes(adapter.tensors.require(t)?)[r.clone()],
+                ),
             };
-            w.write(&meta.name, bytes)?;
+            w.write(&meta.name, &bytes)?;
         }
         let written = w.finish()?;
         std::fs::rename(&tmp, out).at("rename into place", out)?;
@@ -226,7 +228,7 @@ pub fn import_vla_gse(
     out_dir: &Path,
 ) -> Result<ImportSummary> {
     let cfg = &init.config;
-    let base = Checkpoint::open(&init.dir.join(BASE_DIR).to_string_lossy(), None)?;
+    let base = Backbone::open(init, None)?;
     let src = |t: &TensorInfo| file.shard_path(t).to_path_buf();
     let mut used = std::collections::HashSet::new();
     let mut summary = ImportSummary {
@@ -293,14 +295,14 @@ pub fn import_vla_gse(
             }
             match part {
                 Part::Base(name) => {
-                    let bt = base.require(&name)?;
+                    let bt = base.tensors().require(&name)?;
                     // In another dtype the copy cannot be compared bit for bit.
-                    if t.dtype == bt.dtype && bytes != base.bytes(bt) {
+                    if t.dtype == base.st_dtype(bt) && bytes[..] != base.bytes(bt)?[..] {
                         return Err(Error::Numeric {
                             tensor: meta.name.clone(),
                             reason: format!(
                                 "differs from `{name}` of `{}`: the base layer is frozen in training, so this checkpoint was not trained from that init",
-                                init.dir.join(BASE_DIR).display()
+                                base.dir().display()
                             ),
                         });
                     }
@@ -351,6 +353,8 @@ pub fn import_vla_gse(
         init.dir.join(MODEL_FILE)
     };
     std::fs::copy(&init_model, out_dir.join(INIT_MODEL_FILE)).at("copy", &init_model)?;
-    crate::io::writer::copy_tree(&init.dir.join(BASE_DIR), &out_dir.join(BASE_DIR))?;
+    if base.is_stored() {
+        crate::io::writer::copy_tree(&init.dir.join(BASE_DIR), &out_dir.join(BASE_DIR))?;
+    }
     Ok(summary)
 }

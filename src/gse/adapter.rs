@@ -114,6 +114,36 @@ pub struct AdapterConfig {
     /// `true` for an init output; `gse train` writes `false`.
     #[serde(default = "yes")]
     pub at_init: bool,
+    /// Present when the directory has no `base/` (`gse init --no-base`): the original
+    /// checkpoint that `W̃0` is rebuilt from, and the hash of each of its tensors.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub original: Option<OriginalRecord>,
+}
+
+/// The checkpoint an adapter without `base/` was initialized from
+/// (formats/gse-adapter.md, "Adapter-only directories").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OriginalRecord {
+    /// A hub id, or the absolute path of a directory or `.safetensors` file.
+    pub source: String,
+    /// The commit a hub id resolved to; `None` for a path.
+    pub revision: Option<String>,
+    /// The hash of `tensors`: always [`HASH`].
+    pub hash: String,
+    /// Targets that init planned but kept unchanged (σ₁ too small): like the targets,
+    /// they are stored in the base dtype.
+    pub skipped: Vec<String>,
+    /// Hash of every tensor's stored bytes (little-endian, as in the file), by tensor
+    /// name, in storage order: 64 hex digits each.
+    pub tensors: serde_json::Map<String, serde_json::Value>,
+}
+
+/// The hash an [`OriginalRecord`] uses.
+pub const HASH: &str = "blake3";
+
+/// BLAKE3 of `bytes`, as 64 lowercase hex digits.
+pub fn content_hash(bytes: &[u8]) -> String {
+    blake3::hash(bytes).to_hex().to_string()
 }
 
 fn yes() -> bool {
@@ -195,6 +225,7 @@ impl AdapterConfig {
             eta: reference.then_some(REFERENCE_ETA),
             init_cof: reference.then_some(REFERENCE_INIT_COF),
             at_init,
+            original: None,
         }
     }
 
@@ -317,6 +348,22 @@ impl AdapterConfig {
         }
         if self.target_modules.is_empty() {
             return Err("`target_modules` is empty: an adapter has at least one target".into());
+        }
+        if let Some(o) = &self.original {
+            if o.hash != HASH {
+                return Err(format!("`original.hash` is `{}`, not `{HASH}`", o.hash));
+            }
+            if o.source.is_empty() {
+                return Err("`original.source` is empty".into());
+            }
+            if let Some((name, _)) = o.tensors.iter().find(|(_, v)| {
+                !v.as_str()
+                    .is_some_and(|h| h.len() == 64 && h.bytes().all(|b| b.is_ascii_hexdigit()))
+            }) {
+                return Err(format!(
+                    "`original.tensors` holds no 64-hex-digit hash for `{name}`"
+                ));
+            }
         }
         let mut seen = std::collections::HashSet::new();
         if let Some(m) = self

@@ -14,7 +14,6 @@ use faer::{Accum, Mat, MatMut, Par};
 use crate::error::{Error, Result};
 use crate::gse::adapter::{AdapterConfig, TargetFactors};
 use crate::gse::exact::{certain, error_bound};
-use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
 
 /// Σ_e coef_e · s_e · B_e A_e of one target, held as the stacked factors
@@ -139,6 +138,21 @@ impl ExpertSum {
     }
 }
 
+/// The backbone of one target exactly as init writes it: [`backbone`] of `w0` with the
+/// experts of `f` weighted by their residual weights, `W̃0 = RN_dt(W0 − W_res)`. Init
+/// and every rebuild of an adapter without `base/` call this one function.
+pub fn adjusted(
+    cfg: &AdapterConfig,
+    f: &TargetFactors,
+    w0: &[f32],
+    dt: FloatDtype,
+) -> std::result::Result<Vec<u8>, String> {
+    let coef: Vec<f64> = (0..cfg.num_experts)
+        .map(|e| crate::gse::scales::residual_weight(cfg, e))
+        .collect();
+    backbone(w0, &ExpertSum::new(cfg, f, &coef), dt)
+}
+
 /// Rows per block so that a block of f64 is about 8 MB (`2^20` values).
 pub fn rows_per_block(m: usize, n: usize) -> usize {
     (1usize << 20).div_ceil(n.max(1)).clamp(1, m.max(1))
@@ -196,18 +210,16 @@ pub fn backbone(
     Ok(out)
 }
 
-/// `W̃0 + Σ ω s B A` of one target, row block by row block, handed to `each` in f64
-/// (`(first row, rows, values)`).
+/// `W̃0 + Σ ω s B A` of one target (`W̃0` the bytes of `tensor` in `file`, stored in
+/// `bdt`), row block by row block, handed to `each` in f64 (`(first row, rows, values)`).
 pub fn fold_blocks(
-    base: &Checkpoint,
-    tb: &TensorInfo,
+    (bytes, bdt): (&[u8], FloatDtype),
+    (tensor, file): (&str, &std::path::Path),
     sum: &ExpertSum,
     m: usize,
     n: usize,
     mut each: impl FnMut(usize, usize, &[f64]) -> Result<()>,
 ) -> Result<()> {
-    let bdt = base.float_dtype(tb)?;
-    let bytes = base.bytes(tb);
     let rows = rows_per_block(m, n);
     let mut wt = vec![0f32; rows * n];
     let mut buf = vec![0f64; rows * n];
@@ -218,8 +230,8 @@ pub fn fold_blocks(
         bdt.decode_into(&bytes[r0 * n * bdt.size()..(r0 + nr) * n * bdt.size()], wt);
         if let Some((i, x)) = wt.iter().enumerate().find(|(_, x)| !x.is_finite()) {
             return Err(Error::NonFinite {
-                tensor: tb.name.clone(),
-                path: base.shard_path(tb).to_path_buf(),
+                tensor: tensor.to_string(),
+                path: file.to_path_buf(),
                 index: r0 * n + i,
                 value: *x,
             });

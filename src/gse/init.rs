@@ -29,9 +29,9 @@ use serde::Serialize;
 use crate::error::{Error, Result};
 use crate::gse::adapter::{AdapterConfig, AdapterSpec, Init, TargetFactors};
 use crate::gse::factors::{self, Rounding, Spectrum, STREAM_NO_SVD_B, STREAM_ROUTER, STREAM_SVD};
-use crate::gse::fold::{backbone, ExpertSum};
+use crate::gse::fold::adjusted;
 use crate::gse::layer::Expert;
-use crate::gse::scales::{noise_floor_per_rank, residual_weight, scales};
+use crate::gse::scales::{noise_floor_per_rank, scales};
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
 use crate::io::writer::{DeferredSafetensorsWriter, MirrorWriter};
@@ -117,6 +117,12 @@ impl InitSettings {
 
     pub fn base_dtype_of(&self, input: FloatDtype) -> FloatDtype {
         self.base_dtype.unwrap_or(input)
+    }
+
+    /// Whether the output holds `base/` (the config records no original to rebuild
+    /// `W̃0` from).
+    pub fn store_base(&self) -> bool {
+        self.config.original.is_none()
     }
 }
 
@@ -260,11 +266,12 @@ pub fn init_target(
     // 3. W̃0 = W0 − Σ_e c_e s_e B̂_e Â_e in f64 from the stored factors, rounded once.
     let t2 = Instant::now();
     let base_dt = set.base_dtype_of(t.dtype);
-    let base = if cfg.init == Init::Svd {
-        let coef: Vec<f64> = (0..g + e).map(|x| residual_weight(cfg, x)).collect();
-        let sum = ExpertSum::new(cfg, &factors, &coef);
+    let base = if !set.store_base() {
+        // Adapter-only: W̃0 is rebuilt from the original when it is needed.
+        None
+    } else if cfg.init == Init::Svd {
         Some(
-            backbone(w0, &sum, base_dt).map_err(|reason| Error::Numeric {
+            adjusted(cfg, &factors, w0, base_dt).map_err(|reason| Error::Numeric {
                 tensor: t.name.clone(),
                 reason,
             })?,
@@ -321,7 +328,9 @@ pub struct Assembler<'a> {
     settings: &'a InitSettings,
     rep: &'a Reporter,
     dir: PathBuf,
-    mirror: MirrorWriter<'a>,
+    /// `base/`; `None` for an adapter-only output, which records hashes instead.
+    mirror: Option<MirrorWriter<'a>>,
+    hashes: serde_json::Map<String, serde_json::Value>,
     adapter: DeferredSafetensorsWriter,
     reports: Vec<TargetReport>,
     targets: usize,
@@ -339,16 +348,21 @@ impl<'a> Assembler<'a> {
         dir: &Path,
         rep: &'a Reporter,
     ) -> Result<Self> {
-        let base_dir = dir.join(crate::gse::adapter::BASE_DIR);
-        std::fs::create_dir(&base_dir).map_err(|e| Error::io("create directory", &base_dir, e))?;
-        let targets: HashSet<&str> = plan.targets.iter().map(|t| t.name.as_str()).collect();
-        let base_dtype = settings.base_dtype;
-        let mirror = MirrorWriter::new(ck, &base_dir, |t| {
-            match (targets.contains(t.name.as_str()), base_dtype) {
-                (true, Some(dt)) => dt.to_safetensors(),
-                _ => t.dtype,
-            }
-        });
+        let mirror = if settings.store_base() {
+            let base_dir = dir.join(crate::gse::adapter::BASE_DIR);
+            std::fs::create_dir(&base_dir)
+                .map_err(|e| Error::io("create directory", &base_dir, e))?;
+            let targets: HashSet<&str> = plan.targets.iter().map(|t| t.name.as_str()).collect();
+            let base_dtype = settings.base_dtype;
+            Some(MirrorWriter::new(ck, &base_dir, |t| {
+                match (targets.contains(t.name.as_str()), base_dtype) {
+                    (true, Some(dt)) => dt.to_safetensors(),
+                    _ => t.dtype,
+                }
+            }))
+        } else {
+            None
+        };
         let adapter =
             DeferredSafetensorsWriter::create(&dir.join(crate::gse::adapter::MODEL_FILE))?;
         Ok(Assembler {
@@ -357,6 +371,7 @@ impl<'a> Assembler<'a> {
             rep,
             dir: dir.to_path_buf(),
             mirror,
+            hashes: serde_json::Map::new(),
             adapter,
             reports: Vec::new(),
             targets: plan.targets.len(),
@@ -369,21 +384,40 @@ impl<'a> Assembler<'a> {
     /// The next tensor of the checkpoint (storage order) and, for a target, its outcome.
     pub fn put(&mut self, t: &TensorInfo, outcome: Option<TargetOutcome>) -> Result<()> {
         let (ck, tw) = (self.ck, Instant::now());
-        match outcome {
-            None => self.mirror.write(t, ck.bytes(t))?,
-            Some(o) => {
-                match &o.base {
-                    Some(b) => self.mirror.write(t, b)?,
-                    None => {
-                        let input = ck.float_dtype(t)?;
-                        let want = self.settings.base_dtype_of(input);
-                        if want == input {
-                            self.mirror.write(t, ck.bytes(t))?
-                        } else {
-                            self.mirror.write(t, &want.encode(&ck.read_f32(t)?))?
-                        }
+        let Some(mirror) = &mut self.mirror else {
+            let hash = crate::gse::adapter::content_hash(ck.bytes(t));
+            self.hashes.insert(t.name.clone(), hash.into());
+            return self.put_adapter(t, outcome, tw);
+        };
+        match &outcome {
+            None => mirror.write(t, ck.bytes(t))?,
+            Some(o) => match &o.base {
+                Some(b) => mirror.write(t, b)?,
+                None => {
+                    let input = ck.float_dtype(t)?;
+                    let want = self.settings.base_dtype_of(input);
+                    if want == input {
+                        mirror.write(t, ck.bytes(t))?
+                    } else {
+                        mirror.write(t, &want.encode(&ck.read_f32(t)?))?
                     }
                 }
+            },
+        }
+        self.put_adapter(t, outcome, tw)
+    }
+
+    /// The adapter side of [`Assembler::put`]: a target's tensors and its report.
+    fn put_adapter(
+        &mut self,
+        t: &TensorInfo,
+        outcome: Option<TargetOutcome>,
+        tw: Instant,
+    ) -> Result<()> {
+        let ck = self.ck;
+        match outcome {
+            None => {}
+            Some(o) => {
                 for (meta, bytes) in &o.adapter {
                     self.adapter
                         .write(&meta.name, meta.dtype, &meta.shape, bytes)?;
@@ -404,13 +438,19 @@ impl<'a> Assembler<'a> {
     /// Finishes every file; the config lists the targets that were initialized.
     pub fn finish(mut self) -> Result<(RunSummary, AdapterConfig)> {
         let tw = Instant::now();
-        let base_bytes = self.mirror.finish()?;
-        if !matches!(self.ck.source, crate::io::checkpoint::Source::File(_)) {
-            crate::model::modules::copy_module_folders(
-                &self.ck.dir,
-                &self.dir.join(crate::gse::adapter::BASE_DIR),
-            )?;
-        }
+        let base_bytes = match self.mirror.take() {
+            Some(mirror) => {
+                let bytes = mirror.finish()?;
+                if !matches!(self.ck.source, crate::io::checkpoint::Source::File(_)) {
+                    crate::model::modules::copy_module_folders(
+                        &self.ck.dir,
+                        &self.dir.join(crate::gse::adapter::BASE_DIR),
+                    )?;
+                }
+                bytes
+            }
+            None => 0,
+        };
         let adapter_bytes = self
             .adapter
             .finish(Some(crate::gse::adapter::file_metadata()))?;
@@ -430,6 +470,14 @@ impl<'a> Assembler<'a> {
             })
             .collect();
         summary.targets = config.target_modules.len();
+        if let Some(o) = &mut config.original {
+            o.tensors = std::mem::take(&mut self.hashes);
+            o.skipped = reports
+                .iter()
+                .filter(|r| r.skipped.is_some())
+                .map(|r| r.name.clone())
+                .collect();
+        }
         if config.target_modules.is_empty() {
             let why = reports
                 .iter()

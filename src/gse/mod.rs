@@ -14,6 +14,7 @@
 //! - [`init`]: the streaming init over a checkpoint; [`shard`]: the same init split
 //!   over many machines and joined; [`budget`]: parameter counts.
 pub mod adapter;
+pub mod backbone;
 pub mod budget;
 pub mod exact;
 pub mod factors;

@@ -347,6 +347,23 @@ impl Checkpoint {
     }
 
     /// The path to name in messages about the checkpoint as a whole.
+    /// How a config names this checkpoint for a later run: the hub id and the commit
+    /// it resolved to, or the absolute path of the directory or file.
+    pub fn provenance(&self) -> Result<(String, Option<String>)> {
+        match &self.source {
+            Source::Hub { id, snapshot, .. } => Ok((
+                id.clone(),
+                snapshot
+                    .file_name()
+                    .map(|s| s.to_string_lossy().into_owned()),
+            )),
+            Source::Dir(p) | Source::File(p) => {
+                let abs = std::path::absolute(p).map_err(|e| Error::io("resolve", p, e))?;
+                Ok((abs.to_string_lossy().into_owned(), None))
+            }
+        }
+    }
+
     pub fn display_path(&self) -> PathBuf {
         match &self.source {
             Source::File(p) => p.clone(),

@@ -9,7 +9,7 @@ pub(super) fn invariant(
     cx: &Cx,
     t: &Target,
     tb: &TensorInfo,
-    bdt: FloatDtype,
+    (bdt, bytes): (FloatDtype, &[u8]),
     f: &TargetFactors,
     w0: &[f32],
     tc: &mut TargetCheck,
@@ -28,7 +28,6 @@ pub(super) fn invariant(
         .iter()
         .any(|&x| x != 0.0)
         .then(|| ExpertSum::new(cfg, f, &gapc));
-    let bytes = cx.base.bytes(tb);
     let rows = rows_per_block(m, n);
     let mut wt = vec![0f32; rows * n];
     let mut res = vec![0f64; rows * n];

@@ -41,6 +41,7 @@ use crate::error::Result;
 use crate::gse::adapter::{
     Adapter, AdapterConfig, Convention, Init, Keys, SpecializedScaling, TargetFactors,
 };
+use crate::gse::backbone::Backbone;
 use crate::gse::budget::Budget;
 use crate::gse::fold::{rows_per_block, ExpertSum};
 use crate::gse::layout::ExpertLayout;
@@ -81,14 +82,14 @@ pub struct VerifyOptions {
 pub(super) struct Cx<'a> {
     cfg: &'a AdapterConfig,
     adapter: &'a Adapter,
-    base: &'a Checkpoint,
+    base: &'a Backbone,
     original: &'a Checkpoint,
     adapter_file: String,
 }
 
 impl Cx<'_> {
     fn base_file(&self, t: &TensorInfo) -> String {
-        self.base.shard_path(t).display().to_string()
+        self.base.file_of(t)
     }
 }
 
@@ -123,7 +124,7 @@ struct Paths {
 /// Runs every check; `Err` only for unreadable input (exit 2).
 pub fn run(
     adapter: &Adapter,
-    base: &Checkpoint,
+    backbone: &Backbone,
     original: &Checkpoint,
     base_model: &str,
     opts: &VerifyOptions,
@@ -135,8 +136,9 @@ pub fn run(
     let paths = Paths {
         adapter: shown(&adapter.dir.join(crate::gse::adapter::MODEL_FILE)),
         model: shown(&original.display_path()),
-        base: shown(&base.dir),
+        base: shown(&backbone.dir()),
     };
+    let base = backbone.tensors();
     let mut fails: Vec<Failure> = Vec::new();
     let resolved = resolve_targets(cfg, original, &paths, &mut fails);
     let targets: Vec<Target> = original
@@ -147,7 +149,7 @@ pub fn run(
     let mut structural_ok = adapter_tensors(adapter, &targets, &paths, &mut fails)?;
     let compare = base_tensors(
         cfg,
-        base,
+        backbone,
         original,
         &resolved,
         &mut structural_ok,
@@ -160,7 +162,7 @@ pub fn run(
     let cx = Cx {
         cfg,
         adapter,
-        base,
+        base: backbone,
         original,
         adapter_file: paths.adapter.clone(),
     };
@@ -179,7 +181,7 @@ pub fn run(
                     Ok(Outcome::Target(Box::new(tc), f))
                 }
                 Some(t) => Ok(Outcome::Target(Box::new(unchecked(t)), Vec::new())),
-                None => Ok(Outcome::Untouched(compare_bytes(&cx, to, tb))),
+                None => Ok(Outcome::Untouched(compare_bytes(&cx, to, tb)?)),
             }
         },
         |_, &to, out| {
@@ -264,6 +266,7 @@ pub fn run(
         .iter()
         .filter_map(|t| t.certificate.as_ref())
         .collect();
+    // A rebuilt backbone reads the original again, from the page cache or the disk.
     let bytes_read = original.total_bytes() + base.total_bytes() + adapter.tensors.total_bytes();
     let seconds = start.elapsed().as_secs_f64();
     Ok(Report {

@@ -102,12 +102,13 @@ pub(super) fn adapter_tensors(
 /// whose `base/` counterpart can be compared; drops unusable targets from `usable`.
 pub(super) fn base_tensors<'a>(
     cfg: &AdapterConfig,
-    base: &Checkpoint,
+    backbone: &Backbone,
     original: &'a Checkpoint,
     resolved: &HashMap<String, Target>,
     usable: &mut HashSet<String>,
     fails: &mut Vec<Failure>,
 ) -> Vec<&'a TensorInfo> {
+    let base = backbone.tensors();
     let mut compare = Vec::new();
     let order = original
         .shards
@@ -159,7 +160,8 @@ pub(super) fn base_tensors<'a>(
             Some(_) if cfg.base_dtype == "f32" => Dtype::F32,
             _ => to.dtype,
         };
-        if tb.dtype != want {
+        let have = backbone.st_dtype(tb);
+        if have != want {
             ok = false;
             fails.push(fail(
                 if target.is_some() {
@@ -172,7 +174,7 @@ pub(super) fn base_tensors<'a>(
                 target,
                 format!(
                     "dtype {} in `base/`, expected {}",
-                    crate::io::dtype::dtype_name(tb.dtype),
+                    crate::io::dtype::dtype_name(have),
                     crate::io::dtype::dtype_name(want)
                 ),
             ));
@@ -323,14 +325,18 @@ pub(super) fn non_weight_files(
 }
 
 /// A non-target tensor of `DIR/base` must be the input's bytes.
-pub(super) fn compare_bytes(cx: &Cx, to: &TensorInfo, tb: &TensorInfo) -> Option<Failure> {
-    let (a, b) = (cx.original.bytes(to), cx.base.bytes(tb));
-    if a == b {
-        return None;
+pub(super) fn compare_bytes(cx: &Cx, to: &TensorInfo, tb: &TensorInfo) -> Result<Option<Failure>> {
+    let (a, b) = (cx.original.bytes(to), cx.base.bytes(tb)?);
+    if a == &b[..] {
+        return Ok(None);
     }
-    let at = a.iter().zip(b).position(|(x, y)| x != y).unwrap_or(0);
+    let at = a
+        .iter()
+        .zip(b.iter())
+        .position(|(x, y)| x != y)
+        .unwrap_or(0);
     let size = crate::io::dtype::dtype_bytes(to.dtype).unwrap_or(1).max(1);
-    Some(fail(
+    Ok(Some(fail(
         Check::Untouched,
         &to.name,
         cx.base_file(tb),
@@ -339,5 +345,5 @@ pub(super) fn compare_bytes(cx: &Cx, to: &TensorInfo, tb: &TensorInfo) -> Option
             "not a target, but differs from the base model (first at element {})",
             at / size
         ),
-    ))
+    )))
 }

@@ -34,7 +34,7 @@ pub(super) fn check_target(
         module: module.to_string(),
         kind: t.kind.clone(),
         shape: t.shape,
-        base_dtype: crate::io::dtype::dtype_name(tb.dtype),
+        base_dtype: crate::io::dtype::dtype_name(cx.base.st_dtype(tb)),
         ok: true,
         ..Default::default()
     };
@@ -74,7 +74,7 @@ pub(super) fn check_target(
     let bdt = cx.base.float_dtype(tb)?;
     if !finite || !cfg.at_init {
         // Trained (or unusable) factors: W̃0 must still be finite.
-        let bytes = cx.base.bytes(tb);
+        let bytes = cx.base.bytes(tb)?;
         let rows = rows_per_block(m, n);
         let mut buf = vec![0f32; rows * n];
         let mut r0 = 0;
@@ -127,7 +127,8 @@ pub(super) fn check_target(
         sigma_ref = f.sigma.iter().map(|&x| x as f64).collect();
     }
     scale_rule(cx, t, &f, &sigma_ref, scale_tol, &mut fails);
-    invariant(cx, t, tb, bdt, &f, &w0, &mut tc, &mut fails);
+    let bytes = cx.base.bytes(tb)?;
+    invariant(cx, t, tb, (bdt, &bytes), &f, &w0, &mut tc, &mut fails);
     tc.ok = fails.is_empty();
     Ok((tc, fails))
 }

@@ -12,6 +12,7 @@ mod hostile;
 mod init;
 mod layers;
 mod merge;
+mod no_base;
 mod reliability;
 mod shard;
 mod torch;

@@ -201,3 +201,23 @@ fn a_killed_missing_duplicated_or_foreign_shard_is_refused() {
     assert!(e.contains("another checkpoint"), "{e}");
     assert!(!d.join("j").exists());
 }
+
+#[test]
+fn adapter_only_shards_join_into_one_adapter_only_run() {
+    let t = tmp();
+    let d = t.path();
+    let m = model(d);
+    let single = d.join("single");
+    let flags = ["--rank", "8", "--experts", "4", "--no-base"];
+    let mut args = vec!["-q", "init", s(&m), "--out", s(&single)];
+    args.extend(flags);
+    gse(d, &args).ok();
+    for i in 0..2 {
+        let c = shard_cmd(d, &m, &format!("p{i}"), &format!("{i}/2"), &["--no-base"]);
+        assert!(run_cmd(c).code == 0);
+    }
+    gse(d, &["-q", "join", "p0", "p1", "--out", "joined"]).ok();
+    assert!(!d.join("joined/base").exists());
+    same_tree(&single, &d.join("joined"));
+    gse(d, &["verify", "joined", "--base-model", s(&m)]).ok();
+}

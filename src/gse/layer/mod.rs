@@ -33,8 +33,8 @@
 
 use crate::error::{Error, Result};
 use crate::gse::adapter::Adapter;
+use crate::gse::backbone::Backbone;
 use crate::gse::kernels::{axpy, dot, matmul_acc_dytx, matmul_acc_dyw, matmul_xwt};
-use crate::io::checkpoint::Checkpoint;
 
 /// One low-rank expert: `s · B · A`.
 #[derive(Clone, Debug, PartialEq)]
@@ -421,9 +421,10 @@ impl GseLayer {
     }
 
     /// The layer of target `module` of an adapter directory: `W̃0` (and the bias, when
-    /// present) from `base`, the experts and router from the adapter.
-    pub fn from_adapter(adapter: &Adapter, base: &Checkpoint, module: &str) -> Result<GseLayer> {
+    /// present) from its backbone, the experts and router from the adapter.
+    pub fn from_adapter(adapter: &Adapter, backbone: &Backbone, module: &str) -> Result<GseLayer> {
         let cfg = &adapter.config;
+        let base = backbone.tensors();
         let wname = format!("{module}.weight");
         let wt = base.require(&wname)?;
         if wt.shape.len() != 2 {
@@ -435,7 +436,7 @@ impl GseLayer {
             });
         }
         let (m, n) = (wt.shape[0], wt.shape[1]);
-        let w0 = base.read_f32_finite(wt)?;
+        let w0 = backbone.read_f32_finite(wt)?;
         let bias = match base.get(&format!("{module}.bias")) {
             Some(bt) => {
                 if bt.shape != [m] {
@@ -446,7 +447,7 @@ impl GseLayer {
                         got: bt.shape.clone(),
                     });
                 }
-                Some(widen(&base.read_f32_finite(bt)?))
+                Some(widen(&backbone.read_f32_finite(bt)?))
             }
             None => None,
         };

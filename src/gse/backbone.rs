@@ -1,0 +1,236 @@
+//! Where an adapter's backbone comes from: the `base/` that `gse init` wrote, or, for
+//! an adapter-only directory (`gse init --no-base`), the original checkpoint its
+//! config records, with each target's `W̃0` rebuilt by the very function init uses
+//! ([`crate::gse::fold::adjusted`] on the initial factors). Both present the same
+//! tensors, in the same dtypes, with the same bytes.
+//!
+//! A rebuilt backbone trusts the original only as far as its hashes: every tensor is
+//! hashed (BLAKE3) when it is read and compared with `original.tensors` of the config,
+//! and the tensor list must be the recorded one, so a wrong or modified checkpoint is an
+//! error naming the file and tensor, never a silently different `W̃0`.
+
+use std::borrow::Cow;
+use std::collections::HashSet;
+use std::path::PathBuf;
+
+use crate::error::{Error, Result};
+use crate::gse::adapter::{content_hash, Adapter, Init, OriginalRecord, BASE_DIR, CONFIG_FILE};
+use crate::io::checkpoint::{Checkpoint, TensorInfo};
+use crate::io::dtype::FloatDtype;
+
+/// The backbone of an adapter (see the module docs).
+pub enum Backbone {
+    /// `DIR/base/`, as init wrote it.
+    Stored(Box<Checkpoint>),
+    /// Rebuilt from the recorded original.
+    Rebuilt(Box<Rebuilt>),
+}
+
+pub struct Rebuilt {
+    original: Checkpoint,
+    /// The adapter at init: its factors define `W̃0`.
+    init: Adapter,
+    record: OriginalRecord,
+    config_path: PathBuf,
+    base_dtype: Option<FloatDtype>,
+    /// Weight names of `target_modules`, and of the targets init kept unchanged.
+    targets: HashSet<String>,
+    skipped: HashSet<String>,
+}
+
+impl Backbone {
+    /// The backbone of `adapter`: `DIR/base/` when the directory has one; else the
+    /// original that `adapter_config.json` records, or `original` (a path or hub id and
+    /// revision given on the command line) in its place. A directory with neither
+    /// `base/` nor a record is an error naming the missing `base/`.
+    pub fn open(adapter: &Adapter, original: Option<(&str, Option<&str>)>) -> Result<Backbone> {
+        let base_dir = adapter.dir.join(BASE_DIR);
+        let Some(record) = adapter.config.original.clone() else {
+            if !base_dir.is_dir() {
+                return Err(Error::NotFound { path: base_dir });
+            }
+            return Ok(Backbone::Stored(Box::new(Checkpoint::open(
+                &base_dir.to_string_lossy(),
+                None,
+            )?)));
+        };
+        let (spec, revision) =
+            original.unwrap_or((record.source.as_str(), record.revision.as_deref()));
+        let original = Checkpoint::open(spec, revision)?;
+        let init = match adapter.initial(None)? {
+            Some(a) => a,
+            None => Adapter::open(&adapter.dir)?,
+        };
+        let config_path = adapter.dir.join(CONFIG_FILE);
+        let recorded: HashSet<&str> = record.tensors.keys().map(String::as_str).collect();
+        let present: HashSet<&str> = original.tensors.iter().map(|t| t.name.as_str()).collect();
+        let not_the_original = |reason: String| Error::NotTheOriginal {
+            path: original.display_path(),
+            config: config_path.clone(),
+            reason,
+        };
+        if let Some(name) = record
+            .tensors
+            .keys()
+            .find(|n| !present.contains(n.as_str()))
+        {
+            return Err(not_the_original(format!("it has no tensor `{name}`")));
+        }
+        if let Some(t) = original
+            .tensors
+            .iter()
+            .find(|t| !recorded.contains(t.name.as_str()))
+        {
+            return Err(not_the_original(format!(
+                "tensor `{}` of `{}` was not in it",
+                t.name,
+                original.shard_path(t).display()
+            )));
+        }
+        let cfg = &init.config;
+        let weights = |names: &[String]| -> HashSet<String> {
+            names.iter().map(|m| format!("{m}.weight")).collect()
+        };
+        Ok(Backbone::Rebuilt(Box::new(Rebuilt {
+            targets: weights(&cfg.target_modules),
+            skipped: record.skipped.iter().cloned().collect(),
+            base_dtype: (cfg.base_dtype == "f32").then_some(FloatDtype::F32),
+            original,
+            init,
+            record,
+            config_path,
+        })))
+    }
+
+    /// The checkpoint whose tensor list, storage order, shard files, config and module
+    /// folders the backbone has: `base/`, or the original.
+    pub fn tensors(&self) -> &Checkpoint {
+        match self {
+            Backbone::Stored(ck) => ck,
+            Backbone::Rebuilt(r) => &r.original,
+        }
+    }
+
+    pub fn is_stored(&self) -> bool {
+        matches!(self, Backbone::Stored(_))
+    }
+
+    /// What messages name as the backbone: `base/`, or the original (rebuilt).
+    pub fn dir(&self) -> PathBuf {
+        match self {
+            Backbone::Stored(ck) => ck.dir.clone(),
+            Backbone::Rebuilt(r) => r.original.display_path(),
+        }
+    }
+
+    /// The file a message names for tensor `t`.
+    pub fn file_of(&self, t: &TensorInfo) -> String {
+        match self {
+            Backbone::Stored(ck) => ck.shard_path(t).display().to_string(),
+            Backbone::Rebuilt(r) => format!("{} (W̃0 rebuilt)", r.original.shard_path(t).display()),
+        }
+    }
+
+    /// The dtype `t` has in the backbone (a target's may differ from the original's
+    /// with `--base-dtype f32`).
+    pub fn float_dtype(&self, t: &TensorInfo) -> Result<FloatDtype> {
+        match self {
+            Backbone::Stored(ck) => ck.float_dtype(t),
+            Backbone::Rebuilt(r) => {
+                let input = r.original.float_dtype(t)?;
+                Ok(if r.converted(t) {
+                    r.base_dtype.unwrap_or(input)
+                } else {
+                    input
+                })
+            }
+        }
+    }
+
+    /// The safetensors dtype of any tensor (non-float tensors keep theirs).
+    pub fn st_dtype(&self, t: &TensorInfo) -> safetensors::Dtype {
+        match self {
+            Backbone::Rebuilt(r) if r.converted(t) => match r.base_dtype {
+                Some(dt) => dt.to_safetensors(),
+                None => t.dtype,
+            },
+            _ => t.dtype,
+        }
+    }
+
+    /// The bytes of `t` in the backbone: `base/`'s, or for a rebuilt one the original's
+    /// (hash-checked), with a target's `W̃0` computed as init computes it.
+    pub fn bytes(&self, t: &TensorInfo) -> Result<Cow<'_, [u8]>> {
+        match self {
+            Backbone::Stored(ck) => Ok(Cow::Borrowed(ck.bytes(t))),
+            Backbone::Rebuilt(r) => r.bytes(t),
+        }
+    }
+
+    /// `t` decoded to f32; a non-finite value is an error naming it.
+    pub fn read_f32_finite(&self, t: &TensorInfo) -> Result<Vec<f32>> {
+        let v = self.float_dtype(t)?.decode(&self.bytes(t)?);
+        match v.iter().position(|x| !x.is_finite()) {
+            None => Ok(v),
+            Some(index) => Err(Error::NonFinite {
+                tensor: t.name.clone(),
+                path: self.tensors().shard_path(t).to_path_buf(),
+                index,
+                value: v[index],
+            }),
+        }
+    }
+
+    /// Drops the pages of `t` (see [`Checkpoint::release`]).
+    pub fn release(&self, t: &TensorInfo) {
+        self.tensors().release(t);
+    }
+}
+
+impl Rebuilt {
+    /// Whether init stored `t` in the base dtype: every planned target.
+    fn converted(&self, t: &TensorInfo) -> bool {
+        self.targets.contains(&t.name) || self.skipped.contains(&t.name)
+    }
+
+    fn bytes(&self, t: &TensorInfo) -> Result<Cow<'_, [u8]>> {
+        let ck = &self.original;
+        let raw = ck.bytes(t);
+        let expected = self.record.tensors.get(&t.name).and_then(|v| v.as_str());
+        let actual = content_hash(raw);
+        if expected != Some(actual.as_str()) {
+            return Err(Error::NotTheOriginal {
+                path: ck.shard_path(t).to_path_buf(),
+                config: self.config_path.clone(),
+                reason: format!(
+                    "tensor `{}` has BLAKE3 {actual}, the config records {}",
+                    t.name,
+                    expected.unwrap_or("none")
+                ),
+            });
+        }
+        if !self.converted(t) {
+            return Ok(Cow::Borrowed(raw));
+        }
+        let input = ck.float_dtype(t)?;
+        let dt = self.base_dtype.unwrap_or(input);
+        let cfg = &self.init.config;
+        if cfg.init == Init::Svd && self.targets.contains(&t.name) {
+            let module = t.name.strip_suffix(".weight").unwrap_or(&t.name);
+            let (m, n) = (t.shape[0], t.shape[1]);
+            let f = self.init.finite_factors(module, m, n)?;
+            let w0 = ck.read_f32_finite(t)?;
+            let w =
+                crate::gse::fold::adjusted(cfg, &f, &w0, dt).map_err(|reason| Error::Numeric {
+                    tensor: t.name.clone(),
+                    reason,
+                })?;
+            return Ok(Cow::Owned(w));
+        }
+        Ok(if dt == input {
+            Cow::Borrowed(raw)
+        } else {
+            Cow::Owned(dt.encode(&ck.read_f32(t)?))
+        })
+    }
+}
