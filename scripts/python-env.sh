@@ -25,6 +25,7 @@ PINS=(
   peft==0.22.0
   safetensors==0.8.0
   numpy==2.4.6
+  blake3==1.0.12       # the hashes of an adapter-only directory's original (gse_torch.backbone)
   pytest==9.2.0
   setuptools==84.2.1   # builds the editable install of python/ without build isolation
 )

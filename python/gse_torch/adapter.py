@@ -39,13 +39,13 @@ from .format import (
     ROUTING_STATS_FILE,
     ST_DTYPES,
     TORCH_TO_ST,
-    BaseCheckpoint,
     GSEFormatError,
     read_config,
     read_header,
     tensor_entries,
     write_atomic_text,
 )
+from .backbone import open_base
 from .layer import GSELinear, gse_layers
 
 _LEGACY_PREFIXES = (("model.language_model.", "model."), ("model.visual.", "visual."))
@@ -157,7 +157,7 @@ def _open_adapter(adapter_dir):
     meta = header.get("__metadata__") or {}
     if meta.get("format") != "gse" or str(meta.get("format_version")) != str(lay.format_version):
         raise GSEFormatError(f"`{mpath}`: `__metadata__` {meta} is not {FILE_METADATA}")
-    return adir, lay, mpath, tensor_entries(header), BaseCheckpoint(adir / BASE_DIR)
+    return adir, lay, mpath, tensor_entries(header), open_base(adir, cfg, lay)
 
 
 def load_layer(adapter_dir, module: str, *, dropout: float = 0.0, dtype: Optional[torch.dtype] = None) -> GSELinear:
@@ -394,7 +394,10 @@ def save_adapter(model: nn.Module, out_dir, *, init_dir=None, base: str = "copy"
         write_atomic_text(tmp / CONFIG_FILE, _trained_config_text(text, cfg))
         if stats:
             write_atomic_text(tmp / ROUTING_STATS_FILE, json.dumps(stats, indent=2) + "\n")
-        _copy_tree(idir / BASE_DIR, tmp / BASE_DIR, base)
+        # An adapter-only init has no base/: the trained directory keeps its record
+        # of the original (in the config) and rebuilds W̃0 from it the same way.
+        if (idir / BASE_DIR).is_dir():
+            _copy_tree(idir / BASE_DIR, tmp / BASE_DIR, base)
         # The initial factors: the init's own file, or (init_dir itself trained) its copy.
         first = idir / INIT_MODEL_FILE if (idir / INIT_MODEL_FILE).is_file() else mpath
         if base == "hardlink":

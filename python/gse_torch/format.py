@@ -199,12 +199,15 @@ def tensor_entries(header: dict) -> Dict[str, dict]:
 
 
 class BaseCheckpoint:
-    """The tensors of a checkpoint directory (``base/``): single file or index."""
+    """The tensors of a checkpoint directory (``base/``: single file or index), or of
+    one ``.safetensors`` file."""
 
     def __init__(self, directory: Path):
         self.dir = Path(directory)
         index = self.dir / "model.safetensors.index.json"
-        if index.is_file():
+        if self.dir.is_file():
+            self.where = {name: self.dir for name in tensor_entries(read_header(self.dir)[1])}
+        elif index.is_file():
             try:
                 wm = json.loads(index.read_text())["weight_map"]
             except (OSError, ValueError, KeyError, TypeError) as err:
