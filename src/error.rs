@@ -87,6 +87,73 @@ pub enum Error {
         looked: PathBuf,
     },
 
+    #[error("cannot reach the Hugging Face hub at `{endpoint}` (`{url}`): {reason}")]
+    HubUnreachable {
+        endpoint: String,
+        url: String,
+        reason: String,
+    },
+
+    #[error("model `{id}` was not found on `{endpoint}`")]
+    HubRepoNotFound { id: String, endpoint: String },
+
+    #[error("model `{id}` is gated: the hub answered {status}{}", if message.is_empty() { String::new() } else { format!(" ({message})") })]
+    HubGated {
+        id: String,
+        status: u16,
+        has_token: bool,
+        message: String,
+    },
+
+    #[error("model `{id}` has no revision `{revision}` (no such branch, tag or commit)")]
+    HubRevisionNotFound { id: String, revision: String },
+
+    #[error("model `{id}` at commit `{revision}` has no file `{file}`")]
+    HubEntryNotFound {
+        id: String,
+        revision: String,
+        file: String,
+    },
+
+    #[error("model `{id}` at revision `{revision}` has neither `model.safetensors.index.json` nor `model.safetensors`")]
+    HubNoWeights { id: String, revision: String },
+
+    #[error("the hub answered {status} to `{url}`{}", if message.is_empty() { String::new() } else { format!(": {message}") })]
+    HubStatus {
+        url: String,
+        status: u16,
+        message: String,
+    },
+
+    #[error("unexpected answer from the hub to `{url}`: {reason}")]
+    HubBadResponse { url: String, reason: String },
+
+    #[error("download of `{file}` stopped at {done} of {size} bytes: {reason}")]
+    HubInterrupted {
+        file: String,
+        path: PathBuf,
+        done: u64,
+        size: u64,
+        reason: String,
+    },
+
+    #[error("`{file}` downloaded into `{path}` has sha256 {actual}, but the hub says {expected}")]
+    HashMismatch {
+        file: String,
+        path: PathBuf,
+        expected: String,
+        actual: String,
+        /// The partial file was there before this run (resumed), so it was kept.
+        kept: bool,
+    },
+
+    #[error("not enough space for `{path}`: {needed} more bytes needed, {available} available")]
+    DiskFull {
+        path: PathBuf,
+        needed: u64,
+        available: u64,
+    },
+
     #[error("invalid regular expression `{pattern}`")]
     Regex {
         pattern: String,
@@ -155,8 +222,44 @@ impl Error {
                 "the weights were not downloaded; run `git lfs pull` in the model repository".into(),
             ),
             Error::HubMiss { id, .. } => Some(format!(
-                "gse never downloads; fetch it first (e.g. `huggingface-cli download {id}`) or pass a local directory"
+                "in offline mode (`--offline` or HF_HUB_OFFLINE) nothing is downloaded: run without it to download, \
+                 or fill the cache first (e.g. `huggingface-cli download {id}`), or pass a local directory"
             )),
+            Error::HubUnreachable { .. } => Some(
+                "check the network, a proxy (HTTPS_PROXY) or HF_ENDPOINT; a model already in the local cache \
+                 is used without any request, and `--offline` (or HF_HUB_OFFLINE=1) never touches the network"
+                    .into(),
+            ),
+            Error::HubRepoNotFound { .. } => Some(
+                "check the id (`org/name`); a private repository also needs a token in HF_TOKEN".into(),
+            ),
+            Error::HubGated { id, has_token: false, .. } => Some(format!(
+                "request access on the model's page (https://huggingface.co/{id}), create a read token at \
+                 https://huggingface.co/settings/tokens and set HF_TOKEN (or run `huggingface-cli login`)"
+            )),
+            Error::HubGated { id, has_token: true, .. } => Some(format!(
+                "the token (HF_TOKEN or the token file) was refused: check that it is valid and that access to \
+                 `{id}` was granted on https://huggingface.co/{id}"
+            )),
+            Error::HubRevisionNotFound { .. } => Some(
+                "`--revision` takes a branch, a tag or a full 40-hex commit hash of the repository".into(),
+            ),
+            Error::HubInterrupted { path, .. } => Some(format!(
+                "run the command again: the download resumes from `{}`",
+                path.display()
+            )),
+            Error::HashMismatch { path, kept: true, .. } => Some(format!(
+                "the partial file was there before this run; remove `{}` to download the file again",
+                path.display()
+            )),
+            Error::HashMismatch { kept: false, .. } => {
+                Some("the corrupted download was removed; run the command again".into())
+            }
+            Error::DiskFull { .. } => Some(
+                "free space in the cache or point HF_HUB_CACHE (or HF_HOME) at a larger disk; \
+                 a partial download resumes where it stopped"
+                    .into(),
+            ),
             Error::NotFound { .. } => None,
             Error::NotGseOutput { .. } => Some(
                 "`--force` only replaces a directory that gse wrote (it holds a `.gse-output` marker); remove it yourself or choose another `--out`".into(),

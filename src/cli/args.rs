@@ -52,12 +52,15 @@ pub enum OutputFormat {
 /// A checkpoint on the command line.
 #[derive(Debug, Args, Clone)]
 pub struct ModelArgs {
-    /// Model directory, `.safetensors` file, or hub id (`org/name`) in the local Hugging Face cache
+    /// Model directory, `.safetensors` file, or hub id (`org/name`): from the local Hugging Face cache, downloaded into it when missing
     #[arg(value_name = "MODEL")]
     pub model: String,
-    /// Revision of a hub id (branch, tag or commit) in the local cache
+    /// Revision of a hub id (branch, tag or commit)
     #[arg(long, value_name = "REV")]
     pub revision: Option<String>,
+    /// Never use the network: a hub id must be in the local cache (as HF_HUB_OFFLINE=1)
+    #[arg(long)]
+    pub offline: bool,
 }
 
 /// Which weights get experts.
@@ -193,9 +196,12 @@ pub struct BudgetArgs {
     /// Checkpoint (directory, file or hub id) or a Qwen3-VL config.json
     #[arg(value_name = "MODEL|CONFIG.json")]
     pub model: String,
-    /// Revision of a hub id in the local cache
+    /// Revision of a hub id (branch, tag or commit)
     #[arg(long, value_name = "REV")]
     pub revision: Option<String>,
+    /// Never use the network: a hub id must be in the local cache (as HF_HUB_OFFLINE=1)
+    #[arg(long)]
+    pub offline: bool,
     #[command(flatten)]
     pub targets: TargetArgs,
     #[command(flatten)]
@@ -312,9 +318,12 @@ pub struct VerifyArgs {
     /// The original checkpoint the adapter was made from
     #[arg(long, value_name = "MODEL")]
     pub base_model: String,
-    /// Revision of a hub id in the local cache
+    /// Revision of a hub id (branch, tag or commit)
     #[arg(long, value_name = "REV")]
     pub revision: Option<String>,
+    /// Never use the network: a hub id must be in the local cache (as HF_HUB_OFFLINE=1)
+    #[arg(long)]
+    pub offline: bool,
     /// Treat the reference convention's expected-weight gap as a failure
     #[arg(long)]
     pub strict: bool,
@@ -493,9 +502,12 @@ pub struct TrainArgs {
     /// Checkpoint to take the MLP blocks from (default: a synthesized tiny Qwen3-VL-4B, f32, written to OUT/model)
     #[arg(long, value_name = "MODEL")]
     pub model: Option<String>,
-    /// Revision of a hub id in the local cache
+    /// Revision of a hub id (branch, tag or commit)
     #[arg(long, value_name = "REV")]
     pub revision: Option<String>,
+    /// Never use the network: a hub id must be in the local cache (as HF_HUB_OFFLINE=1)
+    #[arg(long)]
+    pub offline: bool,
     /// Output directory: log, plot, data set, trained adapters, routing stats
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,

@@ -47,6 +47,18 @@ impl Context {
     }
 }
 
+impl Context {
+    /// How a hub id on the command line is opened: `--revision`, `--offline`, and
+    /// progress bars as the global flags say.
+    pub fn hub(&self, revision: Option<&str>, offline: bool) -> crate::io::hub::Options {
+        crate::io::hub::Options {
+            revision: revision.map(str::to_string),
+            offline,
+            reporter: self.reporter,
+        }
+    }
+}
+
 /// The expert layout of `gse init`'s flags, ablations applied (`no-generalized`: every
 /// expert specialized; `no-specialized`: every expert generalized, nothing routed).
 pub fn init_layout(args: &InitArgs) -> Result<ExpertLayout> {

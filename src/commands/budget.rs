@@ -39,7 +39,7 @@ fn is_config_path(spec: &str) -> bool {
         .is_some_and(|e| e.eq_ignore_ascii_case("json"))
 }
 
-fn load(args: &BudgetArgs, want_hidden: bool) -> Result<Loaded> {
+fn load(ctx: &Context, args: &BudgetArgs, want_hidden: bool) -> Result<Loaded> {
     if is_config_path(&args.model) {
         let path = Path::new(&args.model);
         if args.revision.is_some() {
@@ -67,7 +67,10 @@ fn load(args: &BudgetArgs, want_hidden: bool) -> Result<Loaded> {
             hidden_size: Some(dims.hidden_size),
         });
     }
-    let ck = Checkpoint::open(&args.model, args.revision.as_deref())?;
+    let ck = Checkpoint::open_with(
+        &args.model,
+        &ctx.hub(args.revision.as_deref(), args.offline),
+    )?;
     let hidden_size = if want_hidden {
         Some(checkpoint_hidden_size(&ck)?)
     } else {
@@ -143,7 +146,7 @@ pub fn run(ctx: &Context, args: BudgetArgs) -> Result<Outcome> {
     if want_head && args.action_dim == 0 {
         return Err(Error::Usage("`--action-dim` must be at least 1".into()));
     }
-    let loaded = load(&args, want_head)?;
+    let loaded = load(ctx, &args, want_head)?;
     let plan = Plan::resolve(&loaded.metas, &TargetRule::from(&args.targets))?;
     let head = match (args.action_head, loaded.hidden_size) {
         (ActionHeadArg::Oft, Some(hidden_size)) => Some(OftActionHead {

@@ -12,7 +12,10 @@ use crate::io::checkpoint::Checkpoint;
 use crate::model::plan::{Plan, TargetRule};
 
 pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
-    let ck = Checkpoint::open(&args.model.model, args.model.revision.as_deref())?;
+    let ck = Checkpoint::open_with(
+        &args.model.model,
+        &ctx.hub(args.model.revision.as_deref(), args.model.offline),
+    )?;
     let spec = init_spec(&args, ck.config()?.as_ref(), ctx.seed)?;
     let plan = Plan::resolve(&ck.metas(), &TargetRule::from(&args.targets))?;
     if plan.targets.is_empty() {

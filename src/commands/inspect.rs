@@ -45,7 +45,10 @@ fn shape_str(shape: &[usize]) -> String {
 }
 
 pub fn run(ctx: &Context, args: InspectArgs) -> crate::Result<Outcome> {
-    let ck = Checkpoint::open(&args.model.model, args.model.revision.as_deref())?;
+    let ck = Checkpoint::open_with(
+        &args.model.model,
+        &ctx.hub(args.model.revision.as_deref(), args.model.offline),
+    )?;
     let plan = Plan::resolve(&ck.metas(), &TargetRule::from(&args.targets))?;
     let mut dtypes: BTreeMap<String, usize> = BTreeMap::new();
     for t in &ck.tensors {

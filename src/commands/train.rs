@@ -25,7 +25,10 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
     let staging = Staging::new(&args.out, &input_refs, args.force)?;
     let dir = staging.path().to_path_buf();
     let (ck, model_spec) = match &args.model {
-        Some(m) => (Checkpoint::open(m, args.revision.as_deref())?, m.clone()),
+        Some(m) => (
+            Checkpoint::open_with(m, &ctx.hub(args.revision.as_deref(), args.offline))?,
+            m.clone(),
+        ),
         None => {
             let cfg: serde_json::Value = serde_json::from_str(
                 crate::model::qwen3_vl::builtin_config("qwen3-vl-4b").unwrap_or("{}"),

@@ -17,7 +17,10 @@ pub fn run(ctx: &Context, args: VerifyArgs) -> crate::Result<Outcome> {
         return Err(Error::NotFound { path: base_dir });
     }
     let base = Checkpoint::open(&base_dir.to_string_lossy(), None)?;
-    let original = Checkpoint::open(&args.base_model, args.revision.as_deref())?;
+    let original = Checkpoint::open_with(
+        &args.base_model,
+        &ctx.hub(args.revision.as_deref(), args.offline),
+    )?;
     if adapter.config.base_model != args.base_model {
         ctx.reporter.debug(&format!(
             "note: adapter_config.json names `{}` as its base model; checking against `{}`",

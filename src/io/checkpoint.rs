@@ -1,5 +1,5 @@
 //! Reading checkpoints: Hugging Face model directories, single safetensors files and
-//! hub ids resolved offline from the local cache.
+//! hub ids, from the local cache (downloaded into it when missing, see [`hub`]).
 //!
 //! A [`Checkpoint`] memory-maps every shard read-only and parses each header with the
 //! safetensors crate (zero copy). It owns the list of tensors in storage order
@@ -109,9 +109,22 @@ impl std::fmt::Debug for Checkpoint {
 const LFS_MAGIC: &[u8] = b"version https://git-lfs.github.com/spec/";
 
 impl Checkpoint {
-    /// Opens `spec`: a directory, a `.safetensors` file, or a hub id (`org/name`)
-    /// looked up offline in the Hugging Face cache at `revision` (default `main`).
+    /// Opens `spec`: a directory, a `.safetensors` file, or a hub id (`org/name`) at
+    /// `revision` (default `main`), from the Hugging Face cache, downloading what is
+    /// missing unless `HF_HUB_OFFLINE` is set (no progress bars: see [`Self::open_with`]).
     pub fn open(spec: &str, revision: Option<&str>) -> Result<Self> {
+        Self::open_with(
+            spec,
+            &hub::Options {
+                revision: revision.map(str::to_string),
+                ..Default::default()
+            },
+        )
+    }
+
+    /// [`Self::open`] with the hub options of the command line (`--revision`,
+    /// `--offline`, the progress reporter).
+    pub fn open_with(spec: &str, hub_opts: &hub::Options) -> Result<Self> {
         let path = Path::new(spec);
         if let Ok(md) = std::fs::metadata(path) {
             if md.is_dir() {
@@ -128,8 +141,8 @@ impl Checkpoint {
         }
         // `out/model.safetensors` is a mistyped path, not a repository of that name.
         if hub::looks_like_hub_id(spec) && !spec.ends_with(".safetensors") {
-            let revision = revision.unwrap_or("main");
-            let snapshot = hub::resolve(spec, revision)?;
+            let revision = hub_opts.revision();
+            let snapshot = hub::snapshot(spec, hub_opts)?;
             return Self::open_dir(
                 &snapshot,
                 Source::Hub {

@@ -33,13 +33,19 @@ impl Run {
 }
 
 /// A `gse` command with a clean environment: no Hugging Face variables from the
-/// machine running the tests, a fixed help width, no colours.
+/// machine running the tests, offline (`HF_HUB_OFFLINE=1`: no test reaches the
+/// network; `tests/it/hub.rs` lifts it for its local server), a fixed help width, no
+/// colours.
 pub fn gse_cmd(cwd: &Path) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_gse"));
     c.current_dir(cwd)
         .env_remove("HF_HUB_CACHE")
         .env_remove("HF_HOME")
         .env_remove("HUGGINGFACE_HUB_CACHE")
+        .env_remove("HF_ENDPOINT")
+        .env_remove("HF_TOKEN")
+        .env_remove("HF_TOKEN_PATH")
+        .env("HF_HUB_OFFLINE", "1")
         .env("HOME", cwd)
         .env("COLUMNS", "100")
         .env("NO_COLOR", "1");

@@ -789,7 +789,7 @@ fn hub_ids_resolve_offline_from_the_cache() {
     let looked = root.join("models--Org--Absent").join("refs").join("main");
     assert!(stderr.contains(&bt(s(&looked))), "{stderr}");
     assert!(
-        stderr.contains("`Org/Absent`") && stderr.contains("never downloads"),
+        stderr.contains("`Org/Absent`") && stderr.contains("`--offline` or HF_HUB_OFFLINE"),
         "{stderr}"
     );
     let stderr = inspect_hub(t, &env, &["Org/Model-1B", "--revision", "nope"]).fails();

@@ -9,6 +9,7 @@ mod digests;
 mod forward;
 mod foundation;
 mod hostile;
+mod hub;
 mod init;
 mod layers;
 mod merge;

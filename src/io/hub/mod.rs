@@ -1,20 +1,82 @@
-//! Offline resolution of hub ids (`Qwen/Qwen3-VL-4B-Instruct`) in the local Hugging
-//! Face cache, with hf-hub's naming of repository folders.
+//! Hub ids (`Qwen/Qwen3-VL-4B-Instruct`): resolution in the local Hugging Face cache,
+//! and downloads into it of what is missing ([`download`], over [`client`]).
 //!
 //! Cache root: `HF_HUB_CACHE`, else `HF_HOME/hub`, else `~/.cache/huggingface/hub`.
-//! Layout: `models--org--name/refs/<revision>` holds a commit sha, and the files live
-//! in `models--org--name/snapshots/<sha>/`. A revision that is itself a commit sha
-//! names its snapshot directly. gse never downloads anything.
+//! Layout (formats/hub-cache.md): `models--org--name/refs/<revision>` holds a commit
+//! sha, and the files live in `models--org--name/snapshots/<sha>/`. A revision that is
+//! itself a commit sha names its snapshot directly.
+//!
+//! A snapshot that already holds the weights a checkpoint needs is used without any
+//! request; only a missing file sends gse to the network, and never in offline mode
+//! (`--offline`, `HF_HUB_OFFLINE`).
 //!
 //! Containment: a ref is trusted only as a 40-hex commit hash, and the snapshot it
-//! names must canonicalize to a path inside the cache root; hf-hub's own `Cache::get`
-//! joins a ref's content into a path unchecked, so it is not used.
+//! names must canonicalize to a path inside the cache root.
+
+pub mod client;
+pub mod download;
 
 use std::path::PathBuf;
 
-use hf_hub::{Repo, RepoType};
-
 use crate::error::{Error, Result};
+use crate::io::checkpoint::{read_index, INDEX_FILE, SINGLE_FILE};
+use crate::io::file::is_regular;
+use crate::util::progress::Reporter;
+
+/// How a hub id is opened: its revision, whether the network may be used, where
+/// progress goes.
+#[derive(Clone, Debug, Default)]
+pub struct Options {
+    /// Branch, tag or commit (default `main`).
+    pub revision: Option<String>,
+    /// Never touch the network (`--offline`); `HF_HUB_OFFLINE` counts too.
+    pub offline: bool,
+    pub reporter: Reporter,
+}
+
+impl Options {
+    pub fn revision(&self) -> &str {
+        self.revision.as_deref().unwrap_or("main")
+    }
+    /// `--offline` or `HF_HUB_OFFLINE`.
+    pub fn is_offline(&self) -> bool {
+        self.offline || client::offline_from_env()
+    }
+}
+
+/// `models--org--name`: huggingface_hub's folder of a model repository.
+pub fn folder_name(id: &str) -> String {
+    format!("models--{}", id.replace('/', "--"))
+}
+
+/// The snapshot directory of `id`, downloading what a checkpoint needs when it is not
+/// all in the cache yet (and the network may be used).
+pub fn snapshot(id: &str, opts: &Options) -> Result<PathBuf> {
+    let revision = opts.revision();
+    let offline = opts.is_offline();
+    match resolve(id, revision) {
+        Ok(snap) if offline || has_weights(&snap)? => Ok(snap),
+        Err(Error::HubMiss { .. }) if !offline => download::download(id, revision, opts),
+        Ok(_) => download::download(id, revision, opts),
+        Err(e) => Err(e),
+    }
+}
+
+/// Whether `dir` holds the weights [`crate::io::checkpoint::Checkpoint`] reads: the
+/// index and every shard it names, or `model.safetensors`.
+fn has_weights(dir: &std::path::Path) -> Result<bool> {
+    let index = dir.join(INDEX_FILE);
+    if is_regular(&index)? {
+        let index = read_index(&index)?;
+        for shard in index.shard_order() {
+            if !valid_revision(shard) || !is_regular(&dir.join(shard))? {
+                return Ok(false);
+            }
+        }
+        return Ok(true);
+    }
+    is_regular(&dir.join(SINGLE_FILE))
+}
 
 /// `org/name` with no path separators beyond the one slash and no leading dot.
 pub fn looks_like_hub_id(s: &str) -> bool {
@@ -51,8 +113,9 @@ pub fn is_commit_hash(s: &str) -> bool {
     s.len() == 40 && s.bytes().all(|b| b.is_ascii_hexdigit())
 }
 
-/// A revision names a file under `refs/`: relative, no `.`/`..`/empty components.
-fn valid_revision(rev: &str) -> bool {
+/// A revision names a file under `refs/` (and a file name one under a snapshot):
+/// relative, no `.`/`..`/empty components.
+pub(crate) fn valid_revision(rev: &str) -> bool {
     !rev.is_empty()
         && !rev.starts_with('/')
         && !rev.contains('\\')
@@ -70,8 +133,7 @@ fn valid_revision(rev: &str) -> bool {
 /// it must never lead gse to read a directory outside the cache.
 pub fn resolve(id: &str, revision: &str) -> Result<PathBuf> {
     let root = cache_root();
-    let repo = Repo::with_revision(id.to_string(), RepoType::Model, revision.to_string());
-    let repo_dir = root.join(repo.folder_name());
+    let repo_dir = root.join(folder_name(id));
     let ref_file = repo_dir.join("refs").join(revision);
     if !valid_revision(revision) {
         return Err(Error::BadRef {
