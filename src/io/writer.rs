@@ -448,18 +448,24 @@ impl DeferredSafetensorsWriter {
     }
 }
 
-/// Copies a directory tree (files and subdirectories), each file a new inode; other
-/// kinds of entry (symlinks, special files) are skipped.
+/// Copies a directory tree (files and subdirectories), each file a new inode. A
+/// symlink to a regular file is copied as that file (a Hugging Face snapshot's files
+/// are symlinks into `blobs/`, as the top-level files [`copy_non_weight_files`]
+/// reads); other kinds of entry (symlinks to directories, special files) are skipped.
 pub fn copy_tree(from: &Path, to: &Path) -> Result<()> {
     std::fs::create_dir_all(to).at("create directory", to)?;
     for entry in std::fs::read_dir(from).at("read directory", from)? {
         let entry = entry.at("read directory", from)?;
         let p = entry.path();
         let ty = entry.file_type().at("stat", &p)?;
+        let file_link = ty.is_symlink() && std::fs::metadata(&p).is_ok_and(|m| m.is_file());
         if ty.is_dir() {
             copy_tree(&p, &to.join(entry.file_name()))?;
-        } else if ty.is_file() {
-            std::fs::copy(&p, to.join(entry.file_name())).at("copy", &p)?;
+        } else if ty.is_file() || file_link {
+            let mut src = crate::io::file::open_regular(&p)?;
+            let dest = to.join(entry.file_name());
+            let mut into = File::create(&dest).at("create", &dest)?;
+            std::io::copy(&mut src, &mut into).at("copy", &p)?;
         }
     }
     Ok(())

@@ -53,6 +53,41 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_snapshot_folder_of_symlinks_is_copied_as_files() {
+        // A Hugging Face snapshot: every file a symlink into `blobs/`.
+        let d = std::env::temp_dir().join(format!("gse-modules-links-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        let (blobs, snap, dest) = (d.join("blobs"), d.join("snap"), d.join("dest"));
+        std::fs::create_dir_all(&blobs).unwrap();
+        std::fs::create_dir_all(snap.join("1_Pooling")).unwrap();
+        std::fs::create_dir_all(snap.join("2_Dir")).unwrap();
+        std::fs::create_dir_all(&dest).unwrap();
+        std::fs::write(blobs.join("a"), b"{\"pooling_mode_cls_token\": true}").unwrap();
+        std::fs::write(
+            blobs.join("m"),
+            br#"[{"path":"1_Pooling"},{"path":"2_Dir"}]"#,
+        )
+        .unwrap();
+        std::os::unix::fs::symlink("../../blobs/a", snap.join("1_Pooling/config.json")).unwrap();
+        std::os::unix::fs::symlink("../blobs/m", snap.join("modules.json")).unwrap();
+        // A link to a directory is not followed.
+        std::os::unix::fs::symlink("../../blobs", snap.join("2_Dir/up")).unwrap();
+        let copied = copy_module_folders(&snap, &dest).unwrap();
+        assert_eq!(copied.len(), 2);
+        let out = dest.join("1_Pooling/config.json");
+        assert!(!std::fs::symlink_metadata(&out)
+            .unwrap()
+            .file_type()
+            .is_symlink());
+        assert_eq!(
+            std::fs::read(&out).unwrap(),
+            b"{\"pooling_mode_cls_token\": true}"
+        );
+        assert!(std::fs::symlink_metadata(dest.join("2_Dir/up")).is_err());
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
     fn only_named_folders_inside_the_directory_are_copied() {
         let d = std::env::temp_dir().join(format!("gse-modules-{}", std::process::id()));
         let (src, dest) = (d.join("src"), d.join("dest"));

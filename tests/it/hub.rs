@@ -454,6 +454,17 @@ fn tiny_repo(t: &Path, id: &str) -> Repo {
     files.insert("README.md".into(), b"# tiny\n".to_vec());
     files.insert("pytorch_model.bin".into(), vec![7u8; 4096]);
     files.insert("onnx/model.onnx".into(), vec![9u8; 1024]);
+    // A sentence-transformers module folder, which init's base/ carries.
+    files.insert(
+        "modules.json".into(),
+        br#"[{"idx":0,"name":"0","path":"","type":"sentence_transformers.models.Transformer"},
+             {"idx":1,"name":"1","path":"1_Pooling","type":"sentence_transformers.models.Pooling"}]"#
+            .to_vec(),
+    );
+    files.insert(
+        "1_Pooling/config.json".into(),
+        br#"{"pooling_mode_mean_tokens": true}"#.to_vec(),
+    );
     files.insert(
         ".gitattributes".into(),
         b"*.safetensors filter=lfs\n".to_vec(),
@@ -566,6 +577,8 @@ fn a_first_download_fills_the_standard_cache_and_a_second_run_asks_nothing() {
         SHARD2,
         "tokenizer.json",
         "README.md",
+        "modules.json",
+        "1_Pooling/config.json",
     ];
     for name in wanted {
         let data = &repo.files[name];
@@ -575,7 +588,12 @@ fn a_first_download_fills_the_standard_cache_and_a_second_run_asks_nothing() {
             small_etag(data)
         };
         let link = std::fs::read_link(snap.join(name)).unwrap();
-        assert_eq!(link, Path::new("../../blobs").join(&etag), "{name}");
+        let up = if name.contains('/') {
+            "../../../blobs"
+        } else {
+            "../../blobs"
+        };
+        assert_eq!(link, Path::new(up).join(&etag), "{name}");
         assert_eq!(
             &std::fs::read(rd.join("blobs").join(&etag)).unwrap(),
             data,
@@ -587,7 +605,10 @@ fn a_first_download_fills_the_standard_cache_and_a_second_run_asks_nothing() {
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
     present.sort();
-    let mut expected: Vec<String> = wanted.iter().map(|s| s.to_string()).collect();
+    let mut expected: Vec<String> = wanted
+        .iter()
+        .map(|s| s.split('/').next().unwrap().to_string())
+        .collect();
     expected.sort();
     assert_eq!(present, expected, "only what gse needs is downloaded");
     assert!(incompletes(&cache).is_empty());
@@ -604,7 +625,12 @@ fn a_first_download_fills_the_standard_cache_and_a_second_run_asks_nothing() {
             .any(|r| r.method == "GET" && r.path == format!("/cdn/{sha}")));
     }
     // The backbone written from the download carries the small files.
-    for name in ["tokenizer.json", "README.md", "config.json"] {
+    for name in [
+        "tokenizer.json",
+        "README.md",
+        "config.json",
+        "1_Pooling/config.json",
+    ] {
         assert_eq!(
             &std::fs::read(out.join("base").join(name)).unwrap(),
             &repo.files[name]
