@@ -156,6 +156,8 @@ impl Client {
             .max_redirects(0)
             .timeout_connect(Some(Duration::from_secs(30)))
             .timeout_recv_response(Some(Duration::from_secs(120)))
+            // A stalled body fails the read (and is resumed), instead of hanging.
+            .timeout_per_read(Some(Duration::from_secs(60)))
             .user_agent(format!("gse/{}", env!("CARGO_PKG_VERSION")))
             .build()
             .new_agent();
