@@ -223,6 +223,7 @@ type Headers = Vec<(String, String)>;
 
 fn respond(
     out: &mut TcpStream,
+    req: &Req,
     status: &str,
     headers: &Headers,
     body: &[u8],
@@ -236,18 +237,26 @@ fn respond(
     }
     head.push_str("\r\n");
     out.write_all(head.as_bytes())?;
-    out.write_all(body)?;
+    if req.method != "HEAD" {
+        out.write_all(body)?;
+    }
     out.flush()
 }
 
-fn hub_error(out: &mut TcpStream, status: &str, code: &str, message: &str) -> std::io::Result<()> {
+fn hub_error(
+    out: &mut TcpStream,
+    req: &Req,
+    status: &str,
+    code: &str,
+    message: &str,
+) -> std::io::Result<()> {
     let body = json!({ "error": message }).to_string();
     let headers = vec![
         ("X-Error-Code".to_string(), code.to_string()),
         ("X-Error-Message".to_string(), message.to_string()),
         ("Content-Type".to_string(), "application/json".to_string()),
     ];
-    respond(out, status, &headers, body.as_bytes())
+    respond(out, req, status, &headers, body.as_bytes())
 }
 
 fn route(req: &Req, is_cdn: bool, state: &State, out: &mut TcpStream) -> std::io::Result<()> {
@@ -257,6 +266,7 @@ fn route(req: &Req, is_cdn: bool, state: &State, out: &mut TcpStream) -> std::io
     if is_cdn {
         return hub_error(
             out,
+            req,
             "404 Not Found",
             "EntryNotFound",
             "the CDN serves only /cdn/",
@@ -273,25 +283,27 @@ fn route(req: &Req, is_cdn: bool, state: &State, out: &mut TcpStream) -> std::io
             decode(&file.join("/")),
             false,
         ),
-        _ => return hub_error(out, "404 Not Found", "", "no such endpoint"),
+        _ => return hub_error(out, req, "404 Not Found", "", "no such endpoint"),
     };
     let Some(repo) = state.repos.iter().find(|r| r.id == id) else {
         // The hub answers 401 for a repository it does not know (or will not show).
         return hub_error(
             out,
+            req,
             "401 Unauthorized",
             "RepoNotFound",
             "Repository Not Found",
         );
     };
-    if let Some(token) = &repo.token {
+    // As on the hub, a gated repository's listing is public; its files are not.
+    if let (Some(token), false) = (&repo.token, api) {
         match &req.auth {
             None => {
-                return hub_error(out, "401 Unauthorized", "GatedRepo",
+                return hub_error(out, req, "401 Unauthorized", "GatedRepo",
                     &format!("Access to model {id} is restricted. You must have access to it and be authenticated to access it. Please log in."));
             }
             Some(a) if *a != format!("Bearer {token}") => {
-                return hub_error(out, "403 Forbidden", "GatedRepo",
+                return hub_error(out, req, "403 Forbidden", "GatedRepo",
                     &format!("Access to model {id} is restricted and you are not in the authorized list."));
             }
             Some(_) => {}
@@ -300,6 +312,7 @@ fn route(req: &Req, is_cdn: bool, state: &State, out: &mut TcpStream) -> std::io
     if rev != repo.commit && !repo.refs.contains(&rev) {
         return hub_error(
             out,
+            req,
             "404 Not Found",
             "RevisionNotFound",
             &format!("Invalid rev id: {rev}"),
@@ -321,11 +334,12 @@ fn route(req: &Req, is_cdn: bool, state: &State, out: &mut TcpStream) -> std::io
             "gated": if repo.token.is_some() { json!("manual") } else { json!(false) },
             "siblings": siblings });
         let headers = vec![("Content-Type".to_string(), "application/json".to_string())];
-        return respond(out, "200 OK", &headers, body.to_string().as_bytes());
+        return respond(out, req, "200 OK", &headers, body.to_string().as_bytes());
     }
     let Some(data) = repo.files.get(&file) else {
         return hub_error(
             out,
+            req,
             "404 Not Found",
             "EntryNotFound",
             &format!("{file} does not exist on \"{rev}\""),
@@ -345,14 +359,14 @@ fn route(req: &Req, is_cdn: bool, state: &State, out: &mut TcpStream) -> std::io
             ("X-Linked-Size".to_string(), data.len().to_string()),
             ("Location".to_string(), location),
         ]);
-        return respond(out, "302 Found", &headers, b"");
+        return respond(out, req, "302 Found", &headers, b"");
     }
     headers.push(("ETag".to_string(), format!("\"{}\"", small_etag(data))));
     if req.method == "HEAD" {
         headers.push(("Content-Length".to_string(), data.len().to_string()));
-        return respond(out, "200 OK", &headers, b"");
+        return respond(out, req, "200 OK", &headers, b"");
     }
-    respond(out, "200 OK", &headers, data)
+    respond(out, req, "200 OK", &headers, data)
 }
 
 /// The CDN: file bytes by sha256, `Range: bytes=N-` answered with 206, faults applied.
@@ -363,7 +377,7 @@ fn cdn(req: &Req, sha: &str, state: &State, out: &mut TcpStream) -> std::io::Res
         .flat_map(|r| r.files.iter())
         .find(|(_, d)| sha256_hex(d) == sha);
     let Some((name, data)) = found else {
-        return respond(out, "404 Not Found", &vec![], b"");
+        return respond(out, req, "404 Not Found", &vec![], b"");
     };
     let mut data = data.clone();
     let mut drop_after = None;
@@ -390,7 +404,7 @@ fn cdn(req: &Req, sha: &str, state: &State, out: &mut TcpStream) -> std::io::Res
     let (status, body, mut headers): (&str, &[u8], Headers) = match from {
         Some(n) if n >= len => {
             let h = vec![("Content-Range".to_string(), format!("bytes */{len}"))];
-            return respond(out, "416 Range Not Satisfiable", &h, b"");
+            return respond(out, req, "416 Range Not Satisfiable", &h, b"");
         }
         Some(n) => (
             "206 Partial Content",
@@ -405,7 +419,7 @@ fn cdn(req: &Req, sha: &str, state: &State, out: &mut TcpStream) -> std::io::Res
     headers.push(("ETag".to_string(), format!("\"{sha}\"")));
     if req.method == "HEAD" {
         headers.push(("Content-Length".to_string(), body.len().to_string()));
-        return respond(out, status, &headers, b"");
+        return respond(out, req, status, &headers, b"");
     }
     match drop_after {
         // Announce the whole body, send part of it, close: a dropped connection.
@@ -421,7 +435,7 @@ fn cdn(req: &Req, sha: &str, state: &State, out: &mut TcpStream) -> std::io::Res
             out.flush()?;
             out.shutdown(std::net::Shutdown::Both)
         }
-        _ => respond(out, status, &headers, body),
+        _ => respond(out, req, status, &headers, body),
     }
 }
 
@@ -472,7 +486,7 @@ fn tiny_repo(t: &Path, id: &str) -> Repo {
     Repo {
         id: id.into(),
         commit: COMMIT.into(),
-        refs: vec!["main".into(), "v1.0".into()],
+        refs: vec!["main".into(), "v1.0".into(), "refs/pr/1".into()],
         files,
         token: None,
         cdn_elsewhere: false,
@@ -667,6 +681,17 @@ fn a_first_download_fills_the_standard_cache_and_a_second_run_asks_nothing() {
         reqs.iter().all(|r| r.path.starts_with("/api/models/")),
         "{reqs:?}"
     );
+    // A revision with slashes is percent-encoded in the request and is a path under
+    // refs/, as huggingface_hub writes it.
+    inspect_json(t, &ep, &cache, &["--revision", "refs/pr/1"]).ok();
+    assert_eq!(
+        std::fs::read_to_string(rd.join("refs/refs/pr/1")).unwrap(),
+        COMMIT
+    );
+    assert!(server
+        .requests()
+        .iter()
+        .any(|r| r.path == "/api/models/Org/Tiny/revision/refs%2Fpr%2F1"));
     // A file removed from the snapshot is downloaded again, and only that file.
     std::fs::remove_file(snap.join(SHARD2)).unwrap();
     server.clear_log();
@@ -784,6 +809,24 @@ fn a_corrupted_download_is_caught_by_its_hash() {
         std::fs::read(rd.join("blobs").join(&expected)).unwrap(),
         shard
     );
+
+    // A partial file another tool left is resumed; when the whole does not hash to
+    // the hub's sha256 it is kept (gse did not create it), and the hint says so.
+    let cache = t.join("cache-foreign");
+    let blobs = repo_dir(&cache, "Org/Tiny").join("blobs");
+    let part = blobs.join(format!("{expected}.incomplete"));
+    common::write(&part, vec![0u8; 1000]);
+    let err = inspect_json(t, &ep, &cache, &[]).fails();
+    assert!(
+        err.contains(&format!("`{SHARD2}`")) && err.contains(&expected),
+        "{err}"
+    );
+    assert!(err.contains("was there before this run"), "{err}");
+    let kept = std::fs::read(&part).unwrap();
+    assert_eq!(kept.len(), shard.len());
+    assert_eq!(&kept[..1000], &[0u8; 1000][..]);
+    assert_eq!(&kept[1000..], &shard[1000..]);
+    assert!(!blobs.join(&expected).exists());
 }
 
 #[test]

@@ -153,7 +153,8 @@ pub fn resolve(id: &str, revision: &str) -> Result<PathBuf> {
         }
         sha.to_string()
     } else if is_commit_hash(revision) {
-        revision.to_string()
+        // The hub names commits in lowercase, and so does the snapshot directory.
+        revision.to_ascii_lowercase()
     } else {
         return Err(Error::HubMiss {
             id: id.to_string(),
