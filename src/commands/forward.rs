@@ -15,7 +15,7 @@ use crate::io::TensorMeta;
 
 pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
     let adapter = Adapter::open(&args.dir)?;
-    let base = Backbone::open(&adapter, None)?;
+    let base = Backbone::open(&adapter, None, &ctx.hub(None, false))?;
     if !adapter.config.target_modules.contains(&args.module) {
         let known = &adapter.config.target_modules;
         return Err(Error::Usage(format!(

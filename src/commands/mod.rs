@@ -80,7 +80,12 @@ pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> 
     let adapter = Adapter::open(req.dir)?;
     let cfg = &adapter.config;
     let routing = settings::routing(req.routing, req.stats, cfg)?;
-    let backbone = Backbone::open(&adapter, req.base_model.map(|b| (b, None)))?;
+    let hub = ctx.hub(None, false);
+    let given = match req.base_model {
+        Some(spec) => Some(Checkpoint::open_with(spec, &hub)?),
+        None => None,
+    };
+    let backbone = Backbone::open(&adapter, given, &hub)?;
     let base = backbone.tensors();
     let base_dir = backbone.dir();
 

@@ -12,12 +12,14 @@ use crate::verify::{Failure, Report, VerifyOptions};
 
 pub fn run(ctx: &Context, args: VerifyArgs) -> crate::Result<Outcome> {
     let adapter = Adapter::open(&args.dir)?;
+    let hub = ctx.hub(args.revision.as_deref(), args.offline);
+    let original = Checkpoint::open_with(&args.base_model, &hub)?;
     // A directory without `base/` rebuilds W̃0 from the model it is verified against.
     let base = Backbone::open(
         &adapter,
-        Some((args.base_model.as_str(), args.revision.as_deref())),
+        Some(Checkpoint::open_with(&args.base_model, &hub)?),
+        &hub,
     )?;
-    let original = Checkpoint::open(&args.base_model, args.revision.as_deref())?;
     if adapter.config.base_model != args.base_model {
         ctx.reporter.debug(&format!(
             "note: adapter_config.json names `{}` as its base model; checking against `{}`",

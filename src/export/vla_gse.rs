@@ -228,7 +228,7 @@ pub fn import_vla_gse(
     out_dir: &Path,
 ) -> Result<ImportSummary> {
     let cfg = &init.config;
-    let base = Backbone::open(init, None)?;
+    let base = Backbone::open(init, None, &Default::default())?;
     let src = |t: &TensorInfo| file.shard_path(t).to_path_buf();
     let mut used = std::collections::HashSet::new();
     let mut summary = ImportSummary {

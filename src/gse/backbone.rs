@@ -40,10 +40,14 @@ pub struct Rebuilt {
 
 impl Backbone {
     /// The backbone of `adapter`: `DIR/base/` when the directory has one; else the
-    /// original that `adapter_config.json` records, or `original` (a path or hub id and
-    /// revision given on the command line) in its place. A directory with neither
-    /// `base/` nor a record is an error naming the missing `base/`.
-    pub fn open(adapter: &Adapter, original: Option<(&str, Option<&str>)>) -> Result<Backbone> {
+    /// original that `adapter_config.json` records (opened with `hub`, at the recorded
+    /// revision), or `original` (what the command line named) in its place. A
+    /// directory with neither `base/` nor a record is an error naming the missing `base/`.
+    pub fn open(
+        adapter: &Adapter,
+        original: Option<Checkpoint>,
+        hub: &crate::io::hub::Options,
+    ) -> Result<Backbone> {
         let base_dir = adapter.dir.join(BASE_DIR);
         let Some(record) = adapter.config.original.clone() else {
             if !base_dir.is_dir() {
@@ -54,9 +58,16 @@ impl Backbone {
                 None,
             )?)));
         };
-        let (spec, revision) =
-            original.unwrap_or((record.source.as_str(), record.revision.as_deref()));
-        let original = Checkpoint::open(spec, revision)?;
+        let original = match original {
+            Some(ck) => ck,
+            None => Checkpoint::open_with(
+                &record.source,
+                &crate::io::hub::Options {
+                    revision: record.revision.clone(),
+                    ..hub.clone()
+                },
+            )?,
+        };
         let init = match adapter.initial(None)? {
             Some(a) => a,
             None => Adapter::open(&adapter.dir)?,
