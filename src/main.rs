@@ -23,7 +23,24 @@ fn reset_sigpipe() {
 #[cfg(not(unix))]
 fn reset_sigpipe() {}
 
+/// Fixes glibc's mmap threshold at 4 MiB. By default glibc raises it (up to 32 MiB)
+/// each time a large block is freed, after which the workers' 4–32 MiB buffers come
+/// from per-thread heaps that fragment and are not returned: a 4B init then peaked at
+/// 2.8 GiB of anonymous memory in some runs and 0.5 GiB in others. With a fixed
+/// threshold every large buffer is its own mapping, returned when freed.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn bound_malloc() {
+    // SAFETY: mallopt before any allocation-heavy work and before threads start.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 4 << 20);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn bound_malloc() {}
+
 fn main() -> ExitCode {
+    bound_malloc();
     reset_sigpipe();
     gse::io::guard::install();
     let matches = gse::cli::Cli::command().get_matches();

@@ -181,6 +181,66 @@ pub fn error_bound(xh: f64, r: usize, row_abs: f64, tiny: f64) -> f64 {
     U2 * (xh.abs() + (r as f64 + 2.0) * row_abs) * (1.0 + U2) + tiny
 }
 
+/// The fast form of [`certain`] for one row of a product: one comparison and one mask
+/// per element, no exponent arithmetic. With `k = 53 − p` the low mantissa bits of
+/// an f64 that the dtype drops, `R` their value in `x̂` and `M = 2^(k−1)` the midpoint
+/// pattern, and a band `b = 2^(k−15)` (so about 2⁻¹³ of the elements fall in it and go
+/// on to [`certain`]), it answers yes when
+///
+/// - `|x̂| ≥ threshold`, which makes `β ≤ b·2⁻⁵³·|x̂| ≤ b·ulp64(x̂)` and keeps `x̂` in
+///   the dtype's normal range, and
+/// - `|R − M| > b`: the nearest rounding boundary is then `min(|R − M|, 2^(k−2))·ulp64
+///   > b·ulp64 ≥ β` away (`2^(k−2)`: the nearest midpoint of a neighbouring binade).
+///
+/// Everything else goes to [`certain`], then to the exact sum.
+#[derive(Clone, Copy, Debug)]
+pub struct RowTest {
+    threshold: f64,
+    mask: u64,
+    near_lo: u64,
+    width: u64,
+}
+
+impl RowTest {
+    /// The test of a row whose bound `row_abs` and underflow term `tiny` are those of
+    /// [`error_bound`] for `r` terms.
+    pub fn new(dt: FloatDtype, r: usize, row_abs: f64, tiny: f64) -> RowTest {
+        const U2: f64 = 2.220446049250313e-16; // 2⁻⁵²
+        let (precision, min_exp) = dt_format(dt);
+        let k = 53 - precision as u32;
+        let band = 1u64 << (k - 15);
+        // ulp64(x̂) ≥ 2⁻⁵³|x̂|, so β ≤ b·ulp64 follows from β ≤ b·2⁻⁵³|x̂|, and with
+        // β = U2(1+U2)|x̂| + c that is |x̂| ≥ c / (b·2⁻⁵³ − U2(1+U2)).
+        let c = U2 * (1.0 + U2) * (r as f64 + 2.0) * row_abs + tiny;
+        let room = band as f64 * 2f64.powi(-53) - U2 * (1.0 + U2);
+        let need = c / room * (1.0 + 2f64.powi(-40));
+        RowTest {
+            threshold: need.max(pow2(min_exp)),
+            mask: (1u64 << k) - 1,
+            near_lo: (1u64 << (k - 1)) - band,
+            width: 2 * band,
+        }
+    }
+
+    #[inline(always)]
+    pub fn certain(&self, xh: f64) -> bool {
+        let a = xh.abs();
+        // NaN fails the comparison; ±∞ has R = 0, far from M, but is beyond the range
+        // check of the caller.
+        let r = a.to_bits() & self.mask;
+        a >= self.threshold && r.wrapping_sub(self.near_lo) > self.width
+    }
+}
+
+/// `(precision p, smallest normal exponent)` of a base dtype.
+fn dt_format(dt: FloatDtype) -> (i32, i32) {
+    match dt {
+        FloatDtype::F32 => (24, -126),
+        FloatDtype::F16 => (11, -14),
+        FloatDtype::Bf16 => (8, -126),
+    }
+}
+
 /// Whether every real within `beta` of `xh` rounds to the same value of `dt` as `xh`.
 ///
 /// In the binade of `|xh|` the dtype's values are spaced `q` apart (fixed `q` in the
@@ -196,19 +256,17 @@ pub fn certain(dt: FloatDtype, xh: f64, beta: f64) -> bool {
     if a.is_nan() || beta.is_nan() || a <= beta || !a.is_finite() || a < 1e-290 {
         return false;
     }
-    let (precision, min_exp) = match dt {
-        FloatDtype::F32 => (24, -126),
-        FloatDtype::F16 => (11, -14),
-        FloatDtype::Bf16 => (8, -126),
-    };
+    let (precision, min_exp) = dt_format(dt);
     let e = ((a.to_bits() >> 52) as i32) - 1023; // a ∈ [2^e, 2^(e+1)), a normal f64
     let qe = e.max(min_exp) - (precision - 1);
     let q = pow2(qe);
     if beta >= 0.25 * q {
         return false;
     }
+    // t < 2^precision: truncating through u64 is its floor, without the libm call
+    // that `f64::floor` compiles to on baseline x86-64 (no SSE4.1 `roundsd`).
     let t = a * pow2(-qe);
-    let frac = t - t.floor();
+    let frac = t - (t as u64) as f64;
     (frac - 0.5).abs() * q > beta
 }
 
@@ -260,6 +318,42 @@ mod tests {
         assert_eq!(c, 2f64.powi(-100));
         // Negative results: 1 − 3·1·1 = −2.
         assert_eq!(exact(&[(3.0, 1.0, 1.0)], 1.0), -2.0);
+    }
+
+    #[test]
+    fn the_row_test_never_says_yes_where_the_full_test_says_no() {
+        // Values on, near and far from bf16/f16/f32 midpoints, β from tiny to large:
+        // a yes of the fast test must be a yes of `certain` with the bound it assumes.
+        let mut checked = 0;
+        for dt in [FloatDtype::Bf16, FloatDtype::F16, FloatDtype::F32] {
+            let (p, _) = dt_format(dt);
+            for row_abs in [0.0, 1e-6, 1.0, 1e3] {
+                let t = RowTest::new(dt, 16, row_abs, 1e-300);
+                for base in [1.0f64, 0.75, 3.0e-3, 1.0e-5] {
+                    let e = base.log2().floor() as i32;
+                    let q = 2f64.powi(e - (p - 1));
+                    for off in [0.0, 0.5, 0.5 + 1e-12, 0.25, 0.499_999, 1e-9] {
+                        for sign in [1.0, -1.0] {
+                            let xh = sign * (base + off * q);
+                            if t.certain(xh) {
+                                checked += 1;
+                                let beta = error_bound(xh, 16, row_abs, 1e-300);
+                                assert!(certain(dt, xh, beta), "{dt:?} {xh:e} {row_abs}");
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        assert!(checked > 50, "the fast test said yes only {checked} times");
+        // On a midpoint it is always a no.
+        let t = RowTest::new(FloatDtype::Bf16, 16, 0.0, 1e-300);
+        assert!(!t.certain(1.0 + 2f64.powi(-8)));
+        assert!(t.certain(1.0 + 2f64.powi(-9)));
+        // Just outside the band (b = 2³⁰ ulps for bf16) it is a yes, just inside a no.
+        let mid = 1.0 + 2f64.powi(-8);
+        assert!(t.certain(mid + 2f64.powi(30 - 52) * 1.5));
+        assert!(!t.certain(mid + 2f64.powi(30 - 52) * 0.5));
     }
 
     #[test]

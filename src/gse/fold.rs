@@ -13,7 +13,7 @@ use faer::{Accum, Mat, MatMut, Par};
 
 use crate::error::{Error, Result};
 use crate::gse::adapter::{AdapterConfig, TargetFactors};
-use crate::gse::exact::{certain, error_bound};
+use crate::gse::exact::{certain, error_bound, RowTest};
 use crate::io::dtype::FloatDtype;
 
 /// Σ_e coef_e · s_e · B_e A_e of one target, held as the stacked factors
@@ -188,9 +188,11 @@ pub fn backbone(
             .enumerate()
         {
             let ri = bounds[i];
+            let fast = RowTest::new(dt, r, ri, tiny);
             for (j, (x, &w)) in row.iter_mut().zip(w0row).enumerate() {
                 let xh = w as f64 - *x;
-                *x = if r == 0 || certain(dt, xh, error_bound(xh, r, ri, tiny)) {
+                *x = if r == 0 || fast.certain(xh) || certain(dt, xh, error_bound(xh, r, ri, tiny))
+                {
                     xh
                 } else {
                     sum.exact_entry(r0 + i, j, w)

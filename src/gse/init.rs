@@ -572,7 +572,11 @@ pub fn run(
         &items,
         threads,
         2 * threads,
-        |_, &i| {
+        |k, &i| {
+            // The tensor a worker takes next is read ahead while this one computes.
+            if let Some(&next) = items.get(k + threads) {
+                ck.prefetch(&ck.tensors[next]);
+            }
             let t = &ck.tensors[i];
             match target_of.get(t.name.as_str()) {
                 None => Ok(None),

@@ -421,6 +421,20 @@ impl Checkpoint {
         let _ = t;
     }
 
+    /// Asks the kernel to read `t` ahead (`MADV_WILLNEED`), so a pass that is about to
+    /// need it finds it in the page cache instead of faulting it in synchronously.
+    /// Purely advisory.
+    pub fn prefetch(&self, t: &TensorInfo) {
+        if t.range.is_empty() {
+            return;
+        }
+        let _ = self.shards[t.shard].mmap.advise_range(
+            memmap2::Advice::WillNeed,
+            t.range.start,
+            t.range.len(),
+        );
+    }
+
     /// Checks that the tensor is BF16, F16 or F32 and returns that dtype.
     pub fn float_dtype(&self, t: &TensorInfo) -> Result<FloatDtype> {
         t.float_dtype().ok_or_else(|| Error::UnsupportedDtype {

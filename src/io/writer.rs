@@ -92,6 +92,67 @@ pub struct SafetensorsWriter {
     specs: Vec<TensorMeta>,
     next: usize,
     data_len: u64,
+    behind: WriteBehind,
+}
+
+/// Write-behind of a large output: every [`WriteBehind::STEP`] bytes, writeback of the
+/// newest step is started (`sync_file_range(WRITE)`) and the step before it is waited
+/// for. So a 9 GB `base/` keeps at most two steps (128 MiB) dirty instead of leaving
+/// gigabytes of dirty pages to the kernel's throttling, to other programs' writes
+/// and to the final `fsync`. The written pages stay in the page cache, clean (cheap
+/// to reclaim), for the `verify` or `merge` that usually follows; dropping them too
+/// (`POSIX_FADV_DONTNEED`) was measured and gained nothing on a full page cache
+/// (docs/PERFORMANCE.md). Advisory: errors (a filesystem without `sync_file_range`)
+/// are ignored, and the final `sync_all` still makes the file durable.
+#[derive(Default)]
+struct WriteBehind {
+    /// Bytes handed to the kernel so far, the end of the step whose writeback was
+    /// started last, and the end of the step waited for.
+    pos: u64,
+    started: u64,
+    waited: u64,
+}
+
+impl WriteBehind {
+    const STEP: u64 = 64 << 20;
+
+    /// Called after `file` received everything up to `pos` (its buffer flushed).
+    fn advance(&mut self, file: &File, pos: u64) {
+        self.pos = pos;
+        if self.pos < self.started + Self::STEP {
+            return;
+        }
+        #[cfg(target_os = "linux")]
+        {
+            use std::os::fd::AsRawFd;
+            let fd = file.as_raw_fd();
+            let len = |a: u64, b: u64| (b - a) as libc::off64_t;
+            // SAFETY: plain syscalls on a file descriptor this writer owns; they only
+            // schedule writeback and drop clean pages of written ranges.
+            unsafe {
+                libc::sync_file_range(
+                    fd,
+                    self.started as libc::off64_t,
+                    len(self.started, self.pos),
+                    libc::SYNC_FILE_RANGE_WRITE,
+                );
+                if self.started > self.waited {
+                    libc::sync_file_range(
+                        fd,
+                        self.waited as libc::off64_t,
+                        len(self.waited, self.started),
+                        libc::SYNC_FILE_RANGE_WAIT_BEFORE
+                            | libc::SYNC_FILE_RANGE_WRITE
+                            | libc::SYNC_FILE_RANGE_WAIT_AFTER,
+                    );
+                }
+            }
+        }
+        #[cfg(not(target_os = "linux"))]
+        let _ = file;
+        self.waited = self.started;
+        self.started = self.pos;
+    }
 }
 
 impl SafetensorsWriter {
@@ -113,6 +174,10 @@ impl SafetensorsWriter {
             specs,
             next: 0,
             data_len: 0,
+            behind: WriteBehind {
+                pos: 8 + header.len() as u64,
+                ..Default::default()
+            },
         })
     }
 
@@ -144,6 +209,13 @@ impl SafetensorsWriter {
         self.file.write_all(bytes).at("write", &self.path)?;
         self.data_len += bytes.len() as u64;
         self.next += 1;
+        let pos = self.behind.pos + bytes.len() as u64;
+        if pos >= self.behind.started + WriteBehind::STEP {
+            self.file.flush().at("write", &self.path)?;
+            self.behind.advance(self.file.get_ref(), pos);
+        } else {
+            self.behind.pos = pos;
+        }
         Ok(())
     }
 
