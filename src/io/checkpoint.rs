@@ -398,11 +398,22 @@ impl Checkpoint {
     /// instead of growing to the whole file. Purely advisory: the map is a private
     /// read-only file mapping, so a later read faults the same bytes back in from disk.
     pub fn release(&self, t: &TensorInfo) {
+        self.release_range(t, 0..t.range.len());
+    }
+
+    /// [`Checkpoint::release`] of the bytes `part` of `t`'s data (offsets within it),
+    /// so a pass over a large tensor (the 778 MB embedding of a 4B) can drop what it
+    /// has read chunk by chunk ([`CHUNK`]).
+    pub fn release_range(&self, t: &TensorInfo, part: std::ops::Range<usize>) {
         #[cfg(unix)]
         {
             let page = page_size();
-            let start = t.range.start.div_ceil(page) * page;
-            let end = t.range.end / page * page;
+            let (lo, hi) = (
+                t.range.start + part.start,
+                t.range.start + part.end.min(t.range.len()),
+            );
+            let start = lo.div_ceil(page) * page;
+            let end = hi / page * page;
             if end > start {
                 let mmap = &self.shards[t.shard].mmap;
                 // SAFETY: MADV_DONTNEED on a read-only, file-backed private mapping only
@@ -418,9 +429,14 @@ impl Checkpoint {
             }
         }
         #[cfg(not(unix))]
-        let _ = t;
+        let _ = (t, part);
     }
+}
 
+/// Bytes per step of a chunked pass over one tensor ([`Checkpoint::release_range`]).
+pub const CHUNK: usize = 64 << 20;
+
+impl Checkpoint {
     /// Asks the kernel to read `t` ahead (`MADV_WILLNEED`), so a pass that is about to
     /// need it finds it in the page cache instead of faulting it in synchronously.
     /// Purely advisory.

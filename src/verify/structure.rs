@@ -327,14 +327,40 @@ pub(super) fn non_weight_files(
 /// A non-target tensor of `DIR/base` must be the input's bytes.
 pub(super) fn compare_bytes(cx: &Cx, to: &TensorInfo, tb: &TensorInfo) -> Result<Option<Failure>> {
     let (a, b) = (cx.original.bytes(to), cx.base.bytes(tb)?);
-    if a == &b[..] {
-        return Ok(None);
+    if a.len() != b.len() {
+        return Ok(Some(fail(
+            Check::Untouched,
+            &to.name,
+            cx.base_file(tb),
+            None,
+            format!(
+                "{} bytes in the base model, {} in `base/`",
+                a.len(),
+                b.len()
+            ),
+        )));
     }
-    let at = a
-        .iter()
-        .zip(b.iter())
-        .position(|(x, y)| x != y)
-        .unwrap_or(0);
+    // Chunk by chunk, dropping the pages of both as it goes: the embedding alone is
+    // 778 MB on a 4B, twice over.
+    let mut first = None;
+    for start in (0..a.len()).step_by(crate::io::checkpoint::CHUNK) {
+        let end = (start + crate::io::checkpoint::CHUNK).min(a.len());
+        if a[start..end] != b[start..end] {
+            let k = a[start..end]
+                .iter()
+                .zip(&b[start..end])
+                .position(|(x, y)| x != y);
+            first = k.map(|k| start + k);
+        }
+        cx.original.release_range(to, start..end);
+        cx.base.tensors().release_range(tb, start..end);
+        if first.is_some() {
+            break;
+        }
+    }
+    let Some(at) = first else {
+        return Ok(None);
+    };
     let size = crate::io::dtype::dtype_bytes(to.dtype).unwrap_or(1).max(1);
     Ok(Some(fail(
         Check::Untouched,
