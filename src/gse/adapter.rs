@@ -141,9 +141,18 @@ pub struct OriginalRecord {
 /// The hash an [`OriginalRecord`] uses.
 pub const HASH: &str = "blake3";
 
-/// BLAKE3 of `bytes`, as 64 lowercase hex digits.
-pub fn content_hash(bytes: &[u8]) -> String {
-    blake3::hash(bytes).to_hex().to_string()
+/// BLAKE3 of tensor `t`'s stored bytes, as 64 lowercase hex digits: what
+/// `original.tensors` records. Hashed 64 MiB at a time, each chunk's pages dropped
+/// once read (the 778 MB embedding of a 4B is never mapped whole).
+pub fn tensor_hash(ck: &Checkpoint, t: &crate::io::checkpoint::TensorInfo) -> String {
+    let raw = ck.bytes(t);
+    let mut hasher = blake3::Hasher::new();
+    for start in (0..raw.len()).step_by(crate::io::checkpoint::CHUNK) {
+        let end = (start + crate::io::checkpoint::CHUNK).min(raw.len());
+        hasher.update(&raw[start..end]);
+        ck.release_range(t, start..end);
+    }
+    hasher.finalize().to_hex().to_string()
 }
 
 fn yes() -> bool {

@@ -14,7 +14,7 @@ use std::collections::HashSet;
 use std::path::PathBuf;
 
 use crate::error::{Error, Result};
-use crate::gse::adapter::{Adapter, Init, OriginalRecord, BASE_DIR, CONFIG_FILE};
+use crate::gse::adapter::{tensor_hash, Adapter, Init, OriginalRecord, BASE_DIR, CONFIG_FILE};
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
 
@@ -208,15 +208,7 @@ impl Rebuilt {
         let ck = &self.original;
         let raw = ck.bytes(t);
         let expected = self.record.tensors.get(&t.name).and_then(|v| v.as_str());
-        // Hashed chunk by chunk, each chunk's pages dropped once read: a later read
-        // faults back only what it needs.
-        let mut hasher = blake3::Hasher::new();
-        for start in (0..raw.len()).step_by(crate::io::checkpoint::CHUNK) {
-            let end = (start + crate::io::checkpoint::CHUNK).min(raw.len());
-            hasher.update(&raw[start..end]);
-            ck.release_range(t, start..end);
-        }
-        let actual = hasher.finalize().to_hex().to_string();
+        let actual = tensor_hash(ck, t);
         if expected != Some(actual.as_str()) {
             return Err(Error::NotTheOriginal {
                 path: ck.shard_path(t).to_path_buf(),
