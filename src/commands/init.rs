@@ -7,8 +7,8 @@ use super::{human_bytes, print_json, staged, Context, Outcome};
 use crate::cli::settings::{self, init_spec};
 use crate::cli::InitArgs;
 use crate::error::Error;
-use crate::gse::adapter::{OriginalRecord, HASH};
 use crate::gse::init::InitSettings;
+use crate::gse::original::{OriginalRecord, HASH};
 use crate::io::checkpoint::Checkpoint;
 use crate::model::plan::{Plan, TargetRule};
 

@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::gse::layout::ExpertLayout;
+use crate::gse::original::{OriginalRecord, HASH};
 use crate::io::checkpoint::Checkpoint;
 use crate::io::dtype::FloatDtype;
 use crate::svd::{SvdMethod, SvdOptions};
@@ -118,41 +119,6 @@ pub struct AdapterConfig {
     /// checkpoint that `W̃0` is rebuilt from, and the hash of each of its tensors.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub original: Option<OriginalRecord>,
-}
-
-/// The checkpoint an adapter without `base/` was initialized from
-/// (formats/gse-adapter.md, "Adapter-only directories").
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct OriginalRecord {
-    /// A hub id, or the absolute path of a directory or `.safetensors` file.
-    pub source: String,
-    /// The commit a hub id resolved to; `None` for a path.
-    pub revision: Option<String>,
-    /// The hash of `tensors`: always [`HASH`].
-    pub hash: String,
-    /// Targets that init planned but kept unchanged (σ₁ too small): like the targets,
-    /// they are stored in the base dtype.
-    pub skipped: Vec<String>,
-    /// Hash of every tensor's stored bytes (little-endian, as in the file), by tensor
-    /// name, in storage order: 64 hex digits each.
-    pub tensors: serde_json::Map<String, serde_json::Value>,
-}
-
-/// The hash an [`OriginalRecord`] uses.
-pub const HASH: &str = "blake3";
-
-/// BLAKE3 of tensor `t`'s stored bytes, as 64 lowercase hex digits: what
-/// `original.tensors` records. Hashed 64 MiB at a time, each chunk's pages dropped
-/// once read (the 778 MB embedding of a 4B is never mapped whole).
-pub fn tensor_hash(ck: &Checkpoint, t: &crate::io::checkpoint::TensorInfo) -> String {
-    let raw = ck.bytes(t);
-    let mut hasher = blake3::Hasher::new();
-    for start in (0..raw.len()).step_by(crate::io::checkpoint::CHUNK) {
-        let end = (start + crate::io::checkpoint::CHUNK).min(raw.len());
-        hasher.update(&raw[start..end]);
-        ck.release_range(t, start..end);
-    }
-    hasher.finalize().to_hex().to_string()
 }
 
 fn yes() -> bool {

@@ -14,7 +14,8 @@ use std::collections::HashSet;
 use std::path::PathBuf;
 
 use crate::error::{Error, Result};
-use crate::gse::adapter::{tensor_hash, Adapter, Init, OriginalRecord, BASE_DIR, CONFIG_FILE};
+use crate::gse::adapter::{Adapter, Init, BASE_DIR, CONFIG_FILE};
+use crate::gse::original::{tensor_hash, OriginalRecord};
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
 

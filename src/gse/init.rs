@@ -385,7 +385,7 @@ impl<'a> Assembler<'a> {
     pub fn put(&mut self, t: &TensorInfo, outcome: Option<TargetOutcome>) -> Result<()> {
         let (ck, tw) = (self.ck, Instant::now());
         let Some(mirror) = &mut self.mirror else {
-            let hash = crate::gse::adapter::tensor_hash(ck, t);
+            let hash = crate::gse::original::tensor_hash(ck, t);
             self.hashes.insert(t.name.clone(), hash.into());
             return self.put_adapter(t, outcome, tw);
         };

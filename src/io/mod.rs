@@ -8,6 +8,7 @@ pub mod file;
 pub mod guard;
 pub mod hub;
 pub mod lock;
+pub mod pages;
 pub mod staging;
 pub mod writer;
 

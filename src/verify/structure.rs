@@ -343,8 +343,8 @@ pub(super) fn compare_bytes(cx: &Cx, to: &TensorInfo, tb: &TensorInfo) -> Result
     // Chunk by chunk, dropping the pages of both as it goes: the embedding alone is
     // 778 MB on a 4B, twice over.
     let mut first = None;
-    for start in (0..a.len()).step_by(crate::io::checkpoint::CHUNK) {
-        let end = (start + crate::io::checkpoint::CHUNK).min(a.len());
+    for start in (0..a.len()).step_by(crate::io::pages::CHUNK) {
+        let end = (start + crate::io::pages::CHUNK).min(a.len());
         if a[start..end] != b[start..end] {
             let k = a[start..end]
                 .iter()
