@@ -81,10 +81,10 @@ pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> 
     let cfg = &adapter.config;
     let routing = settings::routing(req.routing, req.stats, cfg)?;
     let hub = ctx.hub(None, false);
-    let given = match req.base_model {
-        Some(spec) => Some(Checkpoint::open_with(spec, &hub)?),
-        None => None,
-    };
+    let given = req
+        .base_model
+        .map(|spec| Checkpoint::open_with(spec, &hub))
+        .transpose()?;
     let backbone = Backbone::open(&adapter, given, &hub)?;
     let base = backbone.tensors();
     let base_dir = backbone.dir();

@@ -14,12 +14,15 @@ pub fn run(ctx: &Context, args: VerifyArgs) -> crate::Result<Outcome> {
     let adapter = Adapter::open(&args.dir)?;
     let hub = ctx.hub(args.revision.as_deref(), args.offline);
     let original = Checkpoint::open_with(&args.base_model, &hub)?;
-    // A directory without `base/` rebuilds W̃0 from the model it is verified against.
-    let base = Backbone::open(
-        &adapter,
-        Some(Checkpoint::open_with(&args.base_model, &hub)?),
-        &hub,
-    )?;
+    // A directory without `base/` rebuilds W̃0 from the model it is verified against
+    // (its own map of it: the backbone owns what it reads).
+    let given = adapter
+        .config
+        .original
+        .is_some()
+        .then(|| Checkpoint::open_with(&args.base_model, &hub))
+        .transpose()?;
+    let base = Backbone::open(&adapter, given, &hub)?;
     if adapter.config.base_model != args.base_model {
         ctx.reporter.debug(&format!(
             "note: adapter_config.json names `{}` as its base model; checking against `{}`",

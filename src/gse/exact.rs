@@ -15,6 +15,9 @@
 
 use crate::io::dtype::FloatDtype;
 
+/// 2⁻⁵², twice the unit roundoff of f64: the margin every bound below is taken with.
+const U2: f64 = 2.220446049250313e-16;
+
 /// 3,072-bit two's-complement integer holding a sum in units of 2⁻¹⁴⁰⁰.
 const LIMBS: usize = 48;
 /// Bit position of 2⁰. The smallest product `2⁻¹⁰⁷⁴·2⁻¹⁴⁹·2⁻¹⁴⁹ = 2⁻¹³⁷²` sits at bit
@@ -177,7 +180,6 @@ fn pow2(k: i32) -> f64 {
 /// `ExpertSum::row_bounds`); `tiny` covers underflow in the products.
 #[inline]
 pub fn error_bound(xh: f64, r: usize, row_abs: f64, tiny: f64) -> f64 {
-    const U2: f64 = 2.220446049250313e-16; // 2⁻⁵²
     U2 * (xh.abs() + (r as f64 + 2.0) * row_abs) * (1.0 + U2) + tiny
 }
 
@@ -205,7 +207,6 @@ impl RowTest {
     /// The test of a row whose bound `row_abs` and underflow term `tiny` are those of
     /// [`error_bound`] for `r` terms.
     pub fn new(dt: FloatDtype, r: usize, row_abs: f64, tiny: f64) -> RowTest {
-        const U2: f64 = 2.220446049250313e-16; // 2⁻⁵²
         let (precision, min_exp) = dt_format(dt);
         let k = 53 - precision as u32;
         let band = 1u64 << (k - 15);

@@ -415,19 +415,16 @@ impl<'a> Assembler<'a> {
         tw: Instant,
     ) -> Result<()> {
         let ck = self.ck;
-        match outcome {
-            None => {}
-            Some(o) => {
-                for (meta, bytes) in &o.adapter {
-                    self.adapter
-                        .write(&meta.name, meta.dtype, &meta.shape, bytes)?;
-                }
-                let r = o.report;
-                warn_about(self.rep, &r, self.settings.svd.tol);
-                self.reports.push(r);
-                self.bar
-                    .set_message(format!("init {}/{}", self.reports.len(), self.targets));
+        if let Some(o) = outcome {
+            for (meta, bytes) in &o.adapter {
+                self.adapter
+                    .write(&meta.name, meta.dtype, &meta.shape, bytes)?;
             }
+            let r = o.report;
+            warn_about(self.rep, &r, self.settings.svd.tol);
+            self.reports.push(r);
+            self.bar
+                .set_message(format!("init {}/{}", self.reports.len(), self.targets));
         }
         ck.release(t);
         self.write_s += tw.elapsed().as_secs_f64();
