@@ -79,6 +79,10 @@ pub struct TargetArgs {
     /// transformers 5.x they are not nn.Linear; a LoRA export skips them)
     #[arg(long)]
     pub include_routers: bool,
+    /// Also adapt every expert of the fused MoE expert tensors (`mlp.experts.gate_up_proj`,
+    /// `mlp.experts.down_proj`): each expert's matrix is a target `….experts.<proj>.<e>`
+    #[arg(long)]
+    pub moe_experts: bool,
 }
 
 /// The expert layout: r = G·r_g + E·d.

@@ -384,6 +384,7 @@ impl From<&crate::cli::TargetArgs> for crate::model::plan::TargetRule {
             include: a.targets.clone(),
             exclude: a.excludes.clone(),
             include_routers: a.include_routers,
+            moe_experts: a.moe_experts,
         }
     }
 }

@@ -30,6 +30,7 @@ use crate::gse::fold::{fold_blocks, ExpertSum};
 use crate::gse::routing::Routing;
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
+use crate::model::plan::{Slot, Target};
 use crate::util::progress::Reporter;
 
 /// What a merge does besides reading the adapter.
@@ -40,26 +41,52 @@ pub struct MergeSettings {
     pub dtype: Option<FloatDtype>,
 }
 
-/// The targets of an adapter located in a checkpoint: tensor name → (module, [m, n]).
+/// The targets of an adapter located in a checkpoint ([`crate::model::plan::locate`]),
+/// by tensor name (a fused expert tensor's in expert order).
 pub fn locate_targets(
     cfg: &AdapterConfig,
     ck: &Checkpoint,
-) -> Result<HashMap<String, (String, [usize; 2])>> {
-    let mut out = HashMap::new();
+) -> Result<HashMap<String, Vec<Target>>> {
+    let get = |n: &str| ck.get(n).map(|t| (t.dtype, t.shape.as_slice()));
+    let mut out: HashMap<String, Vec<Target>> = HashMap::new();
     for module in &cfg.target_modules {
-        let name = format!("{module}.weight");
-        let t = ck.require(&name)?;
-        if t.shape.len() != 2 {
-            return Err(Error::Shape {
-                tensor: name,
-                path: ck.shard_path(t).to_path_buf(),
-                expected: vec![0, 0],
-                got: t.shape.clone(),
+        let t = crate::model::plan::locate(module, &get).map_err(|reason| {
+            Error::Usage(format!("`{}`: {reason}", ck.display_path().display()))
+        })?;
+        out.entry(t.tensor.clone()).or_default().push(t);
+    }
+    for ts in out.values_mut() {
+        ts.sort_by_key(|t| t.elements().start);
+    }
+    Ok(out)
+}
+
+/// The merged `[m, n]` weight of target `t` in `odt`, from its `W̃0` matrix `w`.
+fn merge_target(
+    adapter: &Adapter,
+    set: &MergeSettings,
+    t: &Target,
+    w: (&[u8], FloatDtype),
+    odt: FloatDtype,
+    file: &Path,
+) -> Result<Vec<u8>> {
+    let cfg = &adapter.config;
+    let (m, n) = (t.shape[0], t.shape[1]);
+    let f = adapter.finite_factors(&t.module, m, n)?;
+    let sum = ExpertSum::new(cfg, &f, &set.routing.weights(cfg, &t.module));
+    let mut out = Vec::with_capacity(m * n * odt.size());
+    fold_blocks(w, (t.name.as_str(), file), &sum, m, n, |r0, _, blk| {
+        let at = out.len();
+        odt.encode_f64_into(blk, &mut out);
+        let back = odt.decode(&out[at..]);
+        if let Some((k, _)) = back.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+            return Err(Error::Numeric {
+                tensor: t.name.clone(),
+                reason: format!("merged element {} ({}) overflows {odt}", r0 * n + k, blk[k]),
             });
         }
-        ck.float_dtype(t)?;
-        out.insert(name, (module.clone(), [t.shape[0], t.shape[1]]));
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 
@@ -122,7 +149,7 @@ pub fn merge_checkpoint(
         2 * threads,
         |_, &i| -> Result<Option<Vec<u8>>> {
             let tb = &base.tensors[i];
-            let Some((module, [m, n])) = targets.get(&tb.name) else {
+            let Some(ts) = targets.get(&tb.name) else {
                 // A non-target float tensor in another dtype than `--dtype`: converted.
                 return Ok(
                     match (
@@ -136,40 +163,35 @@ pub fn merge_checkpoint(
                     },
                 );
             };
-            let (m, n) = (*m, *n);
-            let f = adapter.finite_factors(module, m, n)?;
-            let sum = ExpertSum::new(cfg, &f, &set.routing.weights(cfg, module));
             let odt = match set.dtype {
                 Some(d) => d,
                 None => same(tb)?,
             };
-            let mut out = Vec::with_capacity(m * n * odt.size());
-            let w = backbone.bytes(tb)?;
-            let origin = (tb.name.as_str(), base.shard_path(tb));
-            fold_blocks(
-                (&w, backbone.float_dtype(tb)?),
-                origin,
-                &sum,
-                m,
-                n,
-                |r0, _, blk| {
-                    let at = out.len();
-                    odt.encode_f64_into(blk, &mut out);
-                    let back = odt.decode(&out[at..]);
-                    if let Some((k, _)) = back.iter().enumerate().find(|(_, x)| !x.is_finite()) {
-                        return Err(Error::Numeric {
-                            tensor: tb.name.clone(),
-                            reason: format!(
-                                "merged element {} ({}) overflows {odt}",
-                                r0 * n + k,
-                                blk[k]
-                            ),
-                        });
-                    }
-                    Ok(())
-                },
-            )?;
-            Ok(Some(out))
+            let (w, bdt) = (backbone.bytes(tb)?, backbone.float_dtype(tb)?);
+            // Each target's merged weight, placed where its elements are; the elements
+            // of no target (experts left out of a fused tensor) are converted.
+            let mut whole = match ts.as_slice() {
+                [only] if only.slot == Slot::Whole => Vec::new(),
+                _ => odt.encode(&bdt.decode(&w)),
+            };
+            for t in ts {
+                let merged = merge_target(
+                    adapter,
+                    set,
+                    t,
+                    (&t.matrix(&w, bdt.size()), bdt),
+                    odt,
+                    base.shard_path(tb),
+                )?;
+                let merged = t.stored(merged, odt.size());
+                if whole.is_empty() {
+                    whole = merged;
+                } else {
+                    let r = t.elements();
+                    whole[r.start * odt.size()..r.end * odt.size()].copy_from_slice(&merged);
+                }
+            }
+            Ok(Some(whole))
         },
         |_, &i, bytes| {
             let t = &base.tensors[i];
@@ -190,7 +212,7 @@ pub fn merge_checkpoint(
         crate::io::writer::write_json(&out_dir.join("config.json"), &c)?;
     }
     Ok(MergeSummary {
-        targets: targets.len(),
+        targets: targets.values().map(Vec::len).sum(),
         tensors: base.tensors.len(),
         bytes_read: base.total_bytes(),
         bytes_written: written,

@@ -28,6 +28,7 @@ use crate::gse::scales::residual_weight;
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
 use crate::io::TensorMeta;
+use crate::model::plan::{Slot, Target};
 use crate::util::progress::Reporter;
 
 use super::dense::locate_targets;
@@ -139,39 +140,46 @@ pub fn export_lora(
     let cfg = &adapter.config;
     let r = set.rank;
     let targets = locate_targets(cfg, base)?;
-    // Targets in the storage order of DIR/base, with their W0 in the original.
-    let items: Vec<(&TensorInfo, &TensorInfo)> = base
+    // Tensors holding targets, in the storage order of DIR/base, with their W0 in the
+    // original.
+    let items: Vec<Item> = base
         .shards
         .iter()
         .flat_map(|s| s.tensors.iter().map(|&i| &base.tensors[i]))
-        .filter(|tb| targets.contains_key(&tb.name))
-        .map(|tb| Ok((tb, original.require(&tb.name)?)))
+        .filter_map(|tb| targets.get(&tb.name).map(|ts| (tb, ts)))
+        .map(|(tb, ts)| {
+            Ok(Item {
+                tb,
+                to: original.require(&tb.name)?,
+                targets: ts,
+            })
+        })
         .collect::<Result<_>>()?;
     // MoE routers (adapted under `init --include-routers`) are not nn.Linear modules in
     // transformers 5.x, so PEFT cannot load a LoRA on them: they are left out, said once.
-    let (routers, items): (Vec<_>, Vec<_>) = items.into_iter().partition(|(tb, _)| {
+    let (routers, items): (Vec<_>, Vec<_>) = items.into_iter().partition(|it| {
         crate::model::plan::is_moe_router(&TensorMeta {
-            name: tb.name.clone(),
-            dtype: tb.dtype,
-            shape: tb.shape.clone(),
+            name: it.tb.name.clone(),
+            dtype: it.tb.dtype,
+            shape: it.tb.shape.clone(),
         })
     });
-    if let Some((first, _)) = routers.first() {
+    if let Some(first) = routers.first() {
         rep.warn(&format!(
             "{} MoE router targets (e.g. `{}`) are left out of the LoRA export: PEFT cannot load a LoRA on a router; their change is not exported",
             routers.len(),
-            first.name
+            first.tb.name
         ));
     }
     // Each target keeps rank min(R, out, in): a higher rank would only store zero rows
     // (a rank of 100000 once wrote 18.7 GB for a 3 MB model). PEFT reads the capped
     // ranks from `rank_pattern` (and `alpha_pattern`, so every scaling stays α/r = 1).
-    let kept = |m: usize, n: usize| r.min(m.min(n));
-    let bytes = items.iter().try_fold(0u64, |acc, (tb, _)| {
-        let [m, n] = targets[&tb.name].1;
-        (m as u64)
-            .checked_add(n as u64)
-            .and_then(|mn| mn.checked_mul(kept(m, n) as u64))
+    let nested = nesting(&items);
+    let units: Vec<Unit> = items.iter().map(|it| Unit::of(it, r, &nested)).collect();
+    let bytes = units.iter().try_fold(0u64, |acc, u| {
+        let [a, b] = u.shapes();
+        ((a[0] as u64).checked_mul(a[1] as u64))
+            .and_then(|x| x.checked_add((b[0] as u64).checked_mul(b[1] as u64)?))
             .and_then(|x| x.checked_mul(4))
             .and_then(|x| acc.checked_add(x))
     });
@@ -180,41 +188,36 @@ pub fn export_lora(
             "LoRA rank {r}: the adapter's size overflows 64 bits"
         )));
     }
-    let capped: Vec<(&String, usize)> = items
+    let capped: Vec<(&str, usize)> = units
         .iter()
-        .map(|(tb, _)| &targets[&tb.name])
-        .filter(|(_, [m, n])| kept(*m, *n) < r)
-        .map(|(module, [m, n])| (module, kept(*m, *n)))
+        .filter(|u| u.kept < r)
+        .map(|u| (u.pattern_key.as_str(), u.kept))
         .collect();
     if !capped.is_empty() {
         rep.info(&format!(
             "note: LoRA rank {r} is above min(out, in) of {} of {} targets; each keeps rank min({r}, out, in) (`rank_pattern` in adapter_config.json)",
             capped.len(),
-            items.len()
+            units.len()
         ));
     }
     let mut specs = Vec::with_capacity(2 * items.len());
-    for &(tb, to) in &items {
-        if to.shape != tb.shape {
+    for (it, u) in items.iter().zip(&units) {
+        if it.to.shape != it.tb.shape {
             return Err(Error::Shape {
-                tensor: to.name.clone(),
-                path: original.shard_path(to).to_path_buf(),
-                expected: tb.shape.clone(),
-                got: to.shape.clone(),
+                tensor: it.to.name.clone(),
+                path: original.shard_path(it.to).to_path_buf(),
+                expected: it.tb.shape.clone(),
+                got: it.to.shape.clone(),
             });
         }
-        let (module, [m, n]) = &targets[&tb.name];
-        let k = kept(*m, *n);
-        specs.push(TensorMeta {
-            name: peft_key(module, "lora_A"),
-            dtype: Dtype::F32,
-            shape: vec![k, *n],
-        });
-        specs.push(TensorMeta {
-            name: peft_key(module, "lora_B"),
-            dtype: Dtype::F32,
-            shape: vec![*m, k],
-        });
+        let [sa, sb] = u.shapes();
+        for (name, shape) in [(&u.key_a, sa), (&u.key_b, sb)] {
+            specs.push(TensorMeta {
+                name: name.clone(),
+                dtype: Dtype::F32,
+                shape: shape.to_vec(),
+            });
+        }
     }
     let model_path = out_dir.join("adapter_model.safetensors");
     let mut writer = crate::io::writer::SafetensorsWriter::create(
@@ -229,40 +232,53 @@ pub fn export_lora(
         ),
         specs,
     )?;
-    let total: u64 = items.iter().map(|(tb, _)| tb.range.len() as u64).sum();
+    let total: u64 = items.iter().map(|it| it.tb.range.len() as u64).sum();
     let bar = rep.bytes_bar(total, "to-lora");
     let mut reports = Vec::with_capacity(items.len());
+    let work: Vec<usize> = (0..items.len()).collect();
     crate::util::pipeline::ordered_map(
-        &items,
+        &work,
         threads,
         2 * threads,
-        |_, &(tb, to)| lora_target(adapter, original, set, tb, to, &targets),
-        |_, &(tb, to), (a, b, report)| {
-            base.release(tb);
-            original.release(to);
-            let module = &targets[&tb.name].0;
-            writer.write(&peft_key(module, "lora_A"), &FloatDtype::F32.encode(&a))?;
-            writer.write(&peft_key(module, "lora_B"), &FloatDtype::F32.encode(&b))?;
-            if !report.svd_converged {
-                rep.warn(&format!(
-                    "`{}`: SVD certificate of ΔW not met (worst residual {:.2e} > tol {:.1e}); the reported error is measured all the same",
-                    report.module, report.svd_max_residual, set.svd_tol
-                ));
+        |_, &k| lora_unit(adapter, original, set, &items[k], &units[k]),
+        |_, &k, (a, b, rs)| {
+            let (it, u) = (&items[k], &units[k]);
+            base.release(it.tb);
+            original.release(it.to);
+            writer.write(&u.key_a, &FloatDtype::F32.encode(&a))?;
+            writer.write(&u.key_b, &FloatDtype::F32.encode(&b))?;
+            for report in rs {
+                if !report.svd_converged {
+                    rep.warn(&format!(
+                        "`{}`: SVD certificate of ΔW not met (worst residual {:.2e} > tol {:.1e}); the reported error is measured all the same",
+                        report.module, report.svd_max_residual, set.svd_tol
+                    ));
+                }
+                reports.push(report);
             }
-            reports.push(report);
-            bar.inc(tb.range.len() as u64);
+            bar.inc(it.tb.range.len() as u64);
             Ok(())
         },
     )?;
     let written = writer.finish()?;
     bar.finish_and_clear();
-    let target_modules: Vec<&str> = reports.iter().map(|t| t.module.as_str()).collect();
+    let target_modules: Vec<&str> = units
+        .iter()
+        .filter(|u| !u.experts)
+        .map(|u| u.pattern_key.as_str())
+        .collect();
+    // Fused expert tensors go through `target_parameters` (PEFT's `ParamWrapper`).
+    let target_parameters: Vec<&str> = units
+        .iter()
+        .filter(|u| u.experts)
+        .map(|u| u.pattern_key.as_str())
+        .collect();
     let pattern: serde_json::Map<String, serde_json::Value> = capped
         .iter()
-        .map(|(module, k)| ((*module).clone(), serde_json::Value::from(*k)))
+        .map(|(key, k)| (key.to_string(), serde_json::Value::from(*k)))
         .collect();
     let (task, auto_mapping) = task_type(set.model_config);
-    let config = serde_json::json!({
+    let mut config = serde_json::json!({
         "peft_type": "LORA",
         "task_type": task,
         "auto_mapping": auto_mapping,
@@ -284,6 +300,9 @@ pub fn export_lora(
         "rank_pattern": pattern,
         "alpha_pattern": pattern,
     });
+    if !target_parameters.is_empty() {
+        config["target_parameters"] = serde_json::json!(target_parameters);
+    }
     crate::io::writer::write_json(&out_dir.join("adapter_config.json"), &config)?;
     let max_rel_error = reports.iter().map(|t| t.rel_error).fold(0.0, f64::max);
     Ok(LoraSummary {
@@ -295,19 +314,145 @@ pub fn export_lora(
     })
 }
 
-/// One target of [`export_lora`]: `(lora_A [k, n], lora_B [m, k], report)` with
-/// `k = min(R, m, n)`.
-fn lora_target(
+/// A tensor of the export: its infos in the backbone and the original, its targets.
+struct Item<'a> {
+    tb: &'a TensorInfo,
+    to: &'a TensorInfo,
+    targets: &'a [Target],
+}
+
+/// What one tensor becomes in the LoRA file: a LoRA on the module `P` of a whole
+/// target, or on the parameter of a fused expert tensor (PEFT's `ParamWrapper`, one
+/// rank for all its experts).
+struct Unit {
+    experts: bool,
+    /// The rank of each expert (a whole target: its own), `min(R, out, in)`.
+    kept: usize,
+    /// Experts of the tensor (1 for a whole target).
+    count: usize,
+    m: usize,
+    n: usize,
+    key_a: String,
+    key_b: String,
+    /// The module (`target_modules`, `rank_pattern`) or parameter (`target_parameters`).
+    pattern_key: String,
+}
+
+impl Unit {
+    fn of(it: &Item, r: usize, nested: &HashMap<&str, usize>) -> Unit {
+        let t = &it.targets[0];
+        let (m, n) = (t.shape[0], t.shape[1]);
+        let kept = r.min(m.min(n));
+        match t.slot {
+            Slot::Whole => Unit {
+                experts: false,
+                kept,
+                count: 1,
+                m,
+                n,
+                key_a: peft_key(&t.module, "lora_A"),
+                key_b: peft_key(&t.module, "lora_B"),
+                pattern_key: t.module.clone(),
+            },
+            Slot::Expert { experts, .. } => {
+                // PEFT wraps each targeted parameter of a module in a `ParamWrapper`,
+                // nested in the order the module defines its parameters: the first is
+                // innermost, one `base_layer` below each one defined after it.
+                let module = t.tensor.rsplit_once('.').map_or("", |(m, _)| m);
+                let depth = nested.get(t.tensor.as_str()).copied().unwrap_or(0);
+                let at = format!("{module}{}", ".base_layer".repeat(depth));
+                Unit {
+                    experts: true,
+                    kept,
+                    count: experts,
+                    m,
+                    n,
+                    key_a: peft_key(&at, "lora_A"),
+                    key_b: peft_key(&at, "lora_B"),
+                    pattern_key: t.tensor.clone(),
+                }
+            }
+        }
+    }
+
+    /// `[lora_A, lora_B]` shapes: `[k·E, n]` and `[m, k·E]`.
+    fn shapes(&self) -> [[usize; 2]; 2] {
+        let q = self.kept * self.count;
+        [[q, self.n], [self.m, q]]
+    }
+}
+
+/// How many `base_layer`s below its module each fused expert tensor's LoRA is: the
+/// targeted fused tensors of the same module defined after it
+/// ([`crate::model::family::FusedExperts`] lists them in definition order).
+fn nesting<'a>(items: &[Item<'a>]) -> HashMap<&'a str, usize> {
+    let fused: Vec<&str> = items
+        .iter()
+        .filter(|it| matches!(it.targets[0].slot, Slot::Expert { .. }))
+        .map(|it| it.tb.name.as_str())
+        .collect();
+    let parent = |x: &str| x.rsplit_once('.').map_or("", |(m, _)| m).to_string();
+    let rank = |x: &str| crate::model::family::definition_rank(x);
+    fused
+        .iter()
+        .map(|&x| {
+            let later = fused
+                .iter()
+                .filter(|&&y| parent(y) == parent(x) && rank(y) > rank(x))
+                .count();
+            (x, later)
+        })
+        .collect()
+}
+
+/// The LoRA of one tensor: `(lora_A, lora_B, reports)`. A fused expert tensor's
+/// experts are stacked as PEFT's `ParamWrapper` reads them: `lora_A [k·E, n]` with
+/// expert e's `A_e` in rows `e·k .. (e+1)·k`, `lora_B [m, k·E]` with `B_e`'s column c
+/// at column `c·E + e` (`get_delta_weight`: `B.reshape(m, k, E)`, `A.reshape(E, k, n)`,
+/// `ΔW_e = B[:, :, e] · A[e]`). An expert that is no target stays zero.
+fn lora_unit(
     adapter: &Adapter,
     original: &Checkpoint,
     set: &LoraSettings,
-    tb: &TensorInfo,
-    to: &TensorInfo,
-    targets: &HashMap<String, (String, [usize; 2])>,
+    it: &Item,
+    u: &Unit,
+) -> Result<(Vec<f32>, Vec<f32>, Vec<LoraTarget>)> {
+    if !u.experts {
+        let t = &it.targets[0];
+        let (a, b, report) = lora_target(adapter, set, t, &t.read(original, it.to)?)?;
+        return Ok((a, b, vec![report]));
+    }
+    let (k, e_all, m, n) = (u.kept, u.count, u.m, u.n);
+    let mut a_all = vec![0f32; k * e_all * n];
+    let mut b_all = vec![0f32; m * k * e_all];
+    let mut reports = Vec::with_capacity(it.targets.len());
+    for t in it.targets {
+        let Slot::Expert { index: e, .. } = t.slot else {
+            continue;
+        };
+        let (a, b, report) = lora_target(adapter, set, t, &t.read(original, it.to)?)?;
+        a_all[e * k * n..(e + 1) * k * n].copy_from_slice(&a);
+        for row in 0..m {
+            for c in 0..k {
+                b_all[row * k * e_all + c * e_all + e] = b[row * k + c];
+            }
+        }
+        reports.push(report);
+    }
+    Ok((a_all, b_all, reports))
+}
+
+/// One target of [`export_lora`]: `(lora_A [k, n], lora_B [m, k], report)` with
+/// `k = min(R, m, n)`; `w0` is its W0 `[m, n]` in the original.
+fn lora_target(
+    adapter: &Adapter,
+    set: &LoraSettings,
+    t: &Target,
+    w0: &[f32],
 ) -> Result<(Vec<f32>, Vec<f32>, LoraTarget)> {
     let cfg = &adapter.config;
-    let (module, [m, n]) = &targets[&tb.name];
-    let (m, n, r) = (*m, *n, set.rank);
+    let module = &t.module;
+    let (m, n, r) = (t.shape[0], t.shape[1], set.rank);
     // Rank min(R, out, in) (see `export_lora`).
     let f = adapter.finite_factors(module, m, n)?;
     let trained = ExpertSum::new(cfg, &f, &set.routing.weights(cfg, module));
@@ -322,9 +467,7 @@ fn lora_target(
         init: &init,
         n,
     };
-    let w0 = original.read_f32_finite(to)?;
     let w0sq: f64 = w0.iter().map(|w| (*w as f64) * (*w as f64)).sum();
-    drop(w0);
     // ‖ΔW‖_F from ΔW's rows in f64 (exactly 0 when the factors are the initial ones:
     // the same products in the same order).
     let mut dsq = 0f64;
@@ -349,7 +492,7 @@ fn lora_target(
         }
     });
     let mut svd = crate::svd::product_svd(lf.as_ref(), rf.as_ref()).map_err(|e| Error::Svd {
-        tensor: tb.name.clone(),
+        tensor: t.name.clone(),
         reason: e.to_string(),
     })?;
     // Triplets at the f64 rounding level of the product (‖L‖·‖R‖·q·2⁻⁵²) are noise, and

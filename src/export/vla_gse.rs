@@ -53,6 +53,15 @@ fn target_entries(
 ) -> Result<Vec<(TensorMeta, Part)>> {
     let k = Keys::new(module);
     let base = backbone.tensors();
+    let get = |n: &str| base.get(n).map(|t| (t.dtype, t.shape.as_slice()));
+    if let Ok(t) = crate::model::plan::locate(module, &get) {
+        if t.slot != crate::model::plan::Slot::Whole {
+            return Err(Error::Usage(format!(
+                "target `{module}` is an expert of the fused tensor `{}` (`init --moe-experts`), and the VLA-GSE layout wraps `nn.Linear` modules only; export the adapter with `--format peft-lora` or merge it",
+                t.tensor
+            )));
+        }
+    }
     let weight = base.require(&format!("{module}.weight"))?;
     let (m, n) = (weight.shape[0], weight.shape[1]);
     let x = format!("{prefix}{module}");

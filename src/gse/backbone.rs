@@ -10,7 +10,7 @@
 //! error naming the file and tensor, never a silently different `W̃0`.
 
 use std::borrow::Cow;
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::path::PathBuf;
 
 use crate::error::{Error, Result};
@@ -18,6 +18,7 @@ use crate::gse::adapter::{Adapter, Init, BASE_DIR, CONFIG_FILE};
 use crate::gse::original::{tensor_hash, OriginalRecord};
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
+use crate::model::plan::{locate, Slot, Target};
 
 /// The backbone of an adapter (see the module docs).
 pub enum Backbone {
@@ -34,8 +35,9 @@ pub struct Rebuilt {
     record: OriginalRecord,
     config_path: PathBuf,
     base_dtype: Option<FloatDtype>,
-    /// Weight names of `target_modules`, and of the targets init kept unchanged.
-    targets: HashSet<String>,
+    /// The targets of `target_modules` by tensor, and the tensors of the targets
+    /// init kept unchanged.
+    targets: HashMap<String, Vec<Target>>,
     skipped: HashSet<String>,
 }
 
@@ -100,12 +102,21 @@ impl Backbone {
             )));
         }
         let cfg = &init.config;
-        let weights = |names: &[String]| -> HashSet<String> {
-            names.iter().map(|m| format!("{m}.weight")).collect()
-        };
+        let get = |n: &str| original.get(n).map(|t| (t.dtype, t.shape.as_slice()));
+        let locate = |module: &str| locate(module, &get).map_err(&not_the_original);
+        let mut targets: HashMap<String, Vec<Target>> = HashMap::new();
+        for module in &cfg.target_modules {
+            let t = locate(module)?;
+            targets.entry(t.tensor.clone()).or_default().push(t);
+        }
+        let skipped = record
+            .skipped
+            .iter()
+            .map(|name| Ok(locate(name.strip_suffix(".weight").unwrap_or(name))?.tensor))
+            .collect::<Result<HashSet<String>>>()?;
         Ok(Backbone::Rebuilt(Box::new(Rebuilt {
-            targets: weights(&cfg.target_modules),
-            skipped: record.skipped.iter().cloned().collect(),
+            targets,
+            skipped,
             base_dtype: (cfg.base_dtype == "f32").then_some(FloatDtype::F32),
             original,
             init,
@@ -193,6 +204,23 @@ impl Backbone {
         }
     }
 
+    /// The `[m, n]` matrix of `target` in the backbone, decoded to f32; a non-finite
+    /// value is an error naming it.
+    pub fn read_target(&self, target: &Target) -> Result<Vec<f32>> {
+        let t = self.tensors().require(&target.tensor)?;
+        let dt = self.float_dtype(t)?;
+        let v = dt.decode(&target.matrix(&self.bytes(t)?, dt.size()));
+        match v.iter().position(|x| !x.is_finite()) {
+            None => Ok(v),
+            Some(index) => Err(Error::NonFinite {
+                tensor: target.name.clone(),
+                path: self.tensors().shard_path(t).to_path_buf(),
+                index,
+                value: v[index],
+            }),
+        }
+    }
+
     /// Drops the pages of `t` (see [`Checkpoint::release`]).
     pub fn release(&self, t: &TensorInfo) {
         self.tensors().release(t);
@@ -202,7 +230,7 @@ impl Backbone {
 impl Rebuilt {
     /// Whether init stored `t` in the base dtype: every planned target.
     fn converted(&self, t: &TensorInfo) -> bool {
-        self.targets.contains(&t.name) || self.skipped.contains(&t.name)
+        self.targets.contains_key(&t.name) || self.skipped.contains(&t.name)
     }
 
     fn bytes(&self, t: &TensorInfo) -> Result<Cow<'_, [u8]>> {
@@ -227,22 +255,40 @@ impl Rebuilt {
         let input = ck.float_dtype(t)?;
         let dt = self.base_dtype.unwrap_or(input);
         let cfg = &self.init.config;
-        if cfg.init == Init::Svd && self.targets.contains(&t.name) {
-            let module = t.name.strip_suffix(".weight").unwrap_or(&t.name);
-            let (m, n) = (t.shape[0], t.shape[1]);
-            let f = self.init.finite_factors(module, m, n)?;
-            let w0 = ck.read_f32_finite(t)?;
+        let converted = || -> Cow<'_, [u8]> {
+            if dt == input {
+                Cow::Borrowed(raw)
+            } else {
+                Cow::Owned(dt.encode(&input.decode(raw)))
+            }
+        };
+        let targets = match self.targets.get(&t.name) {
+            Some(ts) if cfg.init == Init::Svd => ts,
+            _ => return Ok(converted()),
+        };
+        // Each target's W̃0, placed where its elements are (a whole weight is all of
+        // them, an expert its slice); the elements of no target keep the input.
+        let mut out = match targets.as_slice() {
+            [only] if only.slot == Slot::Whole => Vec::new(),
+            _ => converted().into_owned(),
+        };
+        for target in targets {
+            let (m, n) = (target.shape[0], target.shape[1]);
+            let f = self.init.finite_factors(&target.module, m, n)?;
+            let w0 = target.read(ck, t)?;
             let w =
                 crate::gse::fold::adjusted(cfg, &f, &w0, dt).map_err(|reason| Error::Numeric {
-                    tensor: t.name.clone(),
+                    tensor: target.name.clone(),
                     reason,
                 })?;
-            return Ok(Cow::Owned(w));
+            let w = target.stored(w, dt.size());
+            if out.is_empty() {
+                out = w;
+            } else {
+                let r = target.elements();
+                out[r.start * dt.size()..r.end * dt.size()].copy_from_slice(&w);
+            }
         }
-        Ok(if dt == input {
-            Cow::Borrowed(raw)
-        } else {
-            Cow::Owned(dt.encode(&ck.read_f32(t)?))
-        })
+        Ok(Cow::Owned(out))
     }
 }

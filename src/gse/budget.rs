@@ -251,6 +251,8 @@ mod tests {
         Target {
             name: format!("{kind}.weight"),
             module: kind.to_string(),
+            tensor: format!("{kind}.weight"),
+            slot: crate::model::plan::Slot::Whole,
             shape,
             dtype: crate::io::dtype::FloatDtype::Bf16,
             kind: kind.to_string(),

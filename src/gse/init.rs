@@ -19,7 +19,7 @@
 //! rounding. Every random draw (SVD start, router) is seeded by `--seed` and the
 //! tensor name.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -72,7 +72,9 @@ pub struct TargetReport {
 /// The result of one target: its adapter tensors, W̃0 bytes, and report.
 pub struct TargetOutcome {
     pub adapter: Vec<(crate::io::TensorMeta, Vec<u8>)>,
-    /// W̃0 in the base dtype; `None` when skipped (W0 is then kept as it is).
+    /// W̃0 in the base dtype, as the target's elements of its tensor are stored (an
+    /// expert's slice of a fused tensor in that tensor's orientation); `None` when
+    /// skipped (W0 is then kept as it is).
     pub base: Option<Vec<u8>>,
     pub report: TargetReport,
 }
@@ -330,6 +332,8 @@ pub struct Assembler<'a> {
     dir: PathBuf,
     /// `base/`; `None` for an adapter-only output, which records hashes instead.
     mirror: Option<MirrorWriter<'a>>,
+    /// Tensors holding targets: `base/` stores them in the base dtype.
+    targeted: HashSet<String>,
     hashes: serde_json::Map<String, serde_json::Value>,
     adapter: DeferredSafetensorsWriter,
     reports: Vec<TargetReport>,
@@ -348,14 +352,14 @@ impl<'a> Assembler<'a> {
         dir: &Path,
         rep: &'a Reporter,
     ) -> Result<Self> {
+        let targeted: HashSet<String> = plan.targets.iter().map(|t| t.tensor.clone()).collect();
         let mirror = if settings.store_base() {
             let base_dir = dir.join(crate::gse::adapter::BASE_DIR);
             std::fs::create_dir(&base_dir)
                 .map_err(|e| Error::io("create directory", &base_dir, e))?;
-            let targets: HashSet<&str> = plan.targets.iter().map(|t| t.name.as_str()).collect();
             let base_dtype = settings.base_dtype;
             Some(MirrorWriter::new(ck, &base_dir, |t| {
-                match (targets.contains(t.name.as_str()), base_dtype) {
+                match (targeted.contains(&t.name), base_dtype) {
                     (true, Some(dt)) => dt.to_safetensors(),
                     _ => t.dtype,
                 }
@@ -371,6 +375,7 @@ impl<'a> Assembler<'a> {
             rep,
             dir: dir.to_path_buf(),
             mirror,
+            targeted,
             hashes: serde_json::Map::new(),
             adapter,
             reports: Vec::new(),
@@ -381,36 +386,49 @@ impl<'a> Assembler<'a> {
         })
     }
 
-    /// The next tensor of the checkpoint (storage order) and, for a target, its outcome.
-    pub fn put(&mut self, t: &TensorInfo, outcome: Option<TargetOutcome>) -> Result<()> {
+    /// The next piece of the checkpoint (storage order, see
+    /// [`crate::model::plan::Plan::pieces`]): the bytes `part` of tensor `t` and, for
+    /// a target, its outcome.
+    pub fn put(
+        &mut self,
+        t: &TensorInfo,
+        part: std::ops::Range<usize>,
+        outcome: Option<TargetOutcome>,
+    ) -> Result<()> {
         let (ck, tw) = (self.ck, Instant::now());
         let Some(mirror) = &mut self.mirror else {
-            let hash = crate::gse::original::tensor_hash(ck, t);
-            self.hashes.insert(t.name.clone(), hash.into());
-            return self.put_adapter(t, outcome, tw);
+            if part.start == 0 {
+                let hash = crate::gse::original::tensor_hash(ck, t);
+                self.hashes.insert(t.name.clone(), hash.into());
+            }
+            return self.put_adapter(t, part, outcome, tw);
         };
-        match &outcome {
-            None => mirror.write(t, ck.bytes(t))?,
-            Some(o) => match &o.base {
-                Some(b) => mirror.write(t, b)?,
-                None => {
-                    let input = ck.float_dtype(t)?;
-                    let want = self.settings.base_dtype_of(input);
-                    if want == input {
-                        mirror.write(t, ck.bytes(t))?
-                    } else {
-                        mirror.write(t, &want.encode(&ck.read_f32(t)?))?
-                    }
+        match outcome.as_ref().and_then(|o| o.base.as_ref()) {
+            Some(b) => mirror.write_part(t, b)?,
+            None => {
+                // The input as it is, in the base dtype where the tensor holds targets.
+                let raw = &ck.bytes(t)[part.clone()];
+                match t.float_dtype().filter(|_| self.targeted.contains(&t.name)) {
+                    Some(input) if self.settings.base_dtype_of(input) != input => mirror
+                        .write_part(
+                            t,
+                            &self
+                                .settings
+                                .base_dtype_of(input)
+                                .encode(&input.decode(raw)),
+                        )?,
+                    _ => mirror.write_part(t, raw)?,
                 }
-            },
-        }
-        self.put_adapter(t, outcome, tw)
+            }
+        };
+        self.put_adapter(t, part, outcome, tw)
     }
 
     /// The adapter side of [`Assembler::put`]: a target's tensors and its report.
     fn put_adapter(
         &mut self,
         t: &TensorInfo,
+        part: std::ops::Range<usize>,
         outcome: Option<TargetOutcome>,
         tw: Instant,
     ) -> Result<()> {
@@ -426,9 +444,9 @@ impl<'a> Assembler<'a> {
             self.bar
                 .set_message(format!("init {}/{}", self.reports.len(), self.targets));
         }
-        ck.release(t);
+        self.bar.inc(part.len() as u64);
+        ck.release_range(t, part);
         self.write_s += tw.elapsed().as_secs_f64();
-        self.bar.inc(t.range.len() as u64);
         Ok(())
     }
 
@@ -532,7 +550,8 @@ pub fn warn_about(rep: &Reporter, r: &TargetReport, tol: f64) {
     }
 }
 
-/// Decodes and initializes target `t` of `ck` (the per-target job of every init).
+/// Decodes and initializes target `target` of tensor `t` of `ck` (the per-target job
+/// of every init).
 pub fn compute(
     ck: &Checkpoint,
     settings: &InitSettings,
@@ -540,9 +559,13 @@ pub fn compute(
     target: &Target,
 ) -> Result<TargetOutcome> {
     let t0 = Instant::now();
-    let w0 = ck.read_f32_finite(t)?;
+    let input = ck.float_dtype(t)?;
+    let w0 = target.read(ck, t)?;
     let decode = t0.elapsed().as_secs_f64();
-    init_target(settings, target, &w0, decode)
+    let mut o = init_target(settings, target, &w0, decode)?;
+    let size = settings.base_dtype_of(input).size();
+    o.base = o.base.map(|b| target.stored(b, size));
+    Ok(o)
 }
 
 /// Runs the whole init: streams every tensor of `ck` in storage order through the
@@ -557,30 +580,30 @@ pub fn run(
     threads: usize,
     rep: &Reporter,
 ) -> Result<(RunSummary, AdapterConfig)> {
-    let target_of: HashMap<&str, &Target> =
-        plan.targets.iter().map(|t| (t.name.as_str(), t)).collect();
     let mut out = Assembler::new(ck, plan, settings, dir, rep)?;
-    let items: Vec<usize> = ck
-        .shards
-        .iter()
-        .flat_map(|s| s.tensors.iter().copied())
-        .collect();
+    let items = plan.pieces(storage_order(ck));
     crate::util::pipeline::ordered_map(
         &items,
         threads,
         2 * threads,
-        |k, &i| {
+        |k, p| {
             // The tensor a worker takes next is read ahead while this one computes.
-            if let Some(&next) = items.get(k + threads) {
-                ck.prefetch(&ck.tensors[next]);
+            if let Some(next) = items.get(k + threads).filter(|n| n.tensor != p.tensor) {
+                ck.prefetch(&ck.tensors[next.tensor]);
             }
-            let t = &ck.tensors[i];
-            match target_of.get(t.name.as_str()) {
+            match p.target {
                 None => Ok(None),
-                Some(target) => compute(ck, settings, t, target).map(Some),
+                Some(i) => compute(ck, settings, &ck.tensors[p.tensor], &plan.targets[i]).map(Some),
             }
         },
-        |_, &i, outcome| out.put(&ck.tensors[i], outcome),
+        |_, p, outcome| out.put(&ck.tensors[p.tensor], p.bytes.clone(), outcome),
     )?;
     out.finish()
+}
+
+/// Every tensor of `ck` with its index, in storage order.
+pub fn storage_order(ck: &Checkpoint) -> impl Iterator<Item = (usize, &TensorInfo)> {
+    ck.shards
+        .iter()
+        .flat_map(|s| s.tensors.iter().map(|&i| (i, &ck.tensors[i])))
 }

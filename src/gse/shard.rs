@@ -26,12 +26,13 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::gse::adapter::AdapterConfig;
 use crate::gse::init::{
-    compute, warn_about, Assembler, InitSettings, RunSummary, TargetOutcome, TargetReport,
+    compute, storage_order, warn_about, Assembler, InitSettings, RunSummary, TargetOutcome,
+    TargetReport,
 };
 use crate::io::checkpoint::Checkpoint;
 use crate::io::writer::DeferredSafetensorsWriter;
 use crate::io::TensorMeta;
-use crate::model::plan::{Plan, TargetRule};
+use crate::model::plan::{Piece, Plan, Slot, TargetRule};
 use crate::util::progress::Reporter;
 use crate::util::rng::fnv1a64;
 
@@ -65,6 +66,9 @@ pub struct Manifest {
     /// `--include-routers`.
     #[serde(default)]
     pub include_routers: bool,
+    /// `--moe-experts`.
+    #[serde(default)]
+    pub moe_experts: bool,
     /// The adapter config the flags resolved to (`target_modules` empty).
     pub config: AdapterConfig,
     /// Targets of the whole plan.
@@ -108,8 +112,10 @@ pub fn plan_digest(ck: &Checkpoint, plan: &Plan, config: &AdapterConfig) -> Stri
         }
     }
     for t in &plan.targets {
-        if let Some(info) = ck.get(&t.name) {
-            let b = ck.bytes(info);
+        if let Some(info) = ck.get(&t.tensor) {
+            let size = crate::io::dtype::dtype_bytes(info.dtype).unwrap_or(1);
+            let r = t.elements();
+            let b = &ck.bytes(info)[r.start * size..r.end * size];
             let k = b.len().min(64);
             text.push_str(&format!(
                 "\n{} {:?} {:?}",
@@ -138,50 +144,39 @@ pub fn run_shard(
     rep: &Reporter,
 ) -> Result<Manifest> {
     let mine = assign(plan, shards);
-    let targets: HashMap<&str, usize> = plan
-        .targets
-        .iter()
-        .enumerate()
-        .filter(|&(i, _)| mine[i] == index)
-        .map(|(i, t)| (t.name.as_str(), i))
-        .collect();
-    let items: Vec<usize> = ck
-        .shards
-        .iter()
-        .flat_map(|s| s.tensors.iter().copied())
-        .filter(|&i| targets.contains_key(ck.tensors[i].name.as_str()))
+    let items: Vec<Piece> = plan
+        .pieces(storage_order(ck))
+        .into_iter()
+        .filter(|p| p.target.is_some_and(|i| mine[i] == index))
         .collect();
     let mut adapter = DeferredSafetensorsWriter::create(&dir.join(ADAPTER_PART))?;
     let mut base = DeferredSafetensorsWriter::create(&dir.join(BASE_PART))?;
     let mut reports = Vec::with_capacity(items.len());
-    let bar = rep.bytes_bar(
-        items
-            .iter()
-            .map(|&i| ck.tensors[i].range.len() as u64)
-            .sum(),
-        "init",
-    );
+    let bar = rep.bytes_bar(items.iter().map(|p| p.bytes.len() as u64).sum(), "init");
+    let target_of = |p: &Piece| &plan.targets[p.target.unwrap_or_default()];
     crate::util::pipeline::ordered_map(
         &items,
         threads,
         2 * threads,
-        |_, &i| {
-            let t = &ck.tensors[i];
-            compute(ck, settings, t, &plan.targets[targets[t.name.as_str()]])
-        },
-        |_, &i, o: TargetOutcome| {
-            let t = &ck.tensors[i];
+        |_, p| compute(ck, settings, &ck.tensors[p.tensor], target_of(p)),
+        |_, p, o: TargetOutcome| {
+            let (t, target) = (&ck.tensors[p.tensor], target_of(p));
             if let Some(b) = &o.base {
+                // Stored as the target's elements of its tensor are (an expert: its slice).
                 let dt = settings.base_dtype_of(ck.float_dtype(t)?);
-                base.write(&t.name, dt.to_safetensors(), &t.shape, b)?;
+                let shape = match target.slot {
+                    Slot::Whole => t.shape.clone(),
+                    Slot::Expert { .. } => t.shape[1..].to_vec(),
+                };
+                base.write(&target.name, dt.to_safetensors(), &shape, b)?;
             }
             for (meta, bytes) in &o.adapter {
                 adapter.write(&meta.name, meta.dtype, &meta.shape, bytes)?;
             }
             warn_about(rep, &o.report, settings.svd.tol);
             reports.push(o.report);
-            ck.release(t);
-            bar.inc(t.range.len() as u64);
+            ck.release_range(t, p.bytes.clone());
+            bar.inc(p.bytes.len() as u64);
             Ok(())
         },
     )?;
@@ -199,6 +194,7 @@ pub fn run_shard(
         include: rule.include.clone(),
         exclude: rule.exclude.clone(),
         include_routers: rule.include_routers,
+        moe_experts: rule.moe_experts,
         config: settings.config.clone(),
         plan_targets: plan.targets.len(),
         targets: reports,
@@ -306,6 +302,7 @@ pub fn join(
         include: m0.include.clone(),
         exclude: m0.exclude.clone(),
         include_routers: m0.include_routers,
+        moe_experts: m0.moe_experts,
     };
     let plan = Plan::resolve(&ck.metas(), &rule)?;
     let settings = InitSettings::from_config(&m0.config);
@@ -348,24 +345,19 @@ pub fn join(
         .iter()
         .map(|p| open(BASE_PART, &p.0))
         .collect::<Result<_>>()?;
-    let target_of: HashMap<&str, usize> = plan
-        .targets
-        .iter()
-        .enumerate()
-        .map(|(i, t)| (t.name.as_str(), i))
-        .collect();
     let mut out = Assembler::new(ck, plan, settings, dir, rep)?;
-    for s in &ck.shards {
-        for &i in &s.tensors {
-            let t = &ck.tensors[i];
-            let Some(&ti) = target_of.get(t.name.as_str()) else {
-                out.put(t, None)?;
+    for piece in plan.pieces(storage_order(ck)) {
+        {
+            let t = &ck.tensors[piece.tensor];
+            let Some(ti) = piece.target else {
+                out.put(t, piece.bytes, None)?;
                 continue;
             };
-            let Some((part, report)) = reports.remove(&t.name) else {
+            let name = &plan.targets[ti].name;
+            let Some((part, report)) = reports.remove(name) else {
                 return Err(Error::Usage(format!(
-                    "no part holds target `{}` (shard {})",
-                    t.name, owner[ti]
+                    "no part holds target `{name}` (shard {})",
+                    owner[ti]
                 )));
             };
             let target = &plan.targets[ti];
@@ -386,11 +378,10 @@ pub fn join(
                     ));
                 }
             }
-            let base = bases[part]
-                .get(&t.name)
-                .map(|b| bases[part].bytes(b).to_vec());
+            let base = bases[part].get(name).map(|b| bases[part].bytes(b).to_vec());
             out.put(
                 t,
+                piece.bytes,
                 Some(TargetOutcome {
                     adapter,
                     base,

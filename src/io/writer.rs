@@ -91,6 +91,8 @@ pub struct SafetensorsWriter {
     file: BufWriter<File>,
     specs: Vec<TensorMeta>,
     next: usize,
+    /// Bytes of tensor `next` written so far ([`SafetensorsWriter::write_part`]).
+    partial: usize,
     data_len: u64,
     behind: WriteBehind,
 }
@@ -173,6 +175,7 @@ impl SafetensorsWriter {
             file,
             specs,
             next: 0,
+            partial: 0,
             data_len: 0,
             behind: WriteBehind {
                 pos: 8 + header.len() as u64,
@@ -188,6 +191,19 @@ impl SafetensorsWriter {
 
     /// Writes the next tensor's little-endian bytes; the name and size must match.
     pub fn write(&mut self, name: &str, bytes: &[u8]) -> Result<()> {
+        if self.partial == 0 && self.write_part(name, bytes)? {
+            return Ok(());
+        }
+        Err(Error::Numeric {
+            tensor: name.to_string(),
+            reason: format!("{} bytes produced, not the whole tensor", bytes.len()),
+        })
+    }
+
+    /// Writes the next bytes of the next tensor (a tensor may come in consecutive
+    /// parts, as a fused expert tensor does, expert by expert); returns whether the
+    /// tensor is now complete. The name must match; the parts must not overrun it.
+    pub fn write_part(&mut self, name: &str, bytes: &[u8]) -> Result<bool> {
         let spec = self.specs.get(self.next).ok_or_else(|| Error::Numeric {
             tensor: name.to_string(),
             reason: format!("`{}` has no room for another tensor", self.path.display()),
@@ -200,15 +216,24 @@ impl SafetensorsWriter {
             "tensor written out of order to {}",
             self.path.display()
         );
-        if bytes.len() != want {
+        if self.partial + bytes.len() > want {
             return Err(Error::Numeric {
                 tensor: name.to_string(),
-                reason: format!("{} bytes produced, {} expected", bytes.len(), want),
+                reason: format!(
+                    "{} bytes produced, {} expected",
+                    self.partial + bytes.len(),
+                    want
+                ),
             });
         }
         self.file.write_all(bytes).at("write", &self.path)?;
         self.data_len += bytes.len() as u64;
-        self.next += 1;
+        self.partial += bytes.len();
+        let complete = self.partial == want;
+        if complete {
+            self.next += 1;
+            self.partial = 0;
+        }
         let pos = self.behind.pos + bytes.len() as u64;
         if pos >= self.behind.started + WriteBehind::STEP {
             self.file.flush().at("write", &self.path)?;
@@ -216,7 +241,7 @@ impl SafetensorsWriter {
         } else {
             self.behind.pos = pos;
         }
-        Ok(())
+        Ok(complete)
     }
 
     /// Flushes and syncs the file; every tensor must have been written.
@@ -400,15 +425,34 @@ impl<'a> MirrorWriter<'a> {
 
     /// Writes the next tensor of storage order (`t` must be it).
     pub fn write(&mut self, t: &crate::io::checkpoint::TensorInfo, bytes: &[u8]) -> Result<()> {
+        if self.write_part(t, bytes)? {
+            return Ok(());
+        }
+        Err(Error::Numeric {
+            tensor: t.name.clone(),
+            reason: format!("{} bytes produced, not the whole tensor", bytes.len()),
+        })
+    }
+
+    /// Writes the next bytes of the tensor of storage order (`t` must be it); returns
+    /// whether it is complete (see [`SafetensorsWriter::write_part`]).
+    pub fn write_part(
+        &mut self,
+        t: &crate::io::checkpoint::TensorInfo,
+        bytes: &[u8],
+    ) -> Result<bool> {
         if self.current.is_none() || self.shard != t.shard {
             self.advance_to(t.shard)?;
         }
-        if let Some(w) = self.current.as_mut() {
-            w.write(&t.name, bytes)?;
+        let complete = match self.current.as_mut() {
+            Some(w) => w.write_part(&t.name, bytes)?,
+            None => true,
+        };
+        if complete {
+            self.weight_map
+                .push((t.name.clone(), self.ck.shards[t.shard].file_name.clone()));
         }
-        self.weight_map
-            .push((t.name.clone(), self.ck.shards[t.shard].file_name.clone()));
-        Ok(())
+        Ok(complete)
     }
 
     /// Finishes the last shard, writes the index and copies the non-weight files.

@@ -152,6 +152,8 @@ fn init_layer_matches_init_target() {
         let target = crate::model::plan::Target {
             name: "m.mlp.up_proj.weight".into(),
             module: "m.mlp.up_proj".into(),
+            tensor: "m.mlp.up_proj.weight".into(),
+            slot: crate::model::plan::Slot::Whole,
             shape: [40, 24],
             dtype: crate::io::dtype::FloatDtype::F32,
             kind: "k".into(),

@@ -8,10 +8,22 @@
 //! searched (unanchored) in the module path, i.e. the tensor name without `.weight`.
 //! A weight is `[out, in]` = `[m, n]`, PyTorch `nn.Linear` order.
 //!
+//! With `--moe-experts` ([`TargetRule::moe_experts`]) each expert of a fused 3-D
+//! expert tensor (`….mlp.experts.gate_up_proj [E, ·, ·]`, see
+//! [`crate::model::family::FusedExperts`]) is a target of its own, module path
+//! `….mlp.experts.gate_up_proj.{e}`: a [`Slot::Expert`] of that tensor.
+//!
 //! The plan is a plain value: what the user typed has been resolved into target
-//! names, shapes, dtypes and module kinds, and tests inspect it directly.
+//! names, shapes, dtypes and module kinds, and tests inspect it directly. Every verb
+//! finds a target's matrix in a checkpoint through [`locate`] and
+//! [`Target::matrix`], whole or one expert of a fused tensor.
+
+use std::borrow::Cow;
+use std::collections::HashMap;
+use std::ops::Range;
 
 use regex::Regex;
+use safetensors::Dtype;
 
 use crate::error::{Error, Result};
 use crate::io::dtype::FloatDtype;
@@ -25,15 +37,38 @@ pub struct TargetRule {
     pub exclude: Vec<String>,
     /// Also take MoE routers ([`is_moe_router`]); PEFT's `all-linear` does not.
     pub include_routers: bool,
+    /// Also take every expert of the fused expert tensors (`--moe-experts`).
+    pub moe_experts: bool,
 }
 
-/// One target weight `P.weight` of shape `[out, in]`.
+/// Where a target's `[out, in]` matrix lies in its tensor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Slot {
+    /// The whole 2-D tensor `P.weight`.
+    Whole,
+    /// Expert `index` of a fused tensor `[experts, a, b]`: its elements
+    /// `index·a·b .. (index+1)·a·b`, holding the matrix (`[a, b] = [out, in]`) or,
+    /// when `transposed`, its transpose (`[a, b] = [in, out]`).
+    Expert {
+        index: usize,
+        experts: usize,
+        transposed: bool,
+    },
+}
+
+/// One target: an `[out, in]` matrix, a whole weight `P.weight` or one expert of a
+/// fused tensor.
 #[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
 pub struct Target {
-    /// Tensor name, `P.weight`.
+    /// The target's name: the tensor name `P.weight`, or for an expert its module
+    /// path (seeds, reports and hashes use it).
     pub name: String,
-    /// Module path `P`.
+    /// Module path `P` (for an expert, `….experts.down_proj.{e}`).
     pub module: String,
+    /// The checkpoint tensor holding it.
+    pub tensor: String,
+    pub slot: Slot,
     /// `[out, in]`.
     pub shape: [usize; 2],
     pub dtype: FloatDtype,
@@ -50,6 +85,82 @@ impl Target {
     pub fn in_features(&self) -> usize {
         self.shape[1]
     }
+
+    /// The target's elements within its tensor.
+    pub fn elements(&self) -> Range<usize> {
+        let size = self.shape[0] * self.shape[1];
+        match self.slot {
+            Slot::Whole => 0..size,
+            Slot::Expert { index, .. } => index * size..(index + 1) * size,
+        }
+    }
+
+    /// The target's `[out, in]` matrix, row-major, out of its tensor's bytes
+    /// (`size` bytes per element).
+    pub fn matrix<'a>(&self, tensor: &'a [u8], size: usize) -> Cow<'a, [u8]> {
+        let r = self.elements();
+        let b = &tensor[r.start * size..r.end * size];
+        match self.slot {
+            Slot::Expert {
+                transposed: true, ..
+            } => Cow::Owned(transpose_bytes(b, self.shape[1], self.shape[0], size)),
+            _ => Cow::Borrowed(b),
+        }
+    }
+
+    /// The target's W0 `[m, n]` decoded from tensor `t` of `ck`; a non-finite element
+    /// is an error naming the target, the file and the element.
+    pub fn read(
+        &self,
+        ck: &crate::io::checkpoint::Checkpoint,
+        t: &crate::io::checkpoint::TensorInfo,
+    ) -> Result<Vec<f32>> {
+        let dt = ck.float_dtype(t)?;
+        let w = dt.decode(&self.matrix(ck.bytes(t), dt.size()));
+        match w.iter().position(|x| !x.is_finite()) {
+            None => Ok(w),
+            Some(index) => Err(Error::NonFinite {
+                tensor: self.name.clone(),
+                path: ck.shard_path(t).to_path_buf(),
+                index,
+                value: w[index],
+            }),
+        }
+    }
+
+    /// The inverse of [`Target::matrix`]: the bytes of the target's elements in its
+    /// tensor, from its `[out, in]` matrix.
+    pub fn stored(&self, matrix: Vec<u8>, size: usize) -> Vec<u8> {
+        match self.slot {
+            Slot::Expert {
+                transposed: true, ..
+            } => transpose_bytes(&matrix, self.shape[0], self.shape[1], size),
+            _ => matrix,
+        }
+    }
+}
+
+/// The transpose of a row-major `[rows, cols]` matrix of `size`-byte elements.
+pub fn transpose_bytes(src: &[u8], rows: usize, cols: usize, size: usize) -> Vec<u8> {
+    assert_eq!(
+        src.len(),
+        rows * cols * size,
+        "transpose of a misshapen matrix"
+    );
+    let mut out = vec![0u8; src.len()];
+    // 32 × 32 blocks keep both sides in cache.
+    const B: usize = 32;
+    for i0 in (0..rows).step_by(B) {
+        for j0 in (0..cols).step_by(B) {
+            for i in i0..(i0 + B).min(rows) {
+                for j in j0..(j0 + B).min(cols) {
+                    let (s, d) = ((i * cols + j) * size, (j * rows + i) * size);
+                    out[d..d + size].copy_from_slice(&src[s..s + size]);
+                }
+            }
+        }
+    }
+    out
 }
 
 /// A linear weight the default rule would take but the rank excludes.
@@ -64,6 +175,141 @@ pub struct Skipped {
 pub struct Plan {
     pub targets: Vec<Target>,
     pub skipped: Vec<Skipped>,
+}
+
+/// A tensor's dtype and shape, as a lookup by name gives them.
+pub type Lookup<'a> = &'a dyn Fn(&str) -> Option<(Dtype, &'a [usize])>;
+
+/// A 2-D float weight `P.weight` as a [`Slot::Whole`] target.
+fn whole(name: &str, dtype: Dtype, shape: &[usize]) -> Option<Target> {
+    let dtype = FloatDtype::from_safetensors(dtype).filter(|_| shape.len() == 2)?;
+    let module = name.strip_suffix(".weight").unwrap_or(name);
+    Some(Target {
+        name: name.to_string(),
+        module: module.to_string(),
+        tensor: name.to_string(),
+        slot: Slot::Whole,
+        shape: [shape[0], shape[1]],
+        dtype,
+        kind: module_kind(module),
+        pattern: fold_indices(module),
+    })
+}
+
+/// Every expert of the fused expert tensor `name` as a target. The orientation is
+/// transformers' (`Transpose(1, 2, check_dims=True)` at load): a stored shape equal
+/// to the parameter's `[E, out, in]` is taken as it is, any other is transposed; the
+/// hidden size that tells them apart is the block's router's second dimension.
+pub fn experts_of(
+    name: &str,
+    dtype: Dtype,
+    shape: &[usize],
+    get: Lookup,
+) -> Result<Vec<Target>, String> {
+    let fx = crate::model::family::fused_experts(name)
+        .ok_or_else(|| format!("`{name}` is not a fused expert tensor of a known family"))?;
+    let dt = FloatDtype::from_safetensors(dtype)
+        .filter(|_| shape.len() == 3)
+        .ok_or_else(|| {
+            format!(
+                "`{name}` is {shape:?} {}, not a 3-D float tensor [experts, ·, ·]",
+                crate::io::dtype::dtype_name(dtype)
+            )
+        })?;
+    let router = format!("{}{}", &name[..name.len() - fx.suffix.len()], fx.router);
+    let hidden = match get(&router) {
+        Some((_, [e, h])) if *e == shape[0] => *h,
+        Some((_, s)) => {
+            return Err(format!(
+                "the router `{router}` is {s:?}, not [{}, hidden] as the experts of `{name}` need",
+                shape[0]
+            ))
+        }
+        None => {
+            return Err(format!(
+                "`{name}` has no router `{router}` to tell its hidden size, so its orientation is unknown"
+            ))
+        }
+    };
+    let (a, b) = (shape[1], shape[2]);
+    use crate::model::family::Side;
+    let (as_is, transposed) = match fx.hidden {
+        Side::In => (b == hidden, a == hidden),
+        Side::Out => (a == hidden, b == hidden),
+    };
+    let (shape2, transposed) = match (as_is, transposed) {
+        (true, _) => ([a, b], false),
+        (false, true) => ([b, a], true),
+        _ => {
+            return Err(format!(
+                "`{name}` is {shape:?}, but neither of its last two dimensions is the hidden size {hidden} of `{router}`"
+            ))
+        }
+    };
+    Ok((0..shape[0])
+        .map(|index| {
+            let module = format!("{name}.{index}");
+            Target {
+                name: module.clone(),
+                kind: module_kind(&module),
+                pattern: fold_indices(&module),
+                module,
+                tensor: name.to_string(),
+                slot: Slot::Expert {
+                    index,
+                    experts: shape[0],
+                    transposed,
+                },
+                shape: shape2,
+                dtype: dt,
+            }
+        })
+        .collect())
+}
+
+/// Locates `module`, a target of an adapter (`target_modules`), among a checkpoint's
+/// tensors: the weight `module.weight`, or expert `e` of the fused tensor `X` for
+/// `module = X.e`. `Err` says why it is not a target there.
+pub fn locate(module: &str, get: Lookup) -> Result<Target, String> {
+    let weight = format!("{module}.weight");
+    if let Some((dtype, shape)) = get(&weight) {
+        return whole(&weight, dtype, shape).ok_or_else(|| {
+            format!(
+                "target `{module}` is {shape:?} {}, not a 2-D float weight",
+                crate::io::dtype::dtype_name(dtype)
+            )
+        });
+    }
+    if let Some((tensor, index)) = module.rsplit_once('.') {
+        if let (Ok(index), Some((dtype, shape))) = (index.parse::<usize>(), get(tensor)) {
+            if crate::model::family::fused_experts(tensor).is_some() {
+                let mut all = experts_of(tensor, dtype, shape, get)?;
+                return if index < all.len() {
+                    Ok(all.swap_remove(index))
+                } else {
+                    Err(format!(
+                        "target `{module}`: `{tensor}` has {} experts",
+                        all.len()
+                    ))
+                };
+            }
+        }
+    }
+    Err(format!(
+        "target `{module}` of adapter_config.json is not a weight of the base model"
+    ))
+}
+
+/// One unit of a streaming pass over a checkpoint: a whole tensor, or the elements of
+/// a fused tensor that one expert occupies.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Piece {
+    /// Index into `Checkpoint::tensors`.
+    pub tensor: usize,
+    /// Byte range within the tensor's data.
+    pub bytes: Range<usize>,
+    /// Index into [`Plan::targets`].
+    pub target: Option<usize>,
 }
 
 fn compile(patterns: &[String]) -> Result<Vec<Regex>> {
@@ -109,19 +355,44 @@ impl Plan {
     ) -> Result<Plan> {
         let include = compile(&rule.include)?;
         let exclude = compile(&rule.exclude)?;
+        let tensors: Vec<&TensorMeta> = tensors.into_iter().collect();
+        let by_name: HashMap<&str, &TensorMeta> =
+            tensors.iter().map(|t| (t.name.as_str(), *t)).collect();
+        let get = |n: &str| by_name.get(n).map(|t| (t.dtype, t.shape.as_slice()));
         let mut plan = Plan::default();
         for t in tensors {
-            if !is_linear_weight(t) || (is_moe_router(t) && !rule.include_routers) {
-                continue;
+            let candidates =
+                if rule.moe_experts && crate::model::family::fused_experts(&t.name).is_some() {
+                    experts_of(&t.name, t.dtype, &t.shape, &get).map_err(Error::Usage)?
+                } else if is_linear_weight(t) && (rule.include_routers || !is_moe_router(t)) {
+                    whole(&t.name, t.dtype, &t.shape).into_iter().collect()
+                } else {
+                    continue;
+                };
+            for c in candidates {
+                plan.take(c, rule, &include, &exclude)?;
             }
-            let module = t.name.strip_suffix(".weight").unwrap_or(&t.name);
+        }
+        Ok(plan)
+    }
+
+    /// Adds `t` unless the filters leave it out or the rank skips it.
+    fn take(
+        &mut self,
+        t: Target,
+        rule: &TargetRule,
+        include: &[Regex],
+        exclude: &[Regex],
+    ) -> Result<()> {
+        let module = t.module.as_str();
+        {
             if !include.is_empty() && !include.iter().any(|r| r.is_match(module)) {
-                continue;
+                return Ok(());
             }
             if exclude.iter().any(|r| r.is_match(module)) {
-                continue;
+                return Ok(());
             }
-            let shape = [t.shape[0], t.shape[1]];
+            let shape = t.shape;
             if shape[0].min(shape[1]) < rule.rank {
                 let reason = format!(
                     "min(out, in) = {} < rank {}",
@@ -134,28 +405,72 @@ impl Plan {
                         t.name, shape[0], shape[1]
                     )));
                 }
-                plan.skipped.push(Skipped {
+                self.skipped.push(Skipped {
                     name: t.name.clone(),
                     shape,
                     reason,
                 });
-                continue;
+                return Ok(());
             }
-            let dtype = FloatDtype::from_safetensors(t.dtype).unwrap_or(FloatDtype::F32);
-            plan.targets.push(Target {
-                name: t.name.clone(),
-                module: module.to_string(),
-                shape,
-                dtype,
-                kind: module_kind(module),
-                pattern: fold_indices(module),
-            });
         }
-        Ok(plan)
+        self.targets.push(t);
+        Ok(())
     }
 
     pub fn get(&self, name: &str) -> Option<&Target> {
         self.targets.iter().find(|t| t.name == name)
+    }
+
+    /// The targets of each tensor (an expert tensor's in expert order).
+    pub fn by_tensor(&self) -> HashMap<&str, Vec<usize>> {
+        let mut out: HashMap<&str, Vec<usize>> = HashMap::new();
+        for (i, t) in self.targets.iter().enumerate() {
+            out.entry(t.tensor.as_str()).or_default().push(i);
+        }
+        out
+    }
+
+    /// The pieces of `tensors` (in the order given, with their indices): a tensor
+    /// without targets or with a whole one is one piece; a fused tensor with expert
+    /// targets is one piece per expert, an expert that is no target with none.
+    pub fn pieces<'a>(
+        &self,
+        tensors: impl IntoIterator<Item = (usize, &'a crate::io::checkpoint::TensorInfo)>,
+    ) -> Vec<Piece> {
+        let by_tensor = self.by_tensor();
+        let mut out = Vec::new();
+        for (i, t) in tensors {
+            let len = t.range.len();
+            match by_tensor.get(t.name.as_str()) {
+                None => out.push(Piece {
+                    tensor: i,
+                    bytes: 0..len,
+                    target: None,
+                }),
+                Some(ts) => match self.targets[ts[0]].slot {
+                    Slot::Whole => out.push(Piece {
+                        tensor: i,
+                        bytes: 0..len,
+                        target: Some(ts[0]),
+                    }),
+                    Slot::Expert { experts, .. } => {
+                        let mut of: Vec<Option<usize>> = vec![None; experts];
+                        for &k in ts {
+                            if let Slot::Expert { index, .. } = self.targets[k].slot {
+                                of[index] = Some(k);
+                            }
+                        }
+                        let step = len / experts.max(1);
+                        out.extend(of.into_iter().enumerate().map(|(e, target)| Piece {
+                            tensor: i,
+                            bytes: e * step..(e + 1) * step,
+                            target,
+                        }));
+                    }
+                },
+            }
+        }
+        out
     }
 }
 

@@ -23,7 +23,7 @@
 use safetensors::Dtype;
 use serde_json::Value;
 
-use super::family::Family;
+use super::family::{Family, FusedExperts, Side};
 use crate::io::TensorMeta;
 
 /// The Qwen3-VL family (dense and MoE): module kinds by path prefix.
@@ -39,6 +39,22 @@ pub const FAMILY: Family = Family {
             "vision.deepstack.",
         ),
         ("model.visual.", "vision."),
+    ],
+    // transformers 5 (`Qwen3VLMoeTextExperts`) holds `gate_up_proj [E, 2I, H]` and
+    // `down_proj [E, H, I]` and applies `F.linear(x, W[e])`; the released checkpoints
+    // store both transposed, `[E, H, 2I]` and `[E, I, H]`, and `conversion_mapping.py`
+    // transposes them at load when the shape is not already the parameter's.
+    fused_experts: &[
+        FusedExperts {
+            suffix: "mlp.experts.gate_up_proj",
+            router: "mlp.gate.weight",
+            hidden: Side::In,
+        },
+        FusedExperts {
+            suffix: "mlp.experts.down_proj",
+            router: "mlp.gate.weight",
+            hidden: Side::Out,
+        },
     ],
 };
 

@@ -125,7 +125,7 @@ pub(super) fn invariant(
     if let Some((idx, x)) = non_finite {
         fails.push(fail(
             Check::Finite,
-            &tb.name,
+            super::target::target_label(t),
             &file,
             Some(module),
             format!("W̃0 element {} is {x}", at(idx, n)),
@@ -134,7 +134,7 @@ pub(super) fn invariant(
     if let Some((idx, wtv, y)) = first_mismatch {
         fails.push(fail(
             Check::Rounding,
-            &tb.name,
+            super::target::target_label(t),
             &file,
             Some(module),
             format!(
@@ -153,7 +153,7 @@ pub(super) fn invariant(
         };
         fails.push(fail(
             Check::Invariant,
-            &tb.name,
+            super::target::target_label(t),
             &file,
             Some(module),
             format!(

@@ -49,7 +49,7 @@ use crate::gse::routing::{RoutingStats, ROUTING_STATS_FILE};
 use crate::gse::scales::{expected_weight, noise_floor_per_rank, residual_weight, scales};
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
-use crate::model::plan::{fold_indices, module_kind, Plan, Target};
+use crate::model::plan::{Plan, Target};
 use crate::util::progress::Reporter;
 
 /// Version of the JSON report.
@@ -95,7 +95,9 @@ impl Cx<'_> {
 
 pub(super) enum Outcome {
     Untouched(Option<Failure>),
-    Target(Box<TargetCheck>, Vec<Failure>),
+    /// The checks of every target the tensor holds, and the failures of the experts
+    /// of a fused tensor that are no targets.
+    Targets(Vec<(TargetCheck, Vec<Failure>)>, Vec<Failure>),
 }
 
 pub(super) fn fail(
@@ -145,6 +147,7 @@ pub fn run(
         .tensors
         .iter()
         .filter_map(|t| resolved.get(&t.name).cloned())
+        .flatten()
         .collect();
     let mut structural_ok = adapter_tensors(adapter, &targets, &paths, &mut fails)?;
     let compare = base_tensors(
@@ -175,14 +178,24 @@ pub fn run(
         2 * opts.threads,
         |_, &to| -> Result<Outcome> {
             let tb = base.require(&to.name)?;
-            match resolved.get(&to.name) {
-                Some(t) if structural_ok.contains(&to.name) => {
-                    let (tc, f) = check_target(&cx, t, to, tb)?;
-                    Ok(Outcome::Target(Box::new(tc), f))
+            let Some(ts) = resolved.get(&to.name) else {
+                return Ok(Outcome::Untouched(compare_bytes(&cx, to, tb)?));
+            };
+            // Each tensor is read once, for every target it holds.
+            let bytes = backbone.bytes(tb)?;
+            let size = backbone.float_dtype(tb)?.size();
+            let mut out = Vec::with_capacity(ts.len());
+            for t in ts {
+                if structural_ok.contains(&t.name) {
+                    let view = t.matrix(&bytes, size);
+                    let (tc, f) = check_target(&cx, t, to, (tb, &view))?;
+                    out.push((tc, f));
+                } else {
+                    out.push((unchecked(t), Vec::new()));
                 }
-                Some(t) => Ok(Outcome::Target(Box::new(unchecked(t)), Vec::new())),
-                None => Ok(Outcome::Untouched(compare_bytes(&cx, to, tb)?)),
             }
+            let others = untouched_experts(&cx, ts, to, (tb, &bytes))?;
+            Ok(Outcome::Targets(out, others))
         },
         |_, &to, out| {
             match out {
@@ -193,9 +206,12 @@ pub fn run(
                         Some(f) => fails.push(f),
                     }
                 }
-                Outcome::Target(tc, f) => {
-                    fails.extend(f);
-                    per_target.push(*tc);
+                Outcome::Targets(all, others) => {
+                    for (tc, f) in all {
+                        fails.extend(f);
+                        per_target.push(tc);
+                    }
+                    fails.extend(others);
                 }
             }
             // Keep the resident set at the tensors in flight, not the two checkpoints.
@@ -231,7 +247,11 @@ pub fn run(
                 let Some(gp) = &t.gap else { continue };
                 fails.push(fail(
                     Check::ReferenceGap,
-                    format!("{}.weight", t.module),
+                    targets
+                        .iter()
+                        .find(|x| x.module == t.module)
+                        .map(target::target_label)
+                        .unwrap_or_else(|| format!("{}.weight", t.module)),
                     &paths.base,
                     Some(&t.module),
                     format!(

@@ -7,62 +7,48 @@
 
 use super::*;
 
-/// The targets of `adapter_config.json` located in the original checkpoint, by tensor name.
+/// The targets of `adapter_config.json` located in the original checkpoint, by tensor
+/// name (a fused expert tensor's in expert order).
 pub(super) fn resolve_targets(
     cfg: &AdapterConfig,
     original: &Checkpoint,
     paths: &Paths,
     fails: &mut Vec<Failure>,
-) -> HashMap<String, Target> {
-    let mut resolved = HashMap::new();
+) -> HashMap<String, Vec<Target>> {
+    let mut resolved: HashMap<String, Vec<Target>> = HashMap::new();
+    let get = |n: &str| original.get(n).map(|t| (t.dtype, t.shape.as_slice()));
     for module in &cfg.target_modules {
-        let name = format!("{module}.weight");
-        let mut bad = |check, msg: String| {
-            fails.push(fail(check, &name, &paths.model, Some(module), msg));
+        let t = match crate::model::plan::locate(module, &get) {
+            Ok(t) => t,
+            Err(reason) => {
+                let check = if original.get(&format!("{module}.weight")).is_some() {
+                    Check::Config
+                } else {
+                    Check::Missing
+                };
+                let name = format!("{module}.weight");
+                fails.push(fail(check, name, &paths.model, Some(module), reason));
+                continue;
+            }
         };
-        let Some(t) = original.get(&name) else {
-            bad(
-                Check::Missing,
-                format!(
-                    "target `{module}` of adapter_config.json is not a weight of the base model"
-                ),
-            );
-            continue;
-        };
-        let Some(dtype) = t.float_dtype().filter(|_| t.shape.len() == 2) else {
-            bad(
+        if t.shape[0].min(t.shape[1]) < cfg.rank {
+            fails.push(fail(
                 Check::Config,
-                format!(
-                    "target `{module}` is {:?} {}, not a 2-D float weight",
-                    t.shape,
-                    crate::io::dtype::dtype_name(t.dtype)
-                ),
-            );
-            continue;
-        };
-        let shape = [t.shape[0], t.shape[1]];
-        if shape[0].min(shape[1]) < cfg.rank {
-            bad(
-                Check::Config,
+                &t.tensor,
+                &paths.model,
+                Some(module),
                 format!(
                     "min(out, in) = {} < rank {}",
-                    shape[0].min(shape[1]),
+                    t.shape[0].min(t.shape[1]),
                     cfg.rank
                 ),
-            );
+            ));
             continue;
         }
-        resolved.insert(
-            name.clone(),
-            Target {
-                name,
-                module: module.clone(),
-                shape,
-                dtype,
-                kind: module_kind(module),
-                pattern: fold_indices(module),
-            },
-        );
+        resolved.entry(t.tensor.clone()).or_default().push(t);
+    }
+    for ts in resolved.values_mut() {
+        ts.sort_by_key(|t| t.elements().start);
     }
     resolved
 }
@@ -104,7 +90,7 @@ pub(super) fn base_tensors<'a>(
     cfg: &AdapterConfig,
     backbone: &Backbone,
     original: &'a Checkpoint,
-    resolved: &HashMap<String, Target>,
+    resolved: &HashMap<String, Vec<Target>>,
     usable: &mut HashSet<String>,
     fails: &mut Vec<Failure>,
 ) -> Vec<&'a TensorInfo> {
@@ -115,7 +101,16 @@ pub(super) fn base_tensors<'a>(
         .iter()
         .flat_map(|s| s.tensors.iter().map(|&i| &original.tensors[i]));
     for to in order {
-        let target = resolved.get(&to.name).map(|t| t.module.as_str());
+        let of = resolved
+            .get(&to.name)
+            .map(Vec::as_slice)
+            .unwrap_or_default();
+        let target = of.first().map(|t| t.module.as_str());
+        let unusable = |usable: &mut HashSet<String>| {
+            for t in of {
+                usable.remove(&t.name);
+            }
+        };
         let Some(tb) = base.get(&to.name) else {
             let dir = base.dir.display().to_string();
             fails.push(fail(
@@ -125,7 +120,7 @@ pub(super) fn base_tensors<'a>(
                 target,
                 "not in `base/`",
             ));
-            usable.remove(&to.name);
+            unusable(usable);
             continue;
         };
         let file = base.shard_path(tb).display().to_string();
@@ -182,7 +177,7 @@ pub(super) fn base_tensors<'a>(
         if ok {
             compare.push(to);
         } else {
-            usable.remove(&to.name);
+            unusable(usable);
         }
     }
     for tb in &base.tensors {
@@ -372,4 +367,50 @@ pub(super) fn compare_bytes(cx: &Cx, to: &TensorInfo, tb: &TensorInfo) -> Result
             at / size
         ),
     )))
+}
+
+/// The experts of a fused tensor that are no targets (left out by `--target` or
+/// `--exclude`) must be the input's values in `base/`: its bytes, or their exact
+/// conversion where `W̃0` is stored wider (`--base-dtype f32`).
+pub(super) fn untouched_experts(
+    cx: &Cx,
+    targets: &[Target],
+    to: &TensorInfo,
+    (tb, bytes): (&TensorInfo, &[u8]),
+) -> Result<Vec<Failure>> {
+    let Some(crate::model::plan::Slot::Expert { experts, .. }) = targets.first().map(|t| t.slot)
+    else {
+        return Ok(Vec::new());
+    };
+    let taken: HashSet<usize> = targets
+        .iter()
+        .filter_map(|t| match t.slot {
+            crate::model::plan::Slot::Expert { index, .. } => Some(index),
+            crate::model::plan::Slot::Whole => None,
+        })
+        .collect();
+    let (idt, bdt) = (cx.original.float_dtype(to)?, cx.base.float_dtype(tb)?);
+    let orig = cx.original.bytes(to);
+    let (ip, bp) = (orig.len() / experts, bytes.len() / experts);
+    let mut out = Vec::new();
+    for e in (0..experts).filter(|e| !taken.contains(e)) {
+        let (a, b) = (&orig[e * ip..(e + 1) * ip], &bytes[e * bp..(e + 1) * bp]);
+        let same = if idt == bdt {
+            a == b
+        } else {
+            bdt.encode(&idt.decode(a)) == b
+        };
+        if !same {
+            out.push(fail(
+                Check::Untouched,
+                format!("{}[{e}]", to.name),
+                cx.base_file(tb),
+                None,
+                format!(
+                    "expert {e} is no target, but its values in `base/` are not the base model's"
+                ),
+            ));
+        }
+    }
+    Ok(out)
 }

@@ -23,7 +23,7 @@ pub(super) fn check_target(
     cx: &Cx,
     t: &Target,
     to: &TensorInfo,
-    tb: &TensorInfo,
+    (tb, bytes): (&TensorInfo, &[u8]),
 ) -> Result<(TargetCheck, Vec<Failure>)> {
     let cfg = cx.cfg;
     let (m, n) = (t.shape[0], t.shape[1]);
@@ -74,7 +74,6 @@ pub(super) fn check_target(
     let bdt = cx.base.float_dtype(tb)?;
     if !finite || !cfg.at_init {
         // Trained (or unusable) factors: W̃0 must still be finite.
-        let bytes = cx.base.bytes(tb)?;
         let rows = rows_per_block(m, n);
         let mut buf = vec![0f32; rows * n];
         let mut r0 = 0;
@@ -85,7 +84,7 @@ pub(super) fn check_target(
             if let Some((i, x)) = blk.iter().enumerate().find(|(_, x)| !x.is_finite()) {
                 fails.push(fail(
                     Check::Finite,
-                    &tb.name,
+                    target_label(t),
                     cx.base_file(tb),
                     Some(module),
                     format!("W̃0 element {} is {x}", at(r0 * n + i, n)),
@@ -98,7 +97,7 @@ pub(super) fn check_target(
         return Ok((tc, fails));
     }
 
-    let w0 = cx.original.read_f32_finite(to)?;
+    let w0 = t.read(cx.original, to)?;
     let sigma_ref: Vec<f64>;
     let mut scale_tol = SCALE_TOL;
     if cfg.init == Init::Svd {
@@ -127,8 +126,7 @@ pub(super) fn check_target(
         sigma_ref = f.sigma.iter().map(|&x| x as f64).collect();
     }
     scale_rule(cx, t, &f, &sigma_ref, scale_tol, &mut fails);
-    let bytes = cx.base.bytes(tb)?;
-    invariant(cx, t, tb, (bdt, &bytes), &f, &w0, &mut tc, &mut fails);
+    invariant(cx, t, tb, (bdt, bytes), &f, &w0, &mut tc, &mut fails);
     tc.ok = fails.is_empty();
     Ok((tc, fails))
 }
@@ -184,5 +182,16 @@ pub(super) fn scale_rule(
                 ));
             }
         }
+    }
+}
+
+/// How messages name a target's tensor: `P.weight`, or an expert as
+/// `tensor[e]` (its `[out, in]` matrix).
+pub(super) fn target_label(t: &Target) -> String {
+    match t.slot {
+        crate::model::plan::Slot::Whole => t.tensor.clone(),
+        crate::model::plan::Slot::Expert {
+            index, transposed, ..
+        } => format!("{}[{index}]{}", t.tensor, if transposed { "ᵀ" } else { "" }),
     }
 }

@@ -1380,6 +1380,7 @@ fn tiny_plan_and_target_exclude_narrowing() {
                 include: include.iter().map(|s| s.to_string()).collect(),
                 exclude: exclude.iter().map(|s| s.to_string()).collect(),
                 include_routers: false,
+                moe_experts: false,
             },
         )
     };

@@ -13,6 +13,7 @@ mod hub;
 mod init;
 mod layers;
 mod merge;
+mod moe;
 mod no_base;
 mod reliability;
 mod shard;

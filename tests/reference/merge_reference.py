@@ -95,6 +95,44 @@ def representable(x, dtype):
     return dtype == "F32" or bool(np.all(bits & np.uint32(0xFFFF) == 0))
 
 
+# Fused MoE expert tensors (`init --moe-experts`): the parameter's name and which side
+# of each expert's [out, in] matrix is the hidden size (transformers' Qwen3-VL-MoE:
+# gate_up_proj [E, 2I, H], down_proj [E, H, I] in memory).
+FUSED = {"mlp.experts.gate_up_proj": "in", "mlp.experts.down_proj": "out"}
+
+
+def hidden_size(model_dir):
+    """text_config.hidden_size (else hidden_size) of the model's config.json."""
+    with open(os.path.join(model_dir, "config.json")) as f:
+        c = json.load(f)
+    return c.get("text_config", c).get("hidden_size", c.get("hidden_size"))
+
+
+def target_tensor(module, tensors):
+    """(tensor name, expert index or None) of a target module path."""
+    if f"{module}.weight" in tensors:
+        return f"{module}.weight", None
+    name, e = module.rsplit(".", 1)
+    return name, int(e)
+
+
+def matrix(module, tensors, hidden):
+    """The target's [out, in] matrix (f64) and a function that puts such a matrix back
+    into a copy of its tensor. An expert is transposed unless its stored [a, b] is
+    already [out, in], as transformers' `Transpose(1, 2, check_dims=True)` decides: a
+    shape equal to the parameter's is kept."""
+    name, e = target_tensor(module, tensors)
+    dt, sh, raw = tensors[name][:3]
+    full = decode(dt, sh, raw)
+    if e is None:
+        return full, name, (lambda w: w)
+    side = next(v for k, v in FUSED.items() if name.endswith(k))
+    a, b = sh[1], sh[2]
+    keep = (b == hidden) if side == "in" else (a == hidden)
+    w = full[e] if keep else full[e].T
+    return w, name, (lambda x: x if keep else x.T)
+
+
 def experts(cfg):
     g, e = cfg["num_generalized_experts"], cfg["num_specialized_experts"]
     return g, e, cfg["generalized_rank"], cfg["specialized_rank"]
@@ -157,7 +195,8 @@ def check_merge(adapter, merged, original, routing, rest):
     base = load_dir(os.path.join(adapter, "base"))
     out = load_dir(merged)
     orig = load_dir(original)
-    targets = {f"{m}.weight": m for m in cfg["target_modules"]}
+    hidden = hidden_size(original)
+    targets = {target_tensor(m, base)[0] for m in cfg["target_modules"]}
     report = {"targets": {}, "non_target_mismatches": [], "layout_mismatches": []}
     if list(out) != list(base):
         report["layout_mismatches"].append("tensor order or set differs from base/")
@@ -169,12 +208,21 @@ def check_merge(adapter, merged, original, routing, rest):
             continue
         if (odt, oraw) != (dt, raw):
             report["non_target_mismatches"].append(name)
-    for name, module in targets.items():
-        bdt, bsh, braw, _ = base[name]
-        wt = decode(bdt, bsh, braw)
-        odt, osh, oraw, _ = out[name]
-        y = decode(odt, osh, oraw)
-        w0 = decode(*orig[name][:3])
+    # Experts of a fused tensor that are no target keep W̃0 = W0 (in the merge's dtype).
+    for name in targets:
+        e_targets = {target_tensor(m, base)[1] for m in cfg["target_modules"] if target_tensor(m, base)[0] == name}
+        if None in e_targets:
+            continue
+        y, w0 = decode(*out[name][:3]), decode(*orig[name][:3])
+        for e in range(base[name][1][0]):
+            if e not in e_targets and not np.array_equal(y[e], w0[e]):
+                report["non_target_mismatches"].append(f"{name}[{e}]")
+    for module in cfg["target_modules"]:
+        wt, name, _ = matrix(module, base, hidden)
+        bdt = base[name][0]
+        y, _, _ = matrix(module, out, hidden)
+        odt = out[name][0]
+        w0, _, _ = matrix(module, orig, hidden)
         wf = folded(at, cfg, module, wt, weights(cfg, routing, stats, module))
         slack = SLACK * (np.abs(w0) + np.abs(wt) + np.abs(wf))
         half_o = 0.5 * ulp(y, odt)

@@ -425,18 +425,12 @@ impl GseLayer {
     pub fn from_adapter(adapter: &Adapter, backbone: &Backbone, module: &str) -> Result<GseLayer> {
         let cfg = &adapter.config;
         let base = backbone.tensors();
-        let wname = format!("{module}.weight");
-        let wt = base.require(&wname)?;
-        if wt.shape.len() != 2 {
-            return Err(Error::Shape {
-                tensor: wname,
-                path: base.shard_path(wt).to_path_buf(),
-                expected: vec![0, 0],
-                got: wt.shape.clone(),
-            });
-        }
-        let (m, n) = (wt.shape[0], wt.shape[1]);
-        let w0 = backbone.read_f32_finite(wt)?;
+        let get = |n: &str| base.get(n).map(|t| (t.dtype, t.shape.as_slice()));
+        let target = crate::model::plan::locate(module, &get).map_err(|reason| {
+            Error::Usage(format!("`{}`: {reason}", base.display_path().display()))
+        })?;
+        let [m, n] = target.shape;
+        let w0 = backbone.read_target(&target)?;
         let bias = match base.get(&format!("{module}.bias")) {
             Some(bt) => {
                 if bt.shape != [m] {
