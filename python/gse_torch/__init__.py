@@ -2,7 +2,8 @@
 
 - :class:`GSELinear`: the GSE layer (formats/forward-io.md), with per-forward
   routing (``f``, ``P``, ``L_bal``) and accumulated routing statistics.
-- :func:`load_adapter`: wrap a model's target linears with a gse adapter directory.
+- :func:`load_adapter`: wrap a model's target linears with a gse adapter directory
+  (and, for ``init --moe-experts``, its fused MoE experts: :class:`GSEExperts`).
 - :func:`save_adapter`: write a trained adapter directory that ``gse verify`` and
   ``gse merge`` accept.
 - :func:`aux_loss`: ``α · Σ_layers L_bal`` of the latest forward.
@@ -11,6 +12,7 @@
 """
 
 from .adapter import load_adapter, load_layer, save_adapter
+from .experts import GSEExperts
 from .format import GSEFormatError, read_config
 from .layer import (
     GSELinear,
@@ -47,6 +49,7 @@ def _register_peft_if_installed():
 _register_peft_if_installed()
 
 __all__ = [
+    "GSEExperts",
     "GSELinear",
     "GSEFormatError",
     "Routing",

@@ -4,7 +4,9 @@
 :class:`~gse_torch.layer.GSELinear` whose ``W̃0`` (and bias) come from
 ``adapter_dir/base/`` and whose factors, router and scales come from
 ``adapter_model.safetensors``, then freezes everything but the expert factors and
-routers. ``save_adapter`` writes the trained directory that ``gse verify`` and
+routers. An expert target of a fused MoE tensor (``init --moe-experts``) gets a
+GSELinear on that expert, inside a :class:`~gse_torch.experts.GSEExperts` that
+replaces the model's fused-experts module. ``save_adapter`` writes the trained directory that ``gse verify`` and
 ``gse merge`` read (formats/routing-stats.md, "A trained adapter directory").
 
 Module paths: a target ``P`` is the checkpoint's tensor-name prefix
@@ -46,6 +48,7 @@ from .format import (
     write_atomic_text,
 )
 from .backbone import open_base
+from .experts import GSEExperts, expert_target, router_of, transposed
 from .layer import GSELinear, gse_layers
 
 _LEGACY_PREFIXES = (("model.language_model.", "model."), ("model.visual.", "visual."))
@@ -85,8 +88,40 @@ def _mark_trainable(model: nn.Module) -> None:
             p.requires_grad_(True)
 
 
-def _build_layer(fh, entries, mpath, base, lay, target, m, n, has_bias, name, dropout, dtype, device):
-    """One GSELinear for target ``target`` (``[m, n]``), every tensor checked."""
+class _Fused:
+    """The fused expert tensor read last from a backbone (targets come in storage
+    order, so the experts of one tensor are read, or rebuilt, once)."""
+
+    def __init__(self):
+        self.name, self.tensor = None, None
+
+    def get(self, base, name):
+        if self.name != name:
+            self.name, self.tensor = name, base.get(name)
+        return self.tensor
+
+
+def _weights(base, target, m, n, has_bias, name, fused):
+    """``(W̃0 [m, n], bias or None)`` of ``target`` from ``base``, checked: ``P.weight``
+    (and ``P.bias``), or expert ``e`` of a fused tensor (:mod:`gse_torch.experts`)."""
+    x = expert_target(target)
+    if x is not None:
+        tensor, e = x
+        if tensor not in base:
+            raise GSEFormatError(f"tensor `{tensor}` is missing from `{base.dir}`")
+        full = fused.get(base, tensor)
+        if full.dim() != 3 or e >= full.shape[0]:
+            raise GSEFormatError(f"tensor `{tensor}` in `{base.path_of(tensor)}` is {list(full.shape)}: no expert {e}")
+        router = router_of(tensor)
+        if router not in base:
+            raise GSEFormatError(f"tensor `{router}` is missing from `{base.dir}` (it tells `{tensor}`'s orientation)")
+        w0 = full[e].T.contiguous() if transposed(tensor, full.shape, base.get(router).shape) else full[e]
+        if list(w0.shape) != [m, n]:
+            raise GSEFormatError(
+                f"expert {e} of `{tensor}` in `{base.path_of(tensor)}` is {list(w0.shape)}, "
+                f"expected {[m, n]} (the model's `{name}`)"
+            )
+        return w0, None
     wname, bname = f"{target}.weight", f"{target}.bias"
     if wname not in base:
         raise GSEFormatError(f"tensor `{wname}` is missing from `{base.dir}`")
@@ -100,6 +135,15 @@ def _build_layer(fh, entries, mpath, base, lay, target, m, n, has_bias, name, dr
         raise GSEFormatError(f"tensor `{bname}` is missing from `{base.dir}` (the model's `{name}` has a bias)")
     if not has_bias and bname in base:
         raise GSEFormatError(f"tensor `{bname}` in `{base.path_of(bname)}` but the model's `{name}` has no bias")
+    return w0, base.get(bname) if has_bias else None
+
+
+def _build_layer(fh, entries, mpath, lay, target, weights, name, dropout, dtype, device):
+    """One GSELinear for target ``target`` over ``weights = (W̃0 [m, n], bias)``,
+    every adapter tensor checked."""
+    w0, bias = weights
+    m, n = w0.shape
+    has_bias = bias is not None
     values = []
     for suffix, shape, sdtype in lay.shapes(m, n):
         key = f"{target}.{suffix}"
@@ -130,7 +174,7 @@ def _build_layer(fh, entries, mpath, base, lay, target, m, n, has_bias, name, dr
     with torch.no_grad():
         layer.weight.copy_(w0)
         if has_bias:
-            layer.bias.copy_(base.get(bname))
+            layer.bias.copy_(bias)
         g = layer.gse
         params = [
             g.generalized.lora_A,
@@ -168,14 +212,26 @@ def load_layer(adapter_dir, module: str, *, dropout: float = 0.0, dtype: Optiona
     adir, lay, mpath, entries, base = _open_adapter(adapter_dir)
     if module not in lay.target_modules:
         raise GSEFormatError(f"`{module}` is not a target of the adapter `{adir}`")
-    wname = f"{module}.weight"
-    if wname not in base:
-        raise GSEFormatError(f"tensor `{wname}` is missing from `{base.dir}`")
-    m, n = base.get(wname).shape
+    m, n = _matrix_shape(base, module)
+    weights = _weights(base, module, m, n, f"{module}.bias" in base, module, _Fused())
     with safe_open(str(mpath), framework="pt") as fh:
-        return _build_layer(
-            fh, entries, mpath, base, lay, module, m, n, f"{module}.bias" in base, module, dropout, dtype, None
-        )
+        return _build_layer(fh, entries, mpath, lay, module, weights, module, dropout, dtype, None)
+
+
+def _matrix_shape(base, module):
+    """``[m, n]`` of target ``module`` in ``base`` (its own shape, not a model's)."""
+    x = expert_target(module)
+    if x is None:
+        wname = f"{module}.weight"
+        if wname not in base:
+            raise GSEFormatError(f"tensor `{wname}` is missing from `{base.dir}`")
+        return tuple(base.get(wname).shape)
+    tensor, _ = x
+    if tensor not in base or router_of(tensor) not in base:
+        raise GSEFormatError(f"tensor `{tensor}` or its router is missing from `{base.dir}`")
+    shape = base.get(tensor).shape
+    a, b = shape[1:]
+    return (b, a) if transposed(tensor, shape, base.get(router_of(tensor)).shape) else (a, b)
 
 
 def load_adapter(
@@ -204,10 +260,40 @@ def load_adapter(
     modules = dict(model.named_modules())
     expected = set()
     built = {}
+    fused_layers: Dict[str, Dict[str, Dict[int, GSELinear]]] = {}
+    fused = _Fused()
     with safe_open(str(mpath), framework="pt") as fh:
         for target in lay.target_modules:
             keys = [f"{target}.{s}" for s in KEY_SUFFIXES]
             expected.update(keys)
+            x = expert_target(target)
+            if x is not None:
+                # An expert of a fused tensor: a GSELinear on that expert of the
+                # module's 3-D parameter ([E, out, in] in memory).
+                tensor, e = x
+                owner, _, param = tensor.rpartition(".")
+                name = _resolve(modules, owner)
+                if name is None:
+                    msg = f"target `{target}` of `{adir / CONFIG_FILE}`: the module `{owner}` is not in the model"
+                    if strict:
+                        raise GSEFormatError(msg)
+                    warnings.warn(msg + "; skipped")
+                    continue
+                mod = modules[name]
+                if isinstance(mod, GSEExperts):
+                    raise GSEFormatError(f"module `{name}` already holds GSE experts (adapter loaded twice?)")
+                w = getattr(mod, param, None)
+                if not isinstance(w, torch.Tensor) or w.dim() != 3 or e >= w.shape[0]:
+                    raise GSEFormatError(f"target `{target}`: `{name}` has no 3-D parameter `{param}` with expert {e}")
+                m, n = w.shape[1:]
+                layer = _build_layer(
+                    fh, entries, mpath, lay, target, _weights(base, target, m, n, False, name, fused),
+                    f"{name}.{param}[{e}]", dropout, dtype, w.device,
+                )
+                if mod.training is False:
+                    layer.eval()
+                fused_layers.setdefault(name, {}).setdefault(param, {})[e] = layer
+                continue
             name = _resolve(modules, target)
             if name is None:
                 msg = f"target module `{target}` of `{adir / CONFIG_FILE}` is not in the model"
@@ -220,10 +306,10 @@ def load_adapter(
                 raise GSEFormatError(f"module `{name}` is already a GSELinear (adapter loaded twice?)")
             if not isinstance(linear, nn.Linear):
                 raise GSEFormatError(f"target module `{target}` is a `{type(linear).__name__}`, not an nn.Linear")
-            layer = _build_layer(
-                fh, entries, mpath, base, lay, target, linear.out_features, linear.in_features,
-                linear.bias is not None, name, dropout, dtype, linear.weight.device,
+            weights = _weights(
+                base, target, linear.out_features, linear.in_features, linear.bias is not None, name, fused
             )
+            layer = _build_layer(fh, entries, mpath, lay, target, weights, name, dropout, dtype, linear.weight.device)
             if linear.training is False:
                 layer.eval()
             built[name] = layer
@@ -234,6 +320,10 @@ def load_adapter(
         )
     for name, layer in built.items():
         _set_module(model, name, layer)
+    for name, layers in fused_layers.items():
+        _set_module(model, name, GSEExperts(modules[name], layers))
+        for param, by_e in layers.items():
+            built.update({f"{name}.gse_{param}.{e}": l for e, l in by_e.items()})
     _mark_trainable(model)
     model._gse_adapter = {"dir": adir, "layout": lay, "modules": {l.module_path: n for n, l in built.items()}}
     return model

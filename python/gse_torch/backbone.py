@@ -35,6 +35,7 @@ from .format import (
     GSEFormatError,
     Layout,
 )
+from .experts import expert_target, router_of, transposed
 
 HASH = "blake3"
 U2 = 2.0**-52
@@ -187,8 +188,16 @@ class RebuiltBase:
             what = f"it has no tensor `{missing[0]}`" if missing else f"tensor `{extra[0]}` was not in it"
             raise GSEFormatError(f"`{self.dir}` is not the checkpoint `{self.config_path}` was initialized from: {what}")
         self.cfg, self.lay = cfg, lay
-        self.targets = {f"{t}.weight" for t in lay.target_modules}
-        self.converted = self.targets | set(record.get("skipped", []))
+        # Tensors holding targets: a weight `P.weight` (module P), or a fused expert
+        # tensor with the indices of its targeted experts.
+        self.targets: Dict[str, List[Tuple[str, Optional[int]]]] = {}
+        for t in lay.target_modules:
+            tensor, e = expert_target(t) or (f"{t}.weight", None)
+            self.targets.setdefault(tensor, []).append((t, e))
+        skipped = [expert_target(s) for s in record.get("skipped", [])]
+        self.converted = set(self.targets) | {
+            x[0] if x else s for x, s in zip(skipped, record.get("skipped", []))
+        }
         self.base_dtype = torch.float32 if cfg.get("base_dtype") == "f32" else None
         # The initial factors: a trained directory's copy, else the directory's own.
         init = Path(adapter_dir) / INIT_MODEL_FILE
@@ -214,17 +223,30 @@ class RebuiltBase:
         dtype = self.base_dtype or t.dtype
         if name not in self.targets or self.cfg.get("init") != "svd":
             return t.to(dtype)
-        module = name[: -len(".weight")]
+        coef = residual_weights(self.cfg, self.lay)
+        targets = self.targets[name]
+        if targets[0][1] is None:
+            w, exact = adjusted(t, self._experts(targets[0][0]), coef, dtype, name)
+            self.exact_elements += exact
+            return w
+        # A fused expert tensor: each targeted expert's W̃0 in its slice, the others W0.
+        flip = transposed(name, t.shape, self.ck.get(router_of(name)).shape)
+        out = t.to(dtype).clone()
+        for module, e in targets:
+            w, exact = adjusted(t[e].T if flip else t[e], self._experts(module), coef, dtype, module)
+            self.exact_elements += exact
+            out[e] = w.T if flip else w
+        return out
+
+    def _experts(self, module: str):
+        """``(A_e, B_e, s_e)`` of every expert of target ``module``, as stored at init."""
         f = lambda s: self.factors.get(f"{module}.gse.{s}")  # noqa: E731
         ga, gb = f("generalized.lora_A"), f("generalized.lora_B")
         sa, sb = f("specialized.lora_A"), f("specialized.lora_B")
         scaling = f("scaling").tolist()
         g = self.lay.num_generalized
         experts = [(ga[e], gb[e], scaling[e]) for e in range(g)]
-        experts += [(sa[e], sb[e], scaling[g + e]) for e in range(self.lay.num_specialized)]
-        w, exact = adjusted(t, experts, residual_weights(self.cfg, self.lay), dtype, name)
-        self.exact_elements += exact
-        return w
+        return experts + [(sa[e], sb[e], scaling[g + e]) for e in range(self.lay.num_specialized)]
 
 
 def open_base(adapter_dir: Path, cfg: dict, lay: Layout, original: Optional[Path] = None):
