@@ -11,7 +11,8 @@ on THREADS workers, for 1 and N machines (`--shard I/N` balances by m·n; the jo
 reads the checkpoint again and writes the output: `write_gb_per_s`).
 
 Usage: python3 scripts/predict-init.py REPORT.json [--gse target/release/gse]
-         [--threads 2] [--shards 1,4,8] [--no-base] CONFIG.json...
+         [--threads 2] [--shards 1,4,8] [--no-base] [--moe-experts] CONFIG.json...
+(`--moe-experts` plans the fused MoE experts as targets, as `gse init --moe-experts`.)
 Only the standard library is used.
 """
 
@@ -51,6 +52,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--shards", default="1,4,8")
     ap.add_argument("--no-base", action="store_true")
+    ap.add_argument("--moe-experts", action="store_true")
     args = ap.parse_args()
     report = json.load(open(args.report))
     a, b = fit(report, not args.no_base)
@@ -77,7 +79,10 @@ def main() -> None:
     )
     for cfg in args.configs:
         out = subprocess.run(
-            [args.gse, "budget", cfg, "--output-format", "json"], check=True, capture_output=True, text=True
+            [args.gse, "budget", cfg, "--output-format", "json"] + (["--moe-experts"] if args.moe_experts else []),
+            check=True,
+            capture_output=True,
+            text=True,
         ).stdout
         d = json.loads(out)
         targets = [tuple(k["shape"]) for k in d["by_kind"] for _ in range(k["targets"])]

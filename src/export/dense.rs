@@ -30,7 +30,7 @@ use crate::gse::fold::{fold_blocks, ExpertSum};
 use crate::gse::routing::Routing;
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
-use crate::model::plan::{Slot, Target};
+use crate::model::plan::{Plan, Target};
 use crate::util::progress::Reporter;
 
 /// What a merge does besides reading the adapter.
@@ -137,27 +137,31 @@ pub fn merge_checkpoint(
         }
     };
     let mut mirror = crate::io::writer::MirrorWriter::new(base, out_dir, out_dtype);
-    let items: Vec<usize> = base
-        .shards
-        .iter()
-        .flat_map(|s| s.tensors.iter().copied())
-        .collect();
+    // Pieces: whole tensors, and each expert of a fused tensor on its own, so the
+    // experts of one tensor spread over the workers and memory holds pieces.
+    let plan = Plan {
+        targets: targets.values().flatten().cloned().collect(),
+        skipped: Vec::new(),
+    };
+    let items = plan.pieces(base.storage_order());
     let bar = rep.bytes_bar(base.total_bytes(), "merge");
     crate::util::pipeline::ordered_map(
         &items,
         threads,
         2 * threads,
-        |_, &i| -> Result<Option<Vec<u8>>> {
-            let tb = &base.tensors[i];
-            let Some(ts) = targets.get(&tb.name) else {
-                // A non-target float tensor in another dtype than `--dtype`: converted.
+        |_, p| -> Result<Option<Vec<u8>>> {
+            let tb = &base.tensors[p.tensor];
+            let elements = p.elements(tb);
+            let Some(t) = p.target.map(|k| &plan.targets[k]) else {
+                // Elements of no target in another dtype than the output's: converted.
+                let want = out_dtype(tb);
                 return Ok(
                     match (
-                        set.dtype,
+                        FloatDtype::from_safetensors(want),
                         FloatDtype::from_safetensors(backbone.st_dtype(tb)),
                     ) {
                         (Some(d), Some(src)) if d != src => {
-                            Some(d.encode(&src.decode(&backbone.bytes(tb)?)))
+                            Some(d.encode(&src.decode(&backbone.piece(tb, elements, None)?)))
                         }
                         _ => None,
                     },
@@ -167,40 +171,27 @@ pub fn merge_checkpoint(
                 Some(d) => d,
                 None => same(tb)?,
             };
-            let (w, bdt) = (backbone.bytes(tb)?, backbone.float_dtype(tb)?);
-            // Each target's merged weight, placed where its elements are; the elements
-            // of no target (experts left out of a fused tensor) are converted.
-            let mut whole = match ts.as_slice() {
-                [only] if only.slot == Slot::Whole => Vec::new(),
-                _ => odt.encode(&bdt.decode(&w)),
-            };
-            for t in ts {
-                let merged = merge_target(
-                    adapter,
-                    set,
-                    t,
-                    (&t.matrix(&w, bdt.size()), bdt),
-                    odt,
-                    base.shard_path(tb),
-                )?;
-                let merged = t.stored(merged, odt.size());
-                if whole.is_empty() {
-                    whole = merged;
-                } else {
-                    let r = t.elements();
-                    whole[r.start * odt.size()..r.end * odt.size()].copy_from_slice(&merged);
-                }
-            }
-            Ok(Some(whole))
+            let bdt = backbone.float_dtype(tb)?;
+            let w = backbone.piece(tb, elements, Some(t))?;
+            let merged = merge_target(
+                adapter,
+                set,
+                t,
+                (&t.slice_matrix(&w, bdt.size()), bdt),
+                odt,
+                base.shard_path(tb),
+            )?;
+            Ok(Some(t.stored(merged, odt.size())))
         },
-        |_, &i, bytes| {
-            let t = &base.tensors[i];
+        |_, p, bytes| {
+            let t = &base.tensors[p.tensor];
+            let elements = p.elements(t);
             match bytes {
-                Some(b) => mirror.write(t, &b)?,
-                None => mirror.write(t, &backbone.bytes(t)?)?,
-            }
-            backbone.release(t);
-            bar.inc(t.range.len() as u64);
+                Some(b) => mirror.write_part(t, &b)?,
+                None => mirror.write_part(t, &backbone.piece(t, elements.clone(), None)?)?,
+            };
+            backbone.release_elements(t, elements);
+            bar.inc(p.bytes.len() as u64);
             Ok(())
         },
     )?;

@@ -11,6 +11,7 @@
 
 use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
+use std::ops::Range;
 use std::path::PathBuf;
 
 use crate::error::{Error, Result};
@@ -39,6 +40,8 @@ pub struct Rebuilt {
     /// init kept unchanged.
     targets: HashMap<String, Vec<Target>>,
     skipped: HashSet<String>,
+    /// Tensors whose hash has been checked.
+    checked: std::sync::Mutex<HashSet<String>>,
 }
 
 impl Backbone {
@@ -117,6 +120,7 @@ impl Backbone {
         Ok(Backbone::Rebuilt(Box::new(Rebuilt {
             targets,
             skipped,
+            checked: Default::default(),
             base_dtype: (cfg.base_dtype == "f32").then_some(FloatDtype::F32),
             original,
             init,
@@ -190,6 +194,27 @@ impl Backbone {
         }
     }
 
+    /// The bytes of the elements `elements` of `t` in the backbone (a piece of a
+    /// streaming pass, `crate::model::plan::Piece`): for a target's own elements
+    /// (`target`) its `W̃0` as stored, else the backbone's values there. A rebuilt
+    /// backbone computes only that piece, after checking the tensor's hash once.
+    pub fn piece(
+        &self,
+        t: &TensorInfo,
+        elements: Range<usize>,
+        target: Option<&Target>,
+    ) -> Result<Cow<'_, [u8]>> {
+        match self {
+            Backbone::Stored(ck) => {
+                let size = crate::io::dtype::dtype_bytes(t.dtype).unwrap_or(1);
+                Ok(Cow::Borrowed(
+                    &ck.bytes(t)[elements.start * size..elements.end * size],
+                ))
+            }
+            Backbone::Rebuilt(r) => r.piece(t, elements, target),
+        }
+    }
+
     /// `t` decoded to f32; a non-finite value is an error naming it.
     pub fn read_f32_finite(&self, t: &TensorInfo) -> Result<Vec<f32>> {
         let v = self.float_dtype(t)?.decode(&self.bytes(t)?);
@@ -209,7 +234,8 @@ impl Backbone {
     pub fn read_target(&self, target: &Target) -> Result<Vec<f32>> {
         let t = self.tensors().require(&target.tensor)?;
         let dt = self.float_dtype(t)?;
-        let v = dt.decode(&target.matrix(&self.bytes(t)?, dt.size()));
+        let piece = self.piece(t, target.elements(), Some(target))?;
+        let v = dt.decode(&target.slice_matrix(&piece, dt.size()));
         match v.iter().position(|x| !x.is_finite()) {
             None => Ok(v),
             Some(index) => Err(Error::NonFinite {
@@ -219,6 +245,13 @@ impl Backbone {
                 value: v[index],
             }),
         }
+    }
+
+    /// Drops the pages of the elements `elements` of `t`.
+    pub fn release_elements(&self, t: &TensorInfo, elements: Range<usize>) {
+        let size = crate::io::dtype::dtype_bytes(t.dtype).unwrap_or(1);
+        self.tensors()
+            .release_range(t, elements.start * size..elements.end * size);
     }
 
     /// Drops the pages of `t` (see [`Checkpoint::release`]).
@@ -233,9 +266,13 @@ impl Rebuilt {
         self.targets.contains_key(&t.name) || self.skipped.contains(&t.name)
     }
 
-    fn bytes(&self, t: &TensorInfo) -> Result<Cow<'_, [u8]>> {
+    /// Checks `t` against its recorded hash (once per tensor).
+    fn check(&self, t: &TensorInfo) -> Result<()> {
+        let mut checked = self.checked.lock().unwrap_or_else(|e| e.into_inner());
+        if checked.contains(&t.name) {
+            return Ok(());
+        }
         let ck = &self.original;
-        let raw = ck.bytes(t);
         let expected = self.record.tensors.get(&t.name).and_then(|v| v.as_str());
         let actual = tensor_hash(ck, t);
         if expected != Some(actual.as_str()) {
@@ -249,46 +286,76 @@ impl Rebuilt {
                 ),
             });
         }
+        checked.insert(t.name.clone());
+        Ok(())
+    }
+
+    fn bytes(&self, t: &TensorInfo) -> Result<Cow<'_, [u8]>> {
+        let all = 0..t.numel();
+        let targets = match self.targets.get(&t.name) {
+            Some(ts) if self.init.config.init == Init::Svd => ts,
+            _ => return self.piece(t, all, None),
+        };
+        if let [only] = targets.as_slice() {
+            if only.slot == Slot::Whole {
+                return self.piece(t, all, Some(only));
+            }
+        }
+        // Each expert's W̃0 in its slice; the elements of no target keep the input.
+        let mut out = self.piece(t, all, None)?.into_owned();
+        let size = out.len() / t.numel().max(1);
+        for target in targets {
+            let r = target.elements();
+            let w = self.piece(t, r.clone(), Some(target))?;
+            out[r.start * size..r.end * size].copy_from_slice(&w);
+        }
+        Ok(Cow::Owned(out))
+    }
+
+    /// See [`Backbone::piece`].
+    fn piece(
+        &self,
+        t: &TensorInfo,
+        elements: Range<usize>,
+        target: Option<&Target>,
+    ) -> Result<Cow<'_, [u8]>> {
+        self.check(t)?;
+        let ck = &self.original;
+        let input = match t.float_dtype() {
+            Some(dt) => dt,
+            None => {
+                let size = crate::io::dtype::dtype_bytes(t.dtype).unwrap_or(1);
+                return Ok(Cow::Borrowed(
+                    &ck.bytes(t)[elements.start * size..elements.end * size],
+                ));
+            }
+        };
+        let raw = &ck.bytes(t)[elements.start * input.size()..elements.end * input.size()];
         if !self.converted(t) {
             return Ok(Cow::Borrowed(raw));
         }
-        let input = ck.float_dtype(t)?;
         let dt = self.base_dtype.unwrap_or(input);
         let cfg = &self.init.config;
-        let converted = || -> Cow<'_, [u8]> {
-            if dt == input {
-                Cow::Borrowed(raw)
-            } else {
-                Cow::Owned(dt.encode(&input.decode(raw)))
-            }
+        let planned = |x: &Target| {
+            self.targets
+                .get(&t.name)
+                .is_some_and(|ts| ts.iter().any(|y| y.name == x.name))
         };
-        let targets = match self.targets.get(&t.name) {
-            Some(ts) if cfg.init == Init::Svd => ts,
-            _ => return Ok(converted()),
-        };
-        // Each target's W̃0, placed where its elements are (a whole weight is all of
-        // them, an expert its slice); the elements of no target keep the input.
-        let mut out = match targets.as_slice() {
-            [only] if only.slot == Slot::Whole => Vec::new(),
-            _ => converted().into_owned(),
-        };
-        for target in targets {
-            let (m, n) = (target.shape[0], target.shape[1]);
-            let f = self.init.finite_factors(&target.module, m, n)?;
-            let w0 = target.read(ck, t)?;
-            let w =
-                crate::gse::fold::adjusted(cfg, &f, &w0, dt).map_err(|reason| Error::Numeric {
-                    tensor: target.name.clone(),
-                    reason,
+        match target {
+            Some(target) if cfg.init == Init::Svd && planned(target) => {
+                let (m, n) = (target.shape[0], target.shape[1]);
+                let f = self.init.finite_factors(&target.module, m, n)?;
+                let w0 = target.read(ck, t)?;
+                let w = crate::gse::fold::adjusted(cfg, &f, &w0, dt).map_err(|reason| {
+                    Error::Numeric {
+                        tensor: target.name.clone(),
+                        reason,
+                    }
                 })?;
-            let w = target.stored(w, dt.size());
-            if out.is_empty() {
-                out = w;
-            } else {
-                let r = target.elements();
-                out[r.start * dt.size()..r.end * dt.size()].copy_from_slice(&w);
+                Ok(Cow::Owned(target.stored(w, dt.size())))
             }
+            _ if dt == input => Ok(Cow::Borrowed(raw)),
+            _ => Ok(Cow::Owned(dt.encode(&input.decode(raw)))),
         }
-        Ok(Cow::Owned(out))
     }
 }

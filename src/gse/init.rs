@@ -581,7 +581,7 @@ pub fn run(
     rep: &Reporter,
 ) -> Result<(RunSummary, AdapterConfig)> {
     let mut out = Assembler::new(ck, plan, settings, dir, rep)?;
-    let items = plan.pieces(storage_order(ck));
+    let items = plan.pieces(ck.storage_order());
     crate::util::pipeline::ordered_map(
         &items,
         threads,
@@ -599,11 +599,4 @@ pub fn run(
         |_, p, outcome| out.put(&ck.tensors[p.tensor], p.bytes.clone(), outcome),
     )?;
     out.finish()
-}
-
-/// Every tensor of `ck` with its index, in storage order.
-pub fn storage_order(ck: &Checkpoint) -> impl Iterator<Item = (usize, &TensorInfo)> {
-    ck.shards
-        .iter()
-        .flat_map(|s| s.tensors.iter().map(|&i| (i, &ck.tensors[i])))
 }

@@ -26,8 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::gse::adapter::AdapterConfig;
 use crate::gse::init::{
-    compute, storage_order, warn_about, Assembler, InitSettings, RunSummary, TargetOutcome,
-    TargetReport,
+    compute, warn_about, Assembler, InitSettings, RunSummary, TargetOutcome, TargetReport,
 };
 use crate::io::checkpoint::Checkpoint;
 use crate::io::writer::DeferredSafetensorsWriter;
@@ -145,7 +144,7 @@ pub fn run_shard(
 ) -> Result<Manifest> {
     let mine = assign(plan, shards);
     let items: Vec<Piece> = plan
-        .pieces(storage_order(ck))
+        .pieces(ck.storage_order())
         .into_iter()
         .filter(|p| p.target.is_some_and(|i| mine[i] == index))
         .collect();
@@ -346,7 +345,7 @@ pub fn join(
         .map(|p| open(BASE_PART, &p.0))
         .collect::<Result<_>>()?;
     let mut out = Assembler::new(ck, plan, settings, dir, rep)?;
-    for piece in plan.pieces(storage_order(ck)) {
+    for piece in plan.pieces(ck.storage_order()) {
         {
             let t = &ck.tensors[piece.tensor];
             let Some(ti) = piece.target else {

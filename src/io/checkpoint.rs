@@ -388,6 +388,14 @@ impl Checkpoint {
         &self.shards[t.shard].path
     }
 
+    /// Every tensor with its index into [`Checkpoint::tensors`], in storage order
+    /// (shard by shard, by offset).
+    pub fn storage_order(&self) -> impl Iterator<Item = (usize, &TensorInfo)> {
+        self.shards
+            .iter()
+            .flat_map(|s| s.tensors.iter().map(|&i| (i, &self.tensors[i])))
+    }
+
     /// The raw little-endian bytes of a tensor, straight from the map.
     pub fn bytes(&self, t: &TensorInfo) -> &[u8] {
         &self.shards[t.shard].mmap[t.range.clone()]

@@ -99,12 +99,16 @@ impl Target {
     /// (`size` bytes per element).
     pub fn matrix<'a>(&self, tensor: &'a [u8], size: usize) -> Cow<'a, [u8]> {
         let r = self.elements();
-        let b = &tensor[r.start * size..r.end * size];
+        self.slice_matrix(&tensor[r.start * size..r.end * size], size)
+    }
+
+    /// [`Target::matrix`] from the bytes of the target's elements alone.
+    pub fn slice_matrix<'a>(&self, slice: &'a [u8], size: usize) -> Cow<'a, [u8]> {
         match self.slot {
             Slot::Expert {
                 transposed: true, ..
-            } => Cow::Owned(transpose_bytes(b, self.shape[1], self.shape[0], size)),
-            _ => Cow::Borrowed(b),
+            } => Cow::Owned(transpose_bytes(slice, self.shape[1], self.shape[0], size)),
+            _ => Cow::Borrowed(slice),
         }
     }
 
@@ -140,22 +144,51 @@ impl Target {
     }
 }
 
-/// The transpose of a row-major `[rows, cols]` matrix of `size`-byte elements.
+/// The transpose of a row-major `[rows, cols]` matrix of `size`-byte elements
+/// (2 or 4 bytes: bf16, f16, f32).
 pub fn transpose_bytes(src: &[u8], rows: usize, cols: usize, size: usize) -> Vec<u8> {
     assert_eq!(
         src.len(),
         rows * cols * size,
         "transpose of a misshapen matrix"
     );
-    let mut out = vec![0u8; src.len()];
-    // 32 × 32 blocks keep both sides in cache.
+    match size {
+        2 => {
+            let v: Vec<u16> = src
+                .chunks_exact(2)
+                .map(|b| u16::from_le_bytes([b[0], b[1]]))
+                .collect();
+            transpose(&v, rows, cols)
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect()
+        }
+        4 => {
+            let v: Vec<u32> = src
+                .chunks_exact(4)
+                .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            transpose(&v, rows, cols)
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect()
+        }
+        _ => panic!("transpose of {size}-byte elements"),
+    }
+}
+
+/// The transpose of a row-major `[rows, cols]` matrix, in 32 × 32 blocks so that
+/// both sides stay in cache.
+fn transpose<T: Copy + Default>(src: &[T], rows: usize, cols: usize) -> Vec<T> {
     const B: usize = 32;
+    let mut out = vec![T::default(); src.len()];
     for i0 in (0..rows).step_by(B) {
+        let i1 = (i0 + B).min(rows);
         for j0 in (0..cols).step_by(B) {
-            for i in i0..(i0 + B).min(rows) {
-                for j in j0..(j0 + B).min(cols) {
-                    let (s, d) = ((i * cols + j) * size, (j * rows + i) * size);
-                    out[d..d + size].copy_from_slice(&src[s..s + size]);
+            for j in j0..(j0 + B).min(cols) {
+                let dst = &mut out[j * rows + i0..j * rows + i1];
+                for (d, i) in dst.iter_mut().zip(i0..i1) {
+                    *d = src[i * cols + j];
                 }
             }
         }
@@ -310,6 +343,14 @@ pub struct Piece {
     pub bytes: Range<usize>,
     /// Index into [`Plan::targets`].
     pub target: Option<usize>,
+}
+
+impl Piece {
+    /// The piece's elements within tensor `t` (the one it was made from).
+    pub fn elements(&self, t: &crate::io::checkpoint::TensorInfo) -> Range<usize> {
+        let size = crate::io::dtype::dtype_bytes(t.dtype).unwrap_or(1).max(1);
+        self.bytes.start / size..self.bytes.end / size
+    }
 }
 
 fn compile(patterns: &[String]) -> Result<Vec<Regex>> {
@@ -487,6 +528,61 @@ mod tests {
             dtype: Dtype::BF16,
             shape: shape.to_vec(),
         }
+    }
+
+    #[test]
+    fn expert_orientation_follows_transformers() {
+        // transformers holds gate_up_proj [E, 2I, H] and down_proj [E, H, I] and keeps
+        // a stored shape equal to that, transposing any other (H = 8, I = 3, E = 4).
+        let router = [4usize, 8];
+        let get = |n: &str| (n == "b.mlp.gate.weight").then_some((Dtype::BF16, &router[..]));
+        let slot = |name: &str, shape: &[usize]| {
+            experts_of(name, Dtype::BF16, shape, &get).map(|v| (v[1].shape, v[1].slot, v.len()))
+        };
+        let ex = |transposed| Slot::Expert {
+            index: 1,
+            experts: 4,
+            transposed,
+        };
+        let gu = "b.mlp.experts.gate_up_proj";
+        let down = "b.mlp.experts.down_proj";
+        assert_eq!(slot(gu, &[4, 8, 6]), Ok(([6, 8], ex(true), 4)));
+        assert_eq!(slot(gu, &[4, 6, 8]), Ok(([6, 8], ex(false), 4)));
+        assert_eq!(slot(gu, &[4, 8, 8]), Ok(([8, 8], ex(false), 4)));
+        assert_eq!(slot(down, &[4, 3, 8]), Ok(([8, 3], ex(true), 4)));
+        assert_eq!(slot(down, &[4, 8, 3]), Ok(([8, 3], ex(false), 4)));
+        assert!(slot(down, &[4, 3, 5])
+            .unwrap_err()
+            .contains("hidden size 8"));
+        assert!(slot(down, &[5, 3, 8]).unwrap_err().contains("router"));
+        assert!(
+            experts_of("c.mlp.experts.down_proj", Dtype::BF16, &[4, 3, 8], &get)
+                .unwrap_err()
+                .contains("no router")
+        );
+        // The elements of expert 1 of [4, 3, 8]: 24..48.
+        let t = &experts_of(down, Dtype::BF16, &[4, 3, 8], &get).unwrap()[1];
+        assert_eq!(t.elements(), 24..48);
+        assert_eq!(t.module, "b.mlp.experts.down_proj.1");
+        assert_eq!(t.kind, "b.mlp.experts.down_proj");
+    }
+
+    #[test]
+    fn transposes_by_hand() {
+        // [2, 3] of u16 1..=6 → [3, 2]: rows (1 4), (2 5), (3 6).
+        let src: Vec<u8> = (1u16..=6).flat_map(|x| x.to_le_bytes()).collect();
+        let want: Vec<u8> = [1u16, 4, 2, 5, 3, 6]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        assert_eq!(transpose_bytes(&src, 2, 3, 2), want);
+        // f32-sized elements across more than one 32 × 32 block, there and back.
+        let (r, c) = (37usize, 70usize);
+        let src: Vec<u8> = (0..(r * c) as u32).flat_map(|x| x.to_le_bytes()).collect();
+        let t = transpose_bytes(&src, r, c, 4);
+        let at = |b: &[u8], k: usize| u32::from_le_bytes(b[4 * k..4 * k + 4].try_into().unwrap());
+        assert_eq!(at(&t, 5 * r + 3), (3 * c + 5) as u32);
+        assert_eq!(transpose_bytes(&t, c, r, 4), src);
     }
 
     #[test]

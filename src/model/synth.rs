@@ -6,7 +6,8 @@
 //! noise floor whose largest singular value is about `0.025·σ_1` (noise std
 //! `ν = 0.025·σ_1 / (√m + √n)`), scaled so that entries have RMS 0.02 like an
 //! initializer-range-0.02 weight. The leading singular values are therefore well
-//! separated and the tail decays slowly, as in trained weights. Norm weights are
+//! separated and the tail decays slowly, as in trained weights; each expert of a fused
+//! MoE expert tensor (`mlp.experts.gate_up_proj [E, a, b]`) is such a matrix. Norm weights are
 //! `1 + 0.02·z`, everything else `0.02·z`. Every tensor is generated from its own
 //! stream (`--seed` + tensor name), one tensor at a time, so memory stays bounded by
 //! the largest tensor and the output is deterministic for a seed.
@@ -146,6 +147,14 @@ fn generate(t: &TensorMeta, seed: u64, sink: &mut dyn FnMut(&[f32])) {
     let mut rng = Rng::for_tensor(seed, &t.name, "synth");
     if is_linear_weight(t) {
         sink(&spectral_matrix(t.shape[0], t.shape[1], &mut rng));
+        return;
+    }
+    // A fused expert tensor is E linear weights, each with its own spectrum (the
+    // spectrum of a stored [a, b] slice is its transpose's).
+    if t.shape.len() == 3 && crate::model::family::fused_experts(&t.name).is_some() {
+        for _ in 0..t.shape[0] {
+            sink(&spectral_matrix(t.shape[1], t.shape[2], &mut rng));
+        }
         return;
     }
     let leaf = t.name.rsplit('.').nth(1).unwrap_or("");

@@ -95,9 +95,9 @@ impl Cx<'_> {
 
 pub(super) enum Outcome {
     Untouched(Option<Failure>),
-    /// The checks of every target the tensor holds, and the failures of the experts
-    /// of a fused tensor that are no targets.
-    Targets(Vec<(TargetCheck, Vec<Failure>)>, Vec<Failure>),
+    Target(Box<TargetCheck>, Vec<Failure>),
+    /// An expert of a fused tensor that is no target.
+    Expert(Option<Failure>),
 }
 
 pub(super) fn fail(
@@ -172,32 +172,44 @@ pub fn run(
     let bar = rep.bytes_bar(original.total_bytes(), "verify");
     let mut per_target: Vec<TargetCheck> = Vec::new();
     let mut untouched = Untouched::default();
+    // Pieces: whole tensors, and each expert of a fused tensor on its own.
+    let plan = Plan {
+        targets: targets.clone(),
+        skipped: Vec::new(),
+    };
+    let comparable: HashSet<&str> = compare.iter().map(|t| t.name.as_str()).collect();
+    let items = plan.pieces(
+        original
+            .storage_order()
+            .filter(|(_, t)| comparable.contains(t.name.as_str())),
+    );
     crate::util::pipeline::ordered_map(
-        &compare,
+        &items,
         opts.threads,
         2 * opts.threads,
-        |_, &to| -> Result<Outcome> {
+        |_, p| -> Result<Outcome> {
+            let to = &original.tensors[p.tensor];
             let tb = base.require(&to.name)?;
-            let Some(ts) = resolved.get(&to.name) else {
-                return Ok(Outcome::Untouched(compare_bytes(&cx, to, tb)?));
-            };
-            // Each tensor is read once, for every target it holds.
-            let bytes = backbone.bytes(tb)?;
-            let size = backbone.float_dtype(tb)?.size();
-            let mut out = Vec::with_capacity(ts.len());
-            for t in ts {
-                if structural_ok.contains(&t.name) {
-                    let view = t.matrix(&bytes, size);
+            let elements = p.elements(to);
+            match p.target.map(|k| &plan.targets[k]) {
+                Some(t) if structural_ok.contains(&t.name) => {
+                    let bytes = backbone.piece(tb, elements, Some(t))?;
+                    let view = t.slice_matrix(&bytes, backbone.float_dtype(tb)?.size());
                     let (tc, f) = check_target(&cx, t, to, (tb, &view))?;
-                    out.push((tc, f));
-                } else {
-                    out.push((unchecked(t), Vec::new()));
+                    Ok(Outcome::Target(Box::new(tc), f))
                 }
+                Some(t) => Ok(Outcome::Target(Box::new(unchecked(t)), Vec::new())),
+                None if resolved.contains_key(&to.name) => Ok(Outcome::Expert(untouched_expert(
+                    &cx,
+                    (to, tb),
+                    elements,
+                    &p.bytes,
+                )?)),
+                None => Ok(Outcome::Untouched(compare_bytes(&cx, to, tb)?)),
             }
-            let others = untouched_experts(&cx, ts, to, (tb, &bytes))?;
-            Ok(Outcome::Targets(out, others))
         },
-        |_, &to, out| {
+        |_, p, out| {
+            let to = &original.tensors[p.tensor];
             match out {
                 Outcome::Untouched(f) => {
                     untouched.tensors += 1;
@@ -206,20 +218,18 @@ pub fn run(
                         Some(f) => fails.push(f),
                     }
                 }
-                Outcome::Targets(all, others) => {
-                    for (tc, f) in all {
-                        fails.extend(f);
-                        per_target.push(tc);
-                    }
-                    fails.extend(others);
+                Outcome::Target(tc, f) => {
+                    fails.extend(f);
+                    per_target.push(*tc);
                 }
+                Outcome::Expert(f) => fails.extend(f),
             }
-            // Keep the resident set at the tensors in flight, not the two checkpoints.
-            original.release(to);
+            // Keep the resident set at the pieces in flight, not the two checkpoints.
+            original.release_range(to, p.bytes.clone());
             if let Some(tb) = base.get(&to.name) {
-                base.release(tb);
+                backbone.release_elements(tb, p.elements(to));
             }
-            bar.inc(to.range.len() as u64);
+            bar.inc(p.bytes.len() as u64);
             Ok(())
         },
     )?;

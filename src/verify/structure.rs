@@ -369,48 +369,32 @@ pub(super) fn compare_bytes(cx: &Cx, to: &TensorInfo, tb: &TensorInfo) -> Result
     )))
 }
 
-/// The experts of a fused tensor that are no targets (left out by `--target` or
+/// An expert of a fused tensor that is no target (left out by `--target` or
 /// `--exclude`) must be the input's values in `base/`: its bytes, or their exact
-/// conversion where `W̃0` is stored wider (`--base-dtype f32`).
-pub(super) fn untouched_experts(
+/// conversion where `W̃0` is stored wider (`--base-dtype f32`). `part` is its byte
+/// range in the original tensor.
+pub(super) fn untouched_expert(
     cx: &Cx,
-    targets: &[Target],
-    to: &TensorInfo,
-    (tb, bytes): (&TensorInfo, &[u8]),
-) -> Result<Vec<Failure>> {
-    let Some(crate::model::plan::Slot::Expert { experts, .. }) = targets.first().map(|t| t.slot)
-    else {
-        return Ok(Vec::new());
-    };
-    let taken: HashSet<usize> = targets
-        .iter()
-        .filter_map(|t| match t.slot {
-            crate::model::plan::Slot::Expert { index, .. } => Some(index),
-            crate::model::plan::Slot::Whole => None,
-        })
-        .collect();
+    (to, tb): (&TensorInfo, &TensorInfo),
+    elements: std::ops::Range<usize>,
+    part: &std::ops::Range<usize>,
+) -> Result<Option<Failure>> {
     let (idt, bdt) = (cx.original.float_dtype(to)?, cx.base.float_dtype(tb)?);
-    let orig = cx.original.bytes(to);
-    let (ip, bp) = (orig.len() / experts, bytes.len() / experts);
-    let mut out = Vec::new();
-    for e in (0..experts).filter(|e| !taken.contains(e)) {
-        let (a, b) = (&orig[e * ip..(e + 1) * ip], &bytes[e * bp..(e + 1) * bp]);
-        let same = if idt == bdt {
-            a == b
-        } else {
-            bdt.encode(&idt.decode(a)) == b
-        };
-        if !same {
-            out.push(fail(
-                Check::Untouched,
-                format!("{}[{e}]", to.name),
-                cx.base_file(tb),
-                None,
-                format!(
-                    "expert {e} is no target, but its values in `base/` are not the base model's"
-                ),
-            ));
-        }
-    }
-    Ok(out)
+    let e = part.start / part.len().max(1);
+    let a = &cx.original.bytes(to)[part.clone()];
+    let b = cx.base.piece(tb, elements, None)?;
+    let same = if idt == bdt {
+        a == &b[..]
+    } else {
+        bdt.encode(&idt.decode(a)) == b[..]
+    };
+    Ok((!same).then(|| {
+        fail(
+            Check::Untouched,
+            format!("{}[{e}]", to.name),
+            cx.base_file(tb),
+            None,
+            format!("expert {e} is no target, but its values in `base/` are not the base model's"),
+        )
+    }))
 }

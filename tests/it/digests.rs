@@ -107,6 +107,16 @@ fn outputs_are_pinned() {
         "--specialized-scaling",
         "constant",
     ]);
+    // MoE experts as targets: two fused tensors of one layer, split over the workers.
+    run(&[
+        "init",
+        "moe",
+        "--out",
+        "amx",
+        "--moe-experts",
+        "--target",
+        r"layers\.0\.mlp\.experts\.",
+    ]);
     run(&["merge", "a", "--out", "ma"]);
     run(&["merge", "af", "--out", "maf", "--dtype", "f32"]);
     run(&["merge", "a", "--to-lora", "8", "--out", "la"]);
@@ -234,7 +244,13 @@ e2ab071afa03d0ce amoe/adapter_config.json
 5cf310b0efb23873 amoe/adapter_model.safetensors
 d4c67f62007718e9 amoe/base/config.json
 dbbe52da0c251a57 amoe/base/generation_config.json
-0cc9b04170d1a4c5 amoe/base/model.safetensors
+fd8f8ec87b962f78 amoe/base/model.safetensors
+429cfbbf6246e91a amx/.gse-output
+18e116874b036f69 amx/adapter_config.json
+9e368c092c7eb1d3 amx/adapter_model.safetensors
+d4c67f62007718e9 amx/base/config.json
+dbbe52da0c251a57 amx/base/generation_config.json
+6789e87843b12c15 amx/base/model.safetensors
 625ae9ab6f3de06c la/.gse-output
 e3ba91348365d62e la/adapter_config.json
 b071aba2b642fd49 la/adapter_model.safetensors
@@ -261,11 +277,11 @@ a0c26f9d7f143223 maf/model-00002-of-00002.safetensors
 625ae9ab6f3de06c mmoe/.gse-output
 d4c67f62007718e9 mmoe/config.json
 dbbe52da0c251a57 mmoe/generation_config.json
-6df830f83442b851 mmoe/model.safetensors
+75a35d16607a183d mmoe/model.safetensors
 11095b55ee016cd7 moe/.gse-output
 d4c67f62007718e9 moe/config.json
 dbbe52da0c251a57 moe/generation_config.json
-cc47eda4d8ff6b54 moe/model.safetensors
+abad4128121d97e1 moe/model.safetensors
 66cdf82084f152b7 t/.gse-output
 d081d39dc76632e3 t/dataset.json
 1371a57dbb2a9e88 t/dataset.safetensors

@@ -200,7 +200,7 @@ fn copy_dir(from: &Path, to: &Path) {
 }
 
 #[test]
-fn adapter_only_and_sharded_runs_write_the_same_bytes() {
+fn adapter_only_sharded_and_any_thread_count_runs_write_the_same_bytes() {
     let (model, adapter) = fixture();
     let t = tmp();
     let root = t.path();
@@ -222,16 +222,23 @@ fn adapter_only_and_sharded_runs_write_the_same_bytes() {
     args.extend(parts.iter().map(|p| s(p)));
     args.extend(["--out", s(&joined)]);
     gse(root, &args).ok();
-    for f in [
-        "adapter_model.safetensors",
-        "adapter_config.json",
-        "base/model.safetensors",
-    ] {
-        assert_eq!(
-            std::fs::read(adapter.join(f)).unwrap(),
-            std::fs::read(joined.join(f)).unwrap(),
-            "{f}"
-        );
+    // One worker thread and three writes the same bytes as the fixture's default.
+    let (one, three) = (root.join("t1"), root.join("t3"));
+    init(model, &one, &["--threads", "1"]);
+    init(model, &three, &["--threads", "3"]);
+    for dir in [&joined, &one, &three] {
+        for f in [
+            "adapter_model.safetensors",
+            "adapter_config.json",
+            "base/model.safetensors",
+        ] {
+            assert_eq!(
+                std::fs::read(adapter.join(f)).unwrap(),
+                std::fs::read(dir.join(f)).unwrap(),
+                "{} {f}",
+                dir.display()
+            );
+        }
     }
 }
 
