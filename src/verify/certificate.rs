@@ -172,6 +172,7 @@ pub(super) fn certificate(
 /// `ulp(x)` (spacing from |x| to the next larger value) of a value `x` that is
 /// exactly representable in `dt`: a bit increment for f32 and bf16 (bf16 is the top
 /// half of an f32), [`FloatDtype::ulp`] otherwise.
+#[inline]
 pub(super) fn stored_ulp(dt: FloatDtype, x: f32) -> f64 {
     let step = match dt {
         FloatDtype::F32 => 1,

@@ -32,12 +32,7 @@ pub(super) fn invariant(
     let mut wt = vec![0f32; rows * n];
     let mut res = vec![0f64; rows * n];
     let mut gap = vec![0f64; if gap_sum.is_some() { rows * n } else { 0 }];
-    let mut st = Storage::default();
-    let (mut dev_sq, mut dev_max, mut es_sq, mut hu_sq, mut w0_sq, mut g_sq, mut g_max) =
-        (0f64, 0f64, 0f64, 0f64, 0f64, 0f64, 0f64);
-    let mut worst_violation: Option<(usize, f64, f64)> = None;
-    let mut first_mismatch: Option<(usize, f32, f32)> = None;
-    let mut non_finite: Option<(usize, f32)> = None;
+    let mut acc = Acc::default();
     let mut r0 = 0;
     while r0 < m {
         let nr = rows.min(m - r0);
@@ -48,59 +43,24 @@ pub(super) fn invariant(
             g.rows(r0, nr, &mut gap[..nr * n]);
         }
         let w0b = &w0[r0 * n..(r0 + nr) * n];
-        let gapb: &[f64] = if gap_sum.is_some() {
-            &gap[..nr * n]
-        } else {
-            &[]
-        };
-        for (k, ((&wtv, &w0f), &rk)) in wt.iter().zip(w0b).zip(&res[..nr * n]).enumerate() {
-            if !wtv.is_finite() {
-                non_finite.get_or_insert((r0 * n + k, wtv));
-                continue;
-            }
-            let w0v = w0f as f64;
-            let x = w0v - rk;
-            let es = wtv as f64 - x;
-            let ea = es.abs();
-            let hu = 0.5 * stored_ulp(bdt, wtv);
-            let bound = hu + SLACK * (w0v.abs() + (wtv as f64).abs());
-            if ea > st.worst_ratio * bound {
-                st.worst_ratio = ea / bound;
-            }
-            if ea > bound {
-                let idx = r0 * n + k;
-                let ratio = ea / bound;
-                st.violations += 1;
-                if !matches!(worst_violation, Some((_, r, _)) if r >= ratio) {
-                    worst_violation = Some((idx, ratio, es));
-                }
-                // Within the bound, |W̃0 − round(x)| ≤ 2|W̃0 − x| ≤ ulp(W̃0) since
-                // round(x) is the nearest value: the rounding check only needs
-                // evaluating where the bound fails.
-                let y = bdt.round_f64(x);
-                if ((wtv - y) as f64).abs() > bdt.ulp(wtv).max(bdt.ulp(y)) {
-                    st.rounding_mismatches += 1;
-                    first_mismatch.get_or_insert((idx, wtv, y));
-                }
-            }
-            es_sq += es * es;
-            st.max_abs = st.max_abs.max(ea);
-            hu_sq += hu * hu;
-            st.bound_max_abs = st.bound_max_abs.max(hu);
-            w0_sq += w0v * w0v;
-            let dev = match gapb.get(k) {
-                Some(&g) => {
-                    g_sq += g * g;
-                    g_max = g_max.max(g.abs());
-                    es - g
-                }
-                None => es,
-            };
-            dev_sq += dev * dev;
-            dev_max = dev_max.max(dev.abs());
-        }
+        let gapb: Option<&[f64]> = gap_sum.as_ref().map(|_| &gap[..nr * n]);
+        acc.block(bdt, r0 * n, wt, w0b, &res[..nr * n], gapb);
         r0 += nr;
     }
+    let Acc {
+        mut st,
+        dev_sq,
+        dev_max,
+        es_sq,
+        hu_sq,
+        w0_sq,
+        g_sq,
+        g_max,
+        worst_violation,
+        first_mismatch,
+        non_finite,
+        ..
+    } = acc.total();
     let rel = |sq: f64| {
         if w0_sq > 0.0 {
             (sq / w0_sq).sqrt()
@@ -209,4 +169,205 @@ pub(super) fn reference_gap(
         max_rel_fro: by_kind.iter().map(|k| k.max_rel_fro).fold(0.0, f64::max),
         by_kind,
     })
+}
+
+/// Lanes of the vectorized pass ([`Acc::block`]).
+const LANES: usize = 8;
+
+/// The running sums and maxima of [`invariant`] over a target's elements.
+#[derive(Default)]
+struct Acc {
+    st: Storage,
+    dev_sq: f64,
+    dev_max: f64,
+    es_sq: f64,
+    hu_sq: f64,
+    w0_sq: f64,
+    g_sq: f64,
+    g_max: f64,
+    worst_violation: Option<(usize, f64, f64)>,
+    first_mismatch: Option<(usize, f32, f32)>,
+    non_finite: Option<(usize, f32)>,
+    /// Per-lane sums and maxima of the chunks with nothing to report.
+    lanes: Lanes,
+}
+
+#[derive(Default)]
+struct Lanes {
+    es_sq: [f64; LANES],
+    hu_sq: [f64; LANES],
+    w0_sq: [f64; LANES],
+    dev_sq: [f64; LANES],
+    g_sq: [f64; LANES],
+    max_abs: [f64; LANES],
+    bound_max_abs: [f64; LANES],
+    dev_max: [f64; LANES],
+    g_max: [f64; LANES],
+    ratio: [f64; LANES],
+}
+
+/// `max` of two finite values (no NaN handling, so it vectorizes).
+#[inline(always)]
+fn fmax(a: f64, b: f64) -> f64 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+impl Lanes {
+    /// A chunk with nothing to report, lane by lane.
+    #[inline(always)]
+    fn add(
+        &mut self,
+        es: &[f64; LANES],
+        hu: &[f64; LANES],
+        bound: &[f64; LANES],
+        g: &[f64; LANES],
+        w0: &[f32],
+    ) {
+        for j in 0..LANES {
+            let (ea, w0v) = (es[j].abs(), w0[j] as f64);
+            self.ratio[j] = fmax(self.ratio[j], ea / bound[j]);
+            self.es_sq[j] += es[j] * es[j];
+            self.max_abs[j] = fmax(self.max_abs[j], ea);
+            self.hu_sq[j] += hu[j] * hu[j];
+            self.bound_max_abs[j] = fmax(self.bound_max_abs[j], hu[j]);
+            self.w0_sq[j] += w0v * w0v;
+            self.g_sq[j] += g[j] * g[j];
+            self.g_max[j] = fmax(self.g_max[j], g[j].abs());
+            let dev = es[j] - g[j];
+            self.dev_sq[j] += dev * dev;
+            self.dev_max[j] = fmax(self.dev_max[j], dev.abs());
+        }
+    }
+}
+
+impl Acc {
+    /// One row block: `LANES` elements at a time without branches, where every `W̃0`
+    /// is finite and within its bound (all but a handful of elements of a good
+    /// adapter); a chunk with anything to report goes through [`Acc::element`]. The
+    /// sums are taken in a fixed order (lane by lane, then the lanes), so the result
+    /// does not depend on threads; maxima are exact in any order.
+    fn block(
+        &mut self,
+        bdt: FloatDtype,
+        base: usize,
+        wt: &[f32],
+        w0: &[f32],
+        res: &[f64],
+        gap: Option<&[f64]>,
+    ) {
+        let full = wt.len() / LANES * LANES;
+        // The bit step of one ulp, for the dtypes whose spacing is a bit increment.
+        let step = match bdt {
+            FloatDtype::F32 => Some(1u32),
+            FloatDtype::Bf16 => Some(1 << 16),
+            FloatDtype::F16 => None,
+        };
+        for k0 in (0..full).step_by(LANES) {
+            let wts: &[f32; LANES] = wt[k0..k0 + LANES].try_into().expect("a full chunk");
+            let w0s: &[f32; LANES] = w0[k0..k0 + LANES].try_into().expect("a full chunk");
+            let rs: &[f64; LANES] = res[k0..k0 + LANES].try_into().expect("a full chunk");
+            let mut g = [0f64; LANES];
+            if let Some(gp) = gap {
+                g.copy_from_slice(&gp[k0..k0 + LANES]);
+            }
+            let es: [f64; LANES] = std::array::from_fn(|j| wts[j] as f64 - (w0s[j] as f64 - rs[j]));
+            let hu: [f64; LANES] = match step {
+                // ½ the spacing above |W̃0| (`stored_ulp`) from the bits.
+                Some(step) => std::array::from_fn(|j| {
+                    let a = wts[j].abs();
+                    0.5 * (f32::from_bits(a.to_bits().wrapping_add(step)) as f64 - a as f64)
+                }),
+                None => std::array::from_fn(|j| 0.5 * stored_ulp(bdt, wts[j])),
+            };
+            let bound: [f64; LANES] = std::array::from_fn(|j| {
+                hu[j] + SLACK * ((w0s[j] as f64).abs() + (wts[j] as f64).abs())
+            });
+            let mut plain = true;
+            for j in 0..LANES {
+                plain &= wts[j].is_finite() & (es[j].abs() <= bound[j]);
+            }
+            if !plain {
+                for k in k0..k0 + LANES {
+                    self.element(bdt, base + k, wt[k], w0[k], res[k], gap.map(|g| g[k]));
+                }
+                continue;
+            }
+            self.lanes.add(&es, &hu, &bound, &g, &w0[k0..k0 + LANES]);
+        }
+        for k in full..wt.len() {
+            self.element(bdt, base + k, wt[k], w0[k], res[k], gap.map(|g| g[k]));
+        }
+    }
+
+    /// One element `idx` of the target, with every check and report.
+    fn element(
+        &mut self,
+        bdt: FloatDtype,
+        idx: usize,
+        wtv: f32,
+        w0f: f32,
+        rk: f64,
+        g: Option<f64>,
+    ) {
+        let st = &mut self.st;
+        if !wtv.is_finite() {
+            self.non_finite.get_or_insert((idx, wtv));
+            return;
+        }
+        let w0v = w0f as f64;
+        let x = w0v - rk;
+        let es = wtv as f64 - x;
+        let ea = es.abs();
+        let hu = 0.5 * stored_ulp(bdt, wtv);
+        let bound = hu + SLACK * (w0v.abs() + (wtv as f64).abs());
+        st.worst_ratio = st.worst_ratio.max(ea / bound);
+        if ea > bound {
+            let ratio = ea / bound;
+            st.violations += 1;
+            if !matches!(self.worst_violation, Some((_, r, _)) if r >= ratio) {
+                self.worst_violation = Some((idx, ratio, es));
+            }
+            // Within the bound, |W̃0 − round(x)| ≤ 2|W̃0 − x| ≤ ulp(W̃0) since
+            // round(x) is the nearest value: the rounding check only needs
+            // evaluating where the bound fails.
+            let y = bdt.round_f64(x);
+            if ((wtv - y) as f64).abs() > bdt.ulp(wtv).max(bdt.ulp(y)) {
+                st.rounding_mismatches += 1;
+                self.first_mismatch.get_or_insert((idx, wtv, y));
+            }
+        }
+        self.es_sq += es * es;
+        st.max_abs = st.max_abs.max(ea);
+        self.hu_sq += hu * hu;
+        st.bound_max_abs = st.bound_max_abs.max(hu);
+        self.w0_sq += w0v * w0v;
+        let g = g.unwrap_or(0.0);
+        self.g_sq += g * g;
+        self.g_max = self.g_max.max(g.abs());
+        let dev = es - g;
+        self.dev_sq += dev * dev;
+        self.dev_max = self.dev_max.max(dev.abs());
+    }
+
+    /// The lanes folded into the totals (sums: the scalar part, then lane 0, 1, …).
+    fn total(mut self) -> Acc {
+        let l = std::mem::take(&mut self.lanes);
+        let sum = |base: f64, x: [f64; LANES]| x.iter().fold(base, |a, b| a + b);
+        let max = |base: f64, x: [f64; LANES]| x.iter().fold(base, |a, &b| a.max(b));
+        self.es_sq = sum(self.es_sq, l.es_sq);
+        self.hu_sq = sum(self.hu_sq, l.hu_sq);
+        self.w0_sq = sum(self.w0_sq, l.w0_sq);
+        self.dev_sq = sum(self.dev_sq, l.dev_sq);
+        self.g_sq = sum(self.g_sq, l.g_sq);
+        self.st.max_abs = max(self.st.max_abs, l.max_abs);
+        self.st.bound_max_abs = max(self.st.bound_max_abs, l.bound_max_abs);
+        self.st.worst_ratio = max(self.st.worst_ratio, l.ratio);
+        self.dev_max = max(self.dev_max, l.dev_max);
+        self.g_max = max(self.g_max, l.g_max);
+        self
+    }
 }
