@@ -78,8 +78,7 @@ fn merge_target(
     fold_blocks(w, (t.name.as_str(), file), &sum, m, n, |r0, _, blk| {
         let at = out.len();
         odt.encode_f64_into(blk, &mut out);
-        let back = odt.decode(&out[at..]);
-        if let Some((k, _)) = back.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+        if let Some(k) = odt.first_non_finite(&out[at..]) {
             return Err(Error::Numeric {
                 tensor: t.name.clone(),
                 reason: format!("merged element {} ({}) overflows {odt}", r0 * n + k, blk[k]),

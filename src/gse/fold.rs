@@ -230,12 +230,14 @@ pub fn fold_blocks(
         let nr = rows.min(m - r0);
         let (wt, blk) = (&mut wt[..nr * n], &mut buf[..nr * n]);
         bdt.decode_into(&bytes[r0 * n * bdt.size()..(r0 + nr) * n * bdt.size()], wt);
-        if let Some((i, x)) = wt.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+        // All finite (a pass that vectorizes), else the first that is not.
+        if !wt.iter().fold(true, |a, x| a & x.is_finite()) {
+            let i = wt.iter().position(|x| !x.is_finite()).unwrap_or(0);
             return Err(Error::NonFinite {
                 tensor: tensor.to_string(),
                 path: file.to_path_buf(),
                 index: r0 * n + i,
-                value: *x,
+                value: wt[i],
             });
         }
         sum.rows(r0, nr, blk);

@@ -114,21 +114,21 @@ impl FloatDtype {
 
     /// Rounds each value once (nearest-even) to this dtype and appends its little-endian bytes.
     pub fn encode_into(self, values: &[f32], out: &mut Vec<u8>) {
-        out.reserve(values.len() * self.size());
+        let dst = grow(out, values.len() * self.size());
         match self {
             FloatDtype::F32 => {
-                for v in values {
-                    out.extend_from_slice(&v.to_le_bytes());
+                for (d, v) in dst.chunks_exact_mut(4).zip(values) {
+                    d.copy_from_slice(&v.to_le_bytes());
                 }
             }
             FloatDtype::F16 => {
-                for v in values {
-                    out.extend_from_slice(&f16::from_f32(*v).to_bits().to_le_bytes());
+                for (d, v) in dst.chunks_exact_mut(2).zip(values) {
+                    d.copy_from_slice(&f16::from_f32(*v).to_bits().to_le_bytes());
                 }
             }
             FloatDtype::Bf16 => {
-                for v in values {
-                    out.extend_from_slice(&bf16::from_f32(*v).to_bits().to_le_bytes());
+                for (d, v) in dst.chunks_exact_mut(2).zip(values) {
+                    d.copy_from_slice(&bf16_bits(*v).to_le_bytes());
                 }
             }
         }
@@ -142,28 +142,49 @@ impl FloatDtype {
 
     /// Rounds each f64 once (nearest-even, directly from f64) and appends the bytes.
     pub fn encode_f64_into(self, values: &[f64], out: &mut Vec<u8>) {
-        out.reserve(values.len() * self.size());
+        let dst = grow(out, values.len() * self.size());
         match self {
             FloatDtype::F32 => {
-                for v in values {
-                    out.extend_from_slice(&(*v as f32).to_le_bytes());
+                for (d, v) in dst.chunks_exact_mut(4).zip(values) {
+                    d.copy_from_slice(&(*v as f32).to_le_bytes());
                 }
             }
             FloatDtype::F16 => {
-                for v in values {
-                    out.extend_from_slice(
-                        &f16::from_f32(f64_to_f32_odd(*v)).to_bits().to_le_bytes(),
-                    );
+                for (d, v) in dst.chunks_exact_mut(2).zip(values) {
+                    d.copy_from_slice(&f16::from_f32(f64_to_f32_odd(*v)).to_bits().to_le_bytes());
                 }
             }
             FloatDtype::Bf16 => {
-                for v in values {
-                    out.extend_from_slice(
-                        &bf16::from_f32(f64_to_f32_odd(*v)).to_bits().to_le_bytes(),
-                    );
+                for (d, v) in dst.chunks_exact_mut(2).zip(values) {
+                    d.copy_from_slice(&bf16_bits(f64_to_f32_odd(*v)).to_le_bytes());
                 }
             }
         }
+    }
+
+    /// The first element of little-endian `bytes` of this dtype that is infinite or
+    /// NaN (all exponent bits set), if any: a check of encoded values without
+    /// decoding them.
+    pub fn first_non_finite(self, bytes: &[u8]) -> Option<usize> {
+        let (size, exp) = match self {
+            FloatDtype::F32 => (4, 0x7F80_0000u32),
+            FloatDtype::F16 => (2, 0x7C00),
+            FloatDtype::Bf16 => (2, 0x7F80),
+        };
+        let bits = |c: &[u8]| -> u32 {
+            if size == 4 {
+                u32::from_le_bytes([c[0], c[1], c[2], c[3]])
+            } else {
+                u16::from_le_bytes([c[0], c[1]]) as u32
+            }
+        };
+        let any = bytes
+            .chunks_exact(size)
+            .fold(false, |a, c| a | (bits(c) & exp == exp));
+        if !any {
+            return None;
+        }
+        bytes.chunks_exact(size).position(|c| bits(c) & exp == exp)
     }
 
     /// Rounds an f64 once to this dtype (via f64 → dtype directly, no double rounding
@@ -211,17 +232,38 @@ impl std::fmt::Display for FloatDtype {
 /// correctly rounded sums: proved algorithms using rounding to odd", 2008). `half`'s
 /// own f64 → bf16 conversion truncates the low 32 bits first, which can misround
 /// values just above a tie, so gse does not use it.
+#[inline(always)]
 pub fn f64_to_f32_odd(x: f64) -> f32 {
     let t = x as f32; // nearest-even
-    if !x.is_finite() || t as f64 == x {
-        return t;
+    let back = t as f64;
+    // Inexact: step to the neighbour toward zero if nearest-even rounded away from
+    // zero (magnitude down by one ulp; sign bit untouched, t ≠ 0 then), and make the
+    // last bit 1. Written as a select so that slices of it vectorize.
+    let inexact = x.is_finite() & (back != x);
+    let away = back.abs() > x.abs();
+    let odd = t.to_bits().wrapping_sub(away as u32) | 1;
+    f32::from_bits(if inexact { odd } else { t.to_bits() })
+}
+
+/// bf16 bits of an f32, nearest-even, exactly as `half::bf16::from_f32` (a NaN keeps
+/// its sign and top mantissa bits and is made quiet), written without branches.
+#[inline(always)]
+pub fn bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    let rne = (b.wrapping_add(0x7FFF + ((b >> 16) & 1)) >> 16) as u16;
+    let nan = ((b >> 16) | 0x40) as u16;
+    if b & 0x7FFF_FFFF > 0x7F80_0000 {
+        nan
+    } else {
+        rne
     }
-    // Step to the neighbour toward zero if nearest-even rounded away from zero.
-    let mut bits = t.to_bits();
-    if (t as f64).abs() > x.abs() {
-        bits -= 1; // magnitude down by one ulp (sign bit untouched; t ≠ 0 here)
-    }
-    f32::from_bits(bits | 1)
+}
+
+/// `len` more bytes at the end of `out`, zeroed, to be written in place.
+fn grow(out: &mut Vec<u8>, len: usize) -> &mut [u8] {
+    let start = out.len();
+    out.resize(start + len, 0);
+    &mut out[start..]
 }
 
 /// The lowercase name of any safetensors dtype (`bf16`, `i64`, …) for reports.
@@ -237,6 +279,76 @@ pub fn dtype_bytes(dtype: Dtype) -> Option<usize> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn round_to_odd_picks_the_odd_neighbour() {
+        // Reference: x itself when it is an f32; else, of the two f32 values around x
+        // (the nearest-even one and its neighbour on x's other side), the one whose
+        // last bit is 1.
+        let next = |t: f32, up: bool| {
+            let b = t.to_bits();
+            // One ulp in the direction of `up` on the real line.
+            let toward_zero = (t > 0.0) != up;
+            f32::from_bits(if t == 0.0 {
+                1 | if up { 0 } else { 1 << 31 }
+            } else if toward_zero {
+                b - 1
+            } else {
+                b + 1
+            })
+        };
+        let reference = |x: f64| -> f32 {
+            let t = x as f32;
+            if !x.is_finite() || t as f64 == x {
+                return t;
+            }
+            let other = next(t, (t as f64) < x);
+            if t.to_bits() & 1 == 1 {
+                t
+            } else {
+                other
+            }
+        };
+        let mut r = crate::util::rng::Rng::new(7);
+        let mut xs: Vec<f64> = vec![
+            0.0,
+            -0.0,
+            1.0,
+            -1.5,
+            1e-50,
+            -1e-50,
+            3.4e38,
+            3.5e38,
+            f64::MAX,
+            f64::MIN_POSITIVE,
+        ];
+        xs.extend((0..200_000).map(|_| r.normal() * 10f64.powi((r.next_u64() % 60) as i32 - 30)));
+        for x in xs {
+            assert_eq!(
+                super::f64_to_f32_odd(x).to_bits(),
+                reference(x).to_bits(),
+                "{x:e}"
+            );
+        }
+    }
+
+    #[test]
+    fn bf16_bits_is_half_s_rounding() {
+        // Every bf16 upper half with the lower halves that decide a rounding (exact,
+        // just below/at/above the midpoint, odd and even, the largest), and NaNs and
+        // infinities among them: against the half crate's conversion.
+        for hi in 0u32..=0xFFFF {
+            for lo in [0u32, 1, 0x7FFF, 0x8000, 0x8001, 0xC000, 0xFFFF, 0x1234] {
+                let x = f32::from_bits(hi << 16 | lo);
+                assert_eq!(
+                    super::bf16_bits(x),
+                    half::bf16::from_f32(x).to_bits(),
+                    "{:#010x}",
+                    x.to_bits()
+                );
+            }
+        }
+    }
+
     use super::*;
 
     #[test]
