@@ -2,7 +2,8 @@
 # Times one gse command in a stated page-cache state, as users run it.
 #
 # Usage: bash scripts/bench-page-cache.sh STATE MODEL GSE_ARGS...
-#   STATE  warm  MODEL's files read into the page cache first (memory otherwise free);
+#   STATE  warm  caches dropped, then MODEL's files read into the page cache (memory
+#                otherwise free);
 #          cold  every cache dropped first (echo 3 > /proc/sys/vm/drop_caches: root);
 #          full  caches dropped, then FILLER read, so the page cache is full of other
 #                data (the state after a download or a conversion job).
@@ -19,7 +20,7 @@ gse=${GSE:-target/release/gse}
 filler=${FILLER:-$(dirname "$model")/filler}
 drop() { sync; echo 3 > /proc/sys/vm/drop_caches; }
 case $state in
-  warm) cat "$model"/*.safetensors > /dev/null ;;
+  warm) drop; cat "$model"/*.safetensors > /dev/null ;;
   cold) drop ;;
   full)
     if [ ! -f "$filler" ]; then

@@ -187,19 +187,33 @@ pub fn backbone(
             .zip(w0[r0 * n..(r0 + nr) * n].chunks_exact(n))
             .enumerate()
         {
+            // x̂ = W0 − W_res, then the one-compare test on every element (passes that
+            // vectorize); only the rare elements it leaves go through `certain` and,
+            // failing that, the exact sum.
+            for (x, &w) in row.iter_mut().zip(w0row) {
+                *x = w as f64 - *x;
+            }
+            if r == 0 {
+                continue;
+            }
             let ri = bounds[i];
             let fast = RowTest::new(dt, r, ri, tiny);
-            for (j, (x, &w)) in row.iter_mut().zip(w0row).enumerate() {
-                let xh = w as f64 - *x;
-                *x = if r == 0 || fast.certain(xh) || certain(dt, xh, error_bound(xh, r, ri, tiny))
-                {
-                    xh
-                } else {
-                    sum.exact_entry(r0 + i, j, w)
-                };
+            let left = row
+                .iter()
+                .fold(0usize, |a, &xh| a + !fast.certain(xh) as usize);
+            if left == 0 {
+                continue;
+            }
+            for (j, x) in row.iter_mut().enumerate() {
+                let xh = *x;
+                if !fast.certain(xh) && !certain(dt, xh, error_bound(xh, r, ri, tiny)) {
+                    *x = sum.exact_entry(r0 + i, j, w0row[j]);
+                }
             }
         }
-        if let Some(k) = blk.iter().position(|x| x.is_nan() || x.abs() > max) {
+        let out_of_range = |x: &f64| x.is_nan() | (x.abs() > max);
+        if blk.iter().fold(false, |a, x| a | out_of_range(x)) {
+            let k = blk.iter().position(out_of_range).unwrap_or(0);
             return Err(format!(
                 "W̃0 element {} is {:e}, beyond the range of {dt}",
                 r0 * n + k,

@@ -11,6 +11,7 @@
 //! re-orthogonalization and thick restarts. Working on the tall orientation `A`
 //! (`A = W` if m ≥ n, else `Wᵀ`; m ≥ n below) with block width `b = k + p`, it keeps
 //! orthonormal bases `U = [U₁ … U_j]` (m × jb) and `V = [V₁ … V_j V_{j+1}]` (n × (j+1)b)
+//! (`p` = 8, or 16 for a tolerance below 1e-6: [`OVERSAMPLE`])
 //! and the projection `H = Uᵀ A V₁..ⱼ` (jb × jb) such that
 //!   `A V₁..ⱼ = U H` and `Aᵀ U = V₁..ⱼ Hᵀ + V_{j+1} L E_jᵀ`,
 //! where `L` (b × b) is the R factor of the last V remainder (`R_j` is that of U_j).
@@ -51,8 +52,15 @@ use faer::{Accum, Conj, Mat, MatMut, MatRef, Par};
 use crate::util::rng::Rng;
 
 const PAR: Par = Par::Seq;
-/// Block width is `rank + OVERSAMPLE`.
-const OVERSAMPLE: usize = 16;
+/// Block width is `rank + OVERSAMPLE`, or `rank + OVERSAMPLE_TIGHT` when the
+/// tolerance is below [`TIGHT_TOL`]. Measured on the full-size 4B at `--svd-tol 1e-5`
+/// (docs/PERFORMANCE.md): oversampling 4, 8, 12, 16 take 14.0, 12.1, 12.0, 12.0 passes
+/// on average and 45.6, 42.5, 49.1, 56 worker-seconds; near the f32 floor a wider block
+/// keeps the Ritz vectors accurate enough (`tighter_tolerance_costs_more_passes`: a
+/// 1e-7 certificate that 16 reaches in 12 passes stalls at 1.02e-7 after 64 with 8).
+const OVERSAMPLE: usize = 8;
+const OVERSAMPLE_TIGHT: usize = 16;
+const TIGHT_TOL: f64 = 1e-6;
 /// Largest Krylov basis, in blocks of width b, before a thick restart.
 const MAX_BASIS_BLOCKS: usize = 10;
 /// A block column whose remainder is below this fraction of ‖A‖ (estimated) is
@@ -150,7 +158,7 @@ pub fn svd(w: MatRef<'_, f32>, opts: &SvdOptions) -> Result<Svd, SvdError> {
     if !(opts.tol.is_finite() && opts.tol >= 0.0) {
         return Err(SvdError::InvalidTolerance { tol: opts.tol });
     }
-    let b = block_width(k, m.min(n));
+    let b = block_width(k, m.min(n), opts.tol);
     let lanczos = opts.method == SvdMethod::Truncated && b.is_some();
     if lanczos && opts.max_passes < STEP_PASSES + CERTIFICATE_PASSES {
         return Err(SvdError::TooFewPasses {
@@ -423,8 +431,12 @@ fn residuals_by_rows(
 /// Block width for rank k on a matrix whose small side is `small`, or `None` when the
 /// block iteration has no room (a restarted basis needs 3 blocks) and the dense SVD
 /// is used instead.
-fn block_width(k: usize, small: usize) -> Option<usize> {
-    let b = k + OVERSAMPLE;
+fn block_width(k: usize, small: usize, tol: f64) -> Option<usize> {
+    let b = k + if tol < TIGHT_TOL {
+        OVERSAMPLE_TIGHT
+    } else {
+        OVERSAMPLE
+    };
     (k > 0 && 3 * b <= small).then_some(b)
 }
 

@@ -165,10 +165,11 @@ fn wide_exponential_decay_matches_exact() {
 
 #[test]
 fn square_full_power_law_needs_restart_and_matches_exact() {
-    // σᵢ ∝ i^-0.5 over the whole spectrum: slow decay, the basis (capped at n)
+    // σᵢ ∝ i^-0.1 over the whole spectrum: slow decay, the basis (capped at n)
     // fills before convergence, so this goes through thick restarts.
     let n = 200;
-    let buf = spectral(n, n, &power_law(n, 1.0), 0.0, 3);
+    let sig: Vec<f64> = (1..=n).map(|i| (i as f64).powf(-0.1)).collect();
+    let buf = spectral(n, n, &sig, 0.0, 3);
     let w = MatRef::from_row_major_slice(&buf, n, n);
     let t = check_against_exact(w, &opts(16));
     // The basis holds n columns: (n − b)/b steps fit before the first restart.
