@@ -1,7 +1,7 @@
 //! Bytes on disk: float dtypes and their exact conversions, reading checkpoints
 //! (memory-mapped safetensors, shards, the Hugging Face cache) and writing them
-//! (streaming safetensors writers, staged output directories, their locks and the
-//! signal-time cleanup). Every input file is opened through [`file::open_regular`].
+//! (streaming safetensors writers over [`sink::Sink`], which bypasses the page
+//! cache, staged output directories, their locks and the signal-time cleanup). Every input file is opened through [`file::open_regular`].
 pub mod checkpoint;
 pub mod dtype;
 pub mod file;
@@ -9,6 +9,7 @@ pub mod guard;
 pub mod hub;
 pub mod lock;
 pub mod pages;
+pub mod sink;
 pub mod staging;
 pub mod writer;
 

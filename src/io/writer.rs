@@ -6,8 +6,8 @@
 //! Streaming: a [`SafetensorsWriter`] writes the header first (it is computed from
 //! names, dtypes and shapes alone, by the safetensors crate's own `Metadata`
 //! serializer) and then each tensor's bytes in order, so peak memory is one tensor,
-//! never the model. Data is written through a buffered file, never through a memory
-//! map of an input.
+//! never the model. Data is written through a [`Sink`] (direct I/O, falling back to
+//! buffered writes), never through a memory map.
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -21,6 +21,7 @@ use crate::error::{Error, IoContext, Result};
 use crate::io::checkpoint::{Checkpoint, INDEX_FILE};
 use crate::io::guard;
 use crate::io::lock::DestLock;
+use crate::io::sink::Sink;
 use crate::io::TensorMeta;
 
 /// Writes one small safetensors file whose tensors are all in memory.
@@ -85,76 +86,16 @@ pub fn tensor_bytes(dtype: Dtype, shape: &[usize]) -> usize {
     shape.iter().product::<usize>() * dtype.bitsize() / 8
 }
 
-/// Streams one safetensors file: header at creation, then tensors in the given order.
+/// Streams one safetensors file: header at creation, then tensors in the given order,
+/// through a [`Sink`] (direct I/O where the filesystem allows it).
 pub struct SafetensorsWriter {
     path: PathBuf,
-    file: BufWriter<File>,
+    file: Sink,
     specs: Vec<TensorMeta>,
     next: usize,
     /// Bytes of tensor `next` written so far ([`SafetensorsWriter::write_part`]).
     partial: usize,
     data_len: u64,
-    behind: WriteBehind,
-}
-
-/// Write-behind of a large output: every [`WriteBehind::STEP`] bytes, writeback of the
-/// newest step is started (`sync_file_range(WRITE)`) and the step before it is waited
-/// for. So a 9 GB `base/` keeps at most two steps (128 MiB) dirty instead of leaving
-/// gigabytes of dirty pages to the kernel's throttling, to other programs' writes
-/// and to the final `fsync`. The written pages stay in the page cache, clean (cheap
-/// to reclaim), for the `verify` or `merge` that usually follows; dropping them too
-/// (`POSIX_FADV_DONTNEED`) was measured and gained nothing on a full page cache
-/// (docs/PERFORMANCE.md). Advisory: errors (a filesystem without `sync_file_range`)
-/// are ignored, and the final `sync_all` still makes the file durable.
-#[derive(Default)]
-struct WriteBehind {
-    /// Bytes handed to the kernel so far, the end of the step whose writeback was
-    /// started last, and the end of the step waited for.
-    pos: u64,
-    started: u64,
-    waited: u64,
-}
-
-impl WriteBehind {
-    const STEP: u64 = 64 << 20;
-
-    /// Called after `file` received everything up to `pos` (its buffer flushed).
-    fn advance(&mut self, file: &File, pos: u64) {
-        self.pos = pos;
-        if self.pos < self.started + Self::STEP {
-            return;
-        }
-        #[cfg(target_os = "linux")]
-        {
-            use std::os::fd::AsRawFd;
-            let fd = file.as_raw_fd();
-            let len = |a: u64, b: u64| (b - a) as libc::off64_t;
-            // SAFETY: plain syscalls on a file descriptor this writer owns; they only
-            // schedule writeback and drop clean pages of written ranges.
-            unsafe {
-                libc::sync_file_range(
-                    fd,
-                    self.started as libc::off64_t,
-                    len(self.started, self.pos),
-                    libc::SYNC_FILE_RANGE_WRITE,
-                );
-                if self.started > self.waited {
-                    libc::sync_file_range(
-                        fd,
-                        self.waited as libc::off64_t,
-                        len(self.waited, self.started),
-                        libc::SYNC_FILE_RANGE_WAIT_BEFORE
-                            | libc::SYNC_FILE_RANGE_WRITE
-                            | libc::SYNC_FILE_RANGE_WAIT_AFTER,
-                    );
-                }
-            }
-        }
-        #[cfg(not(target_os = "linux"))]
-        let _ = file;
-        self.waited = self.started;
-        self.started = self.pos;
-    }
 }
 
 impl SafetensorsWriter {
@@ -165,8 +106,7 @@ impl SafetensorsWriter {
     ) -> Result<Self> {
         let header = header_bytes(metadata, &specs)
             .map_err(|e| Error::bad_safetensors(path, format!("cannot build header: {e}")))?;
-        let file = File::create(path).at("create", path)?;
-        let mut file = BufWriter::with_capacity(8 << 20, file);
+        let mut file = Sink::create(path).at("create", path)?;
         file.write_all(&(header.len() as u64).to_le_bytes())
             .at("write", path)?;
         file.write_all(&header).at("write", path)?;
@@ -177,10 +117,6 @@ impl SafetensorsWriter {
             next: 0,
             partial: 0,
             data_len: 0,
-            behind: WriteBehind {
-                pos: 8 + header.len() as u64,
-                ..Default::default()
-            },
         })
     }
 
@@ -234,13 +170,6 @@ impl SafetensorsWriter {
             self.next += 1;
             self.partial = 0;
         }
-        let pos = self.behind.pos + bytes.len() as u64;
-        if pos >= self.behind.started + WriteBehind::STEP {
-            self.file.flush().at("write", &self.path)?;
-            self.behind.advance(self.file.get_ref(), pos);
-        } else {
-            self.behind.pos = pos;
-        }
         Ok(complete)
     }
 
@@ -252,11 +181,7 @@ impl SafetensorsWriter {
             "{} is missing tensors",
             self.path.display()
         );
-        let file = self
-            .file
-            .into_inner()
-            .map_err(|e| Error::io("write", &self.path, e.into_error()))?;
-        file.sync_all().at("sync", &self.path)?;
+        self.file.finish().at("write", &self.path)?;
         Ok(self.data_len)
     }
 }
@@ -549,16 +474,13 @@ impl DeferredSafetensorsWriter {
             .map_err(|e| Error::io("write", &spill_path, e.into_error()))?;
         let header = header_bytes(metadata, &specs)
             .map_err(|e| Error::bad_safetensors(&path, format!("cannot build header: {e}")))?;
-        let mut out = BufWriter::with_capacity(4 << 20, File::create(&path).at("create", &path)?);
+        let mut out = Sink::create(&path).at("create", &path)?;
         out.write_all(&(header.len() as u64).to_le_bytes())
             .at("write", &path)?;
         out.write_all(&header).at("write", &path)?;
         let mut data = File::open(&spill_path).at("open", &spill_path)?;
         let n = std::io::copy(&mut data, &mut out).at("write", &path)?;
-        let f = out
-            .into_inner()
-            .map_err(|e| Error::io("write", &path, e.into_error()))?;
-        f.sync_all().at("sync", &path)?;
+        out.finish().at("write", &path)?;
         std::fs::remove_file(&spill_path).at("remove", &spill_path)?;
         Ok(n)
     }
