@@ -41,6 +41,17 @@ pub struct GlobalArgs {
     /// Format of reports on stdout
     #[arg(long, global = true, value_enum, default_value_t = OutputFormat::Text)]
     pub output_format: OutputFormat,
+    /// Widest vector instructions gse's own loops may use (default: the widest the CPU has); outputs do not depend on it
+    #[arg(long, global = true, value_enum, value_name = "LEVEL")]
+    pub simd: Option<Simd>,
+}
+
+/// `--simd`: a ceiling on [`crate::util::simd::Level`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Simd {
+    Baseline,
+    Avx2,
+    Avx512,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

@@ -8,8 +8,8 @@ use std::path::Path;
 
 use crate::cli::{
     AblationArg, AdapterDtypeArg, BaseDtypeArg, ConventionArg, ExportArgs, ExportFormatArg,
-    GlobalArgs, InitArgs, MergeArgs, MergeDtypeArg, OutputFormat, RoutingArg, ScalingArg, SvdArg,
-    TrainArgs,
+    GlobalArgs, InitArgs, MergeArgs, MergeDtypeArg, OutputFormat, RoutingArg, ScalingArg, Simd,
+    SvdArg, TrainArgs,
 };
 use crate::error::{Error, Result};
 use crate::export::Format;
@@ -33,6 +33,14 @@ pub struct Context {
 impl Context {
     pub fn from_global(g: &GlobalArgs) -> Self {
         let json = g.output_format == OutputFormat::Json;
+        if let Some(s) = g.simd {
+            use crate::util::simd::{set_ceiling, Level};
+            set_ceiling(match s {
+                Simd::Baseline => Level::Baseline,
+                Simd::Avx2 => Level::Avx2,
+                Simd::Avx512 => Level::Avx512,
+            });
+        }
         let threads = g.threads.unwrap_or_else(|| {
             std::thread::available_parallelism()
                 .map(|n| n.get())

@@ -15,6 +15,7 @@ use crate::error::{Error, Result};
 use crate::gse::adapter::{AdapterConfig, TargetFactors};
 use crate::gse::exact::{certain, error_bound, RowTest};
 use crate::io::dtype::FloatDtype;
+use crate::util::simd::dispatch;
 
 /// Σ_e coef_e · s_e · B_e A_e of one target, held as the stacked factors
 /// `Aᵀ` (n × r') and `(coef·s·B)ᵀ` (r' × m) of the experts with a non-zero coefficient.
@@ -182,37 +183,46 @@ pub fn backbone(
         let blk = &mut buf[..nr * n];
         sum.rows(r0, nr, blk);
         sum.row_bounds(r0, nr, &mut bounds);
-        for (i, (row, w0row)) in blk
-            .chunks_exact_mut(n)
-            .zip(w0[r0 * n..(r0 + nr) * n].chunks_exact(n))
-            .enumerate()
-        {
-            // x̂ = W0 − W_res, then the one-compare test on every element (passes that
-            // vectorize); only the rare elements it leaves go through `certain` and,
-            // failing that, the exact sum.
-            for (x, &w) in row.iter_mut().zip(w0row) {
-                *x = w as f64 - *x;
-            }
-            if r == 0 {
-                continue;
-            }
-            let ri = bounds[i];
-            let fast = RowTest::new(dt, r, ri, tiny);
-            let left = row
-                .iter()
-                .fold(0usize, |a, &xh| a + !fast.certain(xh) as usize);
-            if left == 0 {
-                continue;
-            }
-            for (j, x) in row.iter_mut().enumerate() {
-                let xh = *x;
-                if !fast.certain(xh) && !certain(dt, xh, error_bound(xh, r, ri, tiny)) {
-                    *x = sum.exact_entry(r0 + i, j, w0row[j]);
+        // One dispatched loop (util::simd): the passes run in the widest vectors.
+        dispatch(
+            #[inline(always)]
+            || {
+                for (i, (row, w0row)) in blk
+                    .chunks_exact_mut(n)
+                    .zip(w0[r0 * n..(r0 + nr) * n].chunks_exact(n))
+                    .enumerate()
+                {
+                    // x̂ = W0 − W_res, then the one-compare test on every element (passes that
+                    // vectorize); only the rare elements it leaves go through `certain` and,
+                    // failing that, the exact sum.
+                    for (x, &w) in row.iter_mut().zip(w0row) {
+                        *x = w as f64 - *x;
+                    }
+                    if r == 0 {
+                        continue;
+                    }
+                    let ri = bounds[i];
+                    let fast = RowTest::new(dt, r, ri, tiny);
+                    let left = row
+                        .iter()
+                        .fold(0usize, |a, &xh| a + !fast.certain(xh) as usize);
+                    if left == 0 {
+                        continue;
+                    }
+                    for (j, x) in row.iter_mut().enumerate() {
+                        let xh = *x;
+                        if !fast.certain(xh) && !certain(dt, xh, error_bound(xh, r, ri, tiny)) {
+                            *x = sum.exact_entry(r0 + i, j, w0row[j]);
+                        }
+                    }
                 }
-            }
-        }
+            },
+        );
         let out_of_range = |x: &f64| x.is_nan() | (x.abs() > max);
-        if blk.iter().fold(false, |a, x| a | out_of_range(x)) {
+        if dispatch(
+            #[inline(always)]
+            || blk.iter().fold(false, |a, x| a | out_of_range(x)),
+        ) {
             let k = blk.iter().position(out_of_range).unwrap_or(0);
             return Err(format!(
                 "W̃0 element {} is {:e}, beyond the range of {dt}",
@@ -245,7 +255,10 @@ pub fn fold_blocks(
         let (wt, blk) = (&mut wt[..nr * n], &mut buf[..nr * n]);
         bdt.decode_into(&bytes[r0 * n * bdt.size()..(r0 + nr) * n * bdt.size()], wt);
         // All finite (a pass that vectorizes), else the first that is not.
-        if !wt.iter().fold(true, |a, x| a & x.is_finite()) {
+        if !dispatch(
+            #[inline(always)]
+            || wt.iter().fold(true, |a, x| a & x.is_finite()),
+        ) {
             let i = wt.iter().position(|x| !x.is_finite()).unwrap_or(0);
             return Err(Error::NonFinite {
                 tensor: tensor.to_string(),
@@ -255,9 +268,14 @@ pub fn fold_blocks(
             });
         }
         sum.rows(r0, nr, blk);
-        for (x, w) in blk.iter_mut().zip(wt.iter()) {
-            *x += *w as f64;
-        }
+        dispatch(
+            #[inline(always)]
+            || {
+                for (x, w) in blk.iter_mut().zip(wt.iter()) {
+                    *x += *w as f64;
+                }
+            },
+        );
         each(r0, nr, blk)?;
         r0 += nr;
     }

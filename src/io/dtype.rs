@@ -7,6 +7,7 @@
 //! Decoding works on little-endian byte chunks, so it has no alignment requirement on
 //! the memory-mapped input.
 
+use crate::util::simd::dispatch;
 use half::{bf16, f16};
 use safetensors::Dtype;
 
@@ -86,24 +87,27 @@ impl FloatDtype {
             out.len() * self.size(),
             "decode length mismatch"
         );
-        match self {
-            FloatDtype::F32 => {
-                for (o, c) in out.iter_mut().zip(bytes.chunks_exact(4)) {
-                    *o = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+        dispatch(
+            #[inline(always)]
+            || match self {
+                FloatDtype::F32 => {
+                    for (o, c) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+                        *o = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+                    }
                 }
-            }
-            FloatDtype::F16 => {
-                for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
-                    *o = f16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32();
+                FloatDtype::F16 => {
+                    for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+                        *o = f16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32();
+                    }
                 }
-            }
-            FloatDtype::Bf16 => {
-                for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
-                    // bf16 is the top half of an f32: exact widening.
-                    *o = f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16);
+                FloatDtype::Bf16 => {
+                    for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+                        // bf16 is the top half of an f32: exact widening.
+                        *o = f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16);
+                    }
                 }
-            }
-        }
+            },
+        )
     }
 
     pub fn decode(self, bytes: &[u8]) -> Vec<f32> {
@@ -115,23 +119,26 @@ impl FloatDtype {
     /// Rounds each value once (nearest-even) to this dtype and appends its little-endian bytes.
     pub fn encode_into(self, values: &[f32], out: &mut Vec<u8>) {
         let dst = grow(out, values.len() * self.size());
-        match self {
-            FloatDtype::F32 => {
-                for (d, v) in dst.chunks_exact_mut(4).zip(values) {
-                    d.copy_from_slice(&v.to_le_bytes());
+        dispatch(
+            #[inline(always)]
+            || match self {
+                FloatDtype::F32 => {
+                    for (d, v) in dst.chunks_exact_mut(4).zip(values) {
+                        d.copy_from_slice(&v.to_le_bytes());
+                    }
                 }
-            }
-            FloatDtype::F16 => {
-                for (d, v) in dst.chunks_exact_mut(2).zip(values) {
-                    d.copy_from_slice(&f16::from_f32(*v).to_bits().to_le_bytes());
+                FloatDtype::F16 => {
+                    for (d, v) in dst.chunks_exact_mut(2).zip(values) {
+                        d.copy_from_slice(&f16::from_f32(*v).to_bits().to_le_bytes());
+                    }
                 }
-            }
-            FloatDtype::Bf16 => {
-                for (d, v) in dst.chunks_exact_mut(2).zip(values) {
-                    d.copy_from_slice(&bf16_bits(*v).to_le_bytes());
+                FloatDtype::Bf16 => {
+                    for (d, v) in dst.chunks_exact_mut(2).zip(values) {
+                        d.copy_from_slice(&bf16_bits(*v).to_le_bytes());
+                    }
                 }
-            }
-        }
+            },
+        )
     }
 
     pub fn encode(self, values: &[f32]) -> Vec<u8> {
@@ -143,23 +150,28 @@ impl FloatDtype {
     /// Rounds each f64 once (nearest-even, directly from f64) and appends the bytes.
     pub fn encode_f64_into(self, values: &[f64], out: &mut Vec<u8>) {
         let dst = grow(out, values.len() * self.size());
-        match self {
-            FloatDtype::F32 => {
-                for (d, v) in dst.chunks_exact_mut(4).zip(values) {
-                    d.copy_from_slice(&(*v as f32).to_le_bytes());
+        dispatch(
+            #[inline(always)]
+            || match self {
+                FloatDtype::F32 => {
+                    for (d, v) in dst.chunks_exact_mut(4).zip(values) {
+                        d.copy_from_slice(&(*v as f32).to_le_bytes());
+                    }
                 }
-            }
-            FloatDtype::F16 => {
-                for (d, v) in dst.chunks_exact_mut(2).zip(values) {
-                    d.copy_from_slice(&f16::from_f32(f64_to_f32_odd(*v)).to_bits().to_le_bytes());
+                FloatDtype::F16 => {
+                    for (d, v) in dst.chunks_exact_mut(2).zip(values) {
+                        d.copy_from_slice(
+                            &f16::from_f32(f64_to_f32_odd(*v)).to_bits().to_le_bytes(),
+                        );
+                    }
                 }
-            }
-            FloatDtype::Bf16 => {
-                for (d, v) in dst.chunks_exact_mut(2).zip(values) {
-                    d.copy_from_slice(&bf16_bits(f64_to_f32_odd(*v)).to_le_bytes());
+                FloatDtype::Bf16 => {
+                    for (d, v) in dst.chunks_exact_mut(2).zip(values) {
+                        d.copy_from_slice(&bf16_bits(f64_to_f32_odd(*v)).to_le_bytes());
+                    }
                 }
-            }
-        }
+            },
+        )
     }
 
     /// The first element of little-endian `bytes` of this dtype that is infinite or
@@ -178,9 +190,18 @@ impl FloatDtype {
                 u16::from_le_bytes([c[0], c[1]]) as u32
             }
         };
-        let any = bytes
-            .chunks_exact(size)
-            .fold(false, |a, c| a | (bits(c) & exp == exp));
+        // The element size a constant in each arm, so the fold vectorizes.
+        let any = dispatch(
+            #[inline(always)]
+            || match size {
+                4 => bytes
+                    .chunks_exact(4)
+                    .fold(false, |a, c| a | (bits(c) & exp == exp)),
+                _ => bytes
+                    .chunks_exact(2)
+                    .fold(false, |a, c| a | (bits(c) & exp == exp)),
+            },
+        );
         if !any {
             return None;
         }

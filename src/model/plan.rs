@@ -120,14 +120,14 @@ impl Target {
         t: &crate::io::checkpoint::TensorInfo,
     ) -> Result<Vec<f32>> {
         let dt = ck.float_dtype(t)?;
-        let w = dt.decode(&self.matrix(ck.bytes(t), dt.size()));
-        match w.iter().position(|x| !x.is_finite()) {
-            None => Ok(w),
+        let bytes = self.matrix(ck.bytes(t), dt.size());
+        match dt.first_non_finite(&bytes) {
+            None => Ok(dt.decode(&bytes)),
             Some(index) => Err(Error::NonFinite {
                 tensor: self.name.clone(),
                 path: ck.shard_path(t).to_path_buf(),
                 index,
-                value: w[index],
+                value: dt.decode(&bytes[index * dt.size()..][..dt.size()])[0],
             }),
         }
     }

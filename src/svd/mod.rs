@@ -375,22 +375,27 @@ fn residuals_by_rows(
     let mut r0 = 0;
     while r0 < m {
         let h = rb.min(m - r0);
-        for ii in 0..h {
-            let dst = bt.col_as_slice_mut(ii);
-            let row = a.row(r0 + ii);
-            match row.try_as_row_major() {
-                Some(row) => {
-                    for (d, &x) in dst.iter_mut().zip(row.as_slice()) {
-                        *d = x as f64;
+        crate::util::simd::dispatch(
+            #[inline(always)]
+            || {
+                for ii in 0..h {
+                    let dst = bt.col_as_slice_mut(ii);
+                    let row = a.row(r0 + ii);
+                    match row.try_as_row_major() {
+                        Some(row) => {
+                            for (d, &x) in dst.iter_mut().zip(row.as_slice()) {
+                                *d = x as f64;
+                            }
+                        }
+                        None => {
+                            for (j, d) in dst.iter_mut().enumerate() {
+                                *d = row[j] as f64;
+                            }
+                        }
                     }
                 }
-                None => {
-                    for (j, d) in dst.iter_mut().enumerate() {
-                        *d = row[j] as f64;
-                    }
-                }
-            }
-        }
+            },
+        );
         let blk = bt.as_ref().subcols(0, h);
         let mut avh = av.as_mut().subrows_mut(0, h);
         matmul(avh.rb_mut(), Accum::Replace, blk.transpose(), v, 1.0, PAR);

@@ -266,38 +266,45 @@ impl Acc {
             FloatDtype::Bf16 => Some(1 << 16),
             FloatDtype::F16 => None,
         };
-        for k0 in (0..full).step_by(LANES) {
-            let wts: &[f32; LANES] = wt[k0..k0 + LANES].try_into().expect("a full chunk");
-            let w0s: &[f32; LANES] = w0[k0..k0 + LANES].try_into().expect("a full chunk");
-            let rs: &[f64; LANES] = res[k0..k0 + LANES].try_into().expect("a full chunk");
-            let mut g = [0f64; LANES];
-            if let Some(gp) = gap {
-                g.copy_from_slice(&gp[k0..k0 + LANES]);
-            }
-            let es: [f64; LANES] = std::array::from_fn(|j| wts[j] as f64 - (w0s[j] as f64 - rs[j]));
-            let hu: [f64; LANES] = match step {
-                // ½ the spacing above |W̃0| (`stored_ulp`) from the bits.
-                Some(step) => std::array::from_fn(|j| {
-                    let a = wts[j].abs();
-                    0.5 * (f32::from_bits(a.to_bits().wrapping_add(step)) as f64 - a as f64)
-                }),
-                None => std::array::from_fn(|j| 0.5 * stored_ulp(bdt, wts[j])),
-            };
-            let bound: [f64; LANES] = std::array::from_fn(|j| {
-                hu[j] + SLACK * ((w0s[j] as f64).abs() + (wts[j] as f64).abs())
-            });
-            let mut plain = true;
-            for j in 0..LANES {
-                plain &= wts[j].is_finite() & (es[j].abs() <= bound[j]);
-            }
-            if !plain {
-                for k in k0..k0 + LANES {
-                    self.element(bdt, base + k, wt[k], w0[k], res[k], gap.map(|g| g[k]));
+        // Dispatched (util::simd): the chunk loop runs in the widest vectors.
+        crate::util::simd::dispatch(
+            #[inline(always)]
+            || {
+                for k0 in (0..full).step_by(LANES) {
+                    let wts: &[f32; LANES] = wt[k0..k0 + LANES].try_into().expect("a full chunk");
+                    let w0s: &[f32; LANES] = w0[k0..k0 + LANES].try_into().expect("a full chunk");
+                    let rs: &[f64; LANES] = res[k0..k0 + LANES].try_into().expect("a full chunk");
+                    let mut g = [0f64; LANES];
+                    if let Some(gp) = gap {
+                        g.copy_from_slice(&gp[k0..k0 + LANES]);
+                    }
+                    let es: [f64; LANES] =
+                        std::array::from_fn(|j| wts[j] as f64 - (w0s[j] as f64 - rs[j]));
+                    let hu: [f64; LANES] = match step {
+                        // ½ the spacing above |W̃0| (`stored_ulp`) from the bits.
+                        Some(step) => std::array::from_fn(|j| {
+                            let a = wts[j].abs();
+                            0.5 * (f32::from_bits(a.to_bits().wrapping_add(step)) as f64 - a as f64)
+                        }),
+                        None => std::array::from_fn(|j| 0.5 * stored_ulp(bdt, wts[j])),
+                    };
+                    let bound: [f64; LANES] = std::array::from_fn(|j| {
+                        hu[j] + SLACK * ((w0s[j] as f64).abs() + (wts[j] as f64).abs())
+                    });
+                    let mut plain = true;
+                    for j in 0..LANES {
+                        plain &= wts[j].is_finite() & (es[j].abs() <= bound[j]);
+                    }
+                    if !plain {
+                        for k in k0..k0 + LANES {
+                            self.element(bdt, base + k, wt[k], w0[k], res[k], gap.map(|g| g[k]));
+                        }
+                        continue;
+                    }
+                    self.lanes.add(&es, &hu, &bound, &g, &w0[k0..k0 + LANES]);
                 }
-                continue;
-            }
-            self.lanes.add(&es, &hu, &bound, &g, &w0[k0..k0 + LANES]);
-        }
+            },
+        );
         for k in full..wt.len() {
             self.element(bdt, base + k, wt[k], w0[k], res[k], gap.map(|g| g[k]));
         }

@@ -330,3 +330,97 @@ dbbe52da0c251a57 t2/model/generation_config.json
 42e64b7bd2f12b30 t2/train_log.json
 309c9e8c5461d3a1 y.safetensors
 ";
+
+/// Every output file of a few runs at one `--simd` level (timing reports left out),
+/// plus the JSON reports of `verify`, their timings removed.
+fn outputs_at(simd: &str) -> Vec<(String, Vec<u8>)> {
+    let dir = tmp();
+    let d = dir.path();
+    let run = |args: &[&str]| {
+        let mut a = vec!["--no-progress", "-q", "--threads", "2", "--simd", simd];
+        a.extend_from_slice(args);
+        gse(d, &a).ok()
+    };
+    for (dtype, out) in [("bf16", "mb"), ("f16", "mh"), ("f32", "mf")] {
+        run(&[
+            "synth",
+            "--model",
+            "qwen3-vl-4b",
+            "--dtype",
+            dtype,
+            "--out",
+            out,
+        ]);
+    }
+    run(&["synth", "--model", "qwen3-vl-30b-a3b", "--out", "moe"]);
+    run(&["init", "mb", "--out", "ab"]);
+    run(&["init", "mh", "--out", "ah", "--convention", "reference"]);
+    run(&["init", "mf", "--out", "af", "--adapter-dtype", "bf16"]);
+    run(&["init", "mb", "--out", "an", "--no-base"]);
+    run(&[
+        "init",
+        "moe",
+        "--out",
+        "ax",
+        "--moe-experts",
+        "--target",
+        r"layers\.0\.mlp\.experts\.",
+    ]);
+    let mut reports = Vec::new();
+    for (a, m) in [
+        ("ab", "mb"),
+        ("ah", "mh"),
+        ("af", "mf"),
+        ("an", "mb"),
+        ("ax", "moe"),
+    ] {
+        let json = run(&["--output-format", "json", "verify", a, "--base-model", m]);
+        let mut v: serde_json::Value = serde_json::from_str(&json).unwrap();
+        drop_seconds(&mut v);
+        // Throughput is a timing too.
+        v.as_object_mut().unwrap().remove("read_mb_per_s");
+        let text = serde_json::to_string(&v)
+            .unwrap()
+            .replace(&*d.to_string_lossy(), "<tmp>");
+        reports.push((format!("verify {a}"), text.into_bytes()));
+    }
+    run(&["merge", "ab", "--out", "mab"]);
+    run(&["merge", "an", "--out", "man", "--dtype", "f32"]);
+    run(&["merge", "ax", "--out", "max"]);
+    let mut all = Vec::new();
+    files(d, d, &mut all);
+    all.retain(|(rel, _)| !rel.ends_with("init_report.json"));
+    // An adapter-only config records the original checkpoint's absolute path.
+    let prefix = d.to_string_lossy().into_owned();
+    for (rel, bytes) in &mut all {
+        if rel.ends_with(".json") {
+            *bytes = String::from_utf8(std::mem::take(bytes))
+                .unwrap()
+                .replace(&prefix, "<tmp>")
+                .into_bytes();
+        }
+    }
+    all.extend(reports);
+    all
+}
+
+/// `--simd` changes only which instructions gse's own loops use (util::simd), never a
+/// bit of what they compute: init (bf16, f16, f32, adapter-only, MoE experts),
+/// verify's reports and merge agree byte for byte at every level. On a CPU without
+/// AVX2 or AVX-512 the wider levels fall back to the baseline and compare equal
+/// trivially; the project's CI machine has AVX-512.
+#[test]
+fn outputs_do_not_depend_on_the_instruction_set() {
+    let base = outputs_at("baseline");
+    for simd in ["avx2", "avx512"] {
+        let other = outputs_at(simd);
+        let names = |v: &[(String, Vec<u8>)]| v.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+        assert_eq!(names(&base), names(&other), "--simd {simd}: other files");
+        for ((name, a), (_, b)) in base.iter().zip(&other) {
+            assert!(
+                a == b,
+                "--simd {simd}: `{name}` differs from --simd baseline"
+            );
+        }
+    }
+}
