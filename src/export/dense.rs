@@ -148,7 +148,10 @@ pub fn merge_checkpoint(
         &items,
         threads,
         2 * threads,
-        |_, p| -> Result<Option<Vec<u8>>> {
+        |k, p| -> Result<Option<Vec<u8>>> {
+            if let Some(next) = crate::model::plan::tensor_ahead(&items, k, threads) {
+                base.prefetch(&base.tensors[next]);
+            }
             let tb = &base.tensors[p.tensor];
             let elements = p.elements(tb);
             let Some(t) = p.target.map(|k| &plan.targets[k]) else {

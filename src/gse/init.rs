@@ -417,7 +417,22 @@ impl<'a> Assembler<'a> {
                                 .base_dtype_of(input)
                                 .encode(&input.decode(raw)),
                         )?,
-                    _ => mirror.write_part(t, raw)?,
+                    // Copied chunk by chunk, each dropped from the map once written, so
+                    // a large untouched tensor (the 1.2 GB embedding of an 8B) does not
+                    // stay resident as a whole.
+                    // (A tensor of no elements is one empty part.)
+                    _ => {
+                        let mut start = 0;
+                        loop {
+                            let end = (start + crate::io::pages::CHUNK).min(raw.len());
+                            mirror.write_part(t, &raw[start..end])?;
+                            ck.release_range(t, part.start + start..part.start + end);
+                            start = end;
+                            if start == raw.len() {
+                                break true;
+                            }
+                        }
+                    }
                 }
             }
         };
@@ -588,8 +603,8 @@ pub fn run(
         2 * threads,
         |k, p| {
             // The tensor a worker takes next is read ahead while this one computes.
-            if let Some(next) = items.get(k + threads).filter(|n| n.tensor != p.tensor) {
-                ck.prefetch(&ck.tensors[next.tensor]);
+            if let Some(next) = crate::model::plan::tensor_ahead(&items, k, threads) {
+                ck.prefetch(&ck.tensors[next]);
             }
             match p.target {
                 None => Ok(None),

@@ -353,6 +353,14 @@ impl Piece {
     }
 }
 
+/// The tensor to read ahead while piece `k` of `items` computes: the one a worker
+/// takes next when `workers` share the ordered pool (`items[k + workers]`), if it is
+/// another tensor (`Checkpoint::prefetch`).
+pub fn tensor_ahead(items: &[Piece], k: usize, workers: usize) -> Option<usize> {
+    let (p, next) = (items.get(k)?, items.get(k + workers)?);
+    (next.tensor != p.tensor).then_some(next.tensor)
+}
+
 fn compile(patterns: &[String]) -> Result<Vec<Regex>> {
     patterns
         .iter()

@@ -187,7 +187,15 @@ pub fn run(
         &items,
         opts.threads,
         2 * opts.threads,
-        |_, p| -> Result<Outcome> {
+        |k, p| -> Result<Outcome> {
+            // Both checkpoints' next tensor is read ahead while this one is checked.
+            if let Some(next) = crate::model::plan::tensor_ahead(&items, k, opts.threads) {
+                let tn = &original.tensors[next];
+                original.prefetch(tn);
+                if let Some(b) = base.get(&tn.name) {
+                    base.prefetch(b);
+                }
+            }
             let to = &original.tensors[p.tensor];
             let tb = base.require(&to.name)?;
             let elements = p.elements(to);
