@@ -5,7 +5,7 @@
 //! One product order serves all of them: the stacked factors `Aᵀ` (`n × r'`) and
 //! `(c·s·B)ᵀ` (`r' × m`) of the experts with a non-zero coefficient (`c·s` first, then
 //! `·B`, in f64 from the stored values), multiplied by faer over blocks of rows
-//! ([`rows_per_block`], about 8 MB of f64 whatever the weight's size), then added to
+//! ([`rows_per_block`], about 512 KB of f64 whatever the weight's size), then added to
 //! or subtracted from the base weight in f64 and rounded once. So verify recomputes
 //! exactly the f64 values init rounded.
 
@@ -154,9 +154,10 @@ pub fn adjusted(
     backbone(w0, &ExpertSum::new(cfg, f, &coef), dt)
 }
 
-/// Rows per block so that a block of f64 is about 8 MB (`2^20` values).
+/// Rows per block so that a block of f64 is about 512 KB (`2^16` values), which stays in
+/// a core's L2 cache while it is filled, checked and rounded (8 MB blocks did not).
 pub fn rows_per_block(m: usize, n: usize) -> usize {
-    (1usize << 20).div_ceil(n.max(1)).clamp(1, m.max(1))
+    (1usize << 16).div_ceil(n.max(1)).clamp(1, m.max(1))
 }
 
 /// `W̃0 = RN_dt(W0 − Σ_e c_e s_e B_e A_e)` of one target (`w0` `[m, n]` row-major
