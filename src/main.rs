@@ -23,24 +23,36 @@ fn reset_sigpipe() {
 #[cfg(not(unix))]
 fn reset_sigpipe() {}
 
-/// Fixes glibc's mmap threshold at 4 MiB. By default glibc raises it (up to 32 MiB)
-/// each time a large block is freed, after which the workers' 4–32 MiB buffers come
-/// from per-thread heaps that fragment and are not returned: a 4B init then peaked at
-/// 2.8 GiB of anonymous memory in some runs and 0.5 GiB in others. With a fixed
-/// threshold every large buffer is its own mapping, returned when freed.
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
-fn bound_malloc() {
-    // SAFETY: mallopt before any allocation-heavy work and before threads start.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 4 << 20);
-    }
-}
+/// The allocator: jemalloc on Linux. Every tensor-sized buffer (a target decoded to
+/// f32, its W̃0 encoded, the SVD's Krylov bases) is larger than glibc's mmap threshold,
+/// so glibc maps each one anew and the kernel faults in and clears every page of it
+/// again: 12.6 % of all CPU samples of a 4B init went to `clear_page_erms` alone.
+/// jemalloc reuses freed extents instead (system time of that init 21.0 -> 11.5 s).
+/// Raising glibc's threshold cannot help: it is capped at 32 MiB, and blocks of
+/// per-thread heaps fragment (a 4B init once peaked at 2.8 GiB of anonymous memory).
+#[cfg(target_os = "linux")]
+#[global_allocator]
+static ALLOC: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
-#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-fn bound_malloc() {}
+/// jemalloc's options, read when it starts. `oversize_threshold:0`: blocks of 8 MiB
+/// and more stay in the ordinary arenas, which keep freed pages for reuse (by default
+/// they go to an arena of their own that returns them to the kernel at once, which is
+/// glibc's behaviour again). Freed pages still go back after `dirty_decay_ms` (10 s).
+/// `_RJEM_MALLOC_CONF` in the environment overrides these.
+#[cfg(target_os = "linux")]
+#[export_name = "_rjem_malloc_conf"]
+static MALLOC_CONF: ConfString = ConfString(c"oversize_threshold:0".as_ptr());
+
+/// A `const char *` that C reads at start-up.
+#[cfg(target_os = "linux")]
+#[repr(transparent)]
+struct ConfString(*const std::ffi::c_char);
+
+// SAFETY: it points to a string literal, immutable and 'static.
+#[cfg(target_os = "linux")]
+unsafe impl Sync for ConfString {}
 
 fn main() -> ExitCode {
-    bound_malloc();
     reset_sigpipe();
     gse::io::guard::install();
     let matches = gse::cli::Cli::command().get_matches();

@@ -7,6 +7,8 @@
 //! Decoding works on little-endian byte chunks, so it has no alignment requirement on
 //! the memory-mapped input.
 
+use std::mem::MaybeUninit;
+
 use crate::util::simd::dispatch;
 use half::{bf16, f16};
 use safetensors::Dtype;
@@ -82,6 +84,28 @@ impl FloatDtype {
 
     /// Decodes little-endian `bytes` into `out` (`out.len()` elements).
     pub fn decode_into(self, bytes: &[u8], out: &mut [f32]) {
+        // SAFETY: `[f32]` and `[MaybeUninit<f32>]` have the same layout, and
+        // `decode_uninit` only stores initialized values, so `out` stays initialized.
+        let out = unsafe { &mut *(out as *mut [f32] as *mut [MaybeUninit<f32>]) };
+        self.decode_uninit(bytes, out);
+    }
+
+    /// Decodes little-endian `bytes` into a new vector.
+    ///
+    /// Decoded into uninitialized capacity rather than a zeroed vector: an allocator
+    /// that reuses freed memory would otherwise clear a tensor-sized buffer only for it
+    /// to be overwritten.
+    pub fn decode(self, bytes: &[u8]) -> Vec<f32> {
+        let n = bytes.len() / self.size();
+        let mut out = Vec::with_capacity(n);
+        self.decode_uninit(bytes, &mut out.spare_capacity_mut()[..n]);
+        // SAFETY: `decode_uninit` has written all `n` elements.
+        unsafe { out.set_len(n) };
+        out
+    }
+
+    /// Writes every element of `out` (`out.len()` of them) from `bytes`.
+    fn decode_uninit(self, bytes: &[u8], out: &mut [MaybeUninit<f32>]) {
         assert_eq!(
             bytes.len(),
             out.len() * self.size(),
@@ -92,51 +116,36 @@ impl FloatDtype {
             || match self {
                 FloatDtype::F32 => {
                     for (o, c) in out.iter_mut().zip(bytes.chunks_exact(4)) {
-                        *o = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+                        o.write(f32::from_le_bytes([c[0], c[1], c[2], c[3]]));
                     }
                 }
                 FloatDtype::F16 => {
                     for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
-                        *o = f16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32();
+                        o.write(f16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32());
                     }
                 }
                 FloatDtype::Bf16 => {
                     for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
                         // bf16 is the top half of an f32: exact widening.
-                        *o = f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16);
+                        o.write(f32::from_bits(
+                            (u16::from_le_bytes([c[0], c[1]]) as u32) << 16,
+                        ));
                     }
                 }
             },
         )
     }
 
-    pub fn decode(self, bytes: &[u8]) -> Vec<f32> {
-        let mut out = vec![0f32; bytes.len() / self.size()];
-        self.decode_into(bytes, &mut out);
-        out
-    }
-
     /// Rounds each value once (nearest-even) to this dtype and appends its little-endian bytes.
     pub fn encode_into(self, values: &[f32], out: &mut Vec<u8>) {
-        let dst = grow(out, values.len() * self.size());
         dispatch(
             #[inline(always)]
             || match self {
-                FloatDtype::F32 => {
-                    for (d, v) in dst.chunks_exact_mut(4).zip(values) {
-                        d.copy_from_slice(&v.to_le_bytes());
-                    }
-                }
+                FloatDtype::F32 => append_each(out, values, |v| v.to_le_bytes()),
                 FloatDtype::F16 => {
-                    for (d, v) in dst.chunks_exact_mut(2).zip(values) {
-                        d.copy_from_slice(&f16::from_f32(*v).to_bits().to_le_bytes());
-                    }
+                    append_each(out, values, |v| f16::from_f32(v).to_bits().to_le_bytes())
                 }
-                FloatDtype::Bf16 => {
-                    for (d, v) in dst.chunks_exact_mut(2).zip(values) {
-                        d.copy_from_slice(&bf16_bits(*v).to_le_bytes());
-                    }
-                }
+                FloatDtype::Bf16 => append_each(out, values, |v| bf16_bits(v).to_le_bytes()),
             },
         )
     }
@@ -149,26 +158,15 @@ impl FloatDtype {
 
     /// Rounds each f64 once (nearest-even, directly from f64) and appends the bytes.
     pub fn encode_f64_into(self, values: &[f64], out: &mut Vec<u8>) {
-        let dst = grow(out, values.len() * self.size());
         dispatch(
             #[inline(always)]
             || match self {
-                FloatDtype::F32 => {
-                    for (d, v) in dst.chunks_exact_mut(4).zip(values) {
-                        d.copy_from_slice(&(*v as f32).to_le_bytes());
-                    }
-                }
-                FloatDtype::F16 => {
-                    for (d, v) in dst.chunks_exact_mut(2).zip(values) {
-                        d.copy_from_slice(
-                            &f16::from_f32(f64_to_f32_odd(*v)).to_bits().to_le_bytes(),
-                        );
-                    }
-                }
+                FloatDtype::F32 => append_each(out, values, |v| (v as f32).to_le_bytes()),
+                FloatDtype::F16 => append_each(out, values, |v| {
+                    f16::from_f32(f64_to_f32_odd(v)).to_bits().to_le_bytes()
+                }),
                 FloatDtype::Bf16 => {
-                    for (d, v) in dst.chunks_exact_mut(2).zip(values) {
-                        d.copy_from_slice(&bf16_bits(f64_to_f32_odd(*v)).to_le_bytes());
-                    }
+                    append_each(out, values, |v| bf16_bits(f64_to_f32_odd(v)).to_le_bytes())
                 }
             },
         )
@@ -280,11 +278,23 @@ pub fn bf16_bits(x: f32) -> u16 {
     }
 }
 
-/// `len` more bytes at the end of `out`, zeroed, to be written in place.
-fn grow(out: &mut Vec<u8>, len: usize) -> &mut [u8] {
+/// Appends the `N` bytes `f` gives for each value to `out`, written in place rather
+/// than into cleared space (a tensor-sized output would be written twice).
+#[inline(always)]
+fn append_each<T: Copy, const N: usize>(out: &mut Vec<u8>, values: &[T], f: impl Fn(T) -> [u8; N]) {
+    let len = values.len() * N;
+    out.reserve(len);
     let start = out.len();
-    out.resize(start + len, 0);
-    &mut out[start..]
+    for (d, v) in out.spare_capacity_mut()[..len]
+        .chunks_exact_mut(N)
+        .zip(values)
+    {
+        for (o, b) in d.iter_mut().zip(f(*v)) {
+            o.write(b);
+        }
+    }
+    // SAFETY: the loop wrote all `len` bytes after `start`: `values.len()` chunks of `N`.
+    unsafe { out.set_len(start + len) };
 }
 
 /// The lowercase name of any safetensors dtype (`bf16`, `i64`, …) for reports.
