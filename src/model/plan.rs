@@ -353,11 +353,13 @@ impl Piece {
     }
 }
 
-/// The tensor to read ahead while piece `k` of `items` computes: the one a worker
-/// takes next when `workers` share the ordered pool (`items[k + workers]`), if it is
-/// another tensor (`Checkpoint::prefetch`).
+/// The tensor to read ahead while piece `k` of `items` computes, when `workers` share
+/// the ordered pool: `items[k + 2·workers]`, two rounds of the pool ahead, so the disk
+/// has a whole piece's compute to deliver it (one round ahead left the workers
+/// waiting on reads: cold 4B init, decode 27.5 → 18.8 worker-seconds, wall 53.5 →
+/// 49.7 s), if it is another tensor (`Checkpoint::prefetch`).
 pub fn tensor_ahead(items: &[Piece], k: usize, workers: usize) -> Option<usize> {
-    let (p, next) = (items.get(k)?, items.get(k + workers)?);
+    let (p, next) = (items.get(k)?, items.get(k + 2 * workers)?);
     (next.tensor != p.tensor).then_some(next.tensor)
 }
 
@@ -529,6 +531,28 @@ pub use super::family::{fold_indices, module_kind};
 mod tests {
     use super::*;
     use safetensors::Dtype;
+
+    #[test]
+    fn reads_ahead_two_rounds_of_the_pool_and_only_other_tensors() {
+        // Tensors 0, 1, 1, 1, 2 (tensor 1 in three pieces, as a fused expert tensor).
+        let items: Vec<Piece> = [0, 1, 1, 1, 2]
+            .iter()
+            .map(|&tensor| Piece {
+                tensor,
+                bytes: 0..1,
+                target: None,
+            })
+            .collect();
+        // Two workers: piece k reads ahead piece k + 4.
+        assert_eq!(tensor_ahead(&items, 0, 2), Some(2));
+        // Piece 5 is past the end.
+        assert_eq!(tensor_ahead(&items, 1, 2), None);
+
+        // One worker: piece k + 2. Piece 3 is tensor 1 again, not asked for twice.
+        assert_eq!(tensor_ahead(&items, 0, 1), Some(1));
+        assert_eq!(tensor_ahead(&items, 1, 1), None);
+        assert_eq!(tensor_ahead(&items, 2, 1), Some(2));
+    }
 
     fn t(name: &str, shape: &[usize]) -> TensorMeta {
         TensorMeta {

@@ -189,7 +189,7 @@ pub fn run(
         2 * opts.threads,
         |k, p| -> Result<Outcome> {
             // Both checkpoints' next tensor is read ahead while this one is checked.
-            if let Some(next) = crate::model::plan::tensor_ahead(&items, k, 2 * opts.threads) {
+            if let Some(next) = crate::model::plan::tensor_ahead(&items, k, opts.threads) {
                 let tn = &original.tensors[next];
                 original.prefetch(tn);
                 if let Some(b) = base.get(&tn.name) {
