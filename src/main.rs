@@ -27,7 +27,8 @@ fn reset_sigpipe() {}
 /// f32, its W̃0 encoded, the SVD's Krylov bases) is larger than glibc's mmap threshold,
 /// so glibc maps each one anew and the kernel faults in and clears every page of it
 /// again: 12.6 % of all CPU samples of a 4B init went to `clear_page_erms` alone.
-/// jemalloc reuses freed extents instead (system time of that init 21.0 -> 11.5 s).
+/// jemalloc reuses freed extents instead (system time of that init 21.0 -> 6.7 s,
+/// with decode and encode writing into uninitialized capacity, `io::dtype`).
 /// Raising glibc's threshold cannot help: it is capped at 32 MiB, and blocks of
 /// per-thread heaps fragment (a 4B init once peaked at 2.8 GiB of anonymous memory).
 #[cfg(target_os = "linux")]
