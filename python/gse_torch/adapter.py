@@ -68,6 +68,17 @@ def _resolve(modules: Dict[str, nn.Module], target: str) -> Optional[str]:
     return None
 
 
+def _resolve_or_skip(modules: Dict[str, nn.Module], path: str, what: str, strict: bool) -> Optional[str]:
+    """The module name `path` resolves to; otherwise an error (strict) or a warning and None."""
+    name = _resolve(modules, path)
+    if name is None:
+        msg = f"{what} is not in the model"
+        if strict:
+            raise GSEFormatError(msg)
+        warnings.warn(msg + "; skipped")
+    return name
+
+
 def _set_module(model: nn.Module, name: str, module: nn.Module) -> None:
     parent_name, _, child = name.rpartition(".")
     parent = model.get_submodule(parent_name) if parent_name else model
@@ -272,12 +283,10 @@ def load_adapter(
                 # module's 3-D parameter ([E, out, in] in memory).
                 tensor, e = x
                 owner, _, param = tensor.rpartition(".")
-                name = _resolve(modules, owner)
+                name = _resolve_or_skip(
+                    modules, owner, f"target `{target}` of `{adir / CONFIG_FILE}`: the module `{owner}`", strict
+                )
                 if name is None:
-                    msg = f"target `{target}` of `{adir / CONFIG_FILE}`: the module `{owner}` is not in the model"
-                    if strict:
-                        raise GSEFormatError(msg)
-                    warnings.warn(msg + "; skipped")
                     continue
                 mod = modules[name]
                 if isinstance(mod, GSEExperts):
@@ -294,12 +303,8 @@ def load_adapter(
                     layer.eval()
                 fused_layers.setdefault(name, {}).setdefault(param, {})[e] = layer
                 continue
-            name = _resolve(modules, target)
+            name = _resolve_or_skip(modules, target, f"target module `{target}` of `{adir / CONFIG_FILE}`", strict)
             if name is None:
-                msg = f"target module `{target}` of `{adir / CONFIG_FILE}` is not in the model"
-                if strict:
-                    raise GSEFormatError(msg)
-                warnings.warn(msg + "; skipped")
                 continue
             linear = modules[name]
             if isinstance(linear, GSELinear):
