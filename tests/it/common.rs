@@ -252,6 +252,20 @@ pub fn dir_contents(dir: &Path) -> Vec<(String, Vec<u8>)> {
     out
 }
 
+/// Asserts that each of `files` (paths relative to both) has the same bytes in `a`
+/// and in `b`.
+pub fn assert_same_files(a: &Path, b: &Path, files: &[&str]) {
+    for f in files {
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f} differs between {} and {}",
+            a.display(),
+            b.display()
+        );
+    }
+}
+
 /// Names in `dir` that are staging leftovers.
 pub fn partial_leftovers(dir: &Path) -> Vec<String> {
     std::fs::read_dir(dir)

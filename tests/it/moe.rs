@@ -227,18 +227,15 @@ fn adapter_only_sharded_and_any_thread_count_runs_write_the_same_bytes() {
     init(model, &one, &["--threads", "1"]);
     init(model, &three, &["--threads", "3"]);
     for dir in [&joined, &one, &three] {
-        for f in [
-            "adapter_model.safetensors",
-            "adapter_config.json",
-            "base/model.safetensors",
-        ] {
-            assert_eq!(
-                std::fs::read(adapter.join(f)).unwrap(),
-                std::fs::read(dir.join(f)).unwrap(),
-                "{} {f}",
-                dir.display()
-            );
-        }
+        assert_same_files(
+            adapter,
+            dir,
+            &[
+                "adapter_model.safetensors",
+                "adapter_config.json",
+                "base/model.safetensors",
+            ],
+        );
     }
 }
 

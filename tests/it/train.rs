@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use crate::common::{f32_bytes, gse, python, raw, st_file, tmp, write};
+use crate::common::{assert_same_files, f32_bytes, gse, python, raw, st_file, tmp, write};
 use gse::io::checkpoint::Checkpoint;
 
 const REFERENCE: &str = include_str!("../reference/forward_reference.py");
@@ -298,20 +298,18 @@ fn results_do_not_depend_on_threads() {
     let (a, b) = (root.join("a"), root.join("b"));
     train(root, &a, "1", SHORT);
     train(root, &b, "3", SHORT);
-    for f in [
-        "train_log.csv",
-        "curves.svg",
-        "dataset.safetensors",
-        "adapters/gse/adapter_model.safetensors",
-        "adapters/gse/base/model.safetensors",
-        "adapters/gse/routing_stats.json",
-    ] {
-        assert_eq!(
-            std::fs::read(a.join(f)).unwrap(),
-            std::fs::read(b.join(f)).unwrap(),
-            "{f} differs"
-        );
-    }
+    assert_same_files(
+        &a,
+        &b,
+        &[
+            "train_log.csv",
+            "curves.svg",
+            "dataset.safetensors",
+            "adapters/gse/adapter_model.safetensors",
+            "adapters/gse/base/model.safetensors",
+            "adapters/gse/routing_stats.json",
+        ],
+    );
     // The JSON log differs only in wall-clock seconds and the output's own path.
     let strip = |p: &Path| {
         let mut v = json(&p.join("train_log.json"));
