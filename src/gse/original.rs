@@ -28,15 +28,16 @@ pub struct OriginalRecord {
 pub const HASH: &str = "blake3";
 
 /// BLAKE3 of tensor `t`'s stored bytes, as 64 lowercase hex digits: what
-/// `original.tensors` records. Hashed 64 MiB at a time, each chunk's pages dropped
-/// once read (the 778 MB embedding of a 4B is never mapped whole).
+/// `original.tensors` records. Hashed 64 MiB at a time, each chunk unmapped once read
+/// (the 778 MB embedding of a 4B is never mapped whole) but left in the page cache:
+/// the caller reads the tensor again and releases it.
 pub fn tensor_hash(ck: &Checkpoint, t: &TensorInfo) -> String {
     let raw = ck.bytes(t);
     let mut hasher = blake3::Hasher::new();
     for start in (0..raw.len()).step_by(crate::io::pages::CHUNK) {
         let end = (start + crate::io::pages::CHUNK).min(raw.len());
         hasher.update(&raw[start..end]);
-        ck.release_range(t, start..end);
+        ck.unmap_range(t, start..end);
     }
     hasher.finalize().to_hex().to_string()
 }

@@ -53,6 +53,10 @@ pub struct Shard {
     /// Bytes before the data section (8 + header length).
     pub data_start: usize,
     pub(crate) mmap: Mmap,
+    /// The open file behind `mmap`, for page-cache advice ([`crate::io::pages`]).
+    pub(crate) file: File,
+    /// Which of its pages were cached when it was mapped ([`crate::io::pages`]).
+    pub(crate) residency: crate::io::pages::Residency,
     _map_token: crate::io::guard::MapToken,
 }
 
@@ -279,6 +283,8 @@ impl Checkpoint {
         // `guard`, whose handler names this file, removes staging and exits 2.
         let mmap = unsafe { Mmap::map(&file) }.at("memory-map", &path)?;
         let map_token = crate::io::guard::register_map(mmap.as_ptr(), mmap.len(), &path);
+        // Before anything is read: which pages were cached is what `release` restores.
+        let residency = crate::io::pages::Residency::of(&mmap);
         // Tensors are read front to back: let the kernel read ahead.
         #[cfg(unix)]
         let _ = mmap.advise(memmap2::Advice::Sequential);
@@ -343,6 +349,8 @@ impl Checkpoint {
             tensors: ids,
             data_start,
             mmap,
+            file,
+            residency,
             _map_token: map_token,
         });
         Ok(())

@@ -1,24 +1,121 @@
 //! Page-cache and mapping advice for the memory-mapped checkpoints: what keeps a
-//! streaming pass's resident set at the tensors in flight (`release`, chunk by chunk
-//! with `release_range`) and lets the kernel read the next tensor ahead (`prefetch`).
+//! streaming pass's resident set at the tensors in flight and the page cache as gse
+//! found it (`release`, chunk by chunk with `release_range`), and lets the kernel read
+//! the next tensor ahead (`prefetch`).
+//!
+//! A page of an input that was not in the page cache when gse mapped the file
+//! ([`Residency`]) is evicted again once it has been read (`posix_fadvise(DONTNEED)`):
+//! a pass reads each input once, and a page cache full of other data (the usual state
+//! after a download or a conversion) would otherwise reclaim one of its pages for
+//! each page gse reads, which is what bounded the reads: 4.5 GB in 4.5 s of system
+//! time buffered, 1.6 s with eviction behind the reader (docs/PERFORMANCE.md). Pages
+//! that were cached stay cached, so a warm model stays warm for the next command.
 //! All of it is advisory: gse never writes to its inputs, so a page dropped here is
-//! faulted back unchanged by a later read.
+//! read back unchanged by a later access.
 
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 
+/// Which pages of a mapped file were in the page cache when gse mapped it, one bit a
+/// page (`mincore`); all of them where that cannot be told, so that nothing is evicted.
+#[derive(Debug, Default)]
+pub(crate) struct Residency {
+    /// Bit `p` set: page `p` was not cached.
+    uncached: Vec<u64>,
+}
+
+impl Residency {
+    /// The residency of the pages of `map`, a mapping of a whole file from offset 0.
+    pub(crate) fn of(map: &[u8]) -> Residency {
+        #[cfg(unix)]
+        {
+            let page = page_size();
+            let pages = map.len().div_ceil(page);
+            let mut uncached = vec![0u64; pages.div_ceil(64)];
+            // 256 MiB of mapping per call, so the vector stays small.
+            const STEP: usize = 1 << 16;
+            let mut vec = vec![0u8; STEP.min(pages)];
+            for p0 in (0..pages).step_by(STEP) {
+                let n = STEP.min(pages - p0);
+                let len = (n * page).min(map.len() - p0 * page);
+                // SAFETY: the range lies inside `map`, which starts page-aligned (a
+                // mapping), and `vec` holds one byte for each of its `n` pages.
+                let rc = unsafe {
+                    libc::mincore(
+                        map.as_ptr().add(p0 * page) as *mut libc::c_void,
+                        len,
+                        vec.as_mut_ptr(),
+                    )
+                };
+                if rc != 0 {
+                    return Residency::default();
+                }
+                for (k, &v) in vec[..n].iter().enumerate() {
+                    if v & 1 == 0 {
+                        let p = p0 + k;
+                        uncached[p / 64] |= 1 << (p % 64);
+                    }
+                }
+            }
+            Residency { uncached }
+        }
+        #[cfg(not(unix))]
+        {
+            let _ = map;
+            Residency::default()
+        }
+    }
+
+    fn was_cached(&self, page: usize) -> bool {
+        self.uncached
+            .get(page / 64)
+            .is_none_or(|w| w & (1 << (page % 64)) == 0)
+    }
+
+    /// The runs of pages in `pages` that were not cached.
+    fn uncached_runs(
+        &self,
+        pages: std::ops::Range<usize>,
+    ) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+        let mut p = pages.start;
+        std::iter::from_fn(move || {
+            while p < pages.end && self.was_cached(p) {
+                p += 1;
+            }
+            let start = p;
+            while p < pages.end && !self.was_cached(p) {
+                p += 1;
+            }
+            (start < p).then_some(start..p)
+        })
+    }
+}
+
 impl Checkpoint {
-    /// Tells the kernel that the pages wholly inside this tensor's bytes are no longer
-    /// needed, so the resident set of a streaming pass stays at the tensors in flight
-    /// instead of growing to the whole file. Purely advisory: the map is a private
-    /// read-only file mapping, so a later read faults the same bytes back in from disk.
+    /// Tells the kernel that this tensor's bytes are no longer needed, so the resident
+    /// set of a streaming pass stays at the tensors in flight instead of growing to
+    /// the whole file, and the pages it brought into the page cache leave it again
+    /// (see the module's text). Purely advisory: a later read brings back the same
+    /// bytes from disk.
     pub fn release(&self, t: &TensorInfo) {
         self.release_range(t, 0..t.range.len());
     }
 
     /// [`Checkpoint::release`] of the bytes `part` of `t`'s data (offsets within it),
     /// so a pass over a large tensor (the 778 MB embedding of a 4B) can drop what it
-    /// has read chunk by chunk ([`CHUNK`]).
+    /// has read chunk by chunk ([`CHUNK`]). Only pages wholly inside `part` are
+    /// touched.
     pub fn release_range(&self, t: &TensorInfo, part: std::ops::Range<usize>) {
+        self.advise_done(t, part, true);
+    }
+
+    /// Unmaps the pages wholly inside the bytes `part` of `t`'s data but keeps them in
+    /// the page cache, for a pass that reads the same bytes again soon (a hash before
+    /// the tensor's use).
+    pub fn unmap_range(&self, t: &TensorInfo, part: std::ops::Range<usize>) {
+        self.advise_done(t, part, false);
+    }
+
+    fn advise_done(&self, t: &TensorInfo, part: std::ops::Range<usize>, evict: bool) {
         #[cfg(unix)]
         {
             let page = page_size();
@@ -26,24 +123,38 @@ impl Checkpoint {
                 t.range.start + part.start,
                 t.range.start + part.end.min(t.range.len()),
             );
-            let start = lo.div_ceil(page) * page;
-            let end = hi / page * page;
-            if end > start {
-                let mmap = &self.shards[t.shard].mmap;
+            let (first, end) = (lo.div_ceil(page), hi / page);
+            if end > first {
+                let shard = &self.shards[t.shard];
                 // SAFETY: MADV_DONTNEED on a read-only, file-backed private mapping only
                 // drops clean page-cache mappings; contents read afterwards are unchanged
                 // (gse never writes to its inputs).
                 let _ = unsafe {
-                    mmap.unchecked_advise_range(
+                    shard.mmap.unchecked_advise_range(
                         memmap2::UncheckedAdvice::DontNeed,
-                        start,
-                        end - start,
+                        first * page,
+                        (end - first) * page,
                     )
                 };
+                if evict {
+                    use std::os::fd::AsRawFd;
+                    for run in shard.residency.uncached_runs(first..end) {
+                        // SAFETY: plain advice on an open descriptor; unmapped clean
+                        // pages of a file gse only reads are dropped, nothing else.
+                        unsafe {
+                            libc::posix_fadvise(
+                                shard.file.as_raw_fd(),
+                                (run.start * page) as libc::off_t,
+                                (run.len() * page) as libc::off_t,
+                                libc::POSIX_FADV_DONTNEED,
+                            )
+                        };
+                    }
+                }
             }
         }
         #[cfg(not(unix))]
-        let _ = (t, part);
+        let _ = (t, part, evict);
     }
 }
 
@@ -79,4 +190,29 @@ fn page_size() -> usize {
             .filter(|&p| p.is_power_of_two())
             .unwrap_or(4096)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Residency;
+
+    #[test]
+    fn uncached_runs_are_the_maximal_runs_of_set_bits() {
+        // Pages 1–2, 64–65 and 127 uncached (bits worked by hand).
+        let r = Residency {
+            uncached: vec![0b110, 0b11 | 1 << 63],
+        };
+        assert_eq!(
+            r.uncached_runs(0..128).collect::<Vec<_>>(),
+            vec![1..3, 64..66, 127..128]
+        );
+        assert_eq!(
+            r.uncached_runs(2..65).collect::<Vec<_>>(),
+            vec![2..3, 64..65]
+        );
+        assert_eq!(r.uncached_runs(3..64).count(), 0);
+        // Beyond the snapshot (or with none) every page counts as cached.
+        assert_eq!(r.uncached_runs(128..200).count(), 0);
+        assert_eq!(Residency::default().uncached_runs(0..10).count(), 0);
+    }
 }

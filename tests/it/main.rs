@@ -15,6 +15,7 @@ mod layers;
 mod merge;
 mod moe;
 mod no_base;
+mod page_cache;
 mod reliability;
 mod shard;
 mod torch;
