@@ -144,13 +144,14 @@ pub fn merge_checkpoint(
     };
     let items = plan.pieces(base.storage_order());
     let bar = rep.bytes_bar(base.total_bytes(), "merge");
-    crate::util::pipeline::ordered_map(
+    let window = crate::model::plan::window(&items, threads);
+    crate::util::pipeline::ordered_map_in(
         &items,
         threads,
-        2 * threads,
+        &window,
         |k, p| -> Result<Option<Vec<u8>>> {
-            if let Some(next) = crate::model::plan::tensor_ahead(&items, k, threads) {
-                base.prefetch(&base.tensors[next]);
+            for q in &items[window.ahead(k)] {
+                base.prefetch(&base.tensors[q.tensor], q.bytes.clone());
             }
             let tb = &base.tensors[p.tensor];
             let elements = p.elements(tb);

@@ -597,14 +597,15 @@ pub fn run(
 ) -> Result<(RunSummary, AdapterConfig)> {
     let mut out = Assembler::new(ck, plan, settings, dir, rep)?;
     let items = plan.pieces(ck.storage_order());
-    crate::util::pipeline::ordered_map(
+    let window = crate::model::plan::window(&items, threads);
+    crate::util::pipeline::ordered_map_in(
         &items,
         threads,
-        2 * threads,
+        &window,
         |k, p| {
-            // The tensor a worker takes next is read ahead while this one computes.
-            if let Some(next) = crate::model::plan::tensor_ahead(&items, k, threads) {
-                ck.prefetch(&ck.tensors[next]);
+            // A window ahead of the workers, the disk reads what they take next.
+            for q in &items[window.ahead(k)] {
+                ck.prefetch(&ck.tensors[q.tensor], q.bytes.clone());
             }
             match p.target {
                 None => Ok(None),

@@ -153,11 +153,17 @@ pub fn run_shard(
     let mut reports = Vec::with_capacity(items.len());
     let bar = rep.bytes_bar(items.iter().map(|p| p.bytes.len() as u64).sum(), "init");
     let target_of = |p: &Piece| &plan.targets[p.target.unwrap_or_default()];
-    crate::util::pipeline::ordered_map(
+    let window = crate::model::plan::window(&items, threads);
+    crate::util::pipeline::ordered_map_in(
         &items,
         threads,
-        2 * threads,
-        |_, p| compute(ck, settings, &ck.tensors[p.tensor], target_of(p)),
+        &window,
+        |k, p| {
+            for q in &items[window.ahead(k)] {
+                ck.prefetch(&ck.tensors[q.tensor], q.bytes.clone());
+            }
+            compute(ck, settings, &ck.tensors[p.tensor], target_of(p))
+        },
         |_, p, o: TargetOutcome| {
             let (t, target) = (&ck.tensors[p.tensor], target_of(p));
             if let Some(b) = &o.base {

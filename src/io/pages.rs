@@ -161,19 +161,27 @@ impl Checkpoint {
 /// Bytes per step of a chunked pass over one tensor ([`Checkpoint::release_range`]).
 pub const CHUNK: usize = 64 << 20;
 
+/// Bytes per read-ahead request ([`Checkpoint::prefetch`]): the kernel's default
+/// read-ahead size, the least any device reads per request.
+pub const AHEAD_STEP: usize = 128 << 10;
+
 impl Checkpoint {
-    /// Asks the kernel to read `t` ahead (`MADV_WILLNEED`), so a pass that is about to
-    /// need it finds it in the page cache instead of faulting it in synchronously.
+    /// Asks the kernel to read the bytes `part` of `t`'s data ahead (`MADV_WILLNEED`),
+    /// so a pass that is about to need them finds them in the page cache instead of
+    /// faulting them in synchronously. Linux reads at most the device's read-ahead
+    /// size per call (`force_page_cache_ra`: 128 KiB by default, 8 MiB here) and drops
+    /// the rest of a longer range, so the range is asked for [`AHEAD_STEP`] at a time.
     /// Purely advisory.
-    pub fn prefetch(&self, t: &TensorInfo) {
-        if t.range.is_empty() {
-            return;
+    pub fn prefetch(&self, t: &TensorInfo, part: std::ops::Range<usize>) {
+        let end = t.range.start + part.end.min(t.range.len());
+        let mut at = t.range.start + part.start;
+        while at < end {
+            let len = AHEAD_STEP.min(end - at);
+            let _ = self.shards[t.shard]
+                .mmap
+                .advise_range(memmap2::Advice::WillNeed, at, len);
+            at += len;
         }
-        let _ = self.shards[t.shard].mmap.advise_range(
-            memmap2::Advice::WillNeed,
-            t.range.start,
-            t.range.len(),
-        );
     }
 }
 

@@ -353,15 +353,27 @@ impl Piece {
     }
 }
 
-/// The tensor to read ahead while piece `k` of `items` computes, when `workers` share
-/// the ordered pool: `items[k + 2·workers]`, two rounds of the pool ahead, so the disk
-/// has a whole piece's compute to deliver it (one round ahead left the workers
-/// waiting on reads: cold 4B init, decode 27.5 → 18.8 worker-seconds, wall 53.5 →
-/// 49.7 s), if it is another tensor (`Checkpoint::prefetch`).
-pub fn tensor_ahead(items: &[Piece], k: usize, workers: usize) -> Option<usize> {
-    let (p, next) = (items.get(k)?, items.get(k + 2 * workers)?);
-    (next.tensor != p.tensor).then_some(next.tensor)
+/// The pool window of a streaming pass over `items` on `workers` workers
+/// ([`crate::util::pipeline::Window`]): a piece weighs its bytes, and beyond one
+/// piece per worker the pieces in flight hold at most twice the largest target
+/// piece per worker, and never less than [`MIN_WINDOW`]. Counting pieces instead
+/// stalled the workers behind each large target while the norms between them took
+/// slots (4B `full` init, window of 4 pieces: workers waiting 18 % of the time).
+/// The same window's weight is how far ahead the pass reads
+/// ([`crate::util::pipeline::Window::ahead`]).
+pub fn window(items: &[Piece], workers: usize) -> crate::util::pipeline::Window {
+    let largest = items
+        .iter()
+        .filter(|p| p.target.is_some())
+        .map(|p| p.bytes.len() as u64)
+        .max()
+        .unwrap_or(0);
+    let cap = (2 * workers.max(1) as u64 * largest).max(MIN_WINDOW);
+    crate::util::pipeline::Window::weighted(items.iter().map(|p| p.bytes.len() as u64), cap)
 }
+
+/// The smallest window of [`window`], in bytes.
+pub const MIN_WINDOW: u64 = 256 << 20;
 
 fn compile(patterns: &[String]) -> Result<Vec<Regex>> {
     patterns
@@ -533,25 +545,38 @@ mod tests {
     use safetensors::Dtype;
 
     #[test]
-    fn reads_ahead_two_rounds_of_the_pool_and_only_other_tensors() {
-        // Tensors 0, 1, 1, 1, 2 (tensor 1 in three pieces, as a fused expert tensor).
-        let items: Vec<Piece> = [0, 1, 1, 1, 2]
-            .iter()
-            .map(|&tensor| Piece {
-                tensor,
-                bytes: 0..1,
-                target: None,
-            })
-            .collect();
-        // Two workers: piece k reads ahead piece k + 4.
-        assert_eq!(tensor_ahead(&items, 0, 2), Some(2));
-        // Piece 5 is past the end.
-        assert_eq!(tensor_ahead(&items, 1, 2), None);
-
-        // One worker: piece k + 2. Piece 3 is tensor 1 again, not asked for twice.
-        assert_eq!(tensor_ahead(&items, 0, 1), Some(1));
-        assert_eq!(tensor_ahead(&items, 1, 1), None);
-        assert_eq!(tensor_ahead(&items, 2, 1), Some(2));
+    fn the_window_weighs_bytes_and_holds_two_largest_targets_per_worker() {
+        let piece = |tensor, len: usize, target| Piece {
+            tensor,
+            bytes: 0..len,
+            target,
+        };
+        let (kib, mib) = (1usize << 10, 1usize << 20);
+        // Untouched 1 GiB, targets of 100 and 300 MiB, a 4 KiB norm, untouched 800 and
+        // 1 MiB: pieces start at 0, 1024, 1124, 1124 MiB + 4 KiB, 1424 MiB + 4 KiB and
+        // 2224 MiB + 4 KiB.
+        let items = vec![
+            piece(0, 1024 * mib, None),
+            piece(1, 100 * mib, Some(0)),
+            piece(2, 4 * kib, None),
+            piece(3, 300 * mib, Some(1)),
+            piece(4, 800 * mib, None),
+            piece(5, mib, None),
+        ];
+        // 2 workers: 2·2·300 MiB = 1,200 MiB, so piece 0 names the starts in
+        // [1024, 2224) MiB: pieces 1–4 (a window from the largest piece, 4 GiB, would
+        // name 5 too; from the first target, 400 MiB, not 4).
+        assert_eq!(window(&items, 2).ahead(0), 1..5);
+        // One worker and 1 MiB targets: the floor of 256 MiB. Pieces start at 0, 1,
+        // 2 and 102 MiB; piece 0 names [1, 257) MiB: 1–3 (without the floor, a 2 MiB
+        // window, only 1–2).
+        let small = vec![
+            piece(0, mib, Some(0)),
+            piece(1, mib, None),
+            piece(2, 100 * mib, None),
+            piece(3, mib, None),
+        ];
+        assert_eq!(window(&small, 1).ahead(0), 1..4);
     }
 
     fn t(name: &str, shape: &[usize]) -> TensorMeta {

@@ -183,17 +183,20 @@ pub fn run(
             .storage_order()
             .filter(|(_, t)| comparable.contains(t.name.as_str())),
     );
-    crate::util::pipeline::ordered_map(
+    let window = crate::model::plan::window(&items, opts.threads);
+    crate::util::pipeline::ordered_map_in(
         &items,
         opts.threads,
-        2 * opts.threads,
+        &window,
         |k, p| -> Result<Outcome> {
-            // Both checkpoints' next tensor is read ahead while this one is checked.
-            if let Some(next) = crate::model::plan::tensor_ahead(&items, k, opts.threads) {
-                let tn = &original.tensors[next];
-                original.prefetch(tn);
+            // A window ahead of the workers, both checkpoints' pieces are read.
+            for q in &items[window.ahead(k)] {
+                let tn = &original.tensors[q.tensor];
+                original.prefetch(tn, q.bytes.clone());
                 if let Some(b) = base.get(&tn.name) {
-                    base.prefetch(b);
+                    let size = crate::io::dtype::dtype_bytes(b.dtype).unwrap_or(1);
+                    let e = q.elements(tn);
+                    base.prefetch(b, e.start * size..e.end * size);
                 }
             }
             let to = &original.tensors[p.tensor];
