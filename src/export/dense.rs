@@ -191,7 +191,18 @@ pub fn merge_checkpoint(
             let elements = p.elements(t);
             match bytes {
                 Some(b) => mirror.write_part(t, &b)?,
-                None => mirror.write_part(t, &backbone.piece(t, elements.clone(), None)?)?,
+                // The backbone's bytes as they are: copied chunk by chunk.
+                None => match backbone.piece(t, elements.clone(), None)? {
+                    std::borrow::Cow::Borrowed(_) => {
+                        let size = crate::io::dtype::dtype_bytes(t.dtype).unwrap_or(1);
+                        let part = elements.start * size..elements.end * size;
+                        backbone
+                            .tensors()
+                            .stream(t, part, |c| mirror.write_part(t, c).map(drop))?;
+                        true
+                    }
+                    std::borrow::Cow::Owned(b) => mirror.write_part(t, &b)?,
+                },
             };
             backbone.release_elements(t, elements);
             bar.inc(p.bytes.len() as u64);

@@ -417,21 +417,11 @@ impl<'a> Assembler<'a> {
                                 .base_dtype_of(input)
                                 .encode(&input.decode(raw)),
                         )?,
-                    // Copied chunk by chunk, each dropped from the map once written, so
-                    // a large untouched tensor (the 1.2 GB embedding of an 8B) does not
-                    // stay resident as a whole.
-                    // (A tensor of no elements is one empty part.)
+                    // Copied chunk by chunk, so a large untouched tensor (the 1.2 GB
+                    // embedding of an 8B) does not stay resident as a whole.
                     _ => {
-                        let mut start = 0;
-                        loop {
-                            let end = (start + crate::io::pages::CHUNK).min(raw.len());
-                            mirror.write_part(t, &raw[start..end])?;
-                            ck.release_range(t, part.start + start..part.start + end);
-                            start = end;
-                            if start == raw.len() {
-                                break true;
-                            }
-                        }
+                        ck.stream(t, part.clone(), |c| mirror.write_part(t, c).map(drop))?;
+                        true
                     }
                 }
             }

@@ -108,6 +108,28 @@ impl Checkpoint {
         self.advise_done(t, part, true);
     }
 
+    /// Feeds the bytes `part` of `t`'s data to `f` [`CHUNK`] at a time (once, empty,
+    /// for an empty part), releasing each chunk once fed, so a large tensor copied as
+    /// it is (the 778 MB embedding of a 4B) is never mapped whole.
+    pub fn stream<E>(
+        &self,
+        t: &TensorInfo,
+        part: std::ops::Range<usize>,
+        mut f: impl FnMut(&[u8]) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let raw = &self.bytes(t)[part.clone()];
+        let mut start = 0;
+        loop {
+            let end = (start + CHUNK).min(raw.len());
+            f(&raw[start..end])?;
+            self.release_range(t, part.start + start..part.start + end);
+            start = end;
+            if start == raw.len() {
+                return Ok(());
+            }
+        }
+    }
+
     /// Unmaps the pages wholly inside the bytes `part` of `t`'s data but keeps them in
     /// the page cache, for a pass that reads the same bytes again soon (a hash before
     /// the tensor's use).
