@@ -9,7 +9,13 @@
 #                data (the state after a download or a conversion job).
 #   MODEL  the checkpoint directory the command reads (for `warm`).
 # Environment: GSE (default target/release/gse); FILLER (default
-#   $(dirname MODEL)/filler, created once: FILLER_GIB GiB of random data, default 20).
+#   $(dirname MODEL)/filler, created once: FILLER_GIB GiB of random data, default 20);
+#   SETTLE_S (default 0): seconds to wait after the state is set, before gse starts. On
+#   a VM whose balloon reports free pages to the host (virtio-balloon
+#   VIRTIO_BALLOON_F_REPORTING), the host takes back what a drop of caches freed for
+#   tens of seconds afterwards and the guest's CPU runs slower meanwhile: a cold
+#   4B `init --no-base` measured 35.9-40.1 s right after dropping 20 GiB and 32.6 s
+#   45 s later (docs/PERFORMANCE.md).
 #
 # Prints wall, user and system seconds, peak RSS, and the peaks of RssAnon and RssFile
 # sampled from /proc/PID/status every 0.1 s, then gse's own summary lines.
@@ -30,6 +36,7 @@ case $state in
     cat "$filler" > /dev/null ;;
   *) echo "bench-page-cache: STATE is warm, cold or full, not \`$state\`" >&2; exit 2 ;;
 esac
+sleep "${SETTLE_S:-0}"
 cached() { awk '/^Cached:/ {printf "%.1f GiB", $2 / 1048576}' /proc/meminfo; }
 echo "== $state (page cache $(cached)): gse $*"
 log=$(mktemp)

@@ -10,6 +10,8 @@
 //! each page gse reads, which is what bounded the reads: 4.5 GB in 4.5 s of system
 //! time buffered, 1.6 s with eviction behind the reader (docs/PERFORMANCE.md). Pages
 //! that were cached stay cached, so a warm model stays warm for the next command.
+//! Two gse runs reading one model at once (`--shard` on one machine) may evict pages
+//! the other is about to read; that costs a second read from disk, nothing else.
 //! All of it is advisory: gse never writes to its inputs, so a page dropped here is
 //! read back unchanged by a later access.
 
@@ -190,10 +192,10 @@ pub const AHEAD_STEP: usize = 128 << 10;
 impl Checkpoint {
     /// Asks the kernel to read the bytes `part` of `t`'s data ahead (`MADV_WILLNEED`),
     /// so a pass that is about to need them finds them in the page cache instead of
-    /// faulting them in synchronously. Linux reads at most the device's read-ahead
-    /// size per call (`force_page_cache_ra`: 128 KiB by default, 8 MiB here) and drops
-    /// the rest of a longer range, so the range is asked for [`AHEAD_STEP`] at a time.
-    /// Purely advisory.
+    /// faulting them in synchronously. Linux reads at most the larger of the device's
+    /// read-ahead size and its largest request per call (`force_page_cache_ra`; the
+    /// read-ahead is 128 KiB by default) and drops the rest of a longer range, so the
+    /// range is asked for [`AHEAD_STEP`] at a time. Purely advisory.
     pub fn prefetch(&self, t: &TensorInfo, part: std::ops::Range<usize>) {
         let end = t.range.start + part.end.min(t.range.len());
         let mut at = t.range.start + part.start;
