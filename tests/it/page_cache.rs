@@ -73,20 +73,25 @@ fn inner_pages(ck: &Checkpoint, shard: usize) -> Vec<usize> {
         .collect()
 }
 
+/// A file of one `U8` tensor `w` of `len` bytes in directory `name`, and its path.
+fn one_tensor(name: &str, len: usize) -> PathBuf {
+    let path = dir(name).join("one.safetensors");
+    let data: Vec<u8> = (0..len).map(|i| (i % 251) as u8).collect();
+    crate::common::write(
+        &path,
+        crate::common::st_file(&[crate::common::raw("w", "U8", &[len], data)], None),
+    );
+    path
+}
+
 fn touch(bytes: &[u8]) -> u64 {
     bytes.iter().step_by(page()).map(|&b| b as u64).sum()
 }
 
 #[test]
 fn release_evicts_what_it_read_in_and_keeps_what_was_cached() {
-    let d = dir("page-cache-release");
-    let path = d.join("one.safetensors");
     // One tensor of 1 MiB and a bit, not page-aligned (the header is short).
-    let data: Vec<u8> = (0..(1 << 20) + 300).map(|i| (i % 251) as u8).collect();
-    crate::common::write(
-        &path,
-        crate::common::st_file(&[crate::common::raw("w", "U8", &[data.len()], data)], None),
-    );
+    let path = one_tensor("page-cache-release", (1 << 20) + 300);
 
     evict(&path);
     let ck = Checkpoint::open(s(&path), None).unwrap();
@@ -130,13 +135,7 @@ fn release_evicts_what_it_read_in_and_keeps_what_was_cached() {
 
 #[test]
 fn unmap_range_keeps_an_uncached_input_cached_for_its_next_read() {
-    let d = dir("page-cache-unmap");
-    let path = d.join("one.safetensors");
-    let data: Vec<u8> = (0..1 << 20).map(|i| (i % 241) as u8).collect();
-    crate::common::write(
-        &path,
-        crate::common::st_file(&[crate::common::raw("w", "U8", &[data.len()], data)], None),
-    );
+    let path = one_tensor("page-cache-unmap", 1 << 20);
     evict(&path);
     let ck = Checkpoint::open(s(&path), None).unwrap();
     let t = ck.require("w").unwrap();
@@ -165,21 +164,17 @@ fn init_leaves_the_page_cache_of_its_input_as_it_found_it() {
         "the model has whole pages inside tensors"
     );
 
+    let init = |out: &Path| {
+        gse(
+            &d,
+            &["-q", "init", s(&model), "--out", s(out), "--threads", "2"],
+        )
+        .ok();
+    };
+
     // Not cached: every page inside a tensor leaves the cache again.
     shards.iter().for_each(|p| evict(p));
-    gse(
-        &d,
-        &[
-            "-q",
-            "init",
-            s(&model),
-            "--out",
-            s(&d.join("cold")),
-            "--threads",
-            "2",
-        ],
-    )
-    .ok();
+    init(&d.join("cold"));
     for (p, inner) in shards.iter().zip(&inner) {
         let c = cached_pages(p);
         let kept = inner.iter().filter(|&&k| c[k]).count();
@@ -194,19 +189,7 @@ fn init_leaves_the_page_cache_of_its_input_as_it_found_it() {
 
     // Cached: every page stays.
     shards.iter().for_each(|p| warm(p));
-    gse(
-        &d,
-        &[
-            "-q",
-            "init",
-            s(&model),
-            "--out",
-            s(&d.join("warm")),
-            "--threads",
-            "2",
-        ],
-    )
-    .ok();
+    init(&d.join("warm"));
     for p in &shards {
         let c = cached_pages(p);
         let gone = c.iter().filter(|&&x| !x).count();
