@@ -186,7 +186,7 @@ impl Checkpoint {
 pub const CHUNK: usize = 64 << 20;
 
 /// Bytes per read-ahead request ([`Checkpoint::prefetch`]): the kernel's default
-/// read-ahead size, the least any device reads per request.
+/// read-ahead size, so that a device with default settings reads each request whole.
 pub const AHEAD_STEP: usize = 128 << 10;
 
 impl Checkpoint {
