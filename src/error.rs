@@ -174,6 +174,9 @@ pub enum Error {
     #[error("refusing to replace `{path}`: {reason}")]
     NotGseOutput { path: PathBuf, reason: String },
 
+    #[error("`{path}` is {size} bytes, more than the {cap} bytes gse reads from such a file")]
+    TooLarge { path: PathBuf, size: u64, cap: u64 },
+
     #[error("`{out}` is being written by another gse run ({holder}): `{lock}` is locked")]
     Locked {
         out: PathBuf,
@@ -269,7 +272,7 @@ impl Error {
             ),
             Error::NotFound { .. } => None,
             Error::NotGseOutput { .. } => Some(
-                "`--force` only replaces a directory that gse wrote (it holds a `.gse-output` marker); remove it yourself or choose another `--out`".into(),
+                "`--force` only replaces an output that gse wrote (a directory holding a `.gse-output` marker, or a safetensors file whose header names gse); remove it yourself or choose another `--out`".into(),
             ),
             Error::Locked { .. } => Some(
                 "wait for that run to finish or stop it; a lock is released when its process ends".into(),

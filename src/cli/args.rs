@@ -336,8 +336,8 @@ pub struct VerifyArgs {
     #[arg(value_name = "DIR")]
     pub dir: PathBuf,
     /// The original checkpoint the adapter was made from
-    #[arg(long, value_name = "MODEL")]
-    pub base_model: String,
+    #[arg(long, value_name = "MODEL", alias = "base-model")]
+    pub original: String,
     /// Revision of a hub id (branch, tag or commit)
     #[arg(long, value_name = "REV")]
     pub revision: Option<String>,
@@ -388,8 +388,8 @@ pub struct MergeArgs {
     #[arg(long, value_name = "RANK", value_parser = positive())]
     pub to_lora: Option<usize>,
     /// The original checkpoint (default: `base_model` of adapter_config.json)
-    #[arg(long, value_name = "MODEL", requires = "to_lora")]
-    pub base_model: Option<String>,
+    #[arg(long, value_name = "MODEL", requires = "to_lora", alias = "base-model")]
+    pub original: Option<String>,
     /// Initial factors for the LoRA export's ΔW (a `gse init` directory; default: the
     /// trained directory's init_adapter_model.safetensors, or the adapter's own at init)
     #[arg(long, value_name = "INIT", requires = "to_lora")]
@@ -403,15 +403,14 @@ pub struct MergeArgs {
     pub force: bool,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum ExportFormatArg {
-    /// A dense checkpoint mirroring DIR/base with the experts folded in (as `gse merge`)
-    Dense,
-    /// A PEFT LoRA adapter of rank --rank on the original checkpoint
-    PeftLora,
-    /// One safetensors file in the state-dict layout of the public VLA-GSE code
-    /// (`…base_layer.weight`, `…lora_A.default.{e}.weight`, …; formats/vla-gse.md)
-    VlaGse,
+/// The `--format` values of `gse export`: the names of `crate::export::FORMATS`,
+/// each with its one-line help.
+fn export_formats() -> clap::builder::PossibleValuesParser {
+    clap::builder::PossibleValuesParser::new(
+        crate::export::FORMATS
+            .iter()
+            .map(|f| clap::builder::PossibleValue::new(f.name()).help(f.about())),
+    )
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -449,13 +448,13 @@ pub struct ExportArgs {
     #[arg(value_name = "ADAPTER")]
     pub dir: PathBuf,
     /// Output format
-    #[arg(long, value_enum, value_name = "FORMAT")]
-    pub format: ExportFormatArg,
-    /// Output directory
+    #[arg(long, value_name = "FORMAT", value_parser = export_formats())]
+    pub format: String,
+    /// Output directory (or file, for a format that writes one file)
     #[arg(long, value_name = "OUT")]
     pub out: PathBuf,
     /// LoRA rank R (peft-lora)
-    #[arg(long, value_name = "R", value_parser = positive(), required_if_eq("format", "peft-lora"))]
+    #[arg(long, value_name = "R", value_parser = positive())]
     pub rank: Option<usize>,
     /// How the routed experts are weighted when folded
     #[arg(long, value_enum, default_value_t = RoutingArg::Uniform)]
@@ -463,12 +462,13 @@ pub struct ExportArgs {
     /// Routing statistics (JSON: module path → E weights summing to 1) for --routing stats
     #[arg(long, value_name = "FILE", required_if_eq("routing", "stats"))]
     pub stats: Option<PathBuf>,
-    /// Storage dtype of the merged target weights (dense)
-    #[arg(long, value_enum, default_value_t = MergeDtypeArg::Same)]
-    pub dtype: MergeDtypeArg,
-    /// The original checkpoint (peft-lora; default: `base_model` of adapter_config.json)
-    #[arg(long, value_name = "MODEL")]
-    pub base_model: Option<String>,
+    /// Storage dtype of the merged target weights (dense; default: same)
+    #[arg(long, value_enum)]
+    pub dtype: Option<MergeDtypeArg>,
+    /// The original checkpoint (default: the one adapter_config.json records); an
+    /// adapter-only directory's backbone is rebuilt from it
+    #[arg(long, value_name = "MODEL", alias = "base-model")]
+    pub original: Option<String>,
     /// Initial factors for the LoRA export's ΔW (a `gse init` directory; default: the
     /// trained directory's init_adapter_model.safetensors, or the adapter's own at init)
     #[arg(long, value_name = "INIT")]
@@ -478,9 +478,9 @@ pub struct ExportArgs {
     #[arg(long, value_name = "NAME")]
     pub base_model_name: Option<String>,
     /// Key prefix before the module paths (vla-gse; default `model.`, as `get_gse_model` names them)
-    #[arg(long, value_name = "P", default_value = "model.")]
-    pub prefix: String,
-    /// Replace an existing output directory
+    #[arg(long, value_name = "P")]
+    pub prefix: Option<String>,
+    /// Replace an existing output that gse wrote
     #[arg(long)]
     pub force: bool,
 }

@@ -7,12 +7,11 @@
 use std::path::Path;
 
 use crate::cli::{
-    AblationArg, AdapterDtypeArg, BaseDtypeArg, ConventionArg, ExportArgs, ExportFormatArg,
-    GlobalArgs, InitArgs, MergeArgs, MergeDtypeArg, OutputFormat, RoutingArg, ScalingArg, Simd,
-    SvdArg, TrainArgs,
+    AblationArg, AdapterDtypeArg, BaseDtypeArg, ConventionArg, ExportArgs, GlobalArgs, InitArgs,
+    MergeArgs, MergeDtypeArg, OutputFormat, RoutingArg, ScalingArg, Simd, SvdArg, TrainArgs,
 };
 use crate::error::{Error, Result};
-use crate::export::Format;
+use crate::export::{Format, Options as ExportOptions};
 use crate::gse::adapter::{AdapterConfig, AdapterSpec, Convention, Init, SpecializedScaling};
 use crate::gse::layout::ExpertLayout;
 use crate::gse::routing::{Routing, RoutingStats};
@@ -214,72 +213,77 @@ pub fn merge_dtype(arg: MergeDtypeArg) -> Option<FloatDtype> {
     }
 }
 
-/// An export, from `gse export` or `gse merge` flags.
-#[derive(Clone, Copy, Debug)]
+/// An export, from `gse export` or `gse merge` flags: the format (from the
+/// registry, `crate::export::FORMATS`), its options, and how to weight routed experts.
+#[derive(Clone, Debug)]
 pub struct ExportRequest<'a> {
     pub dir: &'a Path,
     pub out: &'a Path,
     pub force: bool,
-    pub format: Format,
-    /// LoRA rank (peft-lora).
-    pub rank: Option<usize>,
+    pub format: &'static dyn Format,
+    pub options: ExportOptions,
     pub routing: RoutingArg,
     pub stats: Option<&'a Path>,
-    /// Merged weights' dtype (dense).
-    pub dtype: Option<FloatDtype>,
-    /// The original checkpoint (peft-lora).
-    pub base_model: Option<&'a str>,
-    /// Initial factors (peft-lora).
-    pub init: Option<&'a Path>,
-    /// `base_model_name_or_path` (peft-lora).
-    pub base_model_name: Option<&'a str>,
-    /// Key prefix (vla-gse).
-    pub prefix: &'a str,
 }
 
-impl<'a> From<&'a MergeArgs> for ExportRequest<'a> {
-    fn from(a: &'a MergeArgs) -> Self {
-        ExportRequest {
+/// The registered format `name` (clap has checked it is one).
+fn format_named(name: &str) -> Result<&'static dyn Format> {
+    crate::export::lookup(name).ok_or_else(|| {
+        Error::Usage(format!(
+            "unknown format `{name}` (known: {})",
+            crate::export::FORMATS
+                .iter()
+                .map(|f| f.name())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ))
+    })
+}
+
+impl<'a> ExportRequest<'a> {
+    /// `gse merge`: the dense format, or `--to-lora R` as `--format peft-lora --rank R`.
+    pub fn from_merge(a: &'a MergeArgs) -> Result<Self> {
+        let name = if a.to_lora.is_some() {
+            "peft-lora"
+        } else {
+            "dense"
+        };
+        Ok(ExportRequest {
             dir: &a.dir,
             out: &a.out,
             force: a.force,
-            format: if a.to_lora.is_some() {
-                Format::PeftLora
-            } else {
-                Format::Dense
+            format: format_named(name)?,
+            options: ExportOptions {
+                rank: a.to_lora,
+                dtype: merge_dtype(a.dtype),
+                original: a.original.clone(),
+                init: a.init.clone(),
+                base_model_name: a.base_model_name.clone(),
+                prefix: None,
             },
-            rank: a.to_lora,
             routing: a.routing,
             stats: a.stats.as_deref(),
-            dtype: merge_dtype(a.dtype),
-            base_model: a.base_model.as_deref(),
-            init: a.init.as_deref(),
-            base_model_name: a.base_model_name.as_deref(),
-            prefix: "model.",
-        }
+        })
     }
-}
 
-impl<'a> From<&'a ExportArgs> for ExportRequest<'a> {
-    fn from(a: &'a ExportArgs) -> Self {
-        ExportRequest {
+    /// `gse export --format F`.
+    pub fn from_export(a: &'a ExportArgs) -> Result<Self> {
+        Ok(ExportRequest {
             dir: &a.dir,
             out: &a.out,
             force: a.force,
-            format: match a.format {
-                ExportFormatArg::Dense => Format::Dense,
-                ExportFormatArg::PeftLora => Format::PeftLora,
-                ExportFormatArg::VlaGse => Format::VlaGse,
+            format: format_named(&a.format)?,
+            options: ExportOptions {
+                rank: a.rank,
+                dtype: a.dtype.and_then(merge_dtype),
+                original: a.original.clone(),
+                init: a.init.clone(),
+                base_model_name: a.base_model_name.clone(),
+                prefix: a.prefix.clone(),
             },
-            rank: a.rank,
             routing: a.routing,
             stats: a.stats.as_deref(),
-            dtype: merge_dtype(a.dtype),
-            base_model: a.base_model.as_deref(),
-            init: a.init.as_deref(),
-            base_model_name: a.base_model_name.as_deref(),
-            prefix: &a.prefix,
-        }
+        })
     }
 }
 

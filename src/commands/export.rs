@@ -6,5 +6,5 @@ use crate::cli::settings::ExportRequest;
 use crate::cli::ExportArgs;
 
 pub fn run(ctx: &Context, args: ExportArgs) -> crate::Result<Outcome> {
-    export_with(ctx, ExportRequest::from(&args))
+    export_with(ctx, ExportRequest::from_export(&args)?)
 }

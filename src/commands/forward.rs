@@ -1,7 +1,7 @@
 //! `gse forward`: run one target's GSE layer (`crate::gse::layer`) of an adapter
-//! directory on a batch of inputs and write golden vectors (`formats/forward-io.md`).
+//! directory on a batch of inputs and write golden vectors
+//! (`crate::gse::layer::golden`, formats/forward-io.md) as one staged file.
 
-use safetensors::Dtype;
 use serde_json::json;
 
 use super::{print_json, Context, Outcome};
@@ -9,39 +9,18 @@ use crate::cli::ForwardArgs;
 use crate::error::Error;
 use crate::gse::adapter::Adapter;
 use crate::gse::backbone::Backbone;
+use crate::gse::layer::golden::Golden;
 use crate::gse::layer::GseLayer;
 use crate::io::checkpoint::Checkpoint;
-use crate::io::TensorMeta;
+use crate::io::staging::Staging;
 
 pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
     let adapter = Adapter::open(&args.dir)?;
     let base = Backbone::open(&adapter, None, &ctx.hub(None, false))?;
-    if !adapter.config.target_modules.contains(&args.module) {
-        let known = &adapter.config.target_modules;
-        return Err(Error::Usage(format!(
-            "`{}` is not a target of the adapter `{}` ({} targets{})",
-            args.module,
-            args.dir.display(),
-            known.len(),
-            known
-                .first()
-                .map(|k| format!(", e.g. `{k}`"))
-                .unwrap_or_default()
-        )));
-    }
     let layer = GseLayer::from_adapter(&adapter, &base, &args.module)?;
 
     let input = Checkpoint::open(&args.input.to_string_lossy(), None)?;
-    if input.tensors.len() != 1 {
-        return Err(Error::bad_safetensors(
-            &args.input,
-            format!(
-                "holds {} tensors; `gse forward` reads exactly one, [..., n]",
-                input.tensors.len()
-            ),
-        ));
-    }
-    let xt = &input.tensors[0];
+    let xt = input.single_tensor()?;
     // Any leading dimensions, as nn.Linear: [..., n] is that many tokens of n features.
     if xt.shape.last() != Some(&layer.n) {
         let mut expected = xt.shape.clone();
@@ -57,85 +36,35 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
         });
     }
     let lead = &xt.shape[..xt.shape.len() - 1];
-    let tokens: usize = lead.iter().product();
-    let with_last = |last: usize| -> Vec<usize> {
-        let mut s = lead.to_vec();
-        s.push(last);
-        s
-    };
     let x: Vec<f64> = input
         .read_f32_finite(xt)?
         .iter()
         .map(|&v| v as f64)
         .collect();
 
-    crate::io::staging::refuse_overlap(&args.out, &[&args.input, &args.dir])?;
-    match std::fs::symlink_metadata(&args.out) {
-        Err(_) => {}
-        Ok(m) if !m.file_type().is_file() => {
-            return Err(Error::Usage(format!(
-                "output `{}` is {}, not a regular file; gse replaces only files it can write",
-                args.out.display(),
-                crate::io::file::kind_of(&m)
-            )))
-        }
-        Ok(_) if !args.force => {
-            return Err(Error::Usage(format!(
-                "output `{}` exists; pass `--force` to replace it",
-                args.out.display()
-            )))
-        }
-        Ok(_) => {}
-    }
-    let (y, cache) = layer.forward(&x, tokens);
-    let r = &cache.routing;
-    let (e, k) = (r.experts, r.top_k);
-    let f32s =
-        |v: &[f64]| -> Vec<u8> { v.iter().flat_map(|x| (*x as f32).to_le_bytes()).collect() };
-    let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
-        ("y", Dtype::F32, with_last(layer.m), f32s(&y)),
-        (
-            "topk_indices",
-            Dtype::I64,
-            with_last(k),
-            r.topk
-                .iter()
-                .flat_map(|&i| (i as i64).to_le_bytes())
-                .collect(),
-        ),
-        ("topk_weights", Dtype::F32, with_last(k), f32s(&r.weights)),
-        ("f", Dtype::F32, vec![e], f32s(&r.f)),
-        ("P", Dtype::F32, vec![e], f32s(&r.p_mean)),
-        ("l_bal", Dtype::F32, vec![1], f32s(&[r.l_bal])),
-    ];
-    let metadata = [
-        ("format", "gse-forward".to_string()),
-        ("module", args.module.clone()),
-        (
-            "convention",
-            format!("{:?}", adapter.config.convention).to_lowercase(),
-        ),
-        ("top_k", k.to_string()),
-        ("bias", layer.bias.is_some().to_string()),
-    ]
-    .into_iter()
-    .map(|(a, b)| (a.to_string(), b))
-    .collect();
-    let tensors: Vec<_> = tensors
-        .into_iter()
-        .map(|(name, dtype, shape, bytes)| {
-            (
-                TensorMeta {
-                    name: name.to_string(),
-                    dtype,
-                    shape,
-                },
-                bytes,
-            )
-        })
-        .collect();
-    crate::io::writer::write_safetensors_atomically(&args.out, Some(metadata), &tensors)?;
+    let backbone_dir = base.dir();
+    let mut inputs = vec![args.input.as_path(), args.dir.as_path(), &backbone_dir];
+    let recorded = base.original_dir();
+    inputs.extend(recorded.as_deref());
+    let mut staging = Staging::file(&args.out, &inputs, args.force)?;
+    let convention = format!("{:?}", adapter.config.convention).to_lowercase();
+    let golden = Golden::run(&layer, &convention, &x, lead);
+    let file = staging.take_file().ok_or_else(|| {
+        Error::Usage(format!(
+            "internal: `{}` was not staged as a file",
+            args.out.display()
+        ))
+    })?;
+    crate::io::writer::write_safetensors_on(
+        file,
+        staging.path(),
+        Some(golden.metadata.clone()),
+        &golden.tensors,
+    )?;
+    staging.commit()?;
 
+    let (r, tokens) = (&golden.routing, golden.tokens);
+    let (e, k) = (r.experts, r.top_k);
     if ctx.json {
         print_json(&json!({
             "schema": 1,

@@ -12,5 +12,5 @@ pub fn run(ctx: &Context, args: MergeArgs) -> crate::Result<Outcome> {
             "note: `gse merge --to-lora {rank}` is `gse export --format peft-lora --rank {rank}`"
         ));
     }
-    export_with(ctx, ExportRequest::from(&args))
+    export_with(ctx, ExportRequest::from_merge(&args)?)
 }

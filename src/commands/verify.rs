@@ -13,27 +13,27 @@ use crate::verify::{Failure, Report, VerifyOptions};
 pub fn run(ctx: &Context, args: VerifyArgs) -> crate::Result<Outcome> {
     let adapter = Adapter::open(&args.dir)?;
     let hub = ctx.hub(args.revision.as_deref(), args.offline);
-    let original = Checkpoint::open_with(&args.base_model, &hub)?;
+    let original = Checkpoint::open_with(&args.original, &hub)?;
     // A directory without `base/` rebuilds W̃0 from the model it is verified against
     // (its own map of it: the backbone owns what it reads).
     let given = adapter
         .config
         .original
         .is_some()
-        .then(|| Checkpoint::open_with(&args.base_model, &hub))
+        .then(|| Checkpoint::open_with(&args.original, &hub))
         .transpose()?;
     let base = Backbone::open(&adapter, given, &hub)?;
-    if adapter.config.base_model != args.base_model {
+    if adapter.config.base_model != args.original {
         ctx.reporter.debug(&format!(
             "note: adapter_config.json names `{}` as its base model; checking against `{}`",
-            adapter.config.base_model, args.base_model
+            adapter.config.base_model, args.original
         ));
     }
     let report = crate::verify::run(
         &adapter,
         &base,
         &original,
-        &args.base_model,
+        &args.original,
         &VerifyOptions {
             strict: args.strict,
             threads: ctx.threads,

@@ -33,6 +33,86 @@ use crate::io::dtype::FloatDtype;
 use crate::model::plan::{Plan, Target};
 use crate::util::progress::Reporter;
 
+use super::{Dest, Format, Job, Opt, Options, Source, Written};
+
+/// `--format dense` (and `gse merge`).
+pub struct Dense;
+
+impl Format for Dense {
+    fn name(&self) -> &'static str {
+        "dense"
+    }
+    fn about(&self) -> &'static str {
+        "A dense checkpoint mirroring the backbone with the experts folded in (as `gse merge`)"
+    }
+    fn output(&self) -> crate::io::staging::Output {
+        crate::io::staging::Output::Directory
+    }
+    fn reads(&self) -> &'static [Opt] {
+        &[Opt::Dtype, Opt::Routing]
+    }
+    fn prepare<'a>(&self, src: &'a Source<'a>, opts: &'a Options) -> Result<Box<dyn Job + 'a>> {
+        Ok(Box::new(DenseJob {
+            src,
+            set: MergeSettings {
+                routing: src.routing.clone(),
+                dtype: opts.dtype,
+            },
+        }))
+    }
+}
+
+struct DenseJob<'a> {
+    src: &'a Source<'a>,
+    set: MergeSettings,
+}
+
+impl Job for DenseJob<'_> {
+    fn inputs(&self) -> Vec<std::path::PathBuf> {
+        Vec::new()
+    }
+
+    fn write(
+        &mut self,
+        dest: Dest<'_>,
+        out: &Path,
+        threads: usize,
+        rep: &Reporter,
+    ) -> Result<Written> {
+        let set = &self.set;
+        let summary = merge_checkpoint(
+            self.src.adapter,
+            self.src.backbone,
+            set,
+            dest.dir()?,
+            threads,
+            rep,
+        )?;
+        let dtype = set.dtype.map(|d| d.name()).unwrap_or("same");
+        let mut json = serde_json::Map::new();
+        json.insert("mode".into(), "checkpoint".into());
+        json.insert("routing".into(), set.routing.name().into());
+        json.insert("dtype".into(), dtype.into());
+        json.insert(
+            "summary".into(),
+            serde_json::to_value(&summary).unwrap_or_default(),
+        );
+        Ok(Written {
+            json,
+            rows: Vec::new(),
+            summary: format!(
+                "merged {} targets ({} tensors) into `{}` (routing {}, dtype {dtype}): wrote {} in {:.1} s",
+                summary.targets,
+                summary.tensors,
+                out.display(),
+                set.routing.name(),
+                crate::util::progress::human_bytes(summary.bytes_written),
+                summary.wall_seconds
+            ),
+        })
+    }
+}
+
 /// What a merge does besides reading the adapter.
 #[derive(Clone, Debug)]
 pub struct MergeSettings {

@@ -32,6 +32,148 @@ use crate::model::plan::{Slot, Target};
 use crate::util::progress::Reporter;
 
 use super::dense::locate_targets;
+use super::{Dest, Format, Job, Opt, Options, Source, Written};
+
+/// Certificate tolerance of the SVD of ΔW in a LoRA export.
+pub const SVD_TOL: f64 = 1e-5;
+
+/// `--format peft-lora` (and `gse merge --to-lora R`).
+pub struct PeftLora;
+
+impl Format for PeftLora {
+    fn name(&self) -> &'static str {
+        "peft-lora"
+    }
+    fn about(&self) -> &'static str {
+        "A PEFT LoRA adapter of rank --rank on the original checkpoint"
+    }
+    fn output(&self) -> crate::io::staging::Output {
+        crate::io::staging::Output::Directory
+    }
+    fn reads(&self) -> &'static [Opt] {
+        &[Opt::Rank, Opt::Init, Opt::BaseModelName, Opt::Routing]
+    }
+    fn prepare<'a>(&self, src: &'a Source<'a>, opts: &'a Options) -> Result<Box<dyn Job + 'a>> {
+        let rank = opts
+            .rank
+            .ok_or_else(|| Error::Usage("`--format peft-lora` needs `--rank R`".into()))?;
+        let cfg = &src.adapter.config;
+        let spec = opts
+            .original
+            .clone()
+            .unwrap_or_else(|| cfg.base_model.clone());
+        let original = Checkpoint::open_with(&spec, &src.hub)?;
+        let name = match &opts.base_model_name {
+            Some(n) => n.clone(),
+            None => original.provenance()?.0,
+        };
+        let model_config = original.config()?;
+        let initial = src.adapter.initial(opts.init.as_deref())?;
+        Ok(Box::new(LoraJob {
+            src,
+            rank,
+            spec,
+            original,
+            name,
+            model_config,
+            initial,
+        }))
+    }
+}
+
+/// A prepared PEFT LoRA export.
+struct LoraJob<'a> {
+    src: &'a Source<'a>,
+    rank: usize,
+    /// The original as given (or recorded).
+    spec: String,
+    original: Checkpoint,
+    /// `base_model_name_or_path`.
+    name: String,
+    model_config: Option<serde_json::Value>,
+    /// The factors at init, when not the adapter's own.
+    initial: Option<Adapter>,
+}
+
+impl Job for LoraJob<'_> {
+    fn inputs(&self) -> Vec<std::path::PathBuf> {
+        let mut out = vec![self.original.display_path(), self.original.dir.clone()];
+        if let Some(a) = &self.initial {
+            out.push(a.tensors.display_path());
+        }
+        out
+    }
+
+    fn write(
+        &mut self,
+        dest: Dest<'_>,
+        out: &Path,
+        threads: usize,
+        rep: &Reporter,
+    ) -> Result<Written> {
+        let (src, rank) = (self.src, self.rank);
+        let routing = src.routing.name();
+        let set = LoraSettings {
+            routing: src.routing.clone(),
+            rank,
+            base_model_name: &self.name,
+            model_config: self.model_config.as_ref(),
+            init: self.initial.as_ref().unwrap_or(src.adapter),
+            exported_by: format!(
+                "gse {} export --format peft-lora --rank {rank} --routing {routing}",
+                env!("CARGO_PKG_VERSION")
+            ),
+            svd_tol: SVD_TOL,
+        };
+        let summary = export_lora(
+            src.adapter,
+            src.backbone.tensors(),
+            &self.original,
+            &set,
+            dest.dir()?,
+            threads,
+            rep,
+        )?;
+        let w = summary
+            .targets
+            .iter()
+            .map(|t| t.module.len())
+            .max()
+            .unwrap_or(0);
+        let rows = summary
+            .targets
+            .iter()
+            .map(|t| {
+                format!(
+                    "{:<w$}  [{}, {}]  rank {:>3}  ‖ΔW − BA‖/‖ΔW‖ {:.3e}  ‖ΔW − BA‖/‖W0‖ {:.3e}",
+                    t.module, t.shape[0], t.shape[1], t.kept_rank, t.rel_error, t.rel_error_to_w0
+                )
+            })
+            .collect();
+        let text = format!(
+            "exported {} targets as a PEFT LoRA adapter of rank {rank} into `{}` ({}) in {:.1} s; worst relative error {:.3e}",
+            summary.targets.len(),
+            out.display(),
+            crate::util::progress::human_bytes(summary.bytes_written),
+            summary.wall_seconds,
+            summary.max_rel_error
+        );
+        let mut json = serde_json::Map::new();
+        json.insert("mode".into(), "lora".into());
+        json.insert("routing".into(), routing.into());
+        json.insert("base_model".into(), self.spec.clone().into());
+        json.insert("base_model_name_or_path".into(), self.name.clone().into());
+        json.insert(
+            "summary".into(),
+            serde_json::to_value(&summary).unwrap_or_default(),
+        );
+        Ok(Written {
+            json,
+            rows,
+            summary: text,
+        })
+    }
+}
 
 /// PEFT key of a LoRA factor: `base_model.model.P.lora_A.weight`.
 pub fn peft_key(module: &str, factor: &str) -> String {

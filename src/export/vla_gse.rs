@@ -33,7 +33,10 @@ use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
 use crate::io::writer::SafetensorsWriter;
 use crate::io::TensorMeta;
+use crate::util::progress::Reporter;
 use safetensors::Dtype;
+
+use super::{Dest, Format, Job, Opt, Options, Source, Written};
 
 /// Where a key's bytes come from.
 enum Part {
@@ -160,40 +163,82 @@ fn target_entries(
     Ok(out)
 }
 
-/// Writes `adapter` (with its `base/`) as one safetensors file `out` in the VLA-GSE
-/// layout under `prefix`: built as `.NAME.gse-partial` beside `out`, renamed into place.
-/// Returns the number of keys and the bytes of tensor data written.
-pub fn export_vla_gse(
-    adapter: &Adapter,
-    base: &Backbone,
-    prefix: &str,
-    out: &Path,
-) -> Result<(usize, u64)> {
-    let cfg = &adapter.config;
-    let mut entries = Vec::new();
-    for module in &cfg.target_modules {
-        entries.extend(target_entries(cfg, prefix, module, base, &adapter.tensors)?);
+/// `--format vla-gse`.
+pub struct VlaGse;
+
+/// The key prefix of `get_gse_model`'s state dict, the default of `--prefix`.
+pub const DEFAULT_PREFIX: &str = "model.";
+
+impl Format for VlaGse {
+    fn name(&self) -> &'static str {
+        "vla-gse"
     }
-    let name = out
-        .file_name()
-        .ok_or_else(|| Error::Usage(format!("`{}` is not a file name", out.display())))?
-        .to_string_lossy()
-        .into_owned();
-    let tmp = out.with_file_name(format!(".{name}.gse-partial"));
-    let metadata: HashMap<String, String> = [
-        ("format".to_string(), "pt".to_string()),
-        ("layout".to_string(), "vla-gse".to_string()),
-        (
-            "exported_by".to_string(),
-            format!("gse {}", env!("CARGO_PKG_VERSION")),
-        ),
-    ]
-    .into_iter()
-    .collect();
-    let result = (|| {
-        let specs = entries.iter().map(|(m, _)| m.clone()).collect();
-        let mut w = SafetensorsWriter::create(&tmp, Some(metadata), specs)?;
-        for (meta, part) in &entries {
+    fn about(&self) -> &'static str {
+        "One safetensors file in the state-dict layout of the public VLA-GSE code (`…base_layer.weight`, `…lora_A.default.{e}.weight`, …; formats/vla-gse.md)"
+    }
+    fn output(&self) -> crate::io::staging::Output {
+        crate::io::staging::Output::File
+    }
+    fn reads(&self) -> &'static [Opt] {
+        &[Opt::Prefix]
+    }
+    fn prepare<'a>(&self, src: &'a Source<'a>, opts: &'a Options) -> Result<Box<dyn Job + 'a>> {
+        let prefix = opts.prefix.as_deref().unwrap_or(DEFAULT_PREFIX);
+        let cfg = &src.adapter.config;
+        let mut entries = Vec::new();
+        for module in &cfg.target_modules {
+            entries.extend(target_entries(
+                cfg,
+                prefix,
+                module,
+                src.backbone,
+                &src.adapter.tensors,
+            )?);
+        }
+        Ok(Box::new(VlaJob {
+            src,
+            prefix,
+            entries,
+        }))
+    }
+}
+
+/// A prepared VLA-GSE export: every key with its source.
+struct VlaJob<'a> {
+    src: &'a Source<'a>,
+    prefix: &'a str,
+    entries: Vec<(TensorMeta, Part)>,
+}
+
+impl Job for VlaJob<'_> {
+    fn inputs(&self) -> Vec<std::path::PathBuf> {
+        Vec::new()
+    }
+
+    /// Writes the adapter (with its backbone) as one safetensors file in the VLA-GSE
+    /// layout, tensor by tensor in the key order of [`target_entries`].
+    fn write(
+        &mut self,
+        dest: Dest<'_>,
+        out: &Path,
+        _threads: usize,
+        _rep: &Reporter,
+    ) -> Result<Written> {
+        let (adapter, base) = (self.src.adapter, self.src.backbone);
+        let (path, file) = dest.file()?;
+        let metadata: HashMap<String, String> = [
+            ("format".to_string(), "pt".to_string()),
+            ("layout".to_string(), "vla-gse".to_string()),
+            (
+                "exported_by".to_string(),
+                format!("gse {}", env!("CARGO_PKG_VERSION")),
+            ),
+        ]
+        .into_iter()
+        .collect();
+        let specs = self.entries.iter().map(|(m, _)| m.clone()).collect();
+        let mut w = SafetensorsWriter::on(file, &path, Some(metadata), specs)?;
+        for (meta, part) in &self.entries {
             let bytes = match part {
                 Part::Base(t) => base.bytes(base.tensors().require(t)?)?,
                 Part::Adapter(t, r) => std::borrow::Cow::Borrowed(
@@ -203,13 +248,25 @@ pub fn export_vla_gse(
             w.write(&meta.name, &bytes)?;
         }
         let written = w.finish()?;
-        std::fs::rename(&tmp, out).at("rename into place", out)?;
-        Ok((entries.len(), written))
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+        let targets = adapter.config.target_modules.len();
+        let keys = self.entries.len();
+        let mut json = serde_json::Map::new();
+        json.insert("mode".into(), "file".into());
+        json.insert("prefix".into(), self.prefix.into());
+        json.insert("targets".into(), targets.into());
+        json.insert("keys".into(), keys.into());
+        json.insert("bytes_written".into(), written.into());
+        Ok(Written {
+            json,
+            rows: Vec::new(),
+            summary: format!(
+                "wrote {targets} targets as {keys} VLA-GSE state-dict keys (prefix `{}`) into `{}` ({})",
+                self.prefix,
+                out.display(),
+                crate::util::progress::human_bytes(written)
+            ),
+        })
     }
-    result
 }
 
 /// What an import found.

@@ -150,6 +150,15 @@ impl Backbone {
         }
     }
 
+    /// The original checkpoint a rebuilt backbone reads (an input of every verb that
+    /// reads this adapter, which no output may overlap); `None` for `base/`.
+    pub fn original_dir(&self) -> Option<PathBuf> {
+        match self {
+            Backbone::Stored(_) => None,
+            Backbone::Rebuilt(r) => Some(r.original.dir.clone()),
+        }
+    }
+
     /// The file a message names for tensor `t`.
     pub fn file_of(&self, t: &TensorInfo) -> String {
         match self {

@@ -10,21 +10,21 @@
 //! when a caller asks for it ([`Checkpoint::bytes`], [`Checkpoint::read_f32`]), so
 //! header-only work (inspect, budget) reads a few kilobytes per shard.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::fs::File;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use memmap2::Mmap;
 use safetensors::{Dtype, SafeTensors};
 
 use crate::error::{Error, IoContext, Result};
 use crate::io::dtype::FloatDtype;
 use crate::io::file::is_regular;
 use crate::io::hub;
+use crate::io::pages::{MappedFile, CHUNK};
 
-pub const INDEX_FILE: &str = "model.safetensors.index.json";
-pub const SINGLE_FILE: &str = "model.safetensors";
+use crate::io::index::{first_repeat, JsonKeys, LFS_MAGIC};
+pub use crate::io::index::{read_index, Index, INDEX_FILE, SINGLE_FILE};
 
 /// Where the checkpoint came from.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -52,17 +52,15 @@ pub struct Shard {
     pub tensors: Vec<usize>,
     /// Bytes before the data section (8 + header length).
     pub data_start: usize,
-    pub(crate) mmap: Mmap,
-    /// The open file behind `mmap`, for page-cache advice ([`crate::io::pages`]).
-    pub(crate) file: File,
-    /// Which of its pages were cached when it was mapped ([`crate::io::pages`]).
-    pub(crate) residency: crate::io::pages::Residency,
+    /// The map, its descriptor and the residency of its pages, for page-cache advice
+    /// ([`crate::io::pages`]).
+    map: MappedFile,
     _map_token: crate::io::guard::MapToken,
 }
 
 impl Shard {
     pub fn file_len(&self) -> usize {
-        self.mmap.len()
+        self.map.mmap.len()
     }
 }
 
@@ -109,8 +107,6 @@ impl std::fmt::Debug for Checkpoint {
             .finish()
     }
 }
-
-const LFS_MAGIC: &[u8] = b"version https://git-lfs.github.com/spec/";
 
 impl Checkpoint {
     /// Opens `spec`: a directory, a `.safetensors` file, or a hub id (`org/name`) at
@@ -281,26 +277,22 @@ impl Checkpoint {
         // writers refuse output paths inside the input directory. A concurrent external
         // truncation makes a later access fault with SIGBUS: the map is registered with
         // `guard`, whose handler names this file, removes staging and exits 2.
-        let mmap = unsafe { Mmap::map(&file) }.at("memory-map", &path)?;
+        let map = unsafe { MappedFile::map(file) }.at("memory-map", &path)?;
+        let mmap = &map.mmap;
         let map_token = crate::io::guard::register_map(mmap.as_ptr(), mmap.len(), &path);
-        // Before anything is read: which pages were cached is what `release` restores.
-        let residency = crate::io::pages::Residency::of(&mmap);
-        // Tensors are read front to back: let the kernel read ahead.
-        #[cfg(unix)]
-        let _ = mmap.advise(memmap2::Advice::Sequential);
         if mmap.starts_with(LFS_MAGIC) {
             return Err(Error::LfsPointer { path });
         }
         // serde (and so the safetensors crate) keeps the last of two equal keys: a name
         // given twice must be caught on the raw header, before it is parsed.
-        if let Some(dup) = header_json(&mmap).and_then(duplicate_top_level_key) {
+        if let Some(dup) = header_json(mmap).and_then(duplicate_top_level_key) {
             return Err(Error::bad_safetensors(
                 &path,
                 format!("tensor `{dup}` appears twice in the header"),
             ));
         }
-        let (header_len, meta) = SafeTensors::read_metadata(&mmap)
-            .map_err(|e| Error::bad_safetensors(&path, describe_st_error(&e, &mmap)))?;
+        let (header_len, meta) = SafeTensors::read_metadata(mmap)
+            .map_err(|e| Error::bad_safetensors(&path, describe_st_error(&e, mmap)))?;
         let data_start = 8 + header_len;
         let shard_idx = self.shards.len();
         let mut ids = Vec::new();
@@ -348,9 +340,7 @@ impl Checkpoint {
             metadata: meta.metadata().clone(),
             tensors: ids,
             data_start,
-            mmap,
-            file,
-            residency,
+            map,
             _map_token: map_token,
         });
         Ok(())
@@ -365,6 +355,20 @@ impl Checkpoint {
             tensor: name.to_string(),
             path: self.display_path(),
         })
+    }
+
+    /// The one tensor of a file that must hold exactly one (an input batch).
+    pub fn single_tensor(&self) -> Result<&TensorInfo> {
+        match self.tensors.as_slice() {
+            [t] => Ok(t),
+            ts => Err(Error::bad_safetensors(
+                self.display_path(),
+                format!(
+                    "holds {} tensors; exactly one, [..., n], is read here",
+                    ts.len()
+                ),
+            )),
+        }
     }
 
     /// The path to name in messages about the checkpoint as a whole.
@@ -406,7 +410,7 @@ impl Checkpoint {
 
     /// The raw little-endian bytes of a tensor, straight from the map.
     pub fn bytes(&self, t: &TensorInfo) -> &[u8] {
-        &self.shards[t.shard].mmap[t.range.clone()]
+        &self.shards[t.shard].map.mmap[t.range.clone()]
     }
 
     /// Checks that the tensor is BF16, F16 or F32 and returns that dtype.
@@ -459,6 +463,58 @@ impl Checkpoint {
         self.tensors.iter().map(|t| t.range.len() as u64).sum()
     }
 
+    /// Tells the kernel that this tensor's bytes are no longer needed
+    /// ([`MappedFile::release`]): the resident set of a pass stays at the tensors in
+    /// flight, and the pages it brought into the page cache leave it again.
+    pub fn release(&self, t: &TensorInfo) {
+        self.release_range(t, 0..t.range.len());
+    }
+
+    /// [`Checkpoint::release`] of the bytes `part` of `t`'s data (offsets within it),
+    /// so a pass over a large tensor (the 778 MB embedding of a 4B) can drop what it
+    /// has read chunk by chunk ([`CHUNK`]).
+    pub fn release_range(&self, t: &TensorInfo, part: Range<usize>) {
+        self.shards[t.shard].map.release(self.absolute(t, part));
+    }
+
+    /// Unmaps the bytes `part` of `t`'s data but keeps them in the page cache
+    /// ([`MappedFile::unmap`]), for a pass that reads them again soon.
+    pub fn unmap_range(&self, t: &TensorInfo, part: Range<usize>) {
+        self.shards[t.shard].map.unmap(self.absolute(t, part));
+    }
+
+    /// Reads the bytes `part` of `t`'s data ahead ([`MappedFile::prefetch`]).
+    pub fn prefetch(&self, t: &TensorInfo, part: Range<usize>) {
+        self.shards[t.shard].map.prefetch(self.absolute(t, part));
+    }
+
+    /// Feeds the bytes `part` of `t`'s data to `f` [`CHUNK`] at a time (once, empty,
+    /// for an empty part), releasing each chunk once fed, so a large tensor copied as
+    /// it is (the 778 MB embedding of a 4B) is never mapped whole.
+    pub fn stream<E>(
+        &self,
+        t: &TensorInfo,
+        part: Range<usize>,
+        mut f: impl FnMut(&[u8]) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let raw = &self.bytes(t)[part.clone()];
+        let mut start = 0;
+        loop {
+            let end = (start + CHUNK).min(raw.len());
+            f(&raw[start..end])?;
+            self.release_range(t, part.start + start..part.start + end);
+            start = end;
+            if start == raw.len() {
+                return Ok(());
+            }
+        }
+    }
+
+    /// The file offsets of the bytes `part` of `t`'s data (clamped to the tensor).
+    fn absolute(&self, t: &TensorInfo, part: Range<usize>) -> Range<usize> {
+        t.range.start + part.start.min(t.range.len())..t.range.start + part.end.min(t.range.len())
+    }
+
     /// `config.json` of the model directory, when there is one.
     pub fn config(&self) -> Result<Option<serde_json::Value>> {
         let p = self.dir.join("config.json");
@@ -492,123 +548,6 @@ impl Checkpoint {
     }
 }
 
-/// A parsed `model.safetensors.index.json`.
-pub struct Index {
-    pub weight_map: BTreeMap<String, String>,
-    pub metadata: serde_json::Map<String, serde_json::Value>,
-    order: Vec<String>,
-}
-
-impl Index {
-    /// Shard file names in first-appearance order of the (sorted) weight map, which for
-    /// HF's `model-0000k-of-0000n` names is shard-number order.
-    pub fn shard_order(&self) -> &[String] {
-        &self.order
-    }
-}
-
-pub fn read_index(path: &Path) -> Result<Index> {
-    let bad = |reason: String| Error::BadIndex {
-        path: path.to_path_buf(),
-        reason,
-    };
-    let text = crate::io::file::read(path)?;
-    if text.starts_with(LFS_MAGIC) {
-        return Err(Error::LfsPointer {
-            path: path.to_path_buf(),
-        });
-    }
-    // Parse weight_map by hand from the raw JSON so that a key given twice is caught
-    // (serde_json would silently keep the last one).
-    let v: serde_json::Value =
-        serde_json::from_slice(&text).map_err(|e| bad(format!("invalid JSON: {e}")))?;
-    let obj = v
-        .as_object()
-        .ok_or_else(|| bad("not a JSON object".into()))?;
-    let wm = obj
-        .get("weight_map")
-        .and_then(|w| w.as_object())
-        .ok_or_else(|| bad("no `weight_map` object".into()))?;
-    let mut weight_map = BTreeMap::new();
-    let mut order: Vec<String> = Vec::new();
-    for (k, f) in wm {
-        let f = f
-            .as_str()
-            .ok_or_else(|| bad(format!("`weight_map` entry `{k}` is not a file name")))?;
-        if f.contains('/') || f.contains('\\') || f == ".." {
-            return Err(bad(format!(
-                "`weight_map` entry `{k}` names `{f}` outside the directory"
-            )));
-        }
-        if !order.iter().any(|o| o == f) {
-            order.push(f.to_string());
-        }
-        weight_map.insert(k.clone(), f.to_string());
-    }
-    if wm.is_empty() {
-        return Err(bad(
-            "`weight_map` is empty: it names no tensor and no shard".into(),
-        ));
-    }
-    if let Some(dup) = duplicate_key_in(&text, wm.len()) {
-        return Err(bad(format!("tensor `{dup}` appears twice in `weight_map`")));
-    }
-    order.sort();
-    let metadata = obj
-        .get("metadata")
-        .and_then(|m| m.as_object())
-        .cloned()
-        .unwrap_or_default();
-    Ok(Index {
-        weight_map,
-        metadata,
-        order,
-    })
-}
-
-/// The keys of a JSON object in document order, repeats included (serde_json's own
-/// maps keep only the last of two equal keys).
-struct Keys(Vec<String>);
-
-impl<'de> serde::Deserialize<'de> for Keys {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
-        use serde::de::{MapAccess, Visitor};
-        struct V;
-        impl<'de> Visitor<'de> for V {
-            type Value = Keys;
-            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                f.write_str("a map")
-            }
-            fn visit_map<A: MapAccess<'de>>(self, mut m: A) -> std::result::Result<Keys, A::Error> {
-                let mut keys = Vec::new();
-                while let Some((k, _)) = m.next_entry::<String, serde::de::IgnoredAny>()? {
-                    keys.push(k);
-                }
-                Ok(Keys(keys))
-            }
-        }
-        d.deserialize_map(V)
-    }
-}
-
-fn first_repeat(keys: Vec<String>) -> Option<String> {
-    let mut seen = std::collections::HashSet::new();
-    keys.into_iter().find(|k| !seen.insert(k.clone()))
-}
-
-/// Finds a key repeated inside the `weight_map` object of raw index JSON.
-fn duplicate_key_in(text: &[u8], unique: usize) -> Option<String> {
-    #[derive(serde::Deserialize)]
-    struct Top {
-        weight_map: Keys,
-    }
-    let top: Top = serde_json::from_slice(text).ok()?;
-    if top.weight_map.0.len() == unique {
-        return None;
-    }
-    first_repeat(top.weight_map.0)
-}
-
 /// The header JSON bytes of a safetensors file, when its length field fits the file.
 fn header_json(file: &[u8]) -> Option<&[u8]> {
     let n = u64::from_le_bytes(file.get(..8)?.try_into().ok()?);
@@ -621,7 +560,7 @@ fn header_json(file: &[u8]) -> Option<&[u8]> {
 
 /// A top-level key given twice in a safetensors header (valid JSON only).
 fn duplicate_top_level_key(header: &[u8]) -> Option<String> {
-    first_repeat(serde_json::from_slice::<Keys>(header).ok()?.0)
+    first_repeat(serde_json::from_slice::<JsonKeys>(header).ok()?.0)
 }
 
 fn describe_st_error(e: &safetensors::SafeTensorError, file: &[u8]) -> String {

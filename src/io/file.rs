@@ -87,3 +87,55 @@ pub fn read_to_string(path: &Path) -> Result<String> {
     f.read_to_string(&mut s).at("read", path)?;
     Ok(s)
 }
+
+/// Creates, or truncates, an output file for writing; never through a symbolic link
+/// (`O_NOFOLLOW`), so a link planted at an output name is an error, not a way to make
+/// a run as root write elsewhere. Every file gse writes is created here or by
+/// [`create_new`], inside a staging directory of its own run or as a staged file.
+pub fn create_output(path: &Path) -> std::io::Result<File> {
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .mode(0o644)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_NOCTTY | libc::O_CLOEXEC)
+        .open(path)
+}
+
+/// Creates a new file that must not exist yet (`O_EXCL | O_NOFOLLOW`): nothing at the
+/// path, not even a dangling symbolic link, is opened or replaced.
+pub fn create_new(path: &Path) -> std::io::Result<File> {
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o644)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_NOCTTY | libc::O_CLOEXEC)
+        .open(path)
+}
+
+/// The whole of a regular file of at most `cap` bytes (see [`open_regular`]): a
+/// larger one is an error naming it and its size, found before anything is read, so
+/// a huge or sparse file given where a small JSON file belongs costs nothing.
+pub fn read_capped(path: &Path, cap: u64) -> Result<Vec<u8>> {
+    let f = open_regular(path)?;
+    let len = f.metadata().at("stat", path)?.len();
+    if len > cap {
+        return Err(Error::TooLarge {
+            path: path.to_path_buf(),
+            size: len,
+            cap,
+        });
+    }
+    let mut v = Vec::with_capacity(len as usize);
+    // A file that grows after the check is still read only up to the cap (and one
+    // byte more, to tell that it did).
+    f.take(cap + 1).read_to_end(&mut v).at("read", path)?;
+    if v.len() as u64 > cap {
+        return Err(Error::TooLarge {
+            path: path.to_path_buf(),
+            size: v.len() as u64,
+            cap,
+        });
+    }
+    Ok(v)
+}

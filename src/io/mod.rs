@@ -7,6 +7,7 @@ pub mod dtype;
 pub mod file;
 pub mod guard;
 pub mod hub;
+pub mod index;
 pub mod lock;
 pub mod pages;
 pub mod sink;

@@ -15,19 +15,17 @@
 //! All of it is advisory: gse never writes to its inputs, so a page dropped here is
 //! read back unchanged by a later access.
 
-use crate::io::checkpoint::{Checkpoint, TensorInfo};
-
 /// Which pages of a mapped file were in the page cache when gse mapped it, one bit a
 /// page (`mincore`); all of them where that cannot be told, so that nothing is evicted.
 #[derive(Debug, Default)]
-pub(crate) struct Residency {
+struct Residency {
     /// Bit `p` set: page `p` was not cached.
     uncached: Vec<u64>,
 }
 
 impl Residency {
     /// The residency of the pages of `map`, a mapping of a whole file from offset 0.
-    pub(crate) fn of(map: &[u8]) -> Residency {
+    fn of(map: &[u8]) -> Residency {
         #[cfg(unix)]
         {
             let page = page_size();
@@ -92,69 +90,65 @@ impl Residency {
     }
 }
 
-impl Checkpoint {
-    /// Tells the kernel that this tensor's bytes are no longer needed, so the resident
+/// A read-only, private memory map of a whole input file with its descriptor and
+/// the residency of its pages when it was mapped: what the advice below acts on.
+/// Offsets are absolute byte offsets in the file.
+pub(crate) struct MappedFile {
+    pub(crate) mmap: memmap2::Mmap,
+    file: std::fs::File,
+    residency: Residency,
+}
+
+impl MappedFile {
+    /// Maps `file` whole, records which of its pages are cached (before anything is
+    /// read: that is what [`MappedFile::release`] restores) and tells the kernel the
+    /// file is read front to back.
+    ///
+    /// # Safety
+    /// As [`memmap2::Mmap::map`]: the file must not be truncated or written while
+    /// mapped. gse never writes to its inputs, and a concurrent external truncation
+    /// faults with SIGBUS, which `crate::io::guard` turns into an error naming the file
+    /// once the caller registers the map.
+    pub(crate) unsafe fn map(file: std::fs::File) -> std::io::Result<MappedFile> {
+        // SAFETY: the caller's contract (see above).
+        let mmap = unsafe { memmap2::Mmap::map(&file) }?;
+        let residency = Residency::of(&mmap);
+        #[cfg(unix)]
+        let _ = mmap.advise(memmap2::Advice::Sequential);
+        Ok(MappedFile {
+            mmap,
+            file,
+            residency,
+        })
+    }
+
+    /// Tells the kernel that the bytes `range` are no longer needed, so the resident
     /// set of a streaming pass stays at the tensors in flight instead of growing to
-    /// the whole file, and the pages it brought into the page cache leave it again
-    /// (see the module's text). Purely advisory: a later read brings back the same
-    /// bytes from disk.
-    pub fn release(&self, t: &TensorInfo) {
-        self.release_range(t, 0..t.range.len());
+    /// the whole file, and the pages the pass brought into the page cache leave it
+    /// again (see the module's text). Only pages wholly inside `range` are touched.
+    /// Purely advisory: a later read brings back the same bytes from disk.
+    pub(crate) fn release(&self, range: std::ops::Range<usize>) {
+        self.advise_done(range, true);
     }
 
-    /// [`Checkpoint::release`] of the bytes `part` of `t`'s data (offsets within it),
-    /// so a pass over a large tensor (the 778 MB embedding of a 4B) can drop what it
-    /// has read chunk by chunk ([`CHUNK`]). Only pages wholly inside `part` are
-    /// touched.
-    pub fn release_range(&self, t: &TensorInfo, part: std::ops::Range<usize>) {
-        self.advise_done(t, part, true);
+    /// Unmaps the pages wholly inside `range` but keeps them in the page cache, for a
+    /// pass that reads the same bytes again soon (a hash before the tensor's use).
+    pub(crate) fn unmap(&self, range: std::ops::Range<usize>) {
+        self.advise_done(range, false);
     }
 
-    /// Feeds the bytes `part` of `t`'s data to `f` [`CHUNK`] at a time (once, empty,
-    /// for an empty part), releasing each chunk once fed, so a large tensor copied as
-    /// it is (the 778 MB embedding of a 4B) is never mapped whole.
-    pub fn stream<E>(
-        &self,
-        t: &TensorInfo,
-        part: std::ops::Range<usize>,
-        mut f: impl FnMut(&[u8]) -> Result<(), E>,
-    ) -> Result<(), E> {
-        let raw = &self.bytes(t)[part.clone()];
-        let mut start = 0;
-        loop {
-            let end = (start + CHUNK).min(raw.len());
-            f(&raw[start..end])?;
-            self.release_range(t, part.start + start..part.start + end);
-            start = end;
-            if start == raw.len() {
-                return Ok(());
-            }
-        }
-    }
-
-    /// Unmaps the pages wholly inside the bytes `part` of `t`'s data but keeps them in
-    /// the page cache, for a pass that reads the same bytes again soon (a hash before
-    /// the tensor's use).
-    pub fn unmap_range(&self, t: &TensorInfo, part: std::ops::Range<usize>) {
-        self.advise_done(t, part, false);
-    }
-
-    fn advise_done(&self, t: &TensorInfo, part: std::ops::Range<usize>, evict: bool) {
+    fn advise_done(&self, range: std::ops::Range<usize>, evict: bool) {
         #[cfg(unix)]
         {
             let page = page_size();
-            let (lo, hi) = (
-                t.range.start + part.start,
-                t.range.start + part.end.min(t.range.len()),
-            );
+            let (lo, hi) = (range.start, range.end.min(self.mmap.len()));
             let (first, end) = (lo.div_ceil(page), hi / page);
             if end > first {
-                let shard = &self.shards[t.shard];
                 // SAFETY: MADV_DONTNEED on a read-only, file-backed private mapping only
                 // drops clean page-cache mappings; contents read afterwards are unchanged
                 // (gse never writes to its inputs).
                 let _ = unsafe {
-                    shard.mmap.unchecked_advise_range(
+                    self.mmap.unchecked_advise_range(
                         memmap2::UncheckedAdvice::DontNeed,
                         first * page,
                         (end - first) * page,
@@ -162,12 +156,12 @@ impl Checkpoint {
                 };
                 if evict {
                     use std::os::fd::AsRawFd;
-                    for run in shard.residency.uncached_runs(first..end) {
+                    for run in self.residency.uncached_runs(first..end) {
                         // SAFETY: plain advice on an open descriptor; unmapped clean
                         // pages of a file gse only reads are dropped, nothing else.
                         unsafe {
                             libc::posix_fadvise(
-                                shard.file.as_raw_fd(),
+                                self.file.as_raw_fd(),
                                 (run.start * page) as libc::off_t,
                                 (run.len() * page) as libc::off_t,
                                 libc::POSIX_FADV_DONTNEED,
@@ -178,36 +172,32 @@ impl Checkpoint {
             }
         }
         #[cfg(not(unix))]
-        let _ = (t, part, evict);
+        let _ = (range, evict);
     }
-}
 
-/// Bytes per step of a chunked pass over one tensor ([`Checkpoint::release_range`]).
-pub const CHUNK: usize = 64 << 20;
-
-/// Bytes per read-ahead request ([`Checkpoint::prefetch`]): the kernel's default
-/// read-ahead size, so that a device with default settings reads each request whole.
-pub const AHEAD_STEP: usize = 128 << 10;
-
-impl Checkpoint {
-    /// Asks the kernel to read the bytes `part` of `t`'s data ahead (`MADV_WILLNEED`),
-    /// so a pass that is about to need them finds them in the page cache instead of
-    /// faulting them in synchronously. Linux reads at most the larger of the device's
+    /// Asks the kernel to read the bytes `range` ahead (`MADV_WILLNEED`), so a pass
+    /// that is about to need them finds them in the page cache instead of faulting
+    /// them in synchronously. Linux reads at most the larger of the device's
     /// read-ahead size and its largest request per call (`force_page_cache_ra`; the
     /// read-ahead is 128 KiB by default) and drops the rest of a longer range, so the
     /// range is asked for [`AHEAD_STEP`] at a time. Purely advisory.
-    pub fn prefetch(&self, t: &TensorInfo, part: std::ops::Range<usize>) {
-        let end = t.range.start + part.end.min(t.range.len());
-        let mut at = t.range.start + part.start;
+    pub(crate) fn prefetch(&self, range: std::ops::Range<usize>) {
+        let end = range.end.min(self.mmap.len());
+        let mut at = range.start;
         while at < end {
             let len = AHEAD_STEP.min(end - at);
-            let _ = self.shards[t.shard]
-                .mmap
-                .advise_range(memmap2::Advice::WillNeed, at, len);
+            let _ = self.mmap.advise_range(memmap2::Advice::WillNeed, at, len);
             at += len;
         }
     }
 }
+
+/// Bytes per step of a chunked pass over one tensor (`Checkpoint::release_range`).
+pub const CHUNK: usize = 64 << 20;
+
+/// Bytes per read-ahead request ([`MappedFile::prefetch`]): the kernel's default
+/// read-ahead size, so that a device with default settings reads each request whole.
+pub const AHEAD_STEP: usize = 128 << 10;
 
 /// The OS page size (4 KiB on x86-64, 16 or 64 KiB on some ARM kernels), for the
 /// page-aligned ranges of `madvise`.

@@ -37,13 +37,19 @@ pub struct Sink {
 impl Sink {
     /// Creates (or truncates) `path` for writing.
     pub fn create(path: &Path) -> io::Result<Sink> {
-        Self::with_mode(File::create(path)?, true)
+        Self::with_mode(crate::io::file::create_output(path)?, true)
+    }
+
+    /// A sink writing into `file`, an output file opened for writing at offset 0
+    /// (a staged file, `crate::io::staging`).
+    pub fn on(file: File) -> io::Result<Sink> {
+        Self::with_mode(file, true)
     }
 
     /// A sink that never uses direct I/O (for tests of the fallback).
     #[cfg(test)]
     fn buffered_only(path: &Path) -> io::Result<Sink> {
-        Self::with_mode(File::create(path)?, false)
+        Self::with_mode(crate::io::file::create_output(path)?, false)
     }
 
     fn with_mode(file: File, want_direct: bool) -> io::Result<Sink> {

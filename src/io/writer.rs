@@ -1,7 +1,8 @@
 //! Writing checkpoints: streaming safetensors files, the shard index, mirrored
-//! checkpoints, and small files. Output directories are staged by
-//! [`crate::io::staging`]; single files are written beside their final name and
-//! renamed ([`write_safetensors_atomically`]).
+//! checkpoints, and small files. Every output, a directory or a single file, is
+//! staged by [`crate::io::staging`]; the writers here only ever write inside a
+//! staging directory or into a staged file, never through a symbolic link
+//! ([`crate::io::file::create_output`]).
 //!
 //! Streaming: a [`SafetensorsWriter`] writes the header first (it is computed from
 //! names, dtypes and shapes alone, by the safetensors crate's own `Metadata`
@@ -18,67 +19,36 @@ use safetensors::tensor::{Metadata, TensorInfo as StInfo};
 use safetensors::Dtype;
 
 use crate::error::{Error, IoContext, Result};
-use crate::io::checkpoint::{Checkpoint, INDEX_FILE};
-use crate::io::guard;
-use crate::io::lock::DestLock;
+use crate::io::checkpoint::Checkpoint;
+use crate::io::index::INDEX_FILE;
 use crate::io::sink::Sink;
 use crate::io::TensorMeta;
 
-/// Writes one small safetensors file whose tensors are all in memory.
+/// Writes one small safetensors file whose tensors are all in memory (inside a
+/// staging directory).
 pub fn write_safetensors(
     path: &Path,
     metadata: Option<HashMap<String, String>>,
     tensors: &[(TensorMeta, Vec<u8>)],
 ) -> Result<u64> {
+    let file = crate::io::file::create_output(path).at("create", path)?;
+    write_safetensors_on(file, path, metadata, tensors)
+}
+
+/// Writes one small safetensors file whose tensors are all in memory into `file`
+/// (an empty output file, named `path` in messages: a staged file).
+pub fn write_safetensors_on(
+    file: File,
+    path: &Path,
+    metadata: Option<HashMap<String, String>>,
+    tensors: &[(TensorMeta, Vec<u8>)],
+) -> Result<u64> {
     let specs = tensors.iter().map(|(m, _)| m.clone()).collect();
-    let mut w = SafetensorsWriter::create(path, metadata, specs)?;
+    let mut w = SafetensorsWriter::on(file, path, metadata, specs)?;
     for (m, bytes) in tensors {
         w.write(&m.name, bytes)?;
     }
     w.finish()
-}
-
-/// [`write_safetensors`] beside the final name as `.NAME.gse-partial.PID`, renamed
-/// into place when complete; a failure (or a signal) removes the partial file. The
-/// destination is locked for the write, and may be absent or a regular file: a
-/// symlink, directory, FIFO, device or socket there is refused.
-pub fn write_safetensors_atomically(
-    out: &Path,
-    metadata: Option<HashMap<String, String>>,
-    tensors: &[(TensorMeta, Vec<u8>)],
-) -> Result<()> {
-    let name = out
-        .file_name()
-        .ok_or_else(|| Error::Usage(format!("`{}` is not a file name", out.display())))?
-        .to_string_lossy()
-        .into_owned();
-    let refuse = |md: &std::fs::Metadata| -> Result<()> {
-        if md.is_file() {
-            return Ok(());
-        }
-        Err(Error::NotGseOutput {
-            path: out.to_path_buf(),
-            reason: format!("it is {}, not a regular file", crate::io::file::kind_of(md)),
-        })
-    };
-    if let Ok(md) = std::fs::symlink_metadata(out) {
-        refuse(&md)?;
-    }
-    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).at("create directory", parent)?;
-    }
-    let _lock = DestLock::acquire(out, &out.with_file_name(format!(".{name}.gse-lock")))?;
-    if let Ok(md) = std::fs::symlink_metadata(out) {
-        refuse(&md)?;
-    }
-    let tmp = out.with_file_name(format!(".{name}.gse-partial.{}", std::process::id()));
-    let _cleanup = guard::register_file(&tmp);
-    let result = write_safetensors(&tmp, metadata, tensors)
-        .and_then(|_| std::fs::rename(&tmp, out).at("rename into place", out));
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
 }
 
 /// Bytes of a tensor of this dtype and shape.
@@ -99,14 +69,27 @@ pub struct SafetensorsWriter {
 }
 
 impl SafetensorsWriter {
+    /// Creates (or truncates) `path` and writes the header.
     pub fn create(
+        path: &Path,
+        metadata: Option<HashMap<String, String>>,
+        specs: Vec<TensorMeta>,
+    ) -> Result<Self> {
+        let file = crate::io::file::create_output(path).at("create", path)?;
+        Self::on(file, path, metadata, specs)
+    }
+
+    /// Writes the header into `file`, an empty output file opened for writing (a
+    /// staged file), named `path` in messages.
+    pub fn on(
+        file: File,
         path: &Path,
         metadata: Option<HashMap<String, String>>,
         specs: Vec<TensorMeta>,
     ) -> Result<Self> {
         let header = header_bytes(metadata, &specs)
             .map_err(|e| Error::bad_safetensors(path, format!("cannot build header: {e}")))?;
-        let mut file = Sink::create(path).at("create", path)?;
+        let mut file = Sink::on(file).at("create", path)?;
         file.write_all(&(header.len() as u64).to_le_bytes())
             .at("write", path)?;
         file.write_all(&header).at("write", path)?;
@@ -245,7 +228,7 @@ pub fn write_index(
 }
 
 pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut f = File::create(path).at("create", path)?;
+    let mut f = crate::io::file::create_output(path).at("create", path)?;
     f.write_all(bytes).at("write", path)?;
     f.sync_all().at("sync", path)
 }
@@ -262,7 +245,7 @@ pub fn copy_non_weight_files(ck: &Checkpoint, dest: &Path) -> Result<()> {
         let name = src.file_name().unwrap_or_default();
         let to = dest.join(name);
         let mut from = crate::io::file::open_regular(&src)?;
-        let mut into = File::create(&to).at("create", &to)?;
+        let mut into = crate::io::file::create_output(&to).at("create", &to)?;
         std::io::copy(&mut from, &mut into).at("copy", &src)?;
         into.sync_all().at("sync", &to)?;
     }
@@ -436,7 +419,7 @@ pub struct DeferredSafetensorsWriter {
 impl DeferredSafetensorsWriter {
     pub fn create(path: &Path) -> Result<Self> {
         let spill_path = path.with_extension("spill");
-        let f = File::create(&spill_path).at("create", &spill_path)?;
+        let f = crate::io::file::create_output(&spill_path).at("create", &spill_path)?;
         Ok(DeferredSafetensorsWriter {
             path: path.to_path_buf(),
             spill_path,
@@ -502,7 +485,7 @@ pub fn copy_tree(from: &Path, to: &Path) -> Result<()> {
         } else if ty.is_file() || file_link {
             let mut src = crate::io::file::open_regular(&p)?;
             let dest = to.join(entry.file_name());
-            let mut into = File::create(&dest).at("create", &dest)?;
+            let mut into = crate::io::file::create_output(&dest).at("create", &dest)?;
             std::io::copy(&mut src, &mut into).at("copy", &p)?;
         }
     }

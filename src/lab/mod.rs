@@ -45,7 +45,7 @@ use crate::gse::factors::{
     STREAM_SVD,
 };
 use crate::gse::kernels::{axpy, matmul_acc_dytx, matmul_acc_dyw, matmul_xwt};
-use crate::gse::layer::{Expert, GseLayer, LayerGrads, Routing};
+use crate::gse::layer::{Expert, GseLayer, LayerGrads, TokenRouting};
 use crate::gse::layout::ExpertLayout;
 use crate::gse::scales::{noise_floor_per_rank, trace_inverse};
 use crate::io::checkpoint::Checkpoint;

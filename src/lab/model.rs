@@ -57,7 +57,7 @@ pub struct Forward {
 
 impl Forward {
     /// The routing of every layer (block order, gate/up/down).
-    pub fn routings(&self) -> impl Iterator<Item = &Routing> {
+    pub fn routings(&self) -> impl Iterator<Item = &TokenRouting> {
         self.blocks
             .iter()
             .flat_map(|b| b.caches.iter().map(|c| &c.routing))

@@ -79,7 +79,7 @@ impl SynthPlan {
     pub fn shard_groups(&self) -> Vec<(String, std::ops::Range<usize>)> {
         if self.shards == 1 {
             return vec![(
-                crate::io::checkpoint::SINGLE_FILE.to_string(),
+                crate::io::index::SINGLE_FILE.to_string(),
                 0..self.layout.len(),
             )];
         }
@@ -246,7 +246,7 @@ pub fn write(
     bar.finish_and_clear();
     if groups.len() > 1 {
         write_index(
-            &dir.join(crate::io::checkpoint::INDEX_FILE),
+            &dir.join(crate::io::index::INDEX_FILE),
             Default::default(),
             written,
             &weight_map,

@@ -3,8 +3,18 @@
 //! numpy as an independent reference, and comparing snapshot files.
 #![allow(dead_code)]
 
+use std::ffi::CString;
+use std::io::Read;
+use std::os::unix::ffi::OsStrExt;
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// How long a guarded run may take before it counts as a hang.
+pub const HANG: Duration = Duration::from_secs(30);
+/// The address-space cap of a guarded run.
+pub const MEMORY_CAP: u64 = 2 << 30;
 
 /// What a run of the binary produced.
 #[derive(Debug)]
@@ -184,17 +194,59 @@ pub fn bf16_bits_to_f32(lo: u8, hi: u8) -> f32 {
     f32::from_bits(((hi as u32) << 24) | ((lo as u32) << 16))
 }
 
+/// The interpreter of the pinned venv (`scripts/python-env.sh`: numpy, torch,
+/// transformers and PEFT at exact versions), built once for the whole test run and
+/// shared with `torch.rs`; never the system's `python3`, which need not have numpy.
+pub fn venv_python() -> &'static Path {
+    static PY: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    PY.get_or_init(|| {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let env = Command::new("bash")
+            .arg(root.join("scripts/python-env.sh"))
+            .current_dir(root)
+            .output()
+            .expect("bash runs scripts/python-env.sh");
+        let stderr = String::from_utf8_lossy(&env.stderr);
+        assert!(
+            env.status.success(),
+            "scripts/python-env.sh could not build the pinned venv (exit {:?}):\n{stderr}",
+            env.status.code()
+        );
+        let stdout = String::from_utf8_lossy(&env.stdout);
+        let py = PathBuf::from(
+            stdout
+                .lines()
+                .last()
+                .unwrap_or_else(|| {
+                    panic!("scripts/python-env.sh printed no interpreter:\n{stderr}")
+                })
+                .trim(),
+        );
+        assert!(
+            py.is_file(),
+            "`{}` (from scripts/python-env.sh) is not a file",
+            py.display()
+        );
+        py
+    })
+}
+
+/// A command running the pinned venv's interpreter ([`venv_python`]).
+pub fn python_command() -> Command {
+    Command::new(venv_python())
+}
+
 /// Runs a Python script (numpy is the independent reference) and returns its stdout.
 pub fn python(script: &str, args: &[&str]) -> String {
-    let out = Command::new("python3")
+    let out = python_command()
         .arg("-c")
         .arg(script)
         .args(args)
         .output()
-        .expect("python3 is needed by the tests (with numpy: `pip install numpy`)");
+        .expect("the pinned venv's python runs");
     assert!(
         out.status.success(),
-        "python3 failed (numpy is needed: `pip install numpy`):\n{}",
+        "the reference script failed:\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
     String::from_utf8_lossy(&out.stdout).into_owned()
@@ -395,4 +447,117 @@ pub fn rewrite_safetensors(
         .as_ref()
         .map(|m| m.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect());
     std::fs::write(file, st_file(&raws, meta_ref.as_deref())).unwrap();
+}
+
+// ---------------------------------------------------------------------------------
+// Running the binary under guard: a hang guard and an address-space cap (the
+// reliability and staging tests).
+
+pub fn capped(mut c: Command) -> Command {
+    // SAFETY: setrlimit is async-signal-safe; nothing else runs between fork and exec.
+    unsafe {
+        c.pre_exec(|| {
+            let lim = libc::rlimit {
+                rlim_cur: MEMORY_CAP,
+                rlim_max: MEMORY_CAP,
+            };
+            if libc::setrlimit(libc::RLIMIT_AS, &lim) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    c.stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    c
+}
+
+pub fn spawn(cwd: &Path, args: &[&str]) -> Child {
+    let mut c = gse_cmd(cwd);
+    c.args(args);
+    capped(c).spawn().expect("cannot run the gse binary")
+}
+
+/// What a finished child produced, killing it (and failing) after [`HANG`].
+pub fn finish(mut child: Child, what: &str) -> (std::process::ExitStatus, String, String) {
+    let mut out = child.stdout.take().unwrap();
+    let mut err = child.stderr.take().unwrap();
+    let t_out = std::thread::spawn(move || {
+        let mut v = String::new();
+        let _ = out.read_to_string(&mut v);
+        v
+    });
+    let t_err = std::thread::spawn(move || {
+        let mut v = String::new();
+        let _ = err.read_to_string(&mut v);
+        v
+    });
+    let start = Instant::now();
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if start.elapsed() > HANG {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("`gse {what}` hung for more than {HANG:?} and was killed");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    (status, t_out.join().unwrap(), t_err.join().unwrap())
+}
+
+/// Runs `gse ARGS` in `cwd` under the hang guard and the memory cap.
+pub fn guarded(cwd: &Path, args: &[&str]) -> Run {
+    let (st, stdout, stderr) = finish(spawn(cwd, args), &args.join(" "));
+    Run {
+        code: st.code().unwrap_or(-1),
+        stdout,
+        stderr,
+    }
+}
+
+/// Exit 2, no panic, and stderr names every one of `culprits`.
+pub fn fails_naming(run: Run, culprits: &[&str]) -> String {
+    let e = run.fails();
+    assert!(!e.contains("panicked"), "gse panicked:\n{e}");
+    for c in culprits {
+        assert!(e.contains(c), "stderr does not name `{c}`:\n{e}");
+    }
+    e
+}
+
+/// Names in `dir` that a run may leave only while it runs.
+pub fn leftovers(dir: &Path) -> Vec<String> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".gse-partial") || n.contains(".gse-old") || n.contains(".gse-lock"))
+        .collect()
+}
+
+pub fn mkfifo(p: &Path) {
+    let c = CString::new(p.as_os_str().as_bytes()).unwrap();
+    // SAFETY: valid path.
+    assert_eq!(
+        unsafe { libc::mkfifo(c.as_ptr(), 0o644) },
+        0,
+        "mkfifo {}",
+        p.display()
+    );
+}
+
+/// A character device with the numbers of /dev/null (1, 3), made in a test directory.
+pub fn mknod_null(p: &Path) {
+    let c = CString::new(p.as_os_str().as_bytes()).unwrap();
+    // SAFETY: valid path; the tests run as root.
+    let rc = unsafe { libc::mknod(c.as_ptr(), libc::S_IFCHR | 0o666, libc::makedev(1, 3)) };
+    assert_eq!(
+        rc,
+        0,
+        "mknod {}: {}",
+        p.display(),
+        std::io::Error::last_os_error()
+    );
 }

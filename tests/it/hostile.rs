@@ -287,10 +287,25 @@ fn forward_never_replaces_an_existing_output_silently() {
     let e = gse(d, &args).fails();
     assert!(e.contains("y.safetensors") && e.contains("--force"), "{e}");
     assert_eq!(std::fs::read(d.join("y.safetensors")).unwrap(), b"precious");
+    // `--force` replaces only a file gse wrote: not this one.
     let mut forced = args.to_vec();
     forced.push("--force");
+    let e = gse(d, &forced).fails();
+    assert!(
+        e.contains("refusing to replace") && e.contains("gse did not write it"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read(d.join("y.safetensors")).unwrap(), b"precious");
+    // A forward output of its own it does replace (with another batch here).
+    std::fs::remove_file(d.join("y.safetensors")).unwrap();
+    gse(d, &args).ok();
+    write(
+        &d.join("x.safetensors"),
+        st_file(&[raw("x", "F32", &[2, 32], f32_bytes(&[0.5; 64]))], None),
+    );
+    let before = std::fs::read(d.join("y.safetensors")).unwrap();
     gse(d, &forced).ok();
-    assert_ne!(std::fs::read(d.join("y.safetensors")).unwrap(), b"precious");
+    assert_ne!(std::fs::read(d.join("y.safetensors")).unwrap(), before);
 }
 
 #[test]

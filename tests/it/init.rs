@@ -13,7 +13,6 @@
 //! truncated Krylov engine); one run covers all 356 targets of the tiny model.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use crate::common::*;
 use serde_json::{json, Value};
@@ -45,7 +44,7 @@ fn run_reference(
     expect: &Value,
     script_args: &[&str],
 ) -> Checked {
-    let mut c = Command::new("python3");
+    let mut c = crate::common::python_command();
     c.arg(reference_script())
         .args(["--model", s(model), "--out", s(out), "--json"])
         .args(["--expect", &expect.to_string()])
@@ -53,9 +52,7 @@ fn run_reference(
     for t in targets {
         c.args(["--target", t]);
     }
-    let o = c
-        .output()
-        .expect("python3 is needed by the tests (with numpy: `pip install numpy`)");
+    let o = c.output().expect("the pinned venv's python runs");
     let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
     let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
     let summary = stdout

@@ -18,6 +18,7 @@ mod no_base;
 mod page_cache;
 mod reliability;
 mod shard;
+mod staging;
 mod torch;
 mod train;
 mod verify;

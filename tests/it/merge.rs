@@ -33,11 +33,11 @@ fn merge(adapter: &Path, out: &Path, extra: &[&str]) -> Run {
 
 fn reference(args: &[&str]) -> Value {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/reference/merge_reference.py");
-    let out = std::process::Command::new("python3")
+    let out = crate::common::python_command()
         .arg(script)
         .args(args)
         .output()
-        .expect("python3 with numpy is needed (`pip install numpy`)");
+        .expect("the pinned venv's python runs");
     assert!(
         out.status.success(),
         "{}",
@@ -672,7 +672,7 @@ fn export_formats_equal_the_merge_spellings() {
     gse(d, &args).ok();
     assert_eq!(written(&lora_m), written(&lora_e));
 
-    // peft-lora needs its rank; clap says so (exit 2).
+    // peft-lora needs its rank; the format says so before anything is staged (exit 2).
     let e = gse(
         d,
         &[
@@ -685,7 +685,8 @@ fn export_formats_equal_the_merge_spellings() {
         ],
     )
     .fails();
-    assert!(e.contains("--rank <R>"), "{e}");
+    assert!(e.contains("needs `--rank R`"), "{e}");
+    assert!(!d.join("x").exists());
 }
 
 #[test]

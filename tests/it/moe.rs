@@ -120,7 +120,7 @@ fn init_verify_and_merge_of_expert_targets() {
     let merged = t.path().join("merged");
     gse(t.path(), &["-q", "merge", s(adapter), "--out", s(&merged)]).ok();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/reference/merge_reference.py");
-    let out = std::process::Command::new("python3")
+    let out = crate::common::python_command()
         .arg(script)
         .args(["check-merge", s(adapter), s(&merged), s(model), "uniform"])
         .output()

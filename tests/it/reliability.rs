@@ -6,135 +6,21 @@
 //! (`RLIMIT_AS`), and a failing run must exit 2, name the culprit file (and tensor)
 //! and never panic. No speed is asserted. The tests run as root (mknod, mount).
 
-use std::ffi::CString;
-use std::io::Read;
-use std::os::unix::ffi::OsStrExt;
 use std::os::unix::fs::FileTypeExt;
-use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 use proptest::prelude::*;
 
-use crate::common::{f32_bytes, gse_cmd, raw, raw_file, s, st_file, tmp, write, Run};
+use crate::common::{
+    capped, f32_bytes, fails_naming, finish, gse_cmd, guarded, leftovers, mkfifo, mknod_null, raw,
+    raw_file, s, spawn, st_file, tmp, write, Run, HANG,
+};
 
-const HANG: Duration = Duration::from_secs(30);
-const MEMORY_CAP: u64 = 2 << 30;
 /// One small target, so that a full `init` stays quick.
 const ONE_TARGET: &str = r"layers\.0\.self_attn\.q_proj$";
-
-// ---------------------------------------------------------------------------------
-// Running the binary under guard.
-
-fn capped(mut c: Command) -> Command {
-    // SAFETY: setrlimit is async-signal-safe; nothing else runs between fork and exec.
-    unsafe {
-        c.pre_exec(|| {
-            let lim = libc::rlimit {
-                rlim_cur: MEMORY_CAP,
-                rlim_max: MEMORY_CAP,
-            };
-            if libc::setrlimit(libc::RLIMIT_AS, &lim) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            Ok(())
-        });
-    }
-    c.stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped());
-    c
-}
-
-fn spawn(cwd: &Path, args: &[&str]) -> Child {
-    let mut c = gse_cmd(cwd);
-    c.args(args);
-    capped(c).spawn().expect("cannot run the gse binary")
-}
-
-/// What a finished child produced, killing it (and failing) after [`HANG`].
-fn finish(mut child: Child, what: &str) -> (std::process::ExitStatus, String, String) {
-    let mut out = child.stdout.take().unwrap();
-    let mut err = child.stderr.take().unwrap();
-    let t_out = std::thread::spawn(move || {
-        let mut v = String::new();
-        let _ = out.read_to_string(&mut v);
-        v
-    });
-    let t_err = std::thread::spawn(move || {
-        let mut v = String::new();
-        let _ = err.read_to_string(&mut v);
-        v
-    });
-    let start = Instant::now();
-    let status = loop {
-        if let Some(st) = child.try_wait().unwrap() {
-            break st;
-        }
-        if start.elapsed() > HANG {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("`gse {what}` hung for more than {HANG:?} and was killed");
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    };
-    (status, t_out.join().unwrap(), t_err.join().unwrap())
-}
-
-/// Runs `gse ARGS` in `cwd` under the hang guard and the memory cap.
-fn guarded(cwd: &Path, args: &[&str]) -> Run {
-    let (st, stdout, stderr) = finish(spawn(cwd, args), &args.join(" "));
-    Run {
-        code: st.code().unwrap_or(-1),
-        stdout,
-        stderr,
-    }
-}
-
-/// Exit 2, no panic, and stderr names every one of `culprits`.
-fn fails_naming(run: Run, culprits: &[&str]) -> String {
-    let e = run.fails();
-    assert!(!e.contains("panicked"), "gse panicked:\n{e}");
-    for c in culprits {
-        assert!(e.contains(c), "stderr does not name `{c}`:\n{e}");
-    }
-    e
-}
-
-/// Names in `dir` that a run may leave only while it runs.
-fn leftovers(dir: &Path) -> Vec<String> {
-    std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .filter(|n| n.contains(".gse-partial") || n.contains(".gse-old") || n.contains(".gse-lock"))
-        .collect()
-}
-
-fn mkfifo(p: &Path) {
-    let c = CString::new(p.as_os_str().as_bytes()).unwrap();
-    // SAFETY: valid path.
-    assert_eq!(
-        unsafe { libc::mkfifo(c.as_ptr(), 0o644) },
-        0,
-        "mkfifo {}",
-        p.display()
-    );
-}
-
-/// A character device with the numbers of /dev/null (1, 3), made in a test directory.
-fn mknod_null(p: &Path) {
-    let c = CString::new(p.as_os_str().as_bytes()).unwrap();
-    // SAFETY: valid path; the tests run as root.
-    let rc = unsafe { libc::mknod(c.as_ptr(), libc::S_IFCHR | 0o666, libc::makedev(1, 3)) };
-    assert_eq!(
-        rc,
-        0,
-        "mknod {}: {}",
-        p.display(),
-        std::io::Error::last_os_error()
-    );
-}
 
 fn file_type(p: &Path) -> std::fs::FileType {
     std::fs::symlink_metadata(p).unwrap().file_type()

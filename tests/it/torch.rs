@@ -12,29 +12,8 @@ use std::process::Command;
 #[test]
 fn python_suite_passes_in_the_pinned_venv() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let env = Command::new("bash")
-        .arg(root.join("scripts/python-env.sh"))
-        .current_dir(root)
-        .output()
-        .expect("bash runs scripts/python-env.sh");
-    let stderr = String::from_utf8_lossy(&env.stderr);
-    assert!(
-        env.status.success(),
-        "scripts/python-env.sh could not build the pinned venv (exit {:?}):\n{stderr}",
-        env.status.code()
-    );
-    let stdout = String::from_utf8_lossy(&env.stdout);
-    let py = stdout
-        .lines()
-        .last()
-        .unwrap_or_else(|| panic!("scripts/python-env.sh printed no interpreter:\n{stderr}"))
-        .trim()
-        .to_string();
-    assert!(
-        Path::new(&py).is_file(),
-        "`{py}` (from scripts/python-env.sh) is not a file"
-    );
-    let out = Command::new(&py)
+    let py = crate::common::venv_python();
+    let out = Command::new(py)
         .args([
             "-m",
             "pytest",

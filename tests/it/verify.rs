@@ -56,10 +56,10 @@ fn reference(cmd: &str, args: &[&Path]) -> Value {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/reference/verify_reference.py");
     let mut a: Vec<&str> = vec![script.to_str().unwrap(), cmd];
     a.extend(args.iter().map(|p| s(p)));
-    let out = std::process::Command::new("python3")
+    let out = crate::common::python_command()
         .args(&a)
         .output()
-        .expect("python3 with numpy is needed (`pip install numpy`)");
+        .expect("the pinned venv's python runs");
     assert!(
         out.status.success(),
         "{}",

@@ -34,6 +34,8 @@
 use crate::error::{Error, Result};
 use crate::gse::adapter::Adapter;
 use crate::gse::backbone::Backbone;
+pub mod golden;
+
 use crate::gse::kernels::{axpy, dot, matmul_acc_dytx, matmul_acc_dyw, matmul_xwt};
 
 /// One low-rank expert: `s · B · A`.
@@ -68,9 +70,10 @@ pub struct GseLayer {
     pub top_k: usize,
 }
 
-/// Routing of one batch.
+/// Routing of one batch of tokens (not to be confused with `crate::gse::routing`,
+/// the expert weights of a fold).
 #[derive(Clone, Debug, PartialEq)]
-pub struct Routing {
+pub struct TokenRouting {
     pub tokens: usize,
     pub experts: usize,
     pub top_k: usize,
@@ -97,7 +100,7 @@ pub struct Cache {
     gen_u: Vec<Vec<f64>>,
     /// `X Aᵀ` per specialized expert, `[T, r]`.
     spec_u: Vec<Vec<f64>>,
-    pub routing: Routing,
+    pub routing: TokenRouting,
 }
 
 /// Batch means of Theorem 1's per-sample terms ([`GseLayer::per_sample_terms`]),
@@ -204,7 +207,7 @@ impl GseLayer {
     }
 
     /// Routing of a batch `x` `[T, n]` (softmax, top-k, renormalized weights, f, P, L_bal).
-    pub fn route(&self, x: &[f64], tokens: usize) -> Routing {
+    pub fn route(&self, x: &[f64], tokens: usize) -> TokenRouting {
         let (e, k, n) = (self.specialized.len(), self.top_k, self.n);
         let mut logits = vec![0.0; tokens * e];
         if e > 0 {
@@ -422,8 +425,22 @@ impl GseLayer {
 
     /// The layer of target `module` of an adapter directory: `W̃0` (and the bias, when
     /// present) from its backbone, the experts and router from the adapter.
+    /// A module that is not among the adapter's targets is a usage error naming one
+    /// that is.
     pub fn from_adapter(adapter: &Adapter, backbone: &Backbone, module: &str) -> Result<GseLayer> {
         let cfg = &adapter.config;
+        if !cfg.target_modules.iter().any(|t| t == module) {
+            let known = &cfg.target_modules;
+            return Err(Error::Usage(format!(
+                "`{module}` is not a target of the adapter `{}` ({} targets{})",
+                adapter.dir.display(),
+                known.len(),
+                known
+                    .first()
+                    .map(|k| format!(", e.g. `{k}`"))
+                    .unwrap_or_default()
+            )));
+        }
         let base = backbone.tensors();
         let get = |n: &str| base.get(n).map(|t| (t.dtype, t.shape.as_slice()));
         let target = crate::model::plan::locate(module, &get).map_err(|reason| {
@@ -525,7 +542,7 @@ fn expert_back(
 }
 
 /// Softmax, top-k and the load-balancing statistics from logits `[T, E]`.
-pub fn route_logits(logits: &[f64], tokens: usize, e: usize, k: usize) -> Routing {
+pub fn route_logits(logits: &[f64], tokens: usize, e: usize, k: usize) -> TokenRouting {
     let mut probs = vec![0.0; tokens * e];
     let mut topk = vec![0usize; tokens * k];
     let mut weights = vec![0.0; tokens * k];
@@ -569,7 +586,7 @@ pub fn route_logits(logits: &[f64], tokens: usize, e: usize, k: usize) -> Routin
     } else {
         e as f64 * f.iter().zip(&p_mean).map(|(a, b)| a * b).sum::<f64>()
     };
-    Routing {
+    TokenRouting {
         tokens,
         experts: e,
         top_k: k,

@@ -30,8 +30,8 @@ use sha2::{Digest, Sha256};
 use super::client::{Client, Target};
 use super::{cache_root, folder_name, is_commit_hash, valid_revision, Options};
 use crate::error::{Error, IoContext, Result};
-use crate::io::checkpoint::{read_index, INDEX_FILE, SINGLE_FILE};
 use crate::io::file::is_regular;
+use crate::io::index::{read_index, INDEX_FILE, SINGLE_FILE};
 
 /// Connection losses tolerated per file in one run; each retry resumes with `Range`.
 const ATTEMPTS: usize = 4;

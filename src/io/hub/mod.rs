@@ -19,8 +19,8 @@ pub mod download;
 use std::path::PathBuf;
 
 use crate::error::{Error, Result};
-use crate::io::checkpoint::{read_index, INDEX_FILE, SINGLE_FILE};
 use crate::io::file::is_regular;
+use crate::io::index::{read_index, INDEX_FILE, SINGLE_FILE};
 use crate::util::progress::Reporter;
 
 /// How a hub id is opened: its revision, whether the network may be used, where
