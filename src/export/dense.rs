@@ -224,15 +224,11 @@ pub fn merge_checkpoint(
     };
     let items = plan.pieces(base.storage_order());
     let bar = rep.bytes_bar(base.total_bytes(), "merge");
-    let window = crate::model::plan::window(&items, threads);
-    crate::util::pipeline::ordered_map_in(
+    crate::model::pass::run(
         &items,
         threads,
-        &window,
-        |k, p| -> Result<Option<Vec<u8>>> {
-            for q in &items[window.ahead(k)] {
-                base.prefetch(&base.tensors[q.tensor], q.bytes.clone());
-            }
+        &[base],
+        |p| -> Result<Option<Vec<u8>>> {
             let tb = &base.tensors[p.tensor];
             let elements = p.elements(tb);
             let Some(t) = p.target.map(|k| &plan.targets[k]) else {
@@ -266,7 +262,7 @@ pub fn merge_checkpoint(
             )?;
             Ok(Some(t.stored(merged, odt.size())))
         },
-        |_, p, bytes| {
+        |p, bytes| {
             let t = &base.tensors[p.tensor];
             let elements = p.elements(t);
             match bytes {
@@ -284,7 +280,6 @@ pub fn merge_checkpoint(
                     std::borrow::Cow::Owned(b) => mirror.write_part(t, &b)?,
                 },
             };
-            backbone.release_elements(t, elements);
             bar.inc(p.bytes.len() as u64);
             Ok(())
         },

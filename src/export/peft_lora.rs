@@ -377,16 +377,35 @@ pub fn export_lora(
     let total: u64 = items.iter().map(|it| it.tb.range.len() as u64).sum();
     let bar = rep.bytes_bar(total, "to-lora");
     let mut reports = Vec::with_capacity(items.len());
-    let work: Vec<usize> = (0..items.len()).collect();
-    crate::util::pipeline::ordered_map(
-        &work,
+    // One piece per tensor holding targets (a fused tensor whole: its LoRA stacks every
+    // expert), through the one streaming pass, reading the original beside the backbone.
+    let index: HashMap<&str, usize> = base
+        .tensors
+        .iter()
+        .enumerate()
+        .map(|(i, t)| (t.name.as_str(), i))
+        .collect();
+    let pieces: Vec<crate::model::plan::Piece> = items
+        .iter()
+        .enumerate()
+        .map(|(k, it)| crate::model::plan::Piece {
+            tensor: index[it.tb.name.as_str()],
+            bytes: 0..it.tb.range.len(),
+            target: Some(k),
+        })
+        .collect();
+    let beside = crate::model::pass::Beside {
+        pieces_of: base,
+        other: original,
+    };
+    let unit = |p: &crate::model::plan::Piece| p.target.unwrap_or_default();
+    crate::model::pass::run(
+        &pieces,
         threads,
-        2 * threads,
-        |_, &k| lora_unit(adapter, original, set, &items[k], &units[k]),
-        |_, &k, (a, b, rs)| {
-            let (it, u) = (&items[k], &units[k]);
-            base.release(it.tb);
-            original.release(it.to);
+        &[base, &beside],
+        |p| lora_unit(adapter, original, set, &items[unit(p)], &units[unit(p)]),
+        |p, (a, b, rs)| {
+            let (it, u) = (&items[unit(p)], &units[unit(p)]);
             writer.write(&u.key_a, &FloatDtype::F32.encode(&a))?;
             writer.write(&u.key_b, &FloatDtype::F32.encode(&b))?;
             for report in rs {

@@ -255,18 +255,6 @@ impl Backbone {
             }),
         }
     }
-
-    /// Drops the pages of the elements `elements` of `t`.
-    pub fn release_elements(&self, t: &TensorInfo, elements: Range<usize>) {
-        let size = crate::io::dtype::dtype_bytes(t.dtype).unwrap_or(1);
-        self.tensors()
-            .release_range(t, elements.start * size..elements.end * size);
-    }
-
-    /// Drops the pages of `t` (see [`Checkpoint::release`]).
-    pub fn release(&self, t: &TensorInfo) {
-        self.tensors().release(t);
-    }
 }
 
 impl Rebuilt {

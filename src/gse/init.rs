@@ -321,10 +321,11 @@ pub struct StageSeconds {
 
 /// The writer side of an init: `base/` mirrored from the checkpoint with each target's
 /// `W̃0`, the expert tensors appended to `adapter_model.safetensors`, the reports,
-/// then `adapter_config.json` and `init_report.json`. It is fed every tensor of the
-/// checkpoint in storage order, with the outcome of each target: by [`run`] from its
-/// worker pool, or by `gse::shard::join` from the parts of a sharded run, so that both
-/// write the same bytes.
+/// then `adapter_config.json` and `init_report.json`. It is the sink of a streaming
+/// pass (`crate::model::pass`, which releases each piece once written) over every
+/// piece of the checkpoint in storage order, with the outcome of each target: from
+/// [`compute`] in [`run`], or from the parts of a sharded run in `gse::shard::join`,
+/// so that both write the same bytes.
 pub struct Assembler<'a> {
     ck: &'a Checkpoint,
     settings: &'a InitSettings,
@@ -401,7 +402,7 @@ impl<'a> Assembler<'a> {
                 let hash = crate::gse::original::tensor_hash(ck, t);
                 self.hashes.insert(t.name.clone(), hash.into());
             }
-            return self.put_adapter(t, part, outcome, tw);
+            return self.put_adapter(part, outcome, tw);
         };
         match outcome.as_ref().and_then(|o| o.base.as_ref()) {
             Some(b) => mirror.write_part(t, b)?,
@@ -426,18 +427,16 @@ impl<'a> Assembler<'a> {
                 }
             }
         };
-        self.put_adapter(t, part, outcome, tw)
+        self.put_adapter(part, outcome, tw)
     }
 
     /// The adapter side of [`Assembler::put`]: a target's tensors and its report.
     fn put_adapter(
         &mut self,
-        t: &TensorInfo,
         part: std::ops::Range<usize>,
         outcome: Option<TargetOutcome>,
         tw: Instant,
     ) -> Result<()> {
-        let ck = self.ck;
         if let Some(o) = outcome {
             for (meta, bytes) in &o.adapter {
                 self.adapter
@@ -450,7 +449,6 @@ impl<'a> Assembler<'a> {
                 .set_message(format!("init {}/{}", self.reports.len(), self.targets));
         }
         self.bar.inc(part.len() as u64);
-        ck.release_range(t, part);
         self.write_s += tw.elapsed().as_secs_f64();
         Ok(())
     }
@@ -587,22 +585,15 @@ pub fn run(
 ) -> Result<(RunSummary, AdapterConfig)> {
     let mut out = Assembler::new(ck, plan, settings, dir, rep)?;
     let items = plan.pieces(ck.storage_order());
-    let window = crate::model::plan::window(&items, threads);
-    crate::util::pipeline::ordered_map_in(
+    crate::model::pass::run(
         &items,
         threads,
-        &window,
-        |k, p| {
-            // A window ahead of the workers, the disk reads what they take next.
-            for q in &items[window.ahead(k)] {
-                ck.prefetch(&ck.tensors[q.tensor], q.bytes.clone());
-            }
-            match p.target {
-                None => Ok(None),
-                Some(i) => compute(ck, settings, &ck.tensors[p.tensor], &plan.targets[i]).map(Some),
-            }
+        &[ck],
+        |p| match p.target {
+            None => Ok(None),
+            Some(i) => compute(ck, settings, &ck.tensors[p.tensor], &plan.targets[i]).map(Some),
         },
-        |_, p, outcome| out.put(&ck.tensors[p.tensor], p.bytes.clone(), outcome),
+        |p, outcome| out.put(&ck.tensors[p.tensor], p.bytes.clone(), outcome),
     )?;
     out.finish()
 }

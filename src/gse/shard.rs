@@ -153,18 +153,12 @@ pub fn run_shard(
     let mut reports = Vec::with_capacity(items.len());
     let bar = rep.bytes_bar(items.iter().map(|p| p.bytes.len() as u64).sum(), "init");
     let target_of = |p: &Piece| &plan.targets[p.target.unwrap_or_default()];
-    let window = crate::model::plan::window(&items, threads);
-    crate::util::pipeline::ordered_map_in(
+    crate::model::pass::run(
         &items,
         threads,
-        &window,
-        |k, p| {
-            for q in &items[window.ahead(k)] {
-                ck.prefetch(&ck.tensors[q.tensor], q.bytes.clone());
-            }
-            compute(ck, settings, &ck.tensors[p.tensor], target_of(p))
-        },
-        |_, p, o: TargetOutcome| {
+        &[ck],
+        |p| compute(ck, settings, &ck.tensors[p.tensor], target_of(p)),
+        |p, o: TargetOutcome| {
             let (t, target) = (&ck.tensors[p.tensor], target_of(p));
             if let Some(b) = &o.base {
                 // Stored as the target's elements of its tensor are (an expert: its slice).
@@ -180,7 +174,6 @@ pub fn run_shard(
             }
             warn_about(rep, &o.report, settings.svd.tol);
             reports.push(o.report);
-            ck.release_range(t, p.bytes.clone());
             bar.inc(p.bytes.len() as u64);
             Ok(())
         },
@@ -351,49 +344,51 @@ pub fn join(
         .map(|p| open(BASE_PART, &p.0))
         .collect::<Result<_>>()?;
     let mut out = Assembler::new(ck, plan, settings, dir, rep)?;
-    for piece in plan.pieces(ck.storage_order()) {
-        {
-            let t = &ck.tensors[piece.tensor];
-            let Some(ti) = piece.target else {
-                out.put(t, piece.bytes, None)?;
-                continue;
-            };
-            let name = &plan.targets[ti].name;
-            let Some((part, report)) = reports.remove(name) else {
-                return Err(Error::Usage(format!(
-                    "no part holds target `{name}` (shard {})",
-                    owner[ti]
-                )));
-            };
-            let target = &plan.targets[ti];
-            let mut adapter = Vec::new();
-            if report.skipped.is_none() {
-                let keys = crate::gse::adapter::Keys::new(&target.module);
-                let a = &adapters[part];
-                for (key, _) in keys.with_shapes(&settings.config, target.shape[0], target.shape[1])
-                {
-                    let info = a.require(key)?;
-                    adapter.push((
-                        TensorMeta {
-                            name: key.to_string(),
-                            dtype: info.dtype,
-                            shape: info.shape.clone(),
-                        },
-                        a.bytes(info).to_vec(),
-                    ));
-                }
+    let reports = std::sync::Mutex::new(reports);
+    // The outcome of each target, read back from the part that holds it.
+    let load = |piece: &Piece| -> Result<Option<TargetOutcome>> {
+        let Some(ti) = piece.target else {
+            return Ok(None);
+        };
+        let target = &plan.targets[ti];
+        let taken = reports
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(&target.name);
+        let Some((part, report)) = taken else {
+            return Err(Error::Usage(format!(
+                "no part holds target `{}` (shard {})",
+                target.name, owner[ti]
+            )));
+        };
+        let mut adapter = Vec::new();
+        if report.skipped.is_none() {
+            let keys = crate::gse::adapter::Keys::new(&target.module);
+            let a = &adapters[part];
+            for (key, _) in keys.with_shapes(&settings.config, target.shape[0], target.shape[1]) {
+                let info = a.require(key)?;
+                adapter.push((
+                    TensorMeta {
+                        name: key.to_string(),
+                        dtype: info.dtype,
+                        shape: info.shape.clone(),
+                    },
+                    a.bytes(info).to_vec(),
+                ));
             }
-            let base = bases[part].get(name).map(|b| bases[part].bytes(b).to_vec());
-            out.put(
-                t,
-                piece.bytes,
-                Some(TargetOutcome {
-                    adapter,
-                    base,
-                    report,
-                }),
-            )?;
         }
-    }
+        let base = bases[part]
+            .get(&target.name)
+            .map(|b| bases[part].bytes(b).to_vec());
+        Ok(Some(TargetOutcome {
+            adapter,
+            base,
+            report,
+        }))
+    };
+    let items = plan.pieces(ck.storage_order());
+    crate::model::pass::run(&items, 1, &[ck], load, |p, outcome| {
+        out.put(&ck.tensors[p.tensor], p.bytes.clone(), outcome)
+    })?;
     out.finish()
 }

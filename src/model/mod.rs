@@ -3,6 +3,7 @@
 //! folders a mirror of the model carries.
 pub mod family;
 pub mod modules;
+pub mod pass;
 pub mod plan;
 pub mod qwen3_vl;
 pub mod synth;

@@ -353,28 +353,6 @@ impl Piece {
     }
 }
 
-/// The pool window of a streaming pass over `items` on `workers` workers
-/// ([`crate::util::pipeline::Window`]): a piece weighs its bytes, and beyond one
-/// piece per worker the pieces in flight hold at most twice the largest target
-/// piece per worker, and never less than [`MIN_WINDOW`]. Counting pieces instead
-/// stalled the workers behind each large target while the norms between them took
-/// slots (4B `full` init, window of 4 pieces: workers waiting 18 % of the time).
-/// The same window's weight is how far ahead the pass reads
-/// ([`crate::util::pipeline::Window::ahead`]).
-pub fn window(items: &[Piece], workers: usize) -> crate::util::pipeline::Window {
-    let largest = items
-        .iter()
-        .filter(|p| p.target.is_some())
-        .map(|p| p.bytes.len() as u64)
-        .max()
-        .unwrap_or(0);
-    let cap = (2 * workers.max(1) as u64 * largest).max(MIN_WINDOW);
-    crate::util::pipeline::Window::weighted(items.iter().map(|p| p.bytes.len() as u64), cap)
-}
-
-/// The smallest window of [`window`], in bytes.
-pub const MIN_WINDOW: u64 = 256 << 20;
-
 fn compile(patterns: &[String]) -> Result<Vec<Regex>> {
     patterns
         .iter()
@@ -543,41 +521,6 @@ pub use super::family::{fold_indices, module_kind};
 mod tests {
     use super::*;
     use safetensors::Dtype;
-
-    #[test]
-    fn the_window_weighs_bytes_and_holds_two_largest_targets_per_worker() {
-        let piece = |tensor, len: usize, target| Piece {
-            tensor,
-            bytes: 0..len,
-            target,
-        };
-        let (kib, mib) = (1usize << 10, 1usize << 20);
-        // Untouched 1 GiB, targets of 100 and 300 MiB, a 4 KiB norm, untouched 800 and
-        // 1 MiB: pieces start at 0, 1024, 1124, 1124 MiB + 4 KiB, 1424 MiB + 4 KiB and
-        // 2224 MiB + 4 KiB.
-        let items = vec![
-            piece(0, 1024 * mib, None),
-            piece(1, 100 * mib, Some(0)),
-            piece(2, 4 * kib, None),
-            piece(3, 300 * mib, Some(1)),
-            piece(4, 800 * mib, None),
-            piece(5, mib, None),
-        ];
-        // 2 workers: 2·2·300 MiB = 1,200 MiB, so piece 0 names the starts in
-        // [1024, 2224) MiB: pieces 1–4 (a window from the largest piece, 4 GiB, would
-        // name 5 too; from the first target, 400 MiB, not 4).
-        assert_eq!(window(&items, 2).ahead(0), 1..5);
-        // One worker and 1 MiB targets: the floor of 256 MiB. Pieces start at 0, 1,
-        // 2 and 102 MiB; piece 0 names [1, 257) MiB: 1–3 (without the floor, a 2 MiB
-        // window, only 1–2).
-        let small = vec![
-            piece(0, mib, Some(0)),
-            piece(1, mib, None),
-            piece(2, 100 * mib, None),
-            piece(3, mib, None),
-        ];
-        assert_eq!(window(&small, 1).ahead(0), 1..4);
-    }
 
     fn t(name: &str, shape: &[usize]) -> TensorMeta {
         TensorMeta {

@@ -183,22 +183,15 @@ pub fn run(
             .storage_order()
             .filter(|(_, t)| comparable.contains(t.name.as_str())),
     );
-    let window = crate::model::plan::window(&items, opts.threads);
-    crate::util::pipeline::ordered_map_in(
+    let beside = crate::model::pass::Beside {
+        pieces_of: original,
+        other: base,
+    };
+    crate::model::pass::run(
         &items,
         opts.threads,
-        &window,
-        |k, p| -> Result<Outcome> {
-            // A window ahead of the workers, both checkpoints' pieces are read.
-            for q in &items[window.ahead(k)] {
-                let tn = &original.tensors[q.tensor];
-                original.prefetch(tn, q.bytes.clone());
-                if let Some(b) = base.get(&tn.name) {
-                    let size = crate::io::dtype::dtype_bytes(b.dtype).unwrap_or(1);
-                    let e = q.elements(tn);
-                    base.prefetch(b, e.start * size..e.end * size);
-                }
-            }
+        &[original, &beside],
+        |p| -> Result<Outcome> {
             let to = &original.tensors[p.tensor];
             let tb = base.require(&to.name)?;
             let elements = p.elements(to);
@@ -219,8 +212,7 @@ pub fn run(
                 None => Ok(Outcome::Untouched(compare_bytes(&cx, to, tb)?)),
             }
         },
-        |_, p, out| {
-            let to = &original.tensors[p.tensor];
+        |p, out| {
             match out {
                 Outcome::Untouched(f) => {
                     untouched.tensors += 1;
@@ -234,11 +226,6 @@ pub fn run(
                     per_target.push(*tc);
                 }
                 Outcome::Expert(f) => fails.extend(f),
-            }
-            // Keep the resident set at the pieces in flight, not the two checkpoints.
-            original.release_range(to, p.bytes.clone());
-            if let Some(tb) = base.get(&to.name) {
-                backbone.release_elements(tb, p.elements(to));
             }
             bar.inc(p.bytes.len() as u64);
             Ok(())
