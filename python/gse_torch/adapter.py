@@ -49,9 +49,11 @@ from .format import (
 )
 from .backbone import open_base
 from .experts import GSEExperts, expert_target, router_of, transposed
+from .family import legacy_prefixes
 from .layer import GSELinear, gse_layers
 
-_LEGACY_PREFIXES = (("model.language_model.", "model."), ("model.visual.", "visual."))
+# (current, older) module-path prefixes, from the family files.
+_LEGACY_PREFIXES = tuple(legacy_prefixes())
 
 
 def _resolve(modules: Dict[str, nn.Module], target: str) -> Optional[str]:

@@ -25,21 +25,27 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .family import fused_experts
 from .format import GSEFormatError
 from .layer import GSELinear
 
-# The fused expert parameters, in the order transformers' module defines them, with
-# the side of each expert's [out, in] matrix that is the hidden size.
-FUSED = (("mlp.experts.gate_up_proj", "in"), ("mlp.experts.down_proj", "out"))
-ROUTER = "mlp.gate.weight"
+# The fused expert parameters of every family file (gse_torch/families/*.json), in the
+# order transformers' module defines them: (suffix, side of each expert's [out, in]
+# matrix that is the hidden size, the block's router in place of the suffix).
+FUSED = tuple((x["suffix"], x["hidden"], x["router"]) for x, _ in fused_experts())
+
+
+def _fused(name: str) -> Optional[Tuple[str, str, str]]:
+    for f in FUSED:
+        if name == f[0] or name.endswith("." + f[0]):
+            return f
+    return None
 
 
 def fused_of(name: str) -> Optional[Tuple[str, str]]:
     """``(suffix, hidden side)`` of a fused expert tensor name, else ``None``."""
-    for suffix, side in FUSED:
-        if name == suffix or name.endswith("." + suffix):
-            return suffix, side
-    return None
+    f = _fused(name)
+    return None if f is None else (f[0], f[1])
 
 
 def expert_target(target: str) -> Optional[Tuple[str, int]]:
@@ -66,8 +72,9 @@ def transposed(tensor: str, shape, router_shape) -> bool:
 
 
 def router_of(tensor: str) -> str:
-    suffix, _ = fused_of(tensor)
-    return tensor[: len(tensor) - len(suffix)] + ROUTER
+    """The router ``[E, hidden]`` of the block a fused expert tensor belongs to."""
+    suffix, _, router = _fused(tensor)
+    return tensor[: len(tensor) - len(suffix)] + router
 
 
 class GSEExperts(nn.Module):

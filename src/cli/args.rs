@@ -177,7 +177,7 @@ pub struct SynthArgs {
         long,
         value_name = "NAME",
         conflicts_with = "config",
-        default_value = "qwen3-vl-4b"
+        default_value = crate::model::family::DEFAULT_SIZE
     )]
     pub model: String,
     /// A Qwen3-VL config.json (model_type qwen3_vl or qwen3_vl_moe) instead of a built-in one

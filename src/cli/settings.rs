@@ -92,7 +92,7 @@ pub fn init_spec(
     let layout = init_layout(args)?;
     let initializer_range = match (args.router_std, model_config) {
         // `--router-std` wins: the config's value is not read.
-        (None, Some(cfg)) => crate::model::qwen3_vl::initializer_range(cfg).map_err(|reason| {
+        (None, Some(cfg)) => crate::model::config::initializer_range(cfg).map_err(|reason| {
             Error::Usage(format!(
                 "the model's config.json: {reason}; pass `--router-std X` to set the router's init std"
             ))

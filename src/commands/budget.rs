@@ -15,7 +15,6 @@ use crate::gse::layout::ExpertLayout;
 use crate::io::checkpoint::Checkpoint;
 use crate::io::TensorMeta;
 use crate::model::plan::{Plan, TargetRule};
-use crate::model::qwen3_vl::Dims;
 
 /// What the shapes were read from.
 enum Source {
@@ -49,22 +48,30 @@ fn load(ctx: &Context, args: &BudgetArgs, want_hidden: bool) -> Result<Loaded> {
             )));
         }
         let cfg = crate::model::synth::read_config(path)?;
-        let dims = Dims::from_config(&cfg).map_err(|reason| Error::BadConfig {
+        let bad = |reason: String| {
+            Error::BadConfig {
             path: path.to_path_buf(),
             reason: format!(
                 "{reason}; point `gse budget` at the checkpoint instead (a model directory, \
                  `.safetensors` file or hub id): its safetensors headers give the shapes of any architecture"
             ),
-        })?;
+        }
+        };
+        let layout = crate::model::family::of_config(&cfg)
+            .and_then(|f| {
+                crate::model::layout::Layout::new(f, &cfg, crate::model::layout::Scale::Full)
+            })
+            .map_err(bad)?;
+        let metas = layout.tensors(safetensors::Dtype::BF16).map_err(bad)?;
         let model_type = cfg
             .get("model_type")
             .and_then(Value::as_str)
             .unwrap_or_default()
             .to_string();
         return Ok(Loaded {
-            metas: dims.layout(safetensors::Dtype::BF16),
+            metas,
             source: Source::Config { model_type },
-            hidden_size: Some(dims.hidden_size),
+            hidden_size: Some(config_hidden_size(&cfg, path)?),
         });
     }
     let ck = Checkpoint::open_with(
@@ -85,8 +92,16 @@ fn load(ctx: &Context, args: &BudgetArgs, want_hidden: bool) -> Result<Loaded> {
     })
 }
 
-/// `H` from the checkpoint's config.json: `text_config.hidden_size`, else a top-level
-/// `hidden_size` (single-tower models).
+/// `H` of a config, for an action head (`crate::model::config::hidden_size`).
+fn config_hidden_size(cfg: &Value, path: &Path) -> Result<usize> {
+    crate::model::config::hidden_size(cfg).map_err(|why| Error::BadConfig {
+        path: path.to_path_buf(),
+        reason: format!("`--action-head oft` needs the language model's hidden size, but {why}"),
+    })
+}
+
+/// `H` from the checkpoint's config.json ([`config_hidden_size`]), checked against its
+/// embedding.
 fn checkpoint_hidden_size(ck: &Checkpoint) -> Result<usize> {
     let Some(cfg) = ck.config()? else {
         let why = match ck.source {
@@ -100,19 +115,7 @@ fn checkpoint_hidden_size(ck: &Checkpoint) -> Result<usize> {
             ck.display_path().display()
         )));
     };
-    let hidden = cfg
-        .get("text_config")
-        .and_then(|t| t.get("hidden_size"))
-        .or_else(|| cfg.get("hidden_size"))
-        .and_then(Value::as_u64)
-        .filter(|&h| h > 0)
-        .map(|h| h as usize)
-        .ok_or_else(|| Error::BadConfig {
-            path: ck.dir.join("config.json"),
-            reason: "`--action-head oft` needs the language model's hidden size, but \
-                     `text_config.hidden_size` (or `hidden_size`) is missing or not a positive integer"
-                .into(),
-        })?;
+    let hidden = config_hidden_size(&cfg, &ck.dir.join("config.json"))?;
     // The head is sized from the config: it must describe these tensors.
     if let Some(t) = ck
         .tensors

@@ -1,26 +1,22 @@
-//! `gse synth`: a Qwen3-VL checkpoint with real names and shapes, generated weights.
+//! `gse synth`: a checkpoint of a known model family with real names and shapes,
+//! generated weights.
 
 use serde_json::json;
 
 use super::{human_bytes, print_json, Context, Outcome};
 use crate::cli::{ScaleArg, SynthArgs};
 use crate::error::Error;
-use crate::model::qwen3_vl::builtin_config;
 use crate::model::synth::{read_config, Scale, SynthPlan};
 
 pub fn run(ctx: &Context, args: SynthArgs) -> crate::Result<Outcome> {
     let (config, source) = match &args.config {
         Some(p) => (read_config(p)?, p.display().to_string()),
         None => {
-            let text = builtin_config(&args.model).ok_or_else(|| {
+            let (_, _, text) = crate::model::family::size(&args.model).ok_or_else(|| {
                 Error::Usage(format!(
                     "unknown built-in model `{}` (known: {})",
                     args.model,
-                    crate::model::qwen3_vl::BUILTIN_CONFIGS
-                        .iter()
-                        .map(|c| c.0)
-                        .collect::<Vec<_>>()
-                        .join(", ")
+                    crate::model::family::size_names().join(", ")
                 ))
             })?;
             (

@@ -30,10 +30,10 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
             m.clone(),
         ),
         None => {
-            let cfg: serde_json::Value = serde_json::from_str(
-                crate::model::qwen3_vl::builtin_config("qwen3-vl-4b").unwrap_or("{}"),
-            )
-            .map_err(|e| Error::Usage(format!("internal: built-in config: {e}")))?;
+            let text = crate::model::family::size(crate::model::family::DEFAULT_SIZE)
+                .map_or("{}", |s| s.2);
+            let cfg: serde_json::Value = serde_json::from_str(text)
+                .map_err(|e| Error::Usage(format!("internal: built-in config: {e}")))?;
             let plan = crate::model::synth::SynthPlan::new(
                 &cfg,
                 crate::model::synth::Scale::Tiny,
@@ -60,7 +60,7 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
     };
     let router_std = match ck.config()? {
         Some(c) => {
-            crate::model::qwen3_vl::initializer_range(&c).map_err(|reason| Error::BadConfig {
+            crate::model::config::initializer_range(&c).map_err(|reason| Error::BadConfig {
                 path: ck.dir.join("config.json"),
                 reason,
             })?
@@ -201,13 +201,14 @@ fn report_probe(ctx: &Context, runs: &[ProbeRun], out: &std::path::Path) {
         for (ti, tg) in first.targets.iter().enumerate() {
             for r in runs {
                 let x = &r.targets[ti];
+                // `….layers.0.mlp.up_proj` is shown from its layer index on.
                 let name = tg
                     .module
-                    .strip_prefix("model.language_model.")
-                    .unwrap_or(&tg.module);
+                    .split_once(".layers.")
+                    .map_or(tg.module.as_str(), |(_, rest)| rest);
                 t += &format!(
                     "{:<24} {:<13} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>9.3} {:>7} {:>7} {:>7}\n",
-                    name.strip_prefix("layers.").unwrap_or(name),
+                    name,
                     r.scaling,
                     opt(x.spread_a),
                     opt(x.spread_b),

@@ -31,9 +31,8 @@ fn fixture() -> Fixture {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().to_path_buf();
     let model = root.join("model");
-    let config: serde_json::Value =
-        serde_json::from_str(crate::model::qwen3_vl::builtin_config("qwen3-vl-4b").unwrap())
-            .unwrap();
+    let (_, _, text) = crate::model::family::size("qwen3-vl-4b").unwrap();
+    let config: serde_json::Value = serde_json::from_str(text).unwrap();
     let plan = crate::model::synth::SynthPlan::new(
         &config,
         crate::model::synth::Scale::Tiny,

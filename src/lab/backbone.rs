@@ -30,17 +30,22 @@ pub struct Backbone {
 }
 
 impl Backbone {
-    /// The first `k` text MLP blocks of `ck` (`model.language_model.layers.{i}` or
-    /// `model.layers.{i}`: `post_attention_layernorm`, `mlp.{gate,up,down}_proj`).
+    /// The first `k` text MLP blocks of `ck`, under the decoder-layer root of any known
+    /// family (`text_layers` of its family file, e.g. `model.language_model.layers`) or
+    /// transformers' plain causal-LM root `model.layers`: `{root}.{i}.`
+    /// `post_attention_layernorm`, `mlp.{gate,up,down}_proj`.
     pub fn from_checkpoint(ck: &Checkpoint, k: usize) -> Result<Backbone> {
         if k == 0 {
             return Err(Error::Usage("`--blocks` must be at least 1".into()));
         }
-        let root = ["model.language_model.layers", "model.layers"]
-            .into_iter()
+        let mut roots = crate::model::family::text_layer_roots();
+        roots.push("model.layers");
+        let root = roots
+            .iter()
+            .copied()
             .find(|r| ck.get(&format!("{r}.0.mlp.gate_proj.weight")).is_some())
             .ok_or_else(|| Error::TensorNotFound {
-                tensor: "model.language_model.layers.0.mlp.gate_proj.weight".into(),
+                tensor: format!("{}.0.mlp.gate_proj.weight", roots[0]),
                 path: ck.display_path(),
             })?;
         // The checkpoint must have k text layers: say so, rather than naming a tensor of
@@ -60,12 +65,7 @@ impl Backbone {
         let cfg = ck.config()?;
         let eps = cfg
             .as_ref()
-            .and_then(|c| {
-                c.get("text_config")
-                    .and_then(|t| t.get("rms_norm_eps"))
-                    .or_else(|| c.get("rms_norm_eps"))
-                    .and_then(Value::as_f64)
-            })
+            .and_then(crate::model::config::rms_norm_eps)
             .unwrap_or(1e-6);
         let mut blocks = Vec::with_capacity(k);
         let (mut hidden, mut inter) = (0, 0);

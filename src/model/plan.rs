@@ -376,16 +376,15 @@ pub fn is_linear_weight(t: &TensorMeta) -> bool {
         && !module.split('.').any(|c| c == "lm_head")
 }
 
-/// Whether this 2-D weight is an MoE router (`….mlp.gate.weight`, the `gate` of a
-/// sparse block). In transformers 5.x the Qwen3-VL-MoE router is a
-/// `Qwen3VLMoeTextTopKRouter`, not an `nn.Linear`: PEFT's `all-linear` does not select
-/// it and a LoRA on it does not load, so the plan leaves routers out unless
+/// Whether this 2-D weight belongs to a module that a known family marks as not an
+/// `nn.Linear` (`not_linear` of its family file: the MoE routers `….mlp.gate`, in
+/// transformers 5.x a `Qwen3VLMoeTextTopKRouter`). PEFT's `all-linear` does not select
+/// them and a LoRA on them does not load, so the plan leaves them out unless
 /// [`TargetRule::include_routers`] (`--include-routers`).
 pub fn is_moe_router(t: &TensorMeta) -> bool {
     t.name
         .strip_suffix(".weight")
-        .and_then(|m| m.rsplit('.').next())
-        == Some("gate")
+        .is_some_and(crate::model::family::is_not_linear)
 }
 
 impl Plan {

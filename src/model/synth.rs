@@ -1,4 +1,5 @@
-//! Synthesized Qwen3-VL checkpoints: real names and shapes, generated values.
+//! Synthesized checkpoints of any known model family: the real names and shapes of
+//! the family's layout (`crate::model::layout`) from a config, generated values.
 //!
 //! Linear weights `[m, n]` get a trained-like spectrum: a decaying low-rank part
 //! `Σ_{k≤K} σ_k u_k v_kᵀ` with `σ_k ∝ k^-0.6` (K = min(64, m, n); `u_k`, `v_k`
@@ -22,22 +23,17 @@ use crate::io::dtype::FloatDtype;
 use crate::io::staging::Staging;
 use crate::io::writer::{write_index, write_json, SafetensorsWriter};
 use crate::io::TensorMeta;
+use crate::model::layout::Layout;
+pub use crate::model::layout::Scale;
 use crate::model::plan::is_linear_weight;
-use crate::model::qwen3_vl::Dims;
 use crate::util::pipeline::ordered_map;
 use crate::util::progress::Reporter;
 use crate::util::rng::Rng;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Scale {
-    Tiny,
-    Full,
-}
-
 #[derive(Clone, Debug)]
 pub struct SynthPlan {
     pub config: Value,
-    pub dims: Dims,
+    pub dims: Layout,
     pub dtype: FloatDtype,
     pub shards: usize,
     pub seed: u64,
@@ -52,16 +48,13 @@ impl SynthPlan {
         shards: usize,
         seed: u64,
     ) -> std::result::Result<Self, String> {
-        let dims = Dims::from_config(config)?;
-        let dims = match scale {
-            Scale::Tiny => dims.tiny(),
-            Scale::Full => dims,
-        };
+        let family = crate::model::family::of_config(config)?;
+        let dims = Layout::new(family, config, scale)?;
         let config = match scale {
             Scale::Tiny => dims.apply_to_config(config),
             Scale::Full => config.clone(),
         };
-        let layout = dims.layout(dtype.to_safetensors());
+        let layout = dims.tensors(dtype.to_safetensors())?;
         if shards == 0 || shards > layout.len() {
             return Err(format!("`--shards` must be between 1 and {}", layout.len()));
         }

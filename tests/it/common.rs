@@ -561,3 +561,21 @@ pub fn mknod_null(p: &Path) {
         std::io::Error::last_os_error()
     );
 }
+
+/// The tensor layout a config describes, at its own size, through its family file
+/// (`gse::model::layout`).
+pub fn config_layout(
+    cfg: &serde_json::Value,
+    dtype: safetensors::Dtype,
+) -> Vec<gse::io::TensorMeta> {
+    let family = gse::model::family::of_config(cfg).unwrap();
+    gse::model::layout::Layout::new(family, cfg, gse::model::layout::Scale::Full)
+        .unwrap()
+        .tensors(dtype)
+        .unwrap()
+}
+
+/// The embedded config of a published size (`qwen3-vl-4b`).
+pub fn builtin_config(name: &str) -> serde_json::Value {
+    serde_json::from_str(gse::model::family::size(name).unwrap().2).unwrap()
+}

@@ -18,7 +18,6 @@ use gse::io::staging::Staging;
 use gse::io::writer::{write_mirror, SafetensorsWriter};
 use gse::io::TensorMeta;
 use gse::model::plan::{Plan, TargetRule};
-use gse::model::qwen3_vl::Dims;
 use proptest::prelude::*;
 use safetensors::{Dtype, SafeTensors};
 use serde_json::{json, Value};
@@ -45,7 +44,7 @@ type Kind = (
 );
 
 /// The GSE targets of Qwen3-VL-4B by module kind: name prefix and suffix, count, shape
-/// of the real model, shape after `Dims::tiny`. Worked by hand from the config:
+/// of the real model, shape at the family's tiny size. Worked by hand from the config:
 /// text H = 2560, 32 heads × d 128 = 4096, 8 kv heads × 128 = 1024, I = 9728, 36 layers;
 /// vision h = 1024, I = 4096, depth 24, merge 2 → h·s² = 4096, out_hidden 2560,
 /// 3 deepstack mergers. Tiny: H 64, 4 heads × 16 = 64, 4·8/32 = 1 kv head × 16 = 16,
@@ -1298,8 +1297,7 @@ fn full_size_qwen3_vl_4b_plan_has_356_targets() {
         .unwrap(),
     )
     .unwrap();
-    let dims = Dims::from_config(&cfg).unwrap();
-    let layout = dims.layout(Dtype::BF16);
+    let layout = crate::common::config_layout(&cfg, Dtype::BF16);
     let tsv = tsv_rows();
     let got: Vec<(&str, &[usize])> = layout
         .iter()
@@ -1617,9 +1615,8 @@ fn synth_writes_configs_from_the_tiny_dims() {
     assert_eq!(cfg["vision_config"]["depth"], 24);
     assert_eq!(cfg["vision_config"]["hidden_size"], 32);
     // The written config describes the written tensors.
-    let dims = Dims::from_config(&cfg).unwrap();
     let ck = Checkpoint::open(s(&dir), None).unwrap();
-    let layout = dims.layout(Dtype::F16);
+    let layout = crate::common::config_layout(&cfg, Dtype::F16);
     assert_eq!(layout, ck.metas());
     let gen: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("generation_config.json")).unwrap())
@@ -1681,9 +1678,8 @@ fn cli_snapshots() {
 /// checkpoint's tensors, and its published parameter total (configs/README.md).
 #[test]
 fn layout_4b_matches_tensors_tsv() {
-    let cfg: Value =
-        serde_json::from_str(gse::model::qwen3_vl::builtin_config("qwen3-vl-4b").unwrap()).unwrap();
-    let layout = Dims::from_config(&cfg).unwrap().layout(Dtype::BF16);
+    let cfg = crate::common::builtin_config("qwen3-vl-4b");
+    let layout = crate::common::config_layout(&cfg, Dtype::BF16);
     let got: Vec<(String, Vec<usize>)> = layout
         .iter()
         .map(|t| (t.name.clone(), t.shape.clone()))

@@ -167,8 +167,7 @@ fn degenerate_targets_make_init_and_verify_agree() {
 
 #[test]
 fn configs_with_absurd_counts_are_refused_at_once() {
-    let base: Value =
-        serde_json::from_str(gse::model::qwen3_vl::builtin_config("qwen3-vl-4b").unwrap()).unwrap();
+    let base: Value = crate::common::builtin_config("qwen3-vl-4b");
     for (section, key, v, want) in [
         (
             "text_config",
