@@ -114,19 +114,19 @@ pub struct ExpertArgs {
 pub enum Command {
     /// List a checkpoint's tensors, shards, parameter totals and target plan
     Inspect(InspectArgs),
-    /// Build a Qwen3-VL checkpoint with real tensor names and shapes and generated weights
+    /// Build a checkpoint of a known model family with real tensor names and shapes and generated weights
     Synth(SynthArgs),
     /// Report parameter budgets from a checkpoint or a config.json (a CI gate with --max-trainable-percent)
     Budget(BudgetArgs),
     /// Initialize GSE experts from a truncated SVD of every target and write the adjusted backbone
     Init(InitArgs),
-    /// Check an adapter directory against its base model numerically (exit 1 on a violation)
+    /// Check an adapter directory against its original checkpoint numerically (exit 1 on a violation)
     Verify(VerifyArgs),
     /// Fold the experts back into a dense checkpoint (`--to-lora R`: `gse export --format peft-lora`)
     Merge(MergeArgs),
     /// Write an adapter in another format: a dense checkpoint, a PEFT LoRA adapter, or the public VLA-GSE code's state dict
     Export(ExportArgs),
-    /// Assemble the parts of a sharded `gse init --shard I/N` into one adapter directory
+    /// Assemble the parts of a sharded `gse init --part I/N` into one adapter directory
     Join(JoinArgs),
     /// Read a trained checkpoint of another format (the public VLA-GSE code's) back into a gse adapter directory
     Import(ImportArgs),
@@ -172,7 +172,7 @@ impl From<FloatDtypeArg> for crate::io::dtype::FloatDtype {
 
 #[derive(Debug, Args)]
 pub struct SynthArgs {
-    /// A built-in config: qwen3-vl-2b, qwen3-vl-4b, qwen3-vl-8b, qwen3-vl-32b, qwen3-vl-30b-a3b
+    /// A built-in config: the name of a published size of a family file (`gse synth --model x` lists them)
     #[arg(
         long,
         value_name = "NAME",
@@ -180,7 +180,7 @@ pub struct SynthArgs {
         default_value = crate::model::family::DEFAULT_SIZE
     )]
     pub model: String,
-    /// A Qwen3-VL config.json (model_type qwen3_vl or qwen3_vl_moe) instead of a built-in one
+    /// A config.json of a known family (by its model_type) instead of a built-in one
     #[arg(long, value_name = "CONFIG.json")]
     pub config: Option<PathBuf>,
     /// Output directory (created; must not exist unless empty or --force)
@@ -192,8 +192,8 @@ pub struct SynthArgs {
     /// Storage dtype of every tensor
     #[arg(long, value_enum, default_value_t = FloatDtypeArg::Bf16)]
     pub dtype: FloatDtypeArg,
-    /// Number of shard files (1 writes model.safetensors without an index)
-    #[arg(long, default_value_t = 1, value_name = "N", value_parser = positive())]
+    /// Number of checkpoint files (1 writes model.safetensors without an index)
+    #[arg(long = "files", default_value_t = 1, value_name = "N", value_parser = positive(), alias = "shards")]
     pub shards: usize,
     /// Replace an existing output directory
     #[arg(long)]
@@ -208,7 +208,7 @@ pub enum ActionHeadArg {
 
 #[derive(Debug, Args)]
 pub struct BudgetArgs {
-    /// Checkpoint (directory, file or hub id) or a Qwen3-VL config.json
+    /// Checkpoint (directory, file or hub id) or a config.json of a known family
     #[arg(value_name = "MODEL|CONFIG.json")]
     pub model: String,
     /// Revision of a hub id (branch, tag or commit)
@@ -316,9 +316,10 @@ pub struct InitArgs {
     /// One of the paper's ablations
     #[arg(long, value_enum, value_name = "ABLATION")]
     pub ablation: Option<AblationArg>,
-    /// Initialize only shard I of N (0-based; `env/N` takes I from a Kubernetes Indexed
-    /// Job or a SLURM array) into a part that `gse join` assembles
-    #[arg(long, value_name = "I/N")]
+    /// Initialize only part I of N of the work (0-based; `env/N` takes I from a
+    /// Kubernetes Indexed Job or a SLURM array; N at most the number of targets) into a
+    /// part directory that `gse join` assembles
+    #[arg(long = "part", value_name = "I/N", alias = "shard")]
     pub shard: Option<String>,
     /// Write the adapter without `base/`: `adapter_config.json` records MODEL (hub id or
     /// absolute path) and a hash of each tensor, and verify, merge, export and gse_torch

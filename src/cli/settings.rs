@@ -7,16 +7,24 @@
 use std::path::Path;
 
 use crate::cli::{
-    AblationArg, AdapterDtypeArg, BaseDtypeArg, ConventionArg, ExportArgs, GlobalArgs, InitArgs,
-    MergeArgs, MergeDtypeArg, OutputFormat, RoutingArg, ScalingArg, Simd, SvdArg, TrainArgs,
+    AblationArg, ActionHeadArg, AdapterDtypeArg, BaseDtypeArg, BudgetArgs, ConventionArg,
+    ExportArgs, GlobalArgs, ImportArgs, ImportFormatArg, InitArgs, MergeArgs, MergeDtypeArg,
+    OutputFormat, RoutingArg, ScaleArg, ScalingArg, Simd, SvdArg, SynthArgs, TrainArgs,
 };
 use crate::error::{Error, Result};
 use crate::export::{Format, Options as ExportOptions};
-use crate::gse::adapter::{AdapterConfig, AdapterSpec, Convention, Init, SpecializedScaling};
+use crate::gse::adapter::{
+    AdapterConfig, AdapterDtype, AdapterSpec, BaseDtype, Convention, Init, SpecializedScaling,
+};
+use crate::gse::init::InitSettings;
 use crate::gse::layout::ExpertLayout;
+use crate::gse::original::OriginalRecord;
 use crate::gse::routing::{Routing, RoutingStats};
+use crate::io::checkpoint::Checkpoint;
 use crate::io::dtype::FloatDtype;
 use crate::lab;
+use crate::model::plan::{Plan, TargetRule};
+use crate::model::synth::{read_config, Scale, SynthPlan};
 use crate::svd::{SvdMethod, SvdOptions};
 use crate::util::progress::Reporter;
 
@@ -167,10 +175,13 @@ pub fn init_spec(
         specialized_scaling,
         router_std,
         adapter_dtype: match args.adapter_dtype {
-            AdapterDtypeArg::F32 => FloatDtype::F32,
-            AdapterDtypeArg::Bf16 => FloatDtype::Bf16,
+            AdapterDtypeArg::F32 => AdapterDtype::F32,
+            AdapterDtypeArg::Bf16 => AdapterDtype::Bf16,
         },
-        base_dtype: (args.base_dtype == BaseDtypeArg::F32).then_some(FloatDtype::F32),
+        base_dtype: match args.base_dtype {
+            BaseDtypeArg::Same => BaseDtype::Same,
+            BaseDtypeArg::F32 => BaseDtype::F32,
+        },
         svd: SvdOptions {
             method,
             tol: args.svd_tol,
@@ -389,9 +400,9 @@ pub fn train_config(
 }
 
 /// The target rule of `--rank`, `--target` and `--exclude`.
-impl From<&crate::cli::TargetArgs> for crate::model::plan::TargetRule {
+impl From<&crate::cli::TargetArgs> for TargetRule {
     fn from(a: &crate::cli::TargetArgs) -> Self {
-        crate::model::plan::TargetRule {
+        TargetRule {
             rank: a.rank,
             include: a.targets.clone(),
             exclude: a.excludes.clone(),
@@ -401,12 +412,18 @@ impl From<&crate::cli::TargetArgs> for crate::model::plan::TargetRule {
     }
 }
 
-/// Which shard of how many a `--shard` value names: `I/N` (0-based `I`), or `env/N`
+/// Which part of how many a `--part` value names: `I/N` (0-based `I`), or `env/N`
 /// with the index from the scheduler's environment: a Kubernetes Indexed Job's
 /// `JOB_COMPLETION_INDEX`, else a SLURM array's `SLURM_ARRAY_TASK_ID` minus
-/// `SLURM_ARRAY_TASK_MIN` (checked against `SLURM_ARRAY_TASK_COUNT` when set).
-pub fn shard(value: &str, env: impl Fn(&str) -> Option<String>) -> Result<(usize, usize)> {
-    let bad = |why: String| Error::Usage(format!("`--shard {value}`: {why}"));
+/// `SLURM_ARRAY_TASK_MIN` (checked against `SLURM_ARRAY_TASK_COUNT` when set). `N` is
+/// at most `targets`, the plan's targets (every part holds at least one), which is
+/// checked before anything is sized by `N`.
+pub fn shard(
+    value: &str,
+    targets: usize,
+    env: impl Fn(&str) -> Option<String>,
+) -> Result<(usize, usize)> {
+    let bad = |why: String| Error::Usage(format!("`--part {value}`: {why}"));
     let (i, n) = value
         .split_once('/')
         .ok_or_else(|| bad("expected I/N (0-based I) or env/N".into()))?;
@@ -415,6 +432,11 @@ pub fn shard(value: &str, env: impl Fn(&str) -> Option<String>) -> Result<(usize
         .ok()
         .filter(|&n| n >= 1)
         .ok_or_else(|| bad(format!("N `{n}` is not a count ≥ 1")))?;
+    if n > targets {
+        return Err(bad(format!(
+            "N = {n} is more than the {targets} targets of the plan (each part holds at least one)"
+        )));
+    }
     let num = |k: &str| -> Result<Option<usize>> {
         match env(k) {
             None => Ok(None),
@@ -454,7 +476,423 @@ pub fn shard(value: &str, env: impl Fn(&str) -> Option<String>) -> Result<(usize
             .map_err(|_| bad(format!("I `{i}` is not a non-negative integer")))?
     };
     if i >= n {
-        return Err(bad(format!("shard index {i} is not below N = {n}")));
+        return Err(bad(format!("part index {i} is not below N = {n}")));
     }
     Ok((i, n))
+}
+
+/// What `gse budget` counts: a config file, or a checkpoint (directory, file, hub id).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum BudgetInput {
+    Config(std::path::PathBuf),
+    Checkpoint(String),
+}
+
+/// `gse budget`'s flags resolved.
+#[derive(Clone, Debug)]
+pub struct BudgetRequest {
+    pub input: BudgetInput,
+    pub layout: ExpertLayout,
+    /// The OFT action head's action dimension, when one is counted.
+    pub action_dim: Option<usize>,
+}
+
+/// A path to a `.json` file is a config; anything else is a checkpoint.
+fn is_config_path(spec: &str) -> bool {
+    Path::new(spec)
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("json"))
+}
+
+/// Resolves `gse budget`'s flags: the input, the expert layout, the action head, the
+/// gate.
+pub fn budget(args: &BudgetArgs) -> Result<BudgetRequest> {
+    if let Some(x) = args.max_trainable_percent {
+        if !x.is_finite() || x < 0.0 {
+            return Err(Error::Usage(format!(
+                "`--max-trainable-percent` must be a percentage ≥ 0, got {x}"
+            )));
+        }
+    }
+    let e = &args.experts;
+    let layout = ExpertLayout::new(args.targets.rank, e.experts, e.generalized, e.top_k)?;
+    let input = if is_config_path(&args.model) {
+        if args.revision.is_some() {
+            return Err(Error::Usage(format!(
+                "`--revision` applies to hub ids, not to the config file `{}`",
+                args.model
+            )));
+        }
+        BudgetInput::Config(args.model.clone().into())
+    } else {
+        BudgetInput::Checkpoint(args.model.clone())
+    };
+    Ok(BudgetRequest {
+        input,
+        layout,
+        action_dim: (args.action_head == ActionHeadArg::Oft).then_some(args.action_dim),
+    })
+}
+
+/// `gse init`'s flags resolved against the checkpoint.
+pub struct InitRequest {
+    pub settings: InitSettings,
+    pub rule: TargetRule,
+    /// The targets (at least one).
+    pub plan: Plan,
+    /// `--shard I/N` (`--part`): this run's part `I` of `N`.
+    pub part: Option<(usize, usize)>,
+}
+
+/// Resolves `gse init`'s flags against `ck`: the spec (with the config's router std),
+/// the target plan (an error when it holds no target), the adapter-only record of
+/// `--no-base` (the original's provenance; its hashes are taken as it streams), and
+/// the part of a sharded run (`env` reads the scheduler's variables).
+pub fn init(
+    args: &InitArgs,
+    ck: &Checkpoint,
+    seed: u64,
+    env: impl Fn(&str) -> Option<String>,
+) -> Result<InitRequest> {
+    let spec = init_spec(args, ck.config()?.as_ref(), seed)?;
+    let rule = TargetRule::from(&args.targets);
+    let plan = Plan::resolve(&ck.metas(), &rule)?;
+    if plan.targets.is_empty() {
+        return Err(Error::Usage(format!(
+            "no target weights in `{}` (rank {}, {} linear weights skipped)",
+            args.model.model,
+            args.targets.rank,
+            plan.skipped.len()
+        )));
+    }
+    let mut settings = InitSettings::new(&spec);
+    if args.no_base {
+        let (source, revision) = ck.provenance()?;
+        settings.config.original = Some(OriginalRecord::new(source, revision));
+    }
+    let part = args
+        .shard
+        .as_deref()
+        .map(|v| shard(v, plan.targets.len(), env))
+        .transpose()?;
+    Ok(InitRequest {
+        settings,
+        rule,
+        plan,
+        part,
+    })
+}
+
+/// `gse synth`'s flags resolved: the plan of the checkpoint to write, and where its
+/// config came from (the built-in size's name, or the config file's path).
+pub fn synth(args: &SynthArgs, seed: u64) -> Result<(SynthPlan, String)> {
+    let (config, source) = match &args.config {
+        Some(p) => (read_config(p)?, p.display().to_string()),
+        None => {
+            let (_, _, text) = crate::model::family::size(&args.model).ok_or_else(|| {
+                Error::Usage(format!(
+                    "unknown built-in model `{}` (known: {})",
+                    args.model,
+                    crate::model::family::size_names().join(", ")
+                ))
+            })?;
+            let config = serde_json::from_str(text).map_err(|e| {
+                Error::Usage(format!("internal: built-in config `{}`: {e}", args.model))
+            })?;
+            (config, args.model.clone())
+        }
+    };
+    let scale = match args.scale {
+        ScaleArg::Tiny => Scale::Tiny,
+        ScaleArg::Full => Scale::Full,
+    };
+    let plan =
+        SynthPlan::new(&config, scale, args.dtype.into(), args.shards, seed).map_err(|reason| {
+            Error::BadConfig {
+                path: source.clone().into(),
+                reason,
+            }
+        })?;
+    Ok((plan, source))
+}
+
+/// `gse import`'s input: a safetensors file (a `torch.save` file is refused with the
+/// conversion to run).
+pub fn import_file(args: &ImportArgs) -> Result<&Path> {
+    let ImportFormatArg::VlaGse = args.format;
+    let ext = args.file.extension().and_then(|e| e.to_str()).unwrap_or("");
+    if matches!(ext, "pt" | "pth" | "bin" | "ckpt") {
+        return Err(Error::Usage(format!(
+            "`{}` is a torch.save file; gse reads safetensors\nhint: python -c \"from gse_torch.vla_gse import pt_to_safetensors; pt_to_safetensors('{}', 'ckpt.safetensors')\" (drops the alias keys), then import ckpt.safetensors",
+            args.file.display(),
+            args.file.display()
+        )));
+    }
+    Ok(&args.file)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cli::{Cli, Command};
+    use clap::Parser;
+
+    fn parse(args: &[&str]) -> Command {
+        let mut all = vec!["gse"];
+        all.extend_from_slice(args);
+        Cli::try_parse_from(all).unwrap().command
+    }
+
+    fn init_args(extra: &[&str]) -> InitArgs {
+        let mut a = vec!["init", "m", "--out", "o"];
+        a.extend_from_slice(extra);
+        match parse(&a) {
+            Command::Init(a) => a,
+            _ => unreachable!(),
+        }
+    }
+
+    #[test]
+    fn init_spec_applies_ablations_and_config_defaults() {
+        let cfg = serde_json::json!({"text_config": {"initializer_range": 0.05}});
+        // The paper's defaults: rank 16 = 1 + 7 experts of rank 2, top-2, std from the config.
+        let s = init_spec(&init_args(&[]), Some(&cfg), 7).unwrap();
+        assert_eq!((s.layout.num_generalized, s.layout.num_specialized), (1, 7));
+        assert_eq!((s.layout.specialized_rank, s.layout.top_k), (2, 2));
+        assert_eq!((s.router_std, s.seed), (0.05, 7));
+        assert_eq!(s.specialized_scaling, SpecializedScaling::TraceInverse);
+        // `--router-std` wins and the config is not read (even an invalid one).
+        let bad = serde_json::json!({"initializer_range": "big"});
+        let s = init_spec(&init_args(&["--router-std", "0.1"]), Some(&bad), 0).unwrap();
+        assert_eq!(s.router_std, 0.1);
+        assert!(init_spec(&init_args(&[]), Some(&bad), 0)
+            .unwrap_err()
+            .to_string()
+            .contains("--router-std"));
+        // No config: 0.02.
+        assert_eq!(
+            init_spec(&init_args(&[]), None, 0).unwrap().router_std,
+            0.02
+        );
+        // no-specialized: every expert generalized, nothing routed.
+        let s = init_spec(&init_args(&["--ablation", "no-specialized"]), None, 0).unwrap();
+        assert_eq!((s.layout.num_generalized, s.layout.top_k), (8, 0));
+        // no-generalized: every expert specialized.
+        let s = init_spec(&init_args(&["--ablation", "no-generalized"]), None, 0).unwrap();
+        assert_eq!(s.layout.num_specialized, 8);
+        // no-svd: no spectrum to balance, the convention's constant scales.
+        let s = init_spec(&init_args(&["--ablation", "no-svd"]), None, 0).unwrap();
+        assert_eq!(
+            (s.init, s.specialized_scaling),
+            (Init::NoSvd, SpecializedScaling::Constant)
+        );
+        let s = init_spec(
+            &init_args(&["--ablation", "no-svd", "--convention", "reference"]),
+            None,
+            0,
+        )
+        .unwrap();
+        assert_eq!(s.specialized_scaling, SpecializedScaling::Sqrt3EtaNOverR);
+        let s = init_spec(
+            &init_args(&["--convention", "reference", "--gradient-scale-balancing"]),
+            None,
+            0,
+        )
+        .unwrap();
+        assert_eq!(s.specialized_scaling, SpecializedScaling::TraceInverse);
+    }
+
+    #[test]
+    fn init_spec_refuses_values_out_of_range() {
+        for (flags, want) in [
+            (&["--s-g", "0"][..], "--s-g"),
+            (&["--s-base", "1e31"][..], "--s-base"),
+            (&["--svd-tol", "1"][..], "--svd-tol"),
+            (&["--router-std", "1e4"][..], "--router-std"),
+            (&["--gradient-scale-balancing"][..], "reference` only"),
+            (&["--rank", "15"][..], "rank"),
+        ] {
+            let e = init_spec(&init_args(flags), None, 0)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(want), "{flags:?}: {e}");
+        }
+    }
+
+    #[test]
+    fn parts_are_bounded_before_anything_is_sized_by_them() {
+        let none = |_: &str| None;
+        assert_eq!(shard("3/4", 356, none).unwrap(), (3, 4));
+        assert!(shard("4/4", 356, none)
+            .unwrap_err()
+            .to_string()
+            .contains("not below N = 4"));
+        for huge in ["0/18446744073709551615", "0/1000000000", "0/357"] {
+            let e = shard(huge, 356, none).unwrap_err().to_string();
+            assert!(e.contains("more than the 356 targets"), "{huge}: {e}");
+        }
+        assert!(shard("0/18446744073709551616", 356, none).is_err());
+        assert!(shard("x/2", 356, none)
+            .unwrap_err()
+            .to_string()
+            .contains("`x`"));
+        assert!(shard("2", 356, none)
+            .unwrap_err()
+            .to_string()
+            .contains("I/N"));
+        // env/N: a Kubernetes index, else a SLURM array's id less its minimum.
+        let k8s = |k: &str| (k == "JOB_COMPLETION_INDEX").then(|| "2".to_string());
+        assert_eq!(shard("env/4", 356, k8s).unwrap(), (2, 4));
+        let slurm = |k: &str| match k {
+            "SLURM_ARRAY_TASK_ID" => Some("11".to_string()),
+            "SLURM_ARRAY_TASK_MIN" => Some("10".to_string()),
+            "SLURM_ARRAY_TASK_COUNT" => Some("4".to_string()),
+            _ => None,
+        };
+        assert_eq!(shard("env/4", 356, slurm).unwrap(), (1, 4));
+        assert!(shard("env/3", 356, slurm)
+            .unwrap_err()
+            .to_string()
+            .contains("4 tasks"));
+        assert!(shard("env/3", 356, none)
+            .unwrap_err()
+            .to_string()
+            .contains("neither"));
+    }
+
+    #[test]
+    fn routing_needs_its_stats_and_specialized_experts() {
+        let cfg = AdapterConfig::new(
+            &init_spec(&init_args(&[]), None, 0).unwrap(),
+            vec!["a".into()],
+            true,
+        );
+        assert!(matches!(
+            routing(RoutingArg::Uniform, None, &cfg),
+            Ok(Routing::Uniform)
+        ));
+        let e = routing(RoutingArg::Stats, None, &cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--stats FILE"), "{e}");
+        let e = routing(RoutingArg::Uniform, Some(Path::new("s.json")), &cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("only read with `--routing stats`"), "{e}");
+        let mut all_generalized = cfg.clone();
+        all_generalized.num_generalized_experts = 8;
+        all_generalized.num_specialized_experts = 0;
+        let e = routing(
+            RoutingArg::Stats,
+            Some(Path::new("s.json")),
+            &all_generalized,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("no specialized experts"), "{e}");
+    }
+
+    #[test]
+    fn exports_name_their_format_from_the_registry() {
+        let Command::Merge(m) = parse(&["merge", "a", "--out", "o", "--to-lora", "8"]) else {
+            unreachable!()
+        };
+        let r = ExportRequest::from_merge(&m).unwrap();
+        assert_eq!((r.format.name(), r.options.rank), ("peft-lora", Some(8)));
+        let Command::Merge(m) = parse(&["merge", "a", "--out", "o", "--dtype", "bf16"]) else {
+            unreachable!()
+        };
+        let r = ExportRequest::from_merge(&m).unwrap();
+        assert_eq!(
+            (r.format.name(), r.options.dtype),
+            ("dense", Some(FloatDtype::Bf16))
+        );
+        // The old spelling of --original still works.
+        let Command::Export(e) = parse(&[
+            "export",
+            "a",
+            "--format",
+            "vla-gse",
+            "--out",
+            "o",
+            "--base-model",
+            "M",
+        ]) else {
+            unreachable!()
+        };
+        let r = ExportRequest::from_export(&e).unwrap();
+        assert_eq!(
+            (r.format.name(), r.options.original.as_deref()),
+            ("vla-gse", Some("M"))
+        );
+        assert!(
+            Cli::try_parse_from(["gse", "export", "a", "--format", "gguf", "--out", "o"]).is_err()
+        );
+    }
+
+    #[test]
+    fn budget_inputs_and_gate() {
+        let budget_of = |a: &[&str]| {
+            let mut all = vec!["budget"];
+            all.extend_from_slice(a);
+            match parse(&all) {
+                Command::Budget(b) => budget(&b),
+                _ => unreachable!(),
+            }
+        };
+        assert_eq!(
+            budget_of(&["a/Config.JSON"]).unwrap().input,
+            BudgetInput::Config("a/Config.JSON".into())
+        );
+        assert_eq!(
+            budget_of(&["Org/M"]).unwrap().input,
+            BudgetInput::Checkpoint("Org/M".into())
+        );
+        let r = budget_of(&["m", "--action-head", "oft", "--action-dim", "14"]).unwrap();
+        assert_eq!(r.action_dim, Some(14));
+        assert!(budget_of(&["c.json", "--revision", "v1"])
+            .unwrap_err()
+            .to_string()
+            .contains("--revision"));
+        assert!(budget_of(&["m", "--max-trainable-percent=-1"]).is_err());
+        assert!(budget_of(&["m", "--max-trainable-percent", "NaN"]).is_err());
+    }
+
+    #[test]
+    fn train_variants_are_parsed_once_each() {
+        let Command::Train(t) = parse(&[
+            "train",
+            "--out",
+            "o",
+            "--variant",
+            "lora",
+            "--variant",
+            "gse",
+            "--variant",
+            "lora",
+        ]) else {
+            unreachable!()
+        };
+        let (v, layout) = train_plan(&t).unwrap();
+        assert_eq!(v, [lab::Variant::Lora, lab::Variant::Gse]);
+        assert_eq!(layout.rank, 16);
+        let Command::Train(t) = parse(&["train", "--out", "o"]) else {
+            unreachable!()
+        };
+        assert_eq!(train_plan(&t).unwrap().0, lab::Variant::DEFAULT.to_vec());
+        let Command::Train(t) = parse(&["train", "--out", "o", "--variant", "dora"]) else {
+            unreachable!()
+        };
+        assert!(train_plan(&t)
+            .unwrap_err()
+            .to_string()
+            .contains("unknown variant `dora`"));
+        let Command::Train(t) = parse(&["train", "--out", "o", "--lr-head", "0"]) else {
+            unreachable!()
+        };
+        assert!(train_plan(&t)
+            .unwrap_err()
+            .to_string()
+            .contains("--lr-head"));
+    }
 }

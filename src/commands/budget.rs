@@ -1,169 +1,43 @@
 //! `gse budget`: the parameter budget of GSE experts (and an optional OpenVLA-OFT
 //! action head) on a checkpoint, counted from its safetensors headers, or on a
-//! Qwen3-VL `config.json`, counted from the layout the config implies; with
-//! `--max-trainable-percent` it is a CI gate (exit 1 when over).
-
-use std::path::Path;
+//! `config.json` of a known family, counted from the layout the config implies
+//! (`crate::gse::budget`); with `--max-trainable-percent` it is a CI gate (exit 1
+//! when over).
 
 use serde_json::{json, Value};
 
 use super::{print_json, thousands, Context, Outcome};
-use crate::cli::{ActionHeadArg, BudgetArgs};
-use crate::error::{Error, Result};
-use crate::gse::budget::{Budget, OftActionHead};
-use crate::gse::layout::ExpertLayout;
+use crate::cli::settings::{self, BudgetInput};
+use crate::cli::BudgetArgs;
+use crate::error::Result;
+use crate::gse::budget::{Budget, Counted, OftActionHead, Shapes as Source};
 use crate::io::checkpoint::Checkpoint;
 use crate::io::TensorMeta;
 use crate::model::plan::{Plan, TargetRule};
 
-/// What the shapes were read from.
-enum Source {
-    /// A checkpoint's headers.
-    Checkpoint { tensors: usize },
-    /// A Qwen3-VL config.json.
-    Config { model_type: String },
-}
-
-struct Loaded {
-    metas: Vec<TensorMeta>,
-    source: Source,
-    /// The language model's hidden size `H`, read only when an action head needs it.
-    hidden_size: Option<usize>,
-}
-
-/// A path to a `.json` file is a config; anything else is a checkpoint.
-fn is_config_path(spec: &str) -> bool {
-    Path::new(spec)
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("json"))
-}
-
-fn load(ctx: &Context, args: &BudgetArgs, want_hidden: bool) -> Result<Loaded> {
-    if is_config_path(&args.model) {
-        let path = Path::new(&args.model);
-        if args.revision.is_some() {
-            return Err(Error::Usage(format!(
-                "`--revision` applies to hub ids, not to the config file `{}`",
-                path.display()
-            )));
-        }
-        let cfg = crate::model::synth::read_config(path)?;
-        let bad = |reason: String| {
-            Error::BadConfig {
-            path: path.to_path_buf(),
-            reason: format!(
-                "{reason}; point `gse budget` at the checkpoint instead (a model directory, \
-                 `.safetensors` file or hub id): its safetensors headers give the shapes of any architecture"
-            ),
-        }
-        };
-        let layout = crate::model::family::of_config(&cfg)
-            .and_then(|f| {
-                crate::model::layout::Layout::new(f, &cfg, crate::model::layout::Scale::Full)
-            })
-            .map_err(bad)?;
-        let metas = layout.tensors(safetensors::Dtype::BF16).map_err(bad)?;
-        let model_type = cfg
-            .get("model_type")
-            .and_then(Value::as_str)
-            .unwrap_or_default()
-            .to_string();
-        return Ok(Loaded {
-            metas,
-            source: Source::Config { model_type },
-            hidden_size: Some(config_hidden_size(&cfg, path)?),
-        });
-    }
-    let ck = Checkpoint::open_with(
-        &args.model,
-        &ctx.hub(args.revision.as_deref(), args.offline),
-    )?;
-    let hidden_size = if want_hidden {
-        Some(checkpoint_hidden_size(&ck)?)
-    } else {
-        None
-    };
-    Ok(Loaded {
-        metas: ck.metas(),
-        source: Source::Checkpoint {
-            tensors: ck.tensors.len(),
-        },
-        hidden_size,
-    })
-}
-
-/// `H` of a config, for an action head (`crate::model::config::hidden_size`).
-fn config_hidden_size(cfg: &Value, path: &Path) -> Result<usize> {
-    crate::model::config::hidden_size(cfg).map_err(|why| Error::BadConfig {
-        path: path.to_path_buf(),
-        reason: format!("`--action-head oft` needs the language model's hidden size, but {why}"),
-    })
-}
-
-/// `H` from the checkpoint's config.json ([`config_hidden_size`]), checked against its
-/// embedding.
-fn checkpoint_hidden_size(ck: &Checkpoint) -> Result<usize> {
-    let Some(cfg) = ck.config()? else {
-        let why = match ck.source {
-            crate::io::checkpoint::Source::File(_) => {
-                "is a bare safetensors file (pass the model directory that holds its config.json)"
-            }
-            _ => "has no config.json",
-        };
-        return Err(Error::Usage(format!(
-            "`--action-head oft` needs the language model's hidden size, but `{}` {why}",
-            ck.display_path().display()
-        )));
-    };
-    let hidden = config_hidden_size(&cfg, &ck.dir.join("config.json"))?;
-    // The head is sized from the config: it must describe these tensors.
-    if let Some(t) = ck
-        .tensors
-        .iter()
-        .find(|t| t.name.ends_with("embed_tokens.weight") && t.shape.len() == 2)
-    {
-        if t.shape[1] != hidden {
-            return Err(Error::BadConfig {
-                path: ck.dir.join("config.json"),
-                reason: format!(
-                    "hidden size {hidden} disagrees with the checkpoint: `{}` is {:?}, so the OFT head cannot be sized",
-                    t.name, t.shape
-                ),
-            });
-        }
-    }
-    Ok(hidden)
-}
-
 pub fn run(ctx: &Context, args: BudgetArgs) -> Result<Outcome> {
-    if let Some(x) = args.max_trainable_percent {
-        if !x.is_finite() || x < 0.0 {
-            return Err(Error::Usage(format!(
-                "`--max-trainable-percent` must be a percentage ≥ 0, got {x}"
-            )));
+    let req = settings::budget(&args)?;
+    let counted = match &req.input {
+        BudgetInput::Config(path) => Counted::from_config_file(path)?,
+        BudgetInput::Checkpoint(spec) => {
+            let ck = Checkpoint::open_with(spec, &ctx.hub(args.revision.as_deref(), args.offline))?;
+            Counted::from_checkpoint(&ck, req.action_dim.is_some())?
         }
-    }
-    let e = &args.experts;
-    let layout = ExpertLayout::new(args.targets.rank, e.experts, e.generalized, e.top_k)?;
-    let want_head = args.action_head == ActionHeadArg::Oft;
-    if want_head && args.action_dim == 0 {
-        return Err(Error::Usage("`--action-dim` must be at least 1".into()));
-    }
-    let loaded = load(ctx, &args, want_head)?;
-    let plan = Plan::resolve(&loaded.metas, &TargetRule::from(&args.targets))?;
-    let head = match (args.action_head, loaded.hidden_size) {
-        (ActionHeadArg::Oft, Some(hidden_size)) => Some(OftActionHead {
+    };
+    let plan = Plan::resolve(&counted.metas, &TargetRule::from(&args.targets))?;
+    let head = match (req.action_dim, counted.hidden_size) {
+        (Some(action_dim), Some(hidden_size)) => Some(OftActionHead {
             hidden_size,
-            action_dim: args.action_dim,
+            action_dim,
         }),
         _ => None,
     };
-    let base_params = loaded.metas.iter().map(TensorMeta::numel).sum();
-    let budget = Budget::new(base_params, &plan, layout, head)?;
+    let base_params = counted.metas.iter().map(TensorMeta::numel).sum();
+    let budget = Budget::new(base_params, &plan, req.layout, head)?;
     if ctx.json {
-        print_json(&report_json(&args, &loaded.source, &budget));
+        print_json(&report_json(&args, &counted.source, &budget));
     } else {
-        print_text(&args, &loaded.source, &budget);
+        print_text(&args, &counted.source, &budget);
     }
     if let Some(max) = args.max_trainable_percent {
         if budget.exceeds(max) {
@@ -398,13 +272,5 @@ mod tests {
         assert_eq!(millions(4_437_815_808), "4,437.82M");
         assert_eq!(millions(48_414_720), "48.41M");
         assert_eq!(millions(0), "0.00M");
-    }
-
-    #[test]
-    fn config_paths() {
-        assert!(is_config_path("a/config.json"));
-        assert!(is_config_path("X.JSON"));
-        assert!(!is_config_path("Qwen/Qwen3-VL-4B-Instruct"));
-        assert!(!is_config_path("model.safetensors"));
     }
 }

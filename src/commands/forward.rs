@@ -6,7 +6,6 @@ use serde_json::json;
 
 use super::{print_json, Context, Outcome};
 use crate::cli::ForwardArgs;
-use crate::error::Error;
 use crate::gse::adapter::Adapter;
 use crate::gse::backbone::Backbone;
 use crate::gse::layer::golden::Golden;
@@ -20,41 +19,14 @@ pub fn run(ctx: &Context, args: ForwardArgs) -> crate::Result<Outcome> {
     let layer = GseLayer::from_adapter(&adapter, &base, &args.module)?;
 
     let input = Checkpoint::open(&args.input.to_string_lossy(), None)?;
-    let xt = input.single_tensor()?;
-    // Any leading dimensions, as nn.Linear: [..., n] is that many tokens of n features.
-    if xt.shape.last() != Some(&layer.n) {
-        let mut expected = xt.shape.clone();
-        match expected.last_mut() {
-            Some(last) => *last = layer.n,
-            None => expected.push(layer.n),
-        }
-        return Err(Error::Shape {
-            tensor: xt.name.clone(),
-            path: args.input.clone(),
-            expected,
-            got: xt.shape.clone(),
-        });
-    }
-    let lead = &xt.shape[..xt.shape.len() - 1];
-    let x: Vec<f64> = input
-        .read_f32_finite(xt)?
-        .iter()
-        .map(|&v| v as f64)
-        .collect();
-
+    let (x, lead) = Golden::input(&layer, &input)?;
     let backbone_dir = base.dir();
     let mut inputs = vec![args.input.as_path(), args.dir.as_path(), &backbone_dir];
     let recorded = base.original_dir();
     inputs.extend(recorded.as_deref());
-    let mut staging = Staging::file(&args.out, &inputs, args.force)?;
+    let (staging, file) = Staging::file(&args.out, &inputs, args.force)?;
     let convention = format!("{:?}", adapter.config.convention).to_lowercase();
-    let golden = Golden::run(&layer, &convention, &x, lead);
-    let file = staging.take_file().ok_or_else(|| {
-        Error::Usage(format!(
-            "internal: `{}` was not staged as a file",
-            args.out.display()
-        ))
-    })?;
+    let golden = Golden::run(&layer, &convention, &x, &lead);
     crate::io::writer::write_safetensors_on(
         file,
         staging.path(),

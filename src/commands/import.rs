@@ -5,24 +5,22 @@
 use serde_json::json;
 
 use super::{print_json, staged, Context, Outcome};
-use crate::cli::{ImportArgs, ImportFormatArg};
+use crate::cli::ImportArgs;
 use crate::gse::adapter::Adapter;
+use crate::gse::backbone::Backbone;
 use crate::io::checkpoint::Checkpoint;
 
 pub fn run(ctx: &Context, args: ImportArgs) -> crate::Result<Outcome> {
-    let ImportFormatArg::VlaGse = args.format;
-    let ext = args.file.extension().and_then(|e| e.to_str()).unwrap_or("");
-    if matches!(ext, "pt" | "pth" | "bin" | "ckpt") {
-        return Err(crate::error::Error::Usage(format!(
-            "`{}` is a torch.save file; gse reads safetensors\nhint: python -c \"from gse_torch.vla_gse import pt_to_safetensors; pt_to_safetensors('{}', 'ckpt.safetensors')\" (drops the alias keys), then import ckpt.safetensors",
-            args.file.display(),
-            args.file.display()
-        )));
-    }
+    let path = crate::cli::settings::import_file(&args)?;
     let init = Adapter::open(&args.init)?;
-    let file = Checkpoint::open(&args.file.to_string_lossy(), None)?;
-    let (out, summary) = staged(&args.out, &[&args.file, &args.init], args.force, |dir| {
-        crate::export::vla_gse::import_vla_gse(&file, &init, &args.prefix, dir)
+    let file = Checkpoint::open(&path.to_string_lossy(), None)?;
+    let backbone = Backbone::open(&init, None, &ctx.hub(None, false))?;
+    // The original an adapter-only init records is an input too: no output lands in it.
+    let original = backbone.original_dir();
+    let mut inputs = vec![path, args.init.as_path()];
+    inputs.extend(original.as_deref());
+    let (out, summary) = staged(&args.out, &inputs, args.force, |dir| {
+        crate::export::vla_gse::import_vla_gse(&file, &init, &backbone, &args.prefix, dir)
     })?;
     if ctx.json {
         print_json(&json!({

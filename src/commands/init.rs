@@ -1,47 +1,27 @@
-//! `gse init`: the flags resolved into an adapter spec (`cli::settings`) and a target
-//! plan, the streaming initialization into a staging directory, committed, reported.
+//! `gse init`: the flags resolved against the checkpoint into settings, a target plan
+//! and the part of a sharded run (`cli::settings::init`), the streaming
+//! initialization into a staging directory, committed, reported.
 
 use serde_json::json;
 
 use super::{human_bytes, print_json, staged, Context, Outcome};
-use crate::cli::settings::{self, init_spec};
+use crate::cli::settings::{self, InitRequest};
 use crate::cli::InitArgs;
-use crate::error::Error;
-use crate::gse::init::InitSettings;
-use crate::gse::original::{OriginalRecord, HASH};
 use crate::io::checkpoint::Checkpoint;
-use crate::model::plan::{Plan, TargetRule};
 
 pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
     let ck = Checkpoint::open_with(
         &args.model.model,
         &ctx.hub(args.model.revision.as_deref(), args.model.offline),
     )?;
-    let spec = init_spec(&args, ck.config()?.as_ref(), ctx.seed)?;
-    let plan = Plan::resolve(&ck.metas(), &TargetRule::from(&args.targets))?;
-    if plan.targets.is_empty() {
-        return Err(Error::Usage(format!(
-            "no target weights in `{}` (rank {}, {} linear weights skipped)",
-            args.model.model,
-            args.targets.rank,
-            plan.skipped.len()
-        )));
-    }
-    let mut settings = InitSettings::new(&spec);
-    if args.no_base {
-        let (source, revision) = ck.provenance()?;
-        settings.config.original = Some(OriginalRecord {
-            source,
-            revision,
-            hash: HASH.into(),
-            skipped: Vec::new(),
-            tensors: Default::default(),
-        });
-    }
+    let InitRequest {
+        settings,
+        rule,
+        plan,
+        part,
+    } = settings::init(&args, &ck, ctx.seed, |k| std::env::var(k).ok())?;
     let input_path = ck.display_path();
-    if let Some(value) = &args.shard {
-        let (index, shards) = settings::shard(value, |k| std::env::var(k).ok())?;
-        let rule = TargetRule::from(&args.targets);
+    if let Some((index, shards)) = part {
         let (out, manifest) = staged(&args.out, &[&input_path, &ck.dir], args.force, |dir| {
             crate::gse::shard::run_shard(
                 &ck,

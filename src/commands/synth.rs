@@ -4,37 +4,11 @@
 use serde_json::json;
 
 use super::{human_bytes, print_json, Context, Outcome};
-use crate::cli::{ScaleArg, SynthArgs};
-use crate::error::Error;
-use crate::model::synth::{read_config, Scale, SynthPlan};
+use crate::cli::settings;
+use crate::cli::SynthArgs;
 
 pub fn run(ctx: &Context, args: SynthArgs) -> crate::Result<Outcome> {
-    let (config, source) = match &args.config {
-        Some(p) => (read_config(p)?, p.display().to_string()),
-        None => {
-            let (_, _, text) = crate::model::family::size(&args.model).ok_or_else(|| {
-                Error::Usage(format!(
-                    "unknown built-in model `{}` (known: {})",
-                    args.model,
-                    crate::model::family::size_names().join(", ")
-                ))
-            })?;
-            (
-                serde_json::from_str(text).map_err(|e| Error::Usage(e.to_string()))?,
-                args.model.clone(),
-            )
-        }
-    };
-    let scale = match args.scale {
-        ScaleArg::Tiny => Scale::Tiny,
-        ScaleArg::Full => Scale::Full,
-    };
-    let plan = SynthPlan::new(&config, scale, args.dtype.into(), args.shards, ctx.seed).map_err(
-        |reason| Error::BadConfig {
-            path: source.clone().into(),
-            reason,
-        },
-    )?;
+    let (plan, source) = settings::synth(&args, ctx.seed)?;
     let start = std::time::Instant::now();
     let bytes =
         crate::model::synth::write(&plan, &args.out, ctx.threads, args.force, &ctx.reporter)?;

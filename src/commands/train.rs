@@ -1,14 +1,13 @@
 //! `gse train`: resolve the flags into a training configuration, build the model
-//! from a checkpoint (or a synthesized tiny Qwen3-VL), generate the task, run the
-//! variants (or the gradient probe) on the worker pool, write the outputs
-//! (`formats/train-log.md`) into a staging directory and commit it.
+//! from a checkpoint (or the lab's default model, `crate::lab::default_model`),
+//! generate the task, run the variants (or the gradient probe) on the worker pool,
+//! write the outputs (`formats/train-log.md`) into a staging directory and commit it.
 
 use serde_json::json;
 
 use super::{print_json, thousands, Context, Outcome};
 use crate::cli::settings::{train_config, train_plan};
 use crate::cli::TrainArgs;
-use crate::error::Error;
 use crate::io::checkpoint::Checkpoint;
 use crate::io::staging::Staging;
 use crate::io::writer::{write_file, write_json};
@@ -30,51 +29,24 @@ pub fn run(ctx: &Context, args: TrainArgs) -> crate::Result<Outcome> {
             m.clone(),
         ),
         None => {
-            let text = crate::model::family::size(crate::model::family::DEFAULT_SIZE)
-                .map_or("{}", |s| s.2);
-            let cfg: serde_json::Value = serde_json::from_str(text)
-                .map_err(|e| Error::Usage(format!("internal: built-in config: {e}")))?;
-            let plan = crate::model::synth::SynthPlan::new(
-                &cfg,
-                crate::model::synth::Scale::Tiny,
-                crate::io::dtype::FloatDtype::F32,
-                1,
-                ctx.seed,
-            )
-            .map_err(Error::Usage)?;
             let quiet = crate::util::progress::Reporter {
                 show_progress: false,
                 ..ctx.reporter
             };
-            crate::model::synth::write(&plan, &dir.join("model"), ctx.threads, false, &quiet)?;
-            let spec = staging
-                .final_path()
-                .join("model")
-                .to_string_lossy()
-                .into_owned();
-            (
-                Checkpoint::open(&dir.join("model").to_string_lossy(), None)?,
-                spec,
-            )
+            let ck = crate::lab::default_model(
+                &dir.join("model"),
+                args.blocks,
+                ctx.seed,
+                ctx.threads,
+                &quiet,
+            )?;
+            let spec = staging.final_path().join("model");
+            (ck, spec.to_string_lossy().into_owned())
         }
     };
-    let router_std = match ck.config()? {
-        Some(c) => {
-            crate::model::config::initializer_range(&c).map_err(|reason| Error::BadConfig {
-                path: ck.dir.join("config.json"),
-                reason,
-            })?
-        }
-        None => None,
-    }
-    .unwrap_or(0.02);
+    let router_std = crate::lab::router_std(&ck)?;
     let backbone = Backbone::from_checkpoint(&ck, args.blocks)?;
-    if let Some(t) = backbone.targets().find(|t| t.m.min(t.n) < args.rank) {
-        return Err(Error::Usage(format!(
-            "`{}.weight` of shape [{}, {}] cannot hold `--rank` {}",
-            t.module, t.m, t.n, args.rank
-        )));
-    }
+    backbone.check_rank(args.rank)?;
     let cfg = train_config(&args, ctx.seed, &layout, router_std, backbone.hidden);
     let (data_spec, train, heldout) = (cfg.data, cfg.data.train, cfg.data.heldout);
     let head = Head::init(backbone.hidden, data_spec.outputs(), ctx.seed);

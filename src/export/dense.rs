@@ -24,7 +24,7 @@ use safetensors::Dtype;
 use serde::Serialize;
 
 use crate::error::{Error, Result};
-use crate::gse::adapter::{Adapter, AdapterConfig};
+use crate::gse::adapter::{Adapter, AdapterConfig, BaseDtype};
 use crate::gse::backbone::Backbone;
 use crate::gse::fold::{fold_blocks, ExpertSum};
 use crate::gse::routing::Routing;
@@ -202,7 +202,7 @@ pub fn merge_checkpoint(
     let same = |t: &TensorInfo| -> Result<FloatDtype> {
         let bdt = backbone.float_dtype(t)?;
         Ok(match declared {
-            Some(d) if cfg.base_dtype == "f32" && bdt == FloatDtype::F32 => d,
+            Some(d) if cfg.base_dtype == BaseDtype::F32 && bdt == FloatDtype::F32 => d,
             _ => bdt,
         })
     };

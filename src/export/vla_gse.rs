@@ -290,11 +290,11 @@ pub struct ImportSummary {
 pub fn import_vla_gse(
     file: &Checkpoint,
     init: &Adapter,
+    base: &Backbone,
     prefix: &str,
     out_dir: &Path,
 ) -> Result<ImportSummary> {
     let cfg = &init.config;
-    let base = Backbone::open(init, None, &Default::default())?;
     let src = |t: &TensorInfo| file.shard_path(t).to_path_buf();
     let mut used = std::collections::HashSet::new();
     let mut summary = ImportSummary {
@@ -304,7 +304,7 @@ pub fn import_vla_gse(
     // Expected bytes of each adapter tensor, filled per key range.
     let mut bufs: HashMap<String, Vec<u8>> = HashMap::new();
     for module in &cfg.target_modules {
-        for (meta, part) in target_entries(cfg, prefix, module, &base, &init.tensors)? {
+        for (meta, part) in target_entries(cfg, prefix, module, base, &init.tensors)? {
             let Some(t) = file.get(&meta.name) else {
                 let optional =
                     meta.name.contains(".moe_layer.") || meta.name.contains(".base_layer.");

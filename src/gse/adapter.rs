@@ -67,9 +67,51 @@ pub enum Init {
     NoSvd,
 }
 
+/// Where each `W̃0` is stored: in its input's dtype (`same`), or in f32.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BaseDtype {
+    Same,
+    F32,
+}
+
+impl BaseDtype {
+    /// The dtype `W̃0` is stored in, `None` for its input's.
+    pub fn dtype(self) -> Option<FloatDtype> {
+        match self {
+            BaseDtype::Same => None,
+            BaseDtype::F32 => Some(FloatDtype::F32),
+        }
+    }
+}
+
+/// The storage dtype of the expert factors and the router: f32 or bf16 (f16's range
+/// is too narrow for the scaled factors).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AdapterDtype {
+    F32,
+    Bf16,
+}
+
+impl AdapterDtype {
+    pub fn dtype(self) -> FloatDtype {
+        match self {
+            AdapterDtype::F32 => FloatDtype::F32,
+            AdapterDtype::Bf16 => FloatDtype::Bf16,
+        }
+    }
+}
+
+impl std::fmt::Display for AdapterDtype {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.dtype().fmt(f)
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SvdSettings {
-    pub method: String,
+    pub method: SvdMethod,
     pub tol: f64,
     pub max_passes: usize,
 }
@@ -99,8 +141,8 @@ pub struct AdapterConfig {
     pub specialized_scaling: SpecializedScaling,
     pub router_std: f64,
     pub router_init: String,
-    pub adapter_dtype: FloatDtype,
-    pub base_dtype: String,
+    pub adapter_dtype: AdapterDtype,
+    pub base_dtype: BaseDtype,
     pub svd: SvdSettings,
     pub seed: u64,
     pub base_model: String,
@@ -144,9 +186,8 @@ pub struct AdapterSpec {
     pub s_base: f64,
     pub specialized_scaling: SpecializedScaling,
     pub router_std: f64,
-    pub adapter_dtype: FloatDtype,
-    /// `None`: each `W̃0` keeps its input dtype (`"same"`); else that dtype (`"f32"`).
-    pub base_dtype: Option<FloatDtype>,
+    pub adapter_dtype: AdapterDtype,
+    pub base_dtype: BaseDtype,
     pub svd: SvdOptions,
     pub seed: u64,
     pub base_model: String,
@@ -181,15 +222,9 @@ impl AdapterConfig {
                 "normal(0, router_std)".into()
             },
             adapter_dtype: spec.adapter_dtype,
-            base_dtype: match spec.base_dtype {
-                None => "same".into(),
-                Some(dt) => dt.to_string(),
-            },
+            base_dtype: spec.base_dtype,
             svd: SvdSettings {
-                method: match spec.svd.method {
-                    SvdMethod::Truncated => "truncated".into(),
-                    SvdMethod::Exact => "exact".into(),
-                },
+                method: spec.svd.method,
                 tol: spec.svd.tol,
                 max_passes: spec.svd.max_passes,
             },
@@ -275,17 +310,6 @@ impl AdapterConfig {
             return Err(format!(
                 "`router_std` {} must be a finite number ≥ 0",
                 self.router_std
-            ));
-        }
-        if self.adapter_dtype == FloatDtype::F16 {
-            return Err(
-                "`adapter_dtype` `f16` is not a gse adapter dtype (`f32` or `bf16`)".into(),
-            );
-        }
-        if self.base_dtype != "same" && self.base_dtype != "f32" {
-            return Err(format!(
-                "`base_dtype` `{}` is neither `same` nor `f32`",
-                self.base_dtype
             ));
         }
         match self.convention {
@@ -435,7 +459,7 @@ impl TargetFactors {
             .enumerate()
             .map(|(i, ((key, shape), v))| {
                 let dt = if i < 5 {
-                    cfg.adapter_dtype
+                    cfg.adapter_dtype.dtype()
                 } else {
                     FloatDtype::F32
                 };
@@ -611,7 +635,7 @@ impl Adapter {
             {
                 let t = self.tensors.require(key)?;
                 let dtype = if i < 5 {
-                    cfg.adapter_dtype.to_safetensors()
+                    cfg.adapter_dtype.dtype().to_safetensors()
                 } else {
                     safetensors::Dtype::F32
                 };
@@ -776,8 +800,8 @@ pub(crate) fn test_config(g: usize, e: usize, d: usize) -> AdapterConfig {
         s_base: 2.0,
         specialized_scaling: SpecializedScaling::TraceInverse,
         router_std: 0.02,
-        adapter_dtype: FloatDtype::F32,
-        base_dtype: None,
+        adapter_dtype: AdapterDtype::F32,
+        base_dtype: BaseDtype::Same,
         svd: SvdOptions::default(),
         seed: 0,
         base_model: String::new(),

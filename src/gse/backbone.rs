@@ -121,7 +121,7 @@ impl Backbone {
             targets,
             skipped,
             checked: Default::default(),
-            base_dtype: (cfg.base_dtype == "f32").then_some(FloatDtype::F32),
+            base_dtype: cfg.base_dtype.dtype(),
             original,
             init,
             record,

@@ -23,6 +23,7 @@
 
 use crate::error::{Error, Result};
 use crate::gse::layout::ExpertLayout;
+use crate::io::checkpoint::Checkpoint;
 use crate::model::plan::Plan;
 
 /// The OpenVLA-OFT MLP action head: hidden size `H` of the language model,
@@ -356,4 +357,113 @@ mod tests {
         // 16·64 + 7·32.
         assert_eq!(b.gse_params, 1024 + 224);
     }
+}
+
+/// Where a budget's shapes were read from.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Shapes {
+    /// A checkpoint's safetensors headers.
+    Checkpoint { tensors: usize },
+    /// A `config.json` of a known family, expanded by its family file.
+    Config { model_type: String },
+}
+
+/// The tensors a budget counts, where they came from, and the language model's hidden
+/// size `H` when an action head is sized from it.
+#[derive(Clone, Debug)]
+pub struct Counted {
+    pub metas: Vec<crate::io::TensorMeta>,
+    pub source: Shapes,
+    pub hidden_size: Option<usize>,
+}
+
+impl Counted {
+    /// The layout a `config.json` implies (`crate::model::layout`), at its own size.
+    pub fn from_config_file(path: &std::path::Path) -> Result<Counted> {
+        let cfg = crate::model::synth::read_config(path)?;
+        let bad = |reason: String| {
+            Error::BadConfig {
+            path: path.to_path_buf(),
+            reason: format!(
+                "{reason}; point `gse budget` at the checkpoint instead (a model directory, \
+                 `.safetensors` file or hub id): its safetensors headers give the shapes of any architecture"
+            ),
+        }
+        };
+        let layout = crate::model::family::of_config(&cfg)
+            .and_then(|f| {
+                crate::model::layout::Layout::new(f, &cfg, crate::model::layout::Scale::Full)
+            })
+            .map_err(bad)?;
+        let metas = layout.tensors(safetensors::Dtype::BF16).map_err(bad)?;
+        let model_type = cfg
+            .get("model_type")
+            .and_then(serde_json::Value::as_str)
+            .unwrap_or_default()
+            .to_string();
+        Ok(Counted {
+            metas,
+            source: Shapes::Config { model_type },
+            hidden_size: Some(head_hidden_size(&cfg, path)?),
+        })
+    }
+
+    /// A checkpoint's tensors (headers only); `H` from its `config.json` when
+    /// `want_hidden`, checked against its embedding.
+    pub fn from_checkpoint(ck: &Checkpoint, want_hidden: bool) -> Result<Counted> {
+        let hidden_size = if want_hidden {
+            Some(checkpoint_hidden_size(ck)?)
+        } else {
+            None
+        };
+        Ok(Counted {
+            metas: ck.metas(),
+            source: Shapes::Checkpoint {
+                tensors: ck.tensors.len(),
+            },
+            hidden_size,
+        })
+    }
+}
+
+/// `H` of a config, for an action head (`crate::model::config::hidden_size`).
+fn head_hidden_size(cfg: &serde_json::Value, path: &std::path::Path) -> Result<usize> {
+    crate::model::config::hidden_size(cfg).map_err(|why| Error::BadConfig {
+        path: path.to_path_buf(),
+        reason: format!("`--action-head oft` needs the language model's hidden size, but {why}"),
+    })
+}
+
+/// `H` from a checkpoint's `config.json` ([`head_hidden_size`]): the head is sized
+/// from the config, so the config must describe the tensors.
+fn checkpoint_hidden_size(ck: &Checkpoint) -> Result<usize> {
+    let Some(cfg) = ck.config()? else {
+        let why = match ck.source {
+            crate::io::checkpoint::Source::File(_) => {
+                "is a bare safetensors file (pass the model directory that holds its config.json)"
+            }
+            _ => "has no config.json",
+        };
+        return Err(Error::Usage(format!(
+            "`--action-head oft` needs the language model's hidden size, but `{}` {why}",
+            ck.display_path().display()
+        )));
+    };
+    let hidden = head_hidden_size(&cfg, &ck.dir.join("config.json"))?;
+    if let Some(t) = ck
+        .tensors
+        .iter()
+        .find(|t| t.name.ends_with("embed_tokens.weight") && t.shape.len() == 2)
+    {
+        if t.shape[1] != hidden {
+            return Err(Error::BadConfig {
+                path: ck.dir.join("config.json"),
+                reason: format!(
+                    "hidden size {hidden} disagrees with the checkpoint: `{}` is {:?}, so the OFT head cannot be sized",
+                    t.name, t.shape
+                ),
+            });
+        }
+    }
+    Ok(hidden)
 }

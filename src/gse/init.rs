@@ -95,7 +95,7 @@ impl InitSettings {
         InitSettings {
             config: AdapterConfig::new(spec, Vec::new(), true),
             svd: spec.svd.clone(),
-            base_dtype: spec.base_dtype,
+            base_dtype: spec.base_dtype.dtype(),
         }
     }
 
@@ -104,16 +104,12 @@ impl InitSettings {
         InitSettings {
             config: config.clone(),
             svd: SvdOptions {
-                method: if config.svd.method == "exact" {
-                    crate::svd::SvdMethod::Exact
-                } else {
-                    crate::svd::SvdMethod::Truncated
-                },
+                method: config.svd.method,
                 tol: config.svd.tol,
                 max_passes: config.svd.max_passes,
                 ..SvdOptions::default()
             },
-            base_dtype: (config.base_dtype == "f32").then_some(FloatDtype::F32),
+            base_dtype: config.base_dtype.dtype(),
         }
     }
 
@@ -139,7 +135,7 @@ pub fn init_target(
     let layout = cfg.layout();
     let (m, n) = (t.shape[0], t.shape[1]);
     let (g, e) = (layout.num_generalized, layout.num_specialized);
-    let rounding = Rounding::To(cfg.adapter_dtype);
+    let rounding = Rounding::To(cfg.adapter_dtype.dtype());
     let mut timing = Timing {
         decode: decode_s,
         ..Default::default()

@@ -24,6 +24,20 @@ pub struct OriginalRecord {
     pub tensors: serde_json::Map<String, serde_json::Value>,
 }
 
+impl OriginalRecord {
+    /// The record of an original named `source` (at `revision`), before its tensors
+    /// are hashed: the init's writer fills `tensors` and `skipped` as it streams.
+    pub fn new(source: String, revision: Option<String>) -> OriginalRecord {
+        OriginalRecord {
+            source,
+            revision,
+            hash: HASH.into(),
+            skipped: Vec::new(),
+            tensors: Default::default(),
+        }
+    }
+}
+
 /// The hash an [`OriginalRecord`] uses.
 pub const HASH: &str = "blake3";
 

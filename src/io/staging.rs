@@ -387,9 +387,18 @@ impl Staging {
         Self::create(Output::Directory, out, inputs, force)
     }
 
-    /// Prepares to build the single file `out` ([`Staging::create`]).
-    pub fn file(out: &Path, inputs: &[&Path], force: bool) -> Result<Self> {
-        Self::create(Output::File, out, inputs, force)
+    /// Prepares to build the single file `out` ([`Staging::create`]); the staged
+    /// file comes open, empty, for the writer.
+    pub fn file(out: &Path, inputs: &[&Path], force: bool) -> Result<(Self, File)> {
+        let mut staging = Self::create(Output::File, out, inputs, force)?;
+        match staging.file.take() {
+            Some(f) => Ok((staging, f)),
+            None => Err(Error::io(
+                "create",
+                staging.path(),
+                std::io::Error::other("the staged file was not created"),
+            )),
+        }
     }
 
     /// Prepares to build `out`, a directory or a file. `inputs` are the paths (files

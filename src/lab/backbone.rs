@@ -29,7 +29,66 @@ pub struct Backbone {
     pub blocks: Vec<FrozenBlock>,
 }
 
+/// The lab's default model: the default published size (`crate::model::family::
+/// DEFAULT_SIZE`) synthesized tiny in f32 into `dir`, opened. `blocks` is checked
+/// against its text layers before anything is written, so an error names the
+/// built-in model and not a file this run is still building.
+pub fn default_model(
+    dir: &std::path::Path,
+    blocks: usize,
+    seed: u64,
+    threads: usize,
+    rep: &crate::util::progress::Reporter,
+) -> Result<Checkpoint> {
+    use crate::model::family::{size, DEFAULT_SIZE};
+    let text = size(DEFAULT_SIZE).map_or("{}", |s| s.2);
+    let cfg: Value = serde_json::from_str(text)
+        .map_err(|e| Error::Usage(format!("internal: built-in config `{DEFAULT_SIZE}`: {e}")))?;
+    let plan = crate::model::synth::SynthPlan::new(
+        &cfg,
+        crate::model::synth::Scale::Tiny,
+        crate::io::dtype::FloatDtype::F32,
+        1,
+        seed,
+    )
+    .map_err(Error::Usage)?;
+    let layers = plan.dims.int("layers").unwrap_or(0).max(0) as usize;
+    if blocks > layers {
+        return Err(Error::Usage(format!(
+            "`--blocks` {blocks}: the built-in tiny `{DEFAULT_SIZE}` has {layers} text layers"
+        )));
+    }
+    crate::model::synth::write(&plan, dir, threads, false, rep)?;
+    Checkpoint::open(&dir.to_string_lossy(), None)
+}
+
+/// The router's init std of `ck`: its config's `initializer_range`, else 0.02.
+pub fn router_std(ck: &Checkpoint) -> Result<f64> {
+    let std = match ck.config()? {
+        Some(c) => {
+            crate::model::config::initializer_range(&c).map_err(|reason| Error::BadConfig {
+                path: ck.dir.join("config.json"),
+                reason,
+            })?
+        }
+        None => None,
+    };
+    Ok(std.unwrap_or(0.02))
+}
+
 impl Backbone {
+    /// Every target can hold `rank` (`min(m, n) ≥ rank`); else a usage error naming
+    /// the first that cannot.
+    pub fn check_rank(&self, rank: usize) -> Result<()> {
+        match self.targets().find(|t| t.m.min(t.n) < rank) {
+            None => Ok(()),
+            Some(t) => Err(Error::Usage(format!(
+                "`{}.weight` of shape [{}, {}] cannot hold `--rank` {rank}",
+                t.module, t.m, t.n
+            ))),
+        }
+    }
+
     /// The first `k` text MLP blocks of `ck`, under the decoder-layer root of any known
     /// family (`text_layers` of its family file, e.g. `model.language_model.layers`) or
     /// transformers' plain causal-LM root `model.layers`: `{root}.{i}.`

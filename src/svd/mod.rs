@@ -74,8 +74,10 @@ const CERTIFICATE_PASSES: usize = 2;
 /// Passes one Lanczos step costs.
 const STEP_PASSES: usize = 2;
 
-/// Which engine [`svd`] runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// Which engine [`svd`] runs (`svd.method` of `adapter_config.json`: `truncated`,
+/// `exact`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum SvdMethod {
     /// Block Lanczos (Golub–Kahan) on f32 products, certified to `tol`.
     Truncated,

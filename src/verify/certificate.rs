@@ -55,7 +55,7 @@ pub(super) fn certificate(
     }
     let w = MatRef::from_row_major_slice(w0, m, n);
     let res = crate::svd::residuals(w, &sh, u.as_ref(), v.as_ref());
-    let ua = cfg.adapter_dtype.unit_roundoff();
+    let ua = cfg.adapter_dtype.dtype().unit_roundoff();
     let bound = cfg.svd.tol + 8.0 * ua;
     let cert = Certificate {
         max_residual: res.iter().copied().fold(0.0, f64::max),

@@ -152,7 +152,7 @@ pub(super) fn base_tensors<'a>(
             ));
         }
         let want = match target {
-            Some(_) if cfg.base_dtype == "f32" => Dtype::F32,
+            Some(_) if cfg.base_dtype == crate::gse::adapter::BaseDtype::F32 => Dtype::F32,
             _ => to.dtype,
         };
         let have = backbone.st_dtype(tb);

@@ -107,7 +107,7 @@ pub(super) fn check_target(
             sigma_ref = f.sigma.iter().map(|&x| x as f64).collect();
         } else {
             sigma_ref = sigma_hat;
-            scale_tol += 8.0 * cfg.adapter_dtype.unit_roundoff();
+            scale_tol += 8.0 * cfg.adapter_dtype.dtype().unit_roundoff();
         }
     } else {
         if let Some(i) = f.sigma.iter().position(|&x| x != 0.0) {

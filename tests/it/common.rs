@@ -252,12 +252,18 @@ pub fn python(script: &str, args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
-/// Compares `actual` with `tests/snapshots/inspect/NAME`.
-/// `GSE_UPDATE_SNAPSHOTS=1 cargo test --test foundation` rewrites the stored files from
-/// the current output instead (review the diff before committing it).
+/// Compares `actual` with `tests/snapshots/inspect/NAME` ([`snapshot_in`]).
 pub fn snapshot(name: &str, actual: &str) {
+    snapshot_in("inspect", name, actual)
+}
+
+/// Compares `actual` with `tests/snapshots/DIR/NAME`.
+/// `GSE_UPDATE_SNAPSHOTS=1 cargo test --locked` rewrites the stored files from the
+/// current output instead (review the diff before committing it).
+pub fn snapshot_in(dir: &str, name: &str, actual: &str) {
     let path: PathBuf = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/snapshots/inspect")
+        .join("tests/snapshots")
+        .join(dir)
         .join(name);
     if std::env::var("GSE_UPDATE_SNAPSHOTS").as_deref() == Ok("1") {
         write(&path, actual);
@@ -578,4 +584,19 @@ pub fn config_layout(
 /// The embedded config of a published size (`qwen3-vl-4b`).
 pub fn builtin_config(name: &str) -> serde_json::Value {
     serde_json::from_str(gse::model::family::size(name).unwrap().2).unwrap()
+}
+
+/// A path inside the repository.
+pub fn manifest(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(rel)
+}
+
+/// A name in backticks, as messages quote it.
+pub fn bt(name: &str) -> String {
+    format!("`{name}`")
+}
+
+/// Four f32 values (1, −2, 3.5, 0.25) as bytes.
+pub fn four_floats() -> Vec<u8> {
+    f32_bytes(&[1.0, -2.0, 3.5, 0.25])
 }

@@ -802,8 +802,16 @@ fn duplicate_tensor_names_in_one_header_are_refused() {
             8,
         ),
     );
-    let e = fails_naming(guarded(t, &["inspect", s(&f)]), &[s(&f), "`w`", "twice"]);
-    assert!(!e.contains("F16") || e.contains("twice"));
+    let e = fails_naming(
+        guarded(t, &["inspect", s(&f)]),
+        &[s(&f), "`w`", "appears twice"],
+    );
+    // The repeat is the reason, not a complaint about whichever entry serde kept (the
+    // second one's F16 [2, 2]).
+    assert!(
+        !e.to_lowercase().contains("f16") && !e.contains("[2, 2]"),
+        "{e}"
+    );
 }
 
 // ---------------------------------------------------------------------------------

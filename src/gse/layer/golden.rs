@@ -27,6 +27,37 @@ pub struct Golden {
 }
 
 impl Golden {
+    /// The batch of a safetensors file holding exactly one tensor `[..., n]` (any
+    /// leading dimensions, as `nn.Linear`: that many tokens of `n` features), in f64,
+    /// with its leading dimensions; a non-finite value or another last dimension is an
+    /// error naming the tensor and the file.
+    pub fn input(
+        layer: &GseLayer,
+        input: &crate::io::checkpoint::Checkpoint,
+    ) -> crate::error::Result<(Vec<f64>, Vec<usize>)> {
+        let xt = input.single_tensor()?;
+        if xt.shape.last() != Some(&layer.n) {
+            let mut expected = xt.shape.clone();
+            match expected.last_mut() {
+                Some(last) => *last = layer.n,
+                None => expected.push(layer.n),
+            }
+            return Err(crate::error::Error::Shape {
+                tensor: xt.name.clone(),
+                path: input.display_path(),
+                expected,
+                got: xt.shape.clone(),
+            });
+        }
+        let lead = xt.shape[..xt.shape.len() - 1].to_vec();
+        let x = input
+            .read_f32_finite(xt)?
+            .iter()
+            .map(|&v| v as f64)
+            .collect();
+        Ok((x, lead))
+    }
+
     /// Runs `layer` (target `module` of an adapter of `convention`) on `x`, `lead`
     /// leading dimensions of `n` features each.
     pub fn run(layer: &GseLayer, convention: &str, x: &[f64], lead: &[usize]) -> Golden {
