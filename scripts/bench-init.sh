@@ -26,7 +26,7 @@ fi
 if [ ! -f "$model/model.safetensors.index.json" ] && [ ! -f "$model/model.safetensors" ]; then
   echo "== synthesizing Qwen3-VL-4B ($scale) into $model"
   "$gse" --threads "$threads" --no-progress synth --model qwen3-vl-4b --scale "$scale" \
-    --shards 2 --out "$model" --force
+    --files 2 --out "$model" --force
 fi
 du -sh "$model"
 

@@ -22,7 +22,7 @@ mkdir -p "$work"
 model=${MODEL:-$work/model}
 if [ -z "${MODEL:-}" ] && [ ! -f "$model/model.safetensors.index.json" ]; then
   "$gse" --threads "$threads" --no-progress synth --model qwen3-vl-4b --scale full \
-    --shards 2 --out "$model" --force
+    --files 2 --out "$model" --force
 fi
 du -sh "$model"
 
@@ -59,7 +59,7 @@ run() {
   grep -E '^(initialized|verify|merged)' "$log" || true
 }
 run init "$gse" --threads "$threads" --no-progress init "$model" --out "$work/init-ml" --force
-run verify "$gse" --threads "$threads" --no-progress verify "$work/init-ml" --base-model "$model"
+run verify "$gse" --threads "$threads" --no-progress verify "$work/init-ml" --original "$model"
 if [ -z "${SKIP_MERGE:-}" ]; then
   run merge "$gse" --threads "$threads" --no-progress merge "$work/init-ml" --out "$work/merged-ml" --force
 fi

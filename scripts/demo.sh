@@ -10,9 +10,9 @@ cargo build --release --locked --quiet
 gse=./target/release/gse
 mkdir -p "$work"
 set -x
-"$gse" synth --model qwen3-vl-4b --scale tiny --shards 2 --out "$work/model" --force
+"$gse" synth --model qwen3-vl-4b --scale tiny --files 2 --out "$work/model" --force
 "$gse" inspect "$work/model" | tail -n 20
 "$gse" budget "$work/model" --action-head oft
 "$gse" init "$work/model" --out "$work/gse" --force
-"$gse" verify "$work/gse" --base-model "$work/model"
+"$gse" verify "$work/gse" --original "$work/model"
 "$gse" merge "$work/gse" --out "$work/merged" --force

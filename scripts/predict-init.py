@@ -7,7 +7,7 @@ squares: the `m·n` term is the GEMM passes over W (and the backbone product), t
 `m + n` term the per-pass orthogonalization, small SVDs and certificate. Applies the
 fit to the targets that `gse budget CONFIG --output-format json` lists for each
 config (by kind: shape × count) and prints the predicted worker-seconds and wall time
-on THREADS workers, for 1 and N machines (`--shard I/N` balances by m·n; the join
+on THREADS workers, for 1 and N machines (`--part I/N` balances by m·n; the join
 reads the checkpoint again and writes the output: `write_gb_per_s`).
 
 Usage: python3 scripts/predict-init.py REPORT.json [--gse target/release/gse]
@@ -90,7 +90,7 @@ def main() -> None:
         work, wall = predict(targets, gb)
         line = [f"{d['model']}: {len(targets)} targets, {gb:.1f} GB bf16, {work:.0f} worker-s, 1 machine {wall * calib:.0f} s"]
         for n in (int(x) for x in args.shards.split(",")):
-            # LPT on m·n, as `--shard` deals the targets; then the join alone.
+            # LPT on m·n, as `--part` deals the targets; then the join alone.
             loads = [0.0] * n
             for w in sorted((m * k for m, k in targets), reverse=True):
                 loads[loads.index(min(loads))] += w

@@ -10,7 +10,7 @@
 #   kubectl wait --for=condition=complete job/gse-init-shards --timeout=24h
 #   kubectl apply -f gse-init.yaml -l step=join   (or: kubectl create -f, the Job below)
 #
-# Set N in both `completions`/`parallelism` and `--shard env/N`; pass the same init
+# Set N in both `completions`/`parallelism` and `--part env/N`; pass the same init
 # flags to every shard (the plan digest differs otherwise, and join refuses).
 apiVersion: batch/v1
 kind: Job
@@ -32,7 +32,7 @@ spec:
           image: registry.example.com/gse:0.1.0   # an image with the gse binary on PATH
           command: ["gse", "--no-progress", "init", "/models/Qwen3-VL-4B-Instruct",
                     "--out", "/models/gse-parts/part-$(JOB_COMPLETION_INDEX)",
-                    "--shard", "env/4", "--force"]
+                    "--part", "env/4", "--force"]
           resources:
             requests: {cpu: "8", memory: 4Gi}
           volumeMounts:
@@ -56,7 +56,7 @@ spec:
       containers:
         - name: gse
           image: registry.example.com/gse:0.1.0
-          command: ["sh", "-c", "gse --no-progress join /models/gse-parts/part-* --out /models/Qwen3-VL-4B-gse && gse verify /models/Qwen3-VL-4B-gse --base-model /models/Qwen3-VL-4B-Instruct"]
+          command: ["sh", "-c", "gse --no-progress join /models/gse-parts/part-* --out /models/Qwen3-VL-4B-gse && gse verify /models/Qwen3-VL-4B-gse --original /models/Qwen3-VL-4B-Instruct"]
           resources:
             requests: {cpu: "2", memory: 2Gi}
           volumeMounts:

@@ -18,7 +18,7 @@ parts="$out.parts"
 mkdir -p "$parts"
 shards=$(sbatch --parsable --job-name=gse-init --array=0-$((n - 1)) \
   --cpus-per-task=8 --mem=4G --time=12:00:00 \
-  --wrap "gse --no-progress init '$model' --out '$parts/part-\$SLURM_ARRAY_TASK_ID' --shard env/$n --force")
+  --wrap "gse --no-progress init '$model' --out '$parts/part-\$SLURM_ARRAY_TASK_ID' --part env/$n --force")
 sbatch --job-name=gse-join --dependency=afterok:"$shards" --cpus-per-task=2 --mem=2G --time=02:00:00 \
-  --wrap "gse --no-progress join '$parts'/part-* --out '$out' && gse verify '$out' --base-model '$model'"
+  --wrap "gse --no-progress join '$parts'/part-* --out '$out' && gse verify '$out' --original '$model'"
 echo "submitted shards $shards (array 0-$((n - 1))) and the join after them"

@@ -1,4 +1,5 @@
-//! `gse inspect`: tensors, dtypes, shards, totals and the target plan (headers only).
+//! `gse inspect`: tensors, dtypes, checkpoint files, totals and the target plan
+//! (headers only).
 
 use std::collections::BTreeMap;
 
@@ -97,7 +98,7 @@ pub fn run(ctx: &Context, args: InspectArgs) -> crate::Result<Outcome> {
         return Ok(Outcome::Ok);
     }
     println!(
-        "{}: {} tensors, {} parameters, {} in {} shard{}",
+        "{}: {} tensors, {} parameters, {} in {} file{}",
         args.model.model,
         ck.tensors.len(),
         thousands(ck.total_params()),

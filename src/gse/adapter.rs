@@ -566,8 +566,13 @@ impl Adapter {
                 show(version)
             )));
         }
-        let config: AdapterConfig = serde_json::from_value(value)
-            .map_err(|e| bad_config(format!("not a gse adapter config: {e}")))?;
+        let config: AdapterConfig = serde_path_to_error::deserialize(value).map_err(|e| {
+            bad_config(format!(
+                "not a gse adapter config: `{}`: {}",
+                e.path(),
+                e.inner()
+            ))
+        })?;
         config.validate().map_err(bad_config)?;
         let model = dir.join(MODEL_FILE);
         let tensors = Checkpoint::open(&model.to_string_lossy(), None)?;

@@ -458,6 +458,39 @@ mod tests {
         assert_eq!(ts.len(), 3 + 24 * 12 + 6 * 4 + 1 + 36 * 11 + 1);
     }
 
+    /// The throwaway family of docs/ARCHITECTURE.md ("Walkthrough"), parsed from the
+    /// doc itself: a family file is data, so the one in the walkthrough expands as the
+    /// doc says without any code.
+    #[test]
+    fn the_architecture_walkthrough_family_expands() {
+        let doc = include_str!("../../docs/ARCHITECTURE.md");
+        let start = doc
+            .find("```json\n{\n  \"format\": \"gse-family\"")
+            .unwrap()
+            + 8;
+        let end = start + doc[start..].find("```").unwrap();
+        let family: &'static Family =
+            Box::leak(Box::new(serde_json::from_str(&doc[start..end]).unwrap()));
+        let cfg = serde_json::json!({"model_type": "tinyllama", "hidden_size": 64,
+            "num_hidden_layers": 2, "vocab_size": 512, "intermediate_size": 128});
+        let ts = Layout::new(family, &cfg, Scale::Full)
+            .unwrap()
+            .tensors(Dtype::BF16)
+            .unwrap();
+        let got: Vec<(&str, &[usize])> =
+            ts.iter().map(|t| (t.name.as_str(), &t.shape[..])).collect();
+        assert_eq!(
+            got,
+            [
+                ("model.embed_tokens.weight", &[512, 64][..]),
+                ("model.layers.0.mlp.up_proj.weight", &[128, 64]),
+                ("model.layers.0.mlp.down_proj.weight", &[64, 128]),
+                ("model.layers.1.mlp.up_proj.weight", &[128, 64]),
+                ("model.layers.1.mlp.down_proj.weight", &[64, 128]),
+            ]
+        );
+    }
+
     #[test]
     fn bad_configs_name_the_key() {
         let (f, _, text) = size("qwen3-vl-4b").unwrap();
