@@ -184,6 +184,9 @@ pub enum Error {
         holder: String,
     },
 
+    #[error("refusing to write into the Hugging Face cache through `{path}`: it is {kind}, not a directory")]
+    UnsafeCachePath { path: PathBuf, kind: &'static str },
+
     #[error("hub reference `{path}` is invalid: {reason}")]
     BadRef { path: PathBuf, reason: String },
 
@@ -279,6 +282,9 @@ impl Error {
             ),
             Error::Io { action: "lock", .. } => Some(
                 "the output's filesystem refused a lock (e.g. NFS without a working lock service); write the output on a filesystem with locks (docs/RELIABILITY.md)".into(),
+            ),
+            Error::UnsafeCachePath { .. } => Some(
+                "every folder under the cache root must be a real directory (the root itself may be a link); remove the link, or point HF_HUB_CACHE at a cache of your own".into(),
             ),
             Error::NotRegular { .. } => {
                 Some("gse reads only regular files (not FIFOs, devices or sockets)".into())

@@ -152,6 +152,17 @@ def _hash(t: torch.Tensor) -> str:
     return blake3.blake3(t.contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()).hexdigest()
 
 
+def _file_hash(path: Path) -> str:
+    """BLAKE3 of a whole file, read 1 MiB at a time."""
+    import blake3
+
+    h = blake3.blake3()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def _original_path(record: dict, config_path: Path) -> Path:
     source = record["source"]
     p = Path(source)
@@ -199,9 +210,23 @@ class RebuiltBase:
             x[0] if x else s for x, s in zip(skipped, record.get("skipped", []))
         }
         self.base_dtype = torch.float32 if cfg.get("base_dtype") == "f32" else None
-        # The initial factors: a trained directory's copy, else the directory's own.
+        # The initial factors: a trained directory's copy, else the directory's own;
+        # they define W̃0, so they must be the file init wrote (`original.init_adapter`).
         init = Path(adapter_dir) / INIT_MODEL_FILE
-        self.factors = BaseCheckpoint(init if init.is_file() else Path(adapter_dir) / MODEL_FILE)
+        factors = init if init.is_file() else Path(adapter_dir) / MODEL_FILE
+        recorded = record.get("init_adapter")
+        if recorded is None:
+            raise GSEFormatError(
+                f"`{self.config_path}`: `original.init_adapter` is missing: the initial factors of an adapter-only "
+                "directory are hash-checked (re-run `gse init --no-base`)"
+            )
+        actual = _file_hash(factors)
+        if actual != recorded:
+            raise GSEFormatError(
+                f"`{factors}`: these are not the initial factors init wrote: BLAKE3 {actual}, "
+                f"`{self.config_path}` records {recorded} (`original.init_adapter`)"
+            )
+        self.factors = BaseCheckpoint(factors)
         self.exact_elements = 0
 
     def __contains__(self, name: str) -> bool:

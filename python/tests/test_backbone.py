@@ -149,3 +149,25 @@ def test_a_modified_original_is_named(gse, model_dir, tmp_path):
     save_file(tensors, str(st))
     with pytest.raises(GSEFormatError, match=f"is not the checkpoint .*{name}"):
         gse_torch.load_adapter(load_hf_model(model_dir), adapter)
+
+
+def test_trained_initial_factors_are_hash_checked(gse, pair, model_dir, tmp_path):
+    """A trained adapter-only directory rebuilds W̃0 from its copy of the initial
+    factors: a flipped bit there is refused (gse records their BLAKE3 as
+    ``original.init_adapter``), by gse_torch as by gse."""
+    _, b = pair
+    m = load_hf_model(model_dir)
+    gse_torch.load_adapter(m, b)
+    train_steps(m, steps=1)
+    out = tmp_path / "trained"
+    gse_torch.save_adapter(m, out, init_dir=b)
+    cfg = json.loads((out / "adapter_config.json").read_text())
+    assert len(cfg["original"]["init_adapter"]) == 64
+    init = out / "init_adapter_model.safetensors"
+    raw = bytearray(init.read_bytes())
+    raw[-5] ^= 1
+    init.write_bytes(bytes(raw))
+    with pytest.raises(GSEFormatError, match="not the initial factors init wrote"):
+        gse_torch.load_adapter(load_hf_model(model_dir), out)
+    r = gse.run("merge", out, "--out", tmp_path / "merged", "-q", check=False)
+    assert r.returncode == 2 and "not the initial factors init wrote" in r.stderr

@@ -105,9 +105,9 @@ pub struct ExpertArgs {
     /// Number of generalized (always-on) experts G
     #[arg(long, default_value_t = 1, value_name = "G")]
     pub generalized: usize,
-    /// Specialized experts routed per token
-    #[arg(long, default_value_t = 2, value_name = "K")]
-    pub top_k: usize,
+    /// Specialized experts routed per token (default 2; none without specialized experts)
+    #[arg(long, value_name = "K")]
+    pub top_k: Option<usize>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -158,6 +158,13 @@ pub enum FloatDtypeArg {
     Bf16,
     F16,
     F32,
+}
+
+impl ExpertArgs {
+    /// `--top-k`, or its default of 2.
+    pub fn top_k(&self) -> usize {
+        self.top_k.unwrap_or(2)
+    }
 }
 
 impl From<FloatDtypeArg> for crate::io::dtype::FloatDtype {

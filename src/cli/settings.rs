@@ -83,9 +83,20 @@ pub fn init_layout(args: &InitArgs) -> Result<ExpertLayout> {
         _ => args.experts.generalized,
     };
     let top_k = if generalized == args.experts.experts {
+        // Nothing is routed: a `--top-k` given with it is a contradiction, not dropped.
+        if let Some(k) = args.experts.top_k {
+            return Err(Error::Usage(format!(
+                "`--top-k {k}` routes specialized experts, but {} has none",
+                if args.ablation == Some(AblationArg::NoSpecialized) {
+                    "`--ablation no-specialized`"
+                } else {
+                    "`--generalized` = `--experts`"
+                }
+            )));
+        }
         0
     } else {
-        args.experts.top_k
+        args.experts.top_k()
     };
     ExpertLayout::new(args.targets.rank, args.experts.experts, generalized, top_k)
 }
@@ -338,7 +349,7 @@ pub fn train_plan(args: &TrainArgs) -> Result<(Vec<lab::Variant>, ExpertLayout)>
         args.rank,
         args.experts.experts,
         args.experts.generalized,
-        args.experts.top_k,
+        args.experts.top_k(),
     )?;
     Ok((variants, layout))
 }
@@ -515,7 +526,7 @@ pub fn budget(args: &BudgetArgs) -> Result<BudgetRequest> {
         }
     }
     let e = &args.experts;
-    let layout = ExpertLayout::new(args.targets.rank, e.experts, e.generalized, e.top_k)?;
+    let layout = ExpertLayout::new(args.targets.rank, e.experts, e.generalized, e.top_k())?;
     let input = if is_config_path(&args.model) {
         if args.revision.is_some() {
             return Err(Error::Usage(format!(
@@ -617,9 +628,10 @@ pub fn synth(args: &SynthArgs, seed: u64) -> Result<(SynthPlan, String)> {
 }
 
 /// `gse import`'s input: a safetensors file (a `torch.save` file is refused with the
-/// conversion to run).
+/// conversion to run), and a valid `--prefix`.
 pub fn import_file(args: &ImportArgs) -> Result<&Path> {
     let ImportFormatArg::VlaGse = args.format;
+    crate::export::vla_gse::check_prefix(&args.prefix)?;
     let ext = args.file.extension().and_then(|e| e.to_str()).unwrap_or("");
     if matches!(ext, "pt" | "pth" | "bin" | "ckpt") {
         return Err(Error::Usage(format!(
@@ -711,6 +723,10 @@ mod tests {
             (&["--router-std", "1e4"][..], "--router-std"),
             (&["--gradient-scale-balancing"][..], "reference` only"),
             (&["--rank", "15"][..], "rank"),
+            (
+                &["--ablation", "no-specialized", "--top-k", "5"][..],
+                "`--top-k 5` routes",
+            ),
         ] {
             let e = init_spec(&init_args(flags), None, 0)
                 .unwrap_err()

@@ -268,17 +268,10 @@ pub fn merge_checkpoint(
             match bytes {
                 Some(b) => mirror.write_part(t, &b)?,
                 // The backbone's bytes as they are: copied chunk by chunk.
-                None => match backbone.piece(t, elements.clone(), None)? {
-                    std::borrow::Cow::Borrowed(_) => {
-                        let size = crate::io::dtype::dtype_bytes(t.dtype).unwrap_or(1);
-                        let part = elements.start * size..elements.end * size;
-                        backbone
-                            .tensors()
-                            .stream(t, part, |c| mirror.write_part(t, c).map(drop))?;
-                        true
-                    }
-                    std::borrow::Cow::Owned(b) => mirror.write_part(t, &b)?,
-                },
+                None => {
+                    backbone.stream(t, elements, |c| mirror.write_part(t, c).map(drop))?;
+                    true
+                }
             };
             bar.inc(p.bytes.len() as u64);
             Ok(())

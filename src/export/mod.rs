@@ -289,6 +289,8 @@ pub fn run(
     let final_path = staging.final_path().to_path_buf();
     let mut written = job.write(dest, &final_path, threads, rep)?;
     drop(job);
+    // Every byte of a recorded original that went into the output matched its hash.
+    src.backbone.finish()?;
     let committed = staging.commit()?;
     let mut json = serde_json::Map::new();
     json.insert("schema".into(), 1.into());

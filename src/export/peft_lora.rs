@@ -22,6 +22,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::gse::adapter::Adapter;
+use crate::gse::backbone::Backbone;
 use crate::gse::fold::{rows_per_block, ExpertSum};
 use crate::gse::routing::Routing;
 use crate::gse::scales::residual_weight;
@@ -127,7 +128,7 @@ impl Job for LoraJob<'_> {
         };
         let summary = export_lora(
             src.adapter,
-            src.backbone.tensors(),
+            src.backbone,
             &self.original,
             &set,
             dest.dir()?,
@@ -271,7 +272,7 @@ pub fn task_type(
 /// (a staging directory): `adapter_model.safetensors` and `adapter_config.json`.
 pub fn export_lora(
     adapter: &Adapter,
-    base: &Checkpoint,
+    backbone: &Backbone,
     original: &Checkpoint,
     set: &LoraSettings,
     out_dir: &Path,
@@ -280,6 +281,7 @@ pub fn export_lora(
 ) -> Result<LoraSummary> {
     let start = Instant::now();
     let cfg = &adapter.config;
+    let base = backbone.tensors();
     let r = set.rank;
     let targets = locate_targets(cfg, base)?;
     // Tensors holding targets, in the storage order of DIR/base, with their W0 in the
@@ -403,7 +405,16 @@ pub fn export_lora(
         &pieces,
         threads,
         &[base, &beside],
-        |p| lora_unit(adapter, original, set, &items[unit(p)], &units[unit(p)]),
+        |p| {
+            lora_unit(
+                adapter,
+                backbone,
+                original,
+                set,
+                &items[unit(p)],
+                &units[unit(p)],
+            )
+        },
         |p, (a, b, rs)| {
             let (it, u) = (&items[unit(p)], &units[unit(p)]);
             writer.write(&u.key_a, &FloatDtype::F32.encode(&a))?;
@@ -573,14 +584,26 @@ fn nesting<'a>(items: &[Item<'a>]) -> HashMap<&'a str, usize> {
 /// `ΔW_e = B[:, :, e] · A[e]`). An expert that is no target stays zero.
 fn lora_unit(
     adapter: &Adapter,
+    backbone: &Backbone,
     original: &Checkpoint,
     set: &LoraSettings,
     it: &Item,
     u: &Unit,
 ) -> Result<(Vec<f32>, Vec<f32>, Vec<LoraTarget>)> {
+    // W0 of the tensor: through a rebuilt backbone the recorded original, copied and
+    // hash-checked whole (the bytes decoded are the bytes hashed); else the original
+    // as given.
+    let checked = backbone.original_tensor(it.tb)?;
+    let raw: &[u8] = checked.as_deref().unwrap_or_else(|| original.bytes(it.to));
+    let dt = original.float_dtype(it.to)?;
+    let path = original.shard_path(it.to);
+    let w0 = |t: &Target| {
+        let r = t.elements();
+        t.decode(&raw[r.start * dt.size()..r.end * dt.size()], dt, path)
+    };
     if !u.experts {
         let t = &it.targets[0];
-        let (a, b, report) = lora_target(adapter, set, t, &t.read(original, it.to)?)?;
+        let (a, b, report) = lora_target(adapter, set, t, &w0(t)?)?;
         return Ok((a, b, vec![report]));
     }
     let (k, e_all, m, n) = (u.kept, u.count, u.m, u.n);
@@ -591,7 +614,7 @@ fn lora_unit(
         let Slot::Expert { index: e, .. } = t.slot else {
             continue;
         };
-        let (a, b, report) = lora_target(adapter, set, t, &t.read(original, it.to)?)?;
+        let (a, b, report) = lora_target(adapter, set, t, &w0(t)?)?;
         a_all[e * k * n..(e + 1) * k * n].copy_from_slice(&a);
         for row in 0..m {
             for c in 0..k {

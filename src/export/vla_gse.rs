@@ -184,6 +184,7 @@ impl Format for VlaGse {
     }
     fn prepare<'a>(&self, src: &'a Source<'a>, opts: &'a Options) -> Result<Box<dyn Job + 'a>> {
         let prefix = opts.prefix.as_deref().unwrap_or(DEFAULT_PREFIX);
+        check_prefix(prefix)?;
         let cfg = &src.adapter.config;
         let mut entries = Vec::new();
         for module in &cfg.target_modules {
@@ -201,6 +202,27 @@ impl Format for VlaGse {
             entries,
         }))
     }
+}
+
+/// The longest key prefix accepted (the VLA training checkpoints use
+/// `qwen_vl_interface.model.`, 24 characters).
+pub const MAX_PREFIX: usize = 256;
+
+/// A key prefix is at most [`MAX_PREFIX`] characters of `[A-Za-z0-9_.-]`: it goes into
+/// every key of the file, so an 8,000-character one once made a 123 MB header that no
+/// safetensors reader (gse's import included) accepts.
+pub fn check_prefix(prefix: &str) -> Result<()> {
+    let ok = prefix
+        .bytes()
+        .all(|b| b.is_ascii_alphanumeric() || b"_.-".contains(&b));
+    if prefix.len() > MAX_PREFIX || !ok {
+        return Err(Error::Usage(format!(
+            "`--prefix` must be at most {MAX_PREFIX} characters of letters, digits, `_`, `.` and `-` (got {} characters{})",
+            prefix.chars().count(),
+            if ok { "" } else { ", with others" }
+        )));
+    }
+    Ok(())
 }
 
 /// A prepared VLA-GSE export: every key with its source.
@@ -304,7 +326,10 @@ pub fn import_vla_gse(
     // Expected bytes of each adapter tensor, filled per key range.
     let mut bufs: HashMap<String, Vec<u8>> = HashMap::new();
     for module in &cfg.target_modules {
-        for (meta, part) in target_entries(cfg, prefix, module, base, &init.tensors)? {
+        let entries = target_entries(cfg, prefix, module, base, &init.tensors)?;
+        let expected: std::collections::HashSet<String> =
+            entries.iter().map(|(m, _)| m.name.clone()).collect();
+        for (meta, part) in entries {
             let Some(t) = file.get(&meta.name) else {
                 let optional =
                     meta.name.contains(".moe_layer.") || meta.name.contains(".base_layer.");
@@ -338,20 +363,8 @@ pub fn import_vla_gse(
                 });
             }
             let fdt = file.float_dtype(t)?;
-            let bytes: Vec<u8> = if t.dtype == meta.dtype {
-                file.bytes(t).to_vec()
-            } else {
-                let dt = FloatDtype::from_safetensors(meta.dtype)
-                    .ok_or_else(|| Error::Usage(format!("`{}`: not a float tensor", meta.name)))?;
-                summary.converted += 1;
-                dt.encode(&fdt.decode(file.bytes(t)))
-            };
-            if let Some((i, v)) = fdt
-                .decode(file.bytes(t))
-                .iter()
-                .enumerate()
-                .find(|(_, v)| !v.is_finite())
-            {
+            let values = fdt.decode(file.bytes(t));
+            if let Some((i, v)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
                 return Err(Error::NonFinite {
                     tensor: meta.name.clone(),
                     path: src(t),
@@ -359,18 +372,34 @@ pub fn import_vla_gse(
                     value: *v,
                 });
             }
+            // The file's values in the init's dtype (rounded once where it is narrower).
+            let bytes: Vec<u8> = if t.dtype == meta.dtype {
+                file.bytes(t).to_vec()
+            } else {
+                let dt = FloatDtype::from_safetensors(meta.dtype)
+                    .ok_or_else(|| Error::Usage(format!("`{}`: not a float tensor", meta.name)))?;
+                summary.converted += 1;
+                dt.encode(&values)
+            };
+            let not_from_init = |what: String| {
+                Error::Numeric {
+                tensor: meta.name.clone(),
+                reason: format!(
+                    "{what}; it is frozen in training, so this checkpoint was not trained from `{}`",
+                    init.dir.display()
+                ),
+            }
+            };
             match part {
                 Part::Base(name) => {
+                    // Frozen: the file holds W̃0 in its own dtype, exactly.
                     let bt = base.tensors().require(&name)?;
-                    // In another dtype the copy cannot be compared bit for bit.
-                    if t.dtype == base.st_dtype(bt) && bytes[..] != base.bytes(bt)?[..] {
-                        return Err(Error::Numeric {
-                            tensor: meta.name.clone(),
-                            reason: format!(
-                                "differs from `{name}` of `{}`: the base layer is frozen in training, so this checkpoint was not trained from that init",
-                                base.dir().display()
-                            ),
-                        });
+                    let w = base.float_dtype(bt)?.decode(&base.bytes(bt)?);
+                    if fdt.encode(&w) != file.bytes(t) {
+                        return Err(not_from_init(format!(
+                            "it differs from `{name}` of `{}` (compared in {fdt})",
+                            base.dir().display()
+                        )));
                     }
                 }
                 Part::Adapter(key, range) => {
@@ -378,7 +407,17 @@ pub fn import_vla_gse(
                     let buf = bufs.entry(key.clone()).or_insert_with(|| full.to_vec());
                     let alias =
                         meta.name.contains(".moe_layer.") && !meta.name.ends_with(".scaling");
-                    if alias {
+                    if meta.name.ends_with(".scaling") {
+                        // The scales are buffers of the public code: the init's, exactly.
+                        let want =
+                            f32::from_le_bytes(full[range.clone()].try_into().unwrap_or([0; 4]));
+                        if values.first().copied() != Some(want) {
+                            return Err(not_from_init(format!(
+                                "the scale is {}, the init's is {want}",
+                                values.first().copied().unwrap_or(f32::NAN)
+                            )));
+                        }
+                    } else if alias {
                         if buf[range.clone()] != bytes[..] {
                             return Err(Error::Numeric {
                                 tensor: meta.name.clone(),
@@ -390,6 +429,22 @@ pub fn import_vla_gse(
                     }
                 }
             }
+        }
+        // Nothing else of the target's: a key for an expert the init does not have, or
+        // any other key under the target, means another layout.
+        let own = format!("{prefix}{module}.");
+        if let Some(extra) = file
+            .tensors
+            .iter()
+            .find(|t| t.name.starts_with(&own) && !expected.contains(t.name.as_str()))
+        {
+            return Err(Error::Usage(format!(
+                "`{}` holds `{}`, which is no key of target `{module}` in the init's layout ({} generalized, {} specialized experts)",
+                file.display_path().display(),
+                extra.name,
+                cfg.num_generalized_experts,
+                cfg.num_specialized_experts
+            )));
         }
     }
     summary.keys_ignored = file.tensors.len() - used.len();

@@ -355,6 +355,19 @@ impl AdapterConfig {
             if o.source.is_empty() {
                 return Err("`original.source` is empty".into());
             }
+            let hex64 = |h: &str| h.len() == 64 && h.bytes().all(|b| b.is_ascii_hexdigit());
+            match o.init_adapter.as_deref() {
+                Some(h) if hex64(h) => {}
+                Some(h) => {
+                    return Err(format!(
+                        "`original.init_adapter` is `{h}`, not a 64-hex-digit hash"
+                    ))
+                }
+                None => return Err(
+                    "`original.init_adapter` is missing: the initial factors of an adapter-only directory are hash-checked (re-run `gse init --no-base`)"
+                        .into(),
+                ),
+            }
             if let Some((name, _)) = o.tensors.iter().find(|(_, v)| {
                 !v.as_str()
                     .is_some_and(|h| h.len() == 64 && h.bytes().all(|b| b.is_ascii_hexdigit()))
@@ -547,7 +560,7 @@ impl Adapter {
     /// naming the file and the tensor or field.
     pub fn open(dir: &Path) -> Result<Adapter> {
         let cfg_path = dir.join(CONFIG_FILE);
-        let text = crate::io::file::read_to_string(&cfg_path)?;
+        let text = crate::io::file::read_text_capped(&cfg_path, crate::io::file::JSON_CAP)?;
         let bad_config = |reason: String| Error::BadConfig {
             path: cfg_path.clone(),
             reason,

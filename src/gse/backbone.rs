@@ -4,19 +4,26 @@
 //! ([`crate::gse::fold::adjusted`] on the initial factors). Both present the same
 //! tensors, in the same dtypes, with the same bytes.
 //!
-//! A rebuilt backbone trusts the original only as far as its hashes: every tensor is
-//! hashed (BLAKE3) when it is read and compared with `original.tensors` of the config,
-//! and the tensor list must be the recorded one, so a wrong or modified checkpoint is an
-//! error naming the file and tensor, never a silently different `W̃0`.
+//! A rebuilt backbone trusts the original only as far as its hashes: the tensor list
+//! must be the recorded one, the initial factors must be the file init wrote
+//! (`original.init_adapter`), and every byte of the original a verb uses is hashed
+//! (BLAKE3) — the very bytes, copied out of the map once, so a file that changes
+//! during the run cannot be checked one way and used another — and compared with
+//! `original.tensors` of the config. A tensor read whole is compared at once; one read
+//! in parts (the experts of a fused tensor, or a large tensor streamed in chunks) as
+//! its last part arrives, and [`Backbone::finish`] fails for one read only in part.
+//! So a wrong or modified checkpoint is an error naming the file and tensor, never a
+//! silently different `W̃0`.
 
 use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 use std::ops::Range;
+use std::path::Path;
 use std::path::PathBuf;
 
 use crate::error::{Error, Result};
 use crate::gse::adapter::{Adapter, Init, BASE_DIR, CONFIG_FILE};
-use crate::gse::original::{tensor_hash, OriginalRecord};
+use crate::gse::original::OriginalRecord;
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
 use crate::model::plan::{locate, Slot, Target};
@@ -40,8 +47,16 @@ pub struct Rebuilt {
     /// init kept unchanged.
     targets: HashMap<String, Vec<Target>>,
     skipped: HashSet<String>,
-    /// Tensors whose hash has been checked.
-    checked: std::sync::Mutex<HashSet<String>>,
+    /// The tensors being read in parts, with the hash of their bytes so far.
+    hashing: std::sync::Mutex<HashMap<String, Partial>>,
+}
+
+/// A tensor read in parts: the hash of its first `next` bytes, and parts read ahead
+/// of them (a pass's workers take the parts in any order).
+struct Partial {
+    hasher: blake3::Hasher,
+    next: usize,
+    ahead: std::collections::BTreeMap<usize, Vec<u8>>,
 }
 
 impl Backbone {
@@ -117,10 +132,11 @@ impl Backbone {
             .iter()
             .map(|name| Ok(locate(name.strip_suffix(".weight").unwrap_or(name))?.tensor))
             .collect::<Result<HashSet<String>>>()?;
+        check_init_factors(&init, &record, &config_path)?;
         Ok(Backbone::Rebuilt(Box::new(Rebuilt {
             targets,
             skipped,
-            checked: Default::default(),
+            hashing: Default::default(),
             base_dtype: cfg.base_dtype.dtype(),
             original,
             init,
@@ -224,6 +240,74 @@ impl Backbone {
         }
     }
 
+    /// Feeds the elements `elements` of `t`, in the backbone's dtype, to `f` one chunk
+    /// ([`crate::io::pages::CHUNK`]) at a time, releasing each chunk's pages once fed,
+    /// so a large untouched tensor is never held whole. For a rebuilt backbone each
+    /// chunk is copied out of the original, hashed, and what is hashed is what `f`
+    /// gets (converted to `W̃0`'s dtype where init stored the tensor so). Not for the
+    /// elements of a target (their `W̃0` is [`Backbone::piece`]'s).
+    pub fn stream<E: From<Error>>(
+        &self,
+        t: &TensorInfo,
+        elements: Range<usize>,
+        mut f: impl FnMut(&[u8]) -> std::result::Result<(), E>,
+    ) -> std::result::Result<(), E> {
+        let size = crate::io::dtype::dtype_bytes(t.dtype).unwrap_or(1).max(1);
+        let part = elements.start * size..elements.end * size;
+        match self {
+            Backbone::Stored(ck) => ck.stream(t, part, f),
+            Backbone::Rebuilt(r) => {
+                let (input, out) = (t.float_dtype(), self.float_dtype(t).ok());
+                let mut at = part.start;
+                loop {
+                    let end = (at + crate::io::pages::CHUNK).min(part.end);
+                    let raw = r.read(t, at..end)?;
+                    match (input, out) {
+                        (Some(i), Some(o)) if i != o => f(&o.encode(&i.decode(&raw)))?,
+                        _ => f(&raw)?,
+                    }
+                    r.original.release_range(t, at..end);
+                    at = end;
+                    if at >= part.end {
+                        return Ok(());
+                    }
+                }
+            }
+        }
+    }
+
+    /// The original's bytes of `t`, whole, copied and hash-checked, for a rebuilt
+    /// backbone (whose tensors are the original's); `None` for `base/`, which records
+    /// no original.
+    pub fn original_tensor(&self, t: &TensorInfo) -> Result<Option<Vec<u8>>> {
+        match self {
+            Backbone::Stored(_) => Ok(None),
+            Backbone::Rebuilt(r) => r.read(t, 0..t.range.len()).map(Some),
+        }
+    }
+
+    /// Checks that every tensor of the original read in parts was read whole and
+    /// matched its hash: a pass calls it before its output is committed (nothing to
+    /// do for `base/`).
+    pub fn finish(&self) -> Result<()> {
+        let Backbone::Rebuilt(r) = self else {
+            return Ok(());
+        };
+        let open = r.hashing.lock().unwrap_or_else(|e| e.into_inner());
+        match open.iter().next() {
+            None => Ok(()),
+            Some((name, p)) => Err(Error::NotTheOriginal {
+                path: r.original.display_path(),
+                config: r.config_path.clone(),
+                reason: format!(
+                    "tensor `{name}` was read only up to byte {} of its {} (its hash is unchecked)",
+                    p.next,
+                    r.original.get(name).map_or(0, |t| t.range.len())
+                ),
+            }),
+        }
+    }
+
     /// `t` decoded to f32; a non-finite value is an error naming it.
     pub fn read_f32_finite(&self, t: &TensorInfo) -> Result<Vec<f32>> {
         let v = self.float_dtype(t)?.decode(&self.bytes(t)?);
@@ -263,28 +347,71 @@ impl Rebuilt {
         self.targets.contains_key(&t.name) || self.skipped.contains(&t.name)
     }
 
-    /// Checks `t` against its recorded hash (once per tensor).
-    fn check(&self, t: &TensorInfo) -> Result<()> {
-        let mut checked = self.checked.lock().unwrap_or_else(|e| e.into_inner());
-        if checked.contains(&t.name) {
-            return Ok(());
-        }
-        let ck = &self.original;
+    /// The mismatch error of tensor `t` whose bytes hash to `actual`.
+    fn mismatch(&self, t: &TensorInfo, actual: &str) -> Error {
         let expected = self.record.tensors.get(&t.name).and_then(|v| v.as_str());
-        let actual = tensor_hash(ck, t);
-        if expected != Some(actual.as_str()) {
-            return Err(Error::NotTheOriginal {
-                path: ck.shard_path(t).to_path_buf(),
-                config: self.config_path.clone(),
-                reason: format!(
-                    "tensor `{}` has BLAKE3 {actual}, the config records {}",
-                    t.name,
-                    expected.unwrap_or("none")
-                ),
+        Error::NotTheOriginal {
+            path: self.original.shard_path(t).to_path_buf(),
+            config: self.config_path.clone(),
+            reason: format!(
+                "tensor `{}` has BLAKE3 {actual}, the config records {}",
+                t.name,
+                expected.unwrap_or("none")
+            ),
+        }
+    }
+
+    /// Whether `actual` is `t`'s recorded hash.
+    fn recorded(&self, t: &TensorInfo, actual: &blake3::Hash) -> bool {
+        let expected = self.record.tensors.get(&t.name).and_then(|v| v.as_str());
+        expected == Some(actual.to_hex().as_str())
+    }
+
+    /// The bytes `range` of `t`'s data, copied out of the original and hashed: the
+    /// whole tensor is checked at once, a part as the tensor's hash completes
+    /// (module docs).
+    fn read(&self, t: &TensorInfo, range: Range<usize>) -> Result<Vec<u8>> {
+        let copy = self.original.bytes(t)[range.clone()].to_vec();
+        let len = t.range.len();
+        if range == (0..len) {
+            let h = blake3::hash(&copy);
+            if !self.recorded(t, &h) {
+                return Err(self.mismatch(t, &h.to_hex()));
+            }
+            return Ok(copy);
+        }
+        let mut open = self.hashing.lock().unwrap_or_else(|e| e.into_inner());
+        let p = open.entry(t.name.clone()).or_insert_with(|| Partial {
+            hasher: blake3::Hasher::new(),
+            next: 0,
+            ahead: Default::default(),
+        });
+        if range.start < p.next || p.ahead.contains_key(&range.start) {
+            // A part read twice cannot be checked against one hash: an internal error
+            // of the pass, not of the input.
+            return Err(Error::Numeric {
+                tensor: t.name.clone(),
+                reason: format!("bytes {}.. of the original were read twice", range.start),
             });
         }
-        checked.insert(t.name.clone());
-        Ok(())
+        if range.start == p.next {
+            p.hasher.update(&copy);
+            p.next = range.end;
+            while let Some(next) = p.ahead.remove(&p.next) {
+                p.hasher.update(&next);
+                p.next += next.len();
+            }
+        } else {
+            p.ahead.insert(range.start, copy.clone());
+        }
+        if p.next == len {
+            let h = p.hasher.finalize();
+            open.remove(&t.name);
+            if !self.recorded(t, &h) {
+                return Err(self.mismatch(t, &h.to_hex()));
+            }
+        }
+        Ok(copy)
     }
 
     fn bytes(&self, t: &TensorInfo) -> Result<Cow<'_, [u8]>> {
@@ -298,15 +425,52 @@ impl Rebuilt {
                 return self.piece(t, all, Some(only));
             }
         }
-        // Each expert's W̃0 in its slice; the elements of no target keep the input.
-        let mut out = self.piece(t, all, None)?.into_owned();
-        let size = out.len() / t.numel().max(1);
+        // Read (and hashed) whole once; each expert's W̃0 into its slice, the elements
+        // of no target in the backbone's dtype.
+        let raw = self.read(t, 0..t.range.len())?;
+        let input = self.original.float_dtype(t)?;
+        let dt = self.base_dtype.unwrap_or(input);
+        let mut out = if dt == input {
+            raw.clone()
+        } else {
+            dt.encode(&input.decode(&raw))
+        };
         for target in targets {
             let r = target.elements();
-            let w = self.piece(t, r.clone(), Some(target))?;
-            out[r.start * size..r.end * size].copy_from_slice(&w);
+            let w = self.rebuild(
+                t,
+                target,
+                &raw[r.start * input.size()..r.end * input.size()],
+                dt,
+            )?;
+            out[r.start * dt.size()..r.end * dt.size()].copy_from_slice(&w);
         }
         Ok(Cow::Owned(out))
+    }
+
+    /// `W̃0` of `target`, a planned target of `t`, from `raw`, its elements' bytes in
+    /// the original (already hashed), as init stores it (in `dt`, in the tensor's
+    /// orientation).
+    fn rebuild(
+        &self,
+        t: &TensorInfo,
+        target: &Target,
+        raw: &[u8],
+        dt: FloatDtype,
+    ) -> Result<Vec<u8>> {
+        let cfg = &self.init.config;
+        let (m, n) = (target.shape[0], target.shape[1]);
+        let f = self.init.finite_factors(&target.module, m, n)?;
+        let w0 = target.decode(
+            raw,
+            self.original.float_dtype(t)?,
+            self.original.shard_path(t),
+        )?;
+        let w = crate::gse::fold::adjusted(cfg, &f, &w0, dt).map_err(|reason| Error::Numeric {
+            tensor: target.name.clone(),
+            reason,
+        })?;
+        Ok(target.stored(w, dt.size()))
     }
 
     /// See [`Backbone::piece`].
@@ -316,43 +480,47 @@ impl Rebuilt {
         elements: Range<usize>,
         target: Option<&Target>,
     ) -> Result<Cow<'_, [u8]>> {
-        self.check(t)?;
-        let ck = &self.original;
-        let input = match t.float_dtype() {
-            Some(dt) => dt,
-            None => {
-                let size = crate::io::dtype::dtype_bytes(t.dtype).unwrap_or(1);
-                return Ok(Cow::Borrowed(
-                    &ck.bytes(t)[elements.start * size..elements.end * size],
-                ));
-            }
+        let size = crate::io::dtype::dtype_bytes(t.dtype).unwrap_or(1).max(1);
+        let raw = self.read(t, elements.start * size..elements.end * size)?;
+        let Some(input) = t.float_dtype() else {
+            return Ok(Cow::Owned(raw));
         };
-        let raw = &ck.bytes(t)[elements.start * input.size()..elements.end * input.size()];
         if !self.converted(t) {
-            return Ok(Cow::Borrowed(raw));
+            return Ok(Cow::Owned(raw));
         }
         let dt = self.base_dtype.unwrap_or(input);
-        let cfg = &self.init.config;
         let planned = |x: &Target| {
             self.targets
                 .get(&t.name)
                 .is_some_and(|ts| ts.iter().any(|y| y.name == x.name))
         };
         match target {
-            Some(target) if cfg.init == Init::Svd && planned(target) => {
-                let (m, n) = (target.shape[0], target.shape[1]);
-                let f = self.init.finite_factors(&target.module, m, n)?;
-                let w0 = target.read(ck, t)?;
-                let w = crate::gse::fold::adjusted(cfg, &f, &w0, dt).map_err(|reason| {
-                    Error::Numeric {
-                        tensor: target.name.clone(),
-                        reason,
-                    }
-                })?;
-                Ok(Cow::Owned(target.stored(w, dt.size())))
+            Some(target) if self.init.config.init == Init::Svd && planned(target) => {
+                Ok(Cow::Owned(self.rebuild(t, target, &raw, dt)?))
             }
-            _ if dt == input => Ok(Cow::Borrowed(raw)),
-            _ => Ok(Cow::Owned(dt.encode(&input.decode(raw)))),
+            _ if dt == input => Ok(Cow::Owned(raw)),
+            _ => Ok(Cow::Owned(dt.encode(&input.decode(&raw)))),
         }
     }
+}
+
+/// The initial factors of an adapter-only directory must be the file its init wrote:
+/// `original.init_adapter` records the BLAKE3 of that `adapter_model.safetensors`
+/// (`AdapterConfig::validate` requires it), and a trained directory's
+/// `init_adapter_model.safetensors` (or the directory's own file at init) must hash
+/// to it.
+fn check_init_factors(init: &Adapter, record: &OriginalRecord, config: &Path) -> Result<()> {
+    let file = init.tensors.display_path();
+    let actual = crate::gse::original::file_hash(&file)?;
+    let recorded = record.init_adapter.as_deref().unwrap_or_default();
+    if recorded == actual {
+        return Ok(());
+    }
+    Err(Error::BadConfig {
+        path: file,
+        reason: format!(
+            "these are not the initial factors init wrote: BLAKE3 {actual}, `{}` records {recorded} (`original.init_adapter`)",
+            config.display()
+        ),
+    })
 }

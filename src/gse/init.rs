@@ -468,6 +468,13 @@ impl<'a> Assembler<'a> {
         let adapter_bytes = self
             .adapter
             .finish(Some(crate::gse::adapter::file_metadata()))?;
+        // An adapter-only directory records its initial factors' hash: they define W̃0.
+        let adapter_hash = match self.settings.config.original {
+            Some(_) => Some(crate::gse::original::file_hash(
+                &self.dir.join(crate::gse::adapter::MODEL_FILE),
+            )?),
+            None => None,
+        };
         self.write_s += tw.elapsed().as_secs_f64();
         self.bar.finish_and_clear();
         let reports = &self.reports;
@@ -486,6 +493,7 @@ impl<'a> Assembler<'a> {
         summary.targets = config.target_modules.len();
         if let Some(o) = &mut config.original {
             o.tensors = std::mem::take(&mut self.hashes);
+            o.init_adapter = adapter_hash;
             o.skipped = reports
                 .iter()
                 .filter(|r| r.skipped.is_some())

@@ -22,6 +22,10 @@ pub struct OriginalRecord {
     /// Hash of every tensor's stored bytes (little-endian, as in the file), by tensor
     /// name, in storage order: 64 hex digits each.
     pub tensors: serde_json::Map<String, serde_json::Value>,
+    /// Hash of the `adapter_model.safetensors` init wrote (the initial factors, which
+    /// define `W̃0`): a trained directory's `init_adapter_model.safetensors` must match.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_adapter: Option<String>,
 }
 
 impl OriginalRecord {
@@ -34,6 +38,7 @@ impl OriginalRecord {
             hash: HASH.into(),
             skipped: Vec::new(),
             tensors: Default::default(),
+            init_adapter: None,
         }
     }
 }
@@ -54,4 +59,13 @@ pub fn tensor_hash(ck: &Checkpoint, t: &TensorInfo) -> String {
         ck.unmap_range(t, start..end);
     }
     hasher.finalize().to_hex().to_string()
+}
+
+/// BLAKE3 of a whole regular file, read 1 MiB at a time, as 64 lowercase hex digits.
+pub fn file_hash(path: &std::path::Path) -> crate::error::Result<String> {
+    use crate::error::IoContext;
+    let mut f = crate::io::file::open_regular(path)?;
+    let mut hasher = blake3::Hasher::new();
+    std::io::copy(&mut f, &mut hasher).at("read", path)?;
+    Ok(hasher.finalize().to_hex().to_string())
 }

@@ -69,7 +69,7 @@ pub struct RoutingStats {
 impl RoutingStats {
     /// Reads and validates `path` against the adapter's targets and E.
     pub fn load(path: &Path, cfg: &AdapterConfig) -> Result<RoutingStats> {
-        let text = crate::io::file::read_to_string(path)?;
+        let text = crate::io::file::read_text_capped(path, crate::io::file::JSON_CAP)?;
         let bad = |reason: String| Error::BadConfig {
             path: path.to_path_buf(),
             reason,

@@ -11,12 +11,15 @@
 //! largest shard within 4/3 of the optimum.
 //!
 //! A part is identified by the digest of its *plan*: the adapter config the flags
-//! resolve to (targets aside), every tensor of the checkpoint (name, dtype, shape,
-//! shard file) and, for every target, 64 bytes from the start and end of its data.
-//! `join` refuses parts of another model, other flags or another `N`, a missing or
-//! duplicated shard index, and anything that is not a complete part; it reads the
-//! checkpoint again (the non-target tensors come from there), so only the checkpoint
-//! and the parts must be on storage every machine sees.
+//! resolve to (targets aside) and every tensor of the checkpoint (name, dtype, shape,
+//! file). What a part read and wrote is hashed (BLAKE3): the bytes of each of its
+//! targets in the checkpoint (`inputs`), and its two files (`files`). `join` refuses
+//! parts of another model, other flags or another `N`, a missing or duplicated part
+//! index, anything that is not a complete part, a part file that is not what its part
+//! wrote, and a target whose bytes in the checkpoint changed since its part read them;
+//! it reads the checkpoint again (the non-target tensors come from there, the targets
+//! are hashed), so only the checkpoint and the parts must be on storage every machine
+//! sees.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -74,6 +77,25 @@ pub struct Manifest {
     pub plan_targets: usize,
     /// The reports of this shard's targets, in storage order.
     pub targets: Vec<TargetReport>,
+    /// BLAKE3 of each of this part's targets' bytes in the checkpoint, by target name.
+    #[serde(default)]
+    pub inputs: std::collections::BTreeMap<String, String>,
+    /// BLAKE3 of each file the part wrote, by file name.
+    #[serde(default)]
+    pub files: std::collections::BTreeMap<String, String>,
+}
+
+/// BLAKE3 of the bytes of `target`'s elements in tensor `t` of `ck`.
+fn input_hash(
+    ck: &Checkpoint,
+    t: &crate::io::checkpoint::TensorInfo,
+    target: &crate::model::plan::Target,
+) -> String {
+    let size = crate::io::dtype::dtype_bytes(t.dtype).unwrap_or(1);
+    let r = target.elements();
+    blake3::hash(&ck.bytes(t)[r.start * size..r.end * size])
+        .to_hex()
+        .to_string()
 }
 
 /// The shard index of every target of `plan` (same order) for `n` shards.
@@ -95,8 +117,8 @@ pub fn assign(plan: &Plan, n: usize) -> Vec<usize> {
     out
 }
 
-/// The digest that identifies a plan (module header).
-pub fn plan_digest(ck: &Checkpoint, plan: &Plan, config: &AdapterConfig) -> String {
+/// The digest that identifies a plan (module header): the config and the tensor list.
+pub fn plan_digest(ck: &Checkpoint, config: &AdapterConfig) -> String {
     let mut cfg = config.clone();
     cfg.target_modules.clear();
     cfg.gse_version.clear();
@@ -107,20 +129,6 @@ pub fn plan_digest(ck: &Checkpoint, plan: &Plan, config: &AdapterConfig) -> Stri
             text.push_str(&format!(
                 "\n{} {:?} {:?} {}",
                 t.name, t.dtype, t.shape, s.file_name
-            ));
-        }
-    }
-    for t in &plan.targets {
-        if let Some(info) = ck.get(&t.tensor) {
-            let size = crate::io::dtype::dtype_bytes(info.dtype).unwrap_or(1);
-            let r = t.elements();
-            let b = &ck.bytes(info)[r.start * size..r.end * size];
-            let k = b.len().min(64);
-            text.push_str(&format!(
-                "\n{} {:?} {:?}",
-                t.name,
-                &b[..k],
-                &b[b.len() - k..]
             ));
         }
     }
@@ -151,14 +159,18 @@ pub fn run_shard(
     let mut adapter = DeferredSafetensorsWriter::create(&dir.join(ADAPTER_PART))?;
     let mut base = DeferredSafetensorsWriter::create(&dir.join(BASE_PART))?;
     let mut reports = Vec::with_capacity(items.len());
+    let mut inputs = std::collections::BTreeMap::new();
     let bar = rep.bytes_bar(items.iter().map(|p| p.bytes.len() as u64).sum(), "init");
     let target_of = |p: &Piece| &plan.targets[p.target.unwrap_or_default()];
     crate::model::pass::run(
         &items,
         threads,
         &[ck],
-        |p| compute(ck, settings, &ck.tensors[p.tensor], target_of(p)),
-        |p, o: TargetOutcome| {
+        |p| {
+            let (t, target) = (&ck.tensors[p.tensor], target_of(p));
+            Ok((input_hash(ck, t, target), compute(ck, settings, t, target)?))
+        },
+        |p, (input, o): (String, TargetOutcome)| {
             let (t, target) = (&ck.tensors[p.tensor], target_of(p));
             if let Some(b) = &o.base {
                 // Stored as the target's elements of its tensor are (an expert: its slice).
@@ -173,6 +185,7 @@ pub fn run_shard(
                 adapter.write(&meta.name, meta.dtype, &meta.shape, bytes)?;
             }
             warn_about(rep, &o.report, settings.svd.tol);
+            inputs.insert(target.name.clone(), input);
             reports.push(o.report);
             bar.inc(p.bytes.len() as u64);
             Ok(())
@@ -181,12 +194,19 @@ pub fn run_shard(
     bar.finish_and_clear();
     adapter.finish(None)?;
     base.finish(None)?;
+    let mut files = std::collections::BTreeMap::new();
+    for name in [ADAPTER_PART, BASE_PART] {
+        files.insert(
+            name.to_string(),
+            crate::gse::original::file_hash(&dir.join(name))?,
+        );
+    }
     let manifest = Manifest {
         format: FORMAT.into(),
         format_version: FORMAT_VERSION,
         shard: index,
         shards,
-        plan: plan_digest(ck, plan, &settings.config),
+        plan: plan_digest(ck, &settings.config),
         model: settings.config.base_model.clone(),
         rank: rule.rank,
         include: rule.include.clone(),
@@ -196,6 +216,8 @@ pub fn run_shard(
         config: settings.config.clone(),
         plan_targets: plan.targets.len(),
         targets: reports,
+        inputs,
+        files,
     };
     crate::io::writer::write_json(
         &dir.join(MANIFEST),
@@ -213,7 +235,7 @@ pub fn read_manifest(part: &Path) -> Result<Manifest> {
             part.display()
         )));
     }
-    let text = crate::io::file::read_to_string(&path)?;
+    let text = crate::io::file::read_text_capped(&path, crate::io::file::JSON_CAP)?;
     let m: Manifest = serde_json::from_str(&text).map_err(|e| Error::BadConfig {
         path: path.clone(),
         reason: format!("not a gse shard manifest: {e}"),
@@ -224,6 +246,16 @@ pub fn read_manifest(part: &Path) -> Result<Manifest> {
             reason: format!(
                 "format `{}` version {} is not `{FORMAT}` version {FORMAT_VERSION}",
                 m.format, m.format_version
+            ),
+        });
+    }
+    // What `gse init --part` writes: 1 ≤ N ≤ the plan's targets, I < N.
+    if m.shards == 0 || m.shards > m.plan_targets || m.shard >= m.shards {
+        return Err(Error::BadConfig {
+            path,
+            reason: format!(
+                "part {} of {} of a plan of {} targets is not a part gse writes (1 ≤ N ≤ targets, I < N)",
+                m.shard, m.shards, m.plan_targets
             ),
         });
     }
@@ -238,50 +270,43 @@ pub fn check_parts(parts: &[(PathBuf, Manifest)]) -> Result<Vec<&(PathBuf, Manif
             "`gse join` needs the parts of a sharded init".into(),
         ));
     };
-    let mut by_index: Vec<Option<&(PathBuf, Manifest)>> = vec![None; first.shards];
+    let mut by_index: std::collections::BTreeMap<usize, &(PathBuf, Manifest)> = Default::default();
     for p in parts {
         let (path, m) = p;
         if m.plan != first.plan || m.shards != first.shards {
             return Err(Error::Usage(format!(
-                "`{}` is shard {}/{} of plan {}, but `{}` is shard {}/{} of plan {}: another model, other flags or another N",
+                "`{}` is part {}/{} of plan {}, but `{}` is part {}/{} of plan {}: another model, other flags or another N",
                 path.display(), m.shard, m.shards, m.plan,
                 first_path.display(), first.shard, first.shards, first.plan
             )));
         }
-        match by_index.get_mut(m.shard) {
-            None => {
-                return Err(Error::Usage(format!(
-                    "`{}` claims shard {} of {}",
-                    path.display(),
-                    m.shard,
-                    m.shards
-                )))
-            }
-            Some(Some((other, _))) => {
-                return Err(Error::Usage(format!(
-                    "shard {} is given twice: `{}` and `{}`",
-                    m.shard,
-                    other.display(),
-                    path.display()
-                )))
-            }
-            Some(slot) => *slot = Some(p),
+        if let Some((other, _)) = by_index.insert(m.shard, p) {
+            return Err(Error::Usage(format!(
+                "part {} is given twice: `{}` and `{}`",
+                m.shard,
+                other.display(),
+                path.display()
+            )));
         }
     }
-    let missing: Vec<String> = by_index
-        .iter()
-        .enumerate()
-        .filter(|(_, p)| p.is_none())
-        .map(|(i, _)| i.to_string())
-        .collect();
-    if !missing.is_empty() {
+    let missing = first.shards - by_index.len();
+    if missing > 0 {
+        // Named up to ten, then counted: a manifest may claim a million parts.
+        let mut named: Vec<String> = (0..first.shards)
+            .filter(|i| !by_index.contains_key(i))
+            .take(10)
+            .map(|i| i.to_string())
+            .collect();
+        if missing > named.len() {
+            named.push(format!("… ({missing} in all)"));
+        }
         return Err(Error::Usage(format!(
-            "shard(s) {} of {} are missing (a shard that did not finish leaves no part)",
-            missing.join(", "),
+            "part(s) {} of {} are missing (a part that did not finish leaves no directory)",
+            named.join(", "),
             first.shards
         )));
     }
-    Ok(by_index.into_iter().flatten().collect())
+    Ok(by_index.into_values().collect())
 }
 
 /// Assembles the parts (already checked by [`check_parts`]) into the output `dir` (a
@@ -304,7 +329,7 @@ pub fn join(
     };
     let plan = Plan::resolve(&ck.metas(), &rule)?;
     let settings = InitSettings::from_config(&m0.config);
-    let digest = plan_digest(&ck, &plan, &settings.config);
+    let digest = plan_digest(&ck, &settings.config);
     if let Some((path, m)) = parts
         .iter()
         .map(|p| (&p.0, &p.1))
@@ -334,6 +359,31 @@ pub fn join(
             )));
         }
     }
+    // A part's files must be the ones it wrote.
+    for (path, m) in parts.iter().map(|p| (&p.0, &p.1)) {
+        for name in [ADAPTER_PART, BASE_PART] {
+            let file = path.join(name);
+            let actual = crate::gse::original::file_hash(&file)?;
+            if m.files.get(name) != Some(&actual) {
+                return Err(Error::BadConfig {
+                    path: file,
+                    reason: format!(
+                        "BLAKE3 {actual}, but `{}` records {}: not the file this part wrote",
+                        path.join(MANIFEST).display(),
+                        m.files.get(name).map_or("none", String::as_str)
+                    ),
+                });
+            }
+        }
+    }
+    let inputs: HashMap<&str, (&str, &Path)> = parts
+        .iter()
+        .flat_map(|p| {
+            p.1.inputs
+                .iter()
+                .map(move |(k, v)| (k.as_str(), (v.as_str(), p.0.as_path())))
+        })
+        .collect();
     let open = |name: &str, p: &Path| Checkpoint::open(&p.join(name).to_string_lossy(), None);
     let adapters: Vec<Checkpoint> = parts
         .iter()
@@ -351,6 +401,26 @@ pub fn join(
             return Ok(None);
         };
         let target = &plan.targets[ti];
+        // The target's bytes now must be those its part read.
+        let t = &ck.tensors[piece.tensor];
+        let now = input_hash(ck, t, target);
+        match inputs.get(target.name.as_str()) {
+            Some((h, _)) if *h == now => {}
+            Some((_, part)) => {
+                return Err(Error::Usage(format!(
+                    "target `{}` of `{}` changed since `{}` was made from it (BLAKE3 {now}): initialize that part again",
+                    target.name,
+                    ck.shard_path(t).display(),
+                    part.display()
+                )))
+            }
+            None => {
+                return Err(Error::Usage(format!(
+                    "no part records the input of target `{}` (a part of an older gse?)",
+                    target.name
+                )))
+            }
+        }
         let taken = reports
             .lock()
             .unwrap_or_else(|e| e.into_inner())

@@ -139,6 +139,21 @@ impl Checkpoint {
                 kind: crate::io::file::kind_of(&md),
             });
         }
+        // Something is there that cannot be followed (a symlink loop, a dangling
+        // link, no permission): it is a path, never a hub id to send to the network.
+        if let (Ok(_), Err(e)) = (std::fs::symlink_metadata(path), std::fs::metadata(path)) {
+            return Err(match e.kind() {
+                std::io::ErrorKind::NotFound => Error::NotRegular {
+                    path: path.to_path_buf(),
+                    kind: "a symbolic link that leads nowhere",
+                },
+                _ => Error::Io {
+                    action: "open",
+                    path: path.to_path_buf(),
+                    source: e,
+                },
+            });
+        }
         // `out/model.safetensors` is a mistyped path, not a repository of that name.
         if hub::looks_like_hub_id(spec) && !spec.ends_with(".safetensors") {
             let revision = hub_opts.revision();
@@ -240,10 +255,13 @@ impl Checkpoint {
             ck.add_shard(single, SINGLE_FILE.to_string())?;
         } else {
             // Accept a directory with exactly one safetensors file of another name.
-            let mut found: Vec<PathBuf> = list_dir(dir)?
-                .into_iter()
-                .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
-                .collect();
+            let mut found: Vec<PathBuf> = Vec::new();
+            for p in list_dir(dir)? {
+                // A link that leads nowhere (or loops) is named, not counted.
+                if p.extension().is_some_and(|e| e == "safetensors") && is_regular(&p)? {
+                    found.push(p);
+                }
+            }
             found.sort();
             match found.len() {
                 1 => {
@@ -521,7 +539,7 @@ impl Checkpoint {
         if matches!(self.source, Source::File(_)) || !is_regular(&p)? {
             return Ok(None);
         }
-        let text = crate::io::file::read_to_string(&p)?;
+        let text = crate::io::file::read_text_capped(&p, crate::io::file::JSON_CAP)?;
         let v = serde_json::from_str(&text).map_err(|e| Error::BadConfig {
             path: p.clone(),
             reason: format!("invalid JSON: {e}"),
@@ -535,14 +553,32 @@ impl Checkpoint {
         if matches!(self.source, Source::File(_)) {
             return Ok(Vec::new());
         }
-        let mut files: Vec<PathBuf> = list_dir(&self.dir)?
-            .into_iter()
-            .filter(|p| p.is_file())
-            .filter(|p| {
-                let name = file_name_of(p);
-                !(name.ends_with(".safetensors") || name == INDEX_FILE || name.starts_with('.'))
-            })
-            .collect();
+        let mut files: Vec<PathBuf> = Vec::new();
+        for p in list_dir(&self.dir)? {
+            let name = file_name_of(&p);
+            if name.ends_with(".safetensors") || name == INDEX_FILE || name.starts_with('.') {
+                continue;
+            }
+            match std::fs::metadata(&p) {
+                Ok(md) if md.is_file() => files.push(p),
+                // Module folders are carried by `crate::model::modules`.
+                Ok(md) if md.is_dir() => {}
+                // A FIFO, socket or device (or a link to one, or to nothing) among the
+                // files a writer copies is named, never silently left out.
+                Ok(md) => {
+                    return Err(Error::NotRegular {
+                        path: p,
+                        kind: crate::io::file::kind_of(&md),
+                    })
+                }
+                Err(_) => {
+                    return Err(Error::NotRegular {
+                        path: p,
+                        kind: "a symbolic link that leads nowhere",
+                    })
+                }
+            }
+        }
         files.sort();
         Ok(files)
     }

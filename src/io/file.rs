@@ -113,6 +113,60 @@ pub fn create_new(path: &Path) -> std::io::Result<File> {
         .open(path)
 }
 
+/// The most bytes gse reads of a JSON file it is given or finds (`config.json`,
+/// `adapter_config.json`, `routing_stats.json`, `--stats`, a part's `shard.json`,
+/// `modules.json`): far above what any of them holds (an adapter-only config of a
+/// large MoE with its tensor hashes is a few MB).
+pub const JSON_CAP: u64 = 64 << 20;
+/// The most bytes of a shard index (`model.safetensors.index.json`).
+pub const INDEX_CAP: u64 = 256 << 20;
+/// The most bytes of a hub ref (a 40-hex commit hash and a newline).
+pub const REF_CAP: u64 = 4096;
+
+/// [`read_capped`] as UTF-8 text.
+pub fn read_text_capped(path: &Path, cap: u64) -> Result<String> {
+    String::from_utf8(read_capped(path, cap)?).map_err(|e| {
+        Error::io(
+            "read",
+            path,
+            std::io::Error::new(std::io::ErrorKind::InvalidData, e),
+        )
+    })
+}
+
+/// Whether two regular files hold the same bytes, read 1 MiB at a time (never whole).
+pub fn same_contents(a: &Path, b: &Path) -> Result<bool> {
+    let (mut fa, mut fb) = (open_regular(a)?, open_regular(b)?);
+    if fa.metadata().at("stat", a)?.len() != fb.metadata().at("stat", b)?.len() {
+        return Ok(false);
+    }
+    let (mut ba, mut bb) = (vec![0u8; 1 << 20], vec![0u8; 1 << 20]);
+    loop {
+        let n = read_full(&mut fa, &mut ba).at("read", a)?;
+        let m = read_full(&mut fb, &mut bb).at("read", b)?;
+        if n != m || ba[..n] != bb[..m] {
+            return Ok(false);
+        }
+        if n == 0 {
+            return Ok(true);
+        }
+    }
+}
+
+/// Reads until `buf` is full or the file ends.
+fn read_full(f: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut n = 0;
+    while n < buf.len() {
+        match f.read(&mut buf[n..]) {
+            Ok(0) => break,
+            Ok(k) => n += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(n)
+}
+
 /// The whole of a regular file of at most `cap` bytes (see [`open_regular`]): a
 /// larger one is an error naming it and its size, found before anything is read, so
 /// a huge or sparse file given where a small JSON file belongs costs nothing.

@@ -39,7 +39,7 @@ pub fn read_index(path: &Path) -> Result<Index> {
         path: path.to_path_buf(),
         reason,
     };
-    let text = crate::io::file::read(path)?;
+    let text = crate::io::file::read_capped(path, crate::io::file::INDEX_CAP)?;
     if text.starts_with(LFS_MAGIC) {
         return Err(Error::LfsPointer {
             path: path.to_path_buf(),

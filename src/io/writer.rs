@@ -252,6 +252,20 @@ pub fn copy_non_weight_files(ck: &Checkpoint, dest: &Path) -> Result<()> {
     Ok(())
 }
 
+/// The error for a non-weight entry that is not a regular file (or a link to one).
+fn not_regular(p: &Path) -> Error {
+    match std::fs::metadata(p) {
+        Ok(md) => Error::NotRegular {
+            path: p.to_path_buf(),
+            kind: crate::io::file::kind_of(&md),
+        },
+        Err(_) => Error::NotRegular {
+            path: p.to_path_buf(),
+            kind: "a symbolic link that leads nowhere",
+        },
+    }
+}
+
 /// Writes a complete checkpoint into a directory that mirrors `ck`: same shard file
 /// names, tensor names and order, `__metadata__`, index (rewritten) and non-weight
 /// files. Tensors are handed over one at a time in storage order with
@@ -487,6 +501,10 @@ pub fn copy_tree(from: &Path, to: &Path) -> Result<()> {
             let dest = to.join(entry.file_name());
             let mut into = crate::io::file::create_output(&dest).at("create", &dest)?;
             std::io::copy(&mut src, &mut into).at("copy", &p)?;
+        } else {
+            // A FIFO, socket, device or a link to one (or to nothing) is named, never
+            // silently left out of a copy that claims to be complete.
+            return Err(not_regular(&p));
         }
     }
     Ok(())

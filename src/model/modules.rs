@@ -10,7 +10,7 @@
 
 use std::path::{Component, Path, PathBuf};
 
-use crate::error::{IoContext, Result};
+use crate::error::Result;
 
 /// The module folders named by `dir/modules.json` that exist under `dir`, in file order.
 pub fn module_folders(dir: &Path) -> Result<Vec<PathBuf>> {
@@ -18,7 +18,7 @@ pub fn module_folders(dir: &Path) -> Result<Vec<PathBuf>> {
     if !p.is_file() {
         return Ok(Vec::new());
     }
-    let text = std::fs::read_to_string(&p).at("read", &p)?;
+    let text = crate::io::file::read_text_capped(&p, crate::io::file::JSON_CAP)?;
     let Ok(serde_json::Value::Array(items)) = serde_json::from_str::<serde_json::Value>(&text)
     else {
         return Ok(Vec::new());

@@ -132,6 +132,22 @@ impl Target {
         }
     }
 
+    /// The target's W0 `[m, n]` decoded from `raw`, the bytes of its elements in its
+    /// tensor (dtype `dt`, stored in `path`); a non-finite element is an error naming
+    /// the target, the file and the element.
+    pub fn decode(&self, raw: &[u8], dt: FloatDtype, path: &std::path::Path) -> Result<Vec<f32>> {
+        let bytes = self.slice_matrix(raw, dt.size());
+        match dt.first_non_finite(&bytes) {
+            None => Ok(dt.decode(&bytes)),
+            Some(index) => Err(Error::NonFinite {
+                tensor: self.name.clone(),
+                path: path.to_path_buf(),
+                index,
+                value: dt.decode(&bytes[index * dt.size()..][..dt.size()])[0],
+            }),
+        }
+    }
+
     /// The inverse of [`Target::matrix`]: the bytes of the target's elements in its
     /// tensor, from its `[out, in]` matrix.
     pub fn stored(&self, matrix: Vec<u8>, size: usize) -> Vec<u8> {

@@ -268,7 +268,7 @@ pub fn write(
 
 /// Parses a config file given on the command line.
 pub fn read_config(path: &Path) -> Result<Value> {
-    let text = crate::io::file::read_to_string(path)?;
+    let text = crate::io::file::read_text_capped(path, crate::io::file::JSON_CAP)?;
     serde_json::from_str(&text).map_err(|e| Error::BadConfig {
         path: path.to_path_buf(),
         reason: format!("invalid JSON: {e}"),

@@ -142,7 +142,7 @@ pub fn run(
     };
     let base = backbone.tensors();
     let mut fails: Vec<Failure> = Vec::new();
-    let resolved = resolve_targets(cfg, original, &paths, &mut fails);
+    let resolved = resolve_targets(cfg, original, &paths, &mut fails)?;
     let targets: Vec<Target> = original
         .tensors
         .iter()
@@ -202,7 +202,11 @@ pub fn run(
                     let (tc, f) = check_target(&cx, t, to, (tb, &view))?;
                     Ok(Outcome::Target(Box::new(tc), f))
                 }
-                Some(t) => Ok(Outcome::Target(Box::new(unchecked(t)), Vec::new())),
+                Some(t) => {
+                    // Not checked, but read: a rebuilt backbone hashes every byte.
+                    backbone.piece(tb, elements, None)?;
+                    Ok(Outcome::Target(Box::new(unchecked(t)), Vec::new()))
+                }
                 None if resolved.contains_key(&to.name) => Ok(Outcome::Expert(untouched_expert(
                     &cx,
                     (to, tb),
@@ -232,6 +236,8 @@ pub fn run(
         },
     )?;
     bar.finish_and_clear();
+    // Every byte of a recorded original that was read matched its hash.
+    backbone.finish()?;
     // Targets with structural failures that never reached the pool.
     let checked: HashSet<String> = per_target.iter().map(|t| t.module.clone()).collect();
     per_target.extend(

@@ -14,23 +14,15 @@ pub(super) fn resolve_targets(
     original: &Checkpoint,
     paths: &Paths,
     fails: &mut Vec<Failure>,
-) -> HashMap<String, Vec<Target>> {
+) -> Result<HashMap<String, Vec<Target>>> {
     let mut resolved: HashMap<String, Vec<Target>> = HashMap::new();
     let get = |n: &str| original.get(n).map(|t| (t.dtype, t.shape.as_slice()));
     for module in &cfg.target_modules {
-        let t = match crate::model::plan::locate(module, &get) {
-            Ok(t) => t,
-            Err(reason) => {
-                let check = if original.get(&format!("{module}.weight")).is_some() {
-                    Check::Config
-                } else {
-                    Check::Missing
-                };
-                let name = format!("{module}.weight");
-                fails.push(fail(check, name, &paths.model, Some(module), reason));
-                continue;
-            }
-        };
+        // A target that is no matrix of this checkpoint at all (no such weight, an
+        // expert index beyond the fused tensor's, not a 2-D float) is a structural
+        // problem, exit 2 here as in every other verb, not a failed check.
+        let t = crate::model::plan::locate(module, &get)
+            .map_err(|reason| crate::error::Error::Usage(format!("`{}`: {reason}", paths.model)))?;
         if t.shape[0].min(t.shape[1]) < cfg.rank {
             fails.push(fail(
                 Check::Config,
@@ -50,7 +42,7 @@ pub(super) fn resolve_targets(
     for ts in resolved.values_mut() {
         ts.sort_by_key(|t| t.elements().start);
     }
-    resolved
+    Ok(resolved)
 }
 
 /// The adapter's targets against the original: each adapter was built for a weight
@@ -291,9 +283,7 @@ pub(super) fn non_weight_files(
                 "missing from `base/`",
             )),
             Some(q) => {
-                let a = crate::io::file::read(&p)?;
-                let b = crate::io::file::read(q)?;
-                if a != b {
+                if !crate::io::file::same_contents(&p, q)? {
                     fails.push(fail(
                         Check::NonWeightFile,
                         &n,
@@ -321,38 +311,31 @@ pub(super) fn non_weight_files(
 
 /// A non-target tensor of `DIR/base` must be the input's bytes.
 pub(super) fn compare_bytes(cx: &Cx, to: &TensorInfo, tb: &TensorInfo) -> Result<Option<Failure>> {
-    let (a, b) = (cx.original.bytes(to), cx.base.bytes(tb)?);
-    if a.len() != b.len() {
+    let a = cx.original.bytes(to);
+    let blen = tb.numel() * crate::io::dtype::dtype_bytes(cx.base.st_dtype(tb)).unwrap_or(1);
+    if a.len() != blen {
         return Ok(Some(fail(
             Check::Untouched,
             &to.name,
             cx.base_file(tb),
             None,
-            format!(
-                "{} bytes in the base model, {} in `base/`",
-                a.len(),
-                b.len()
-            ),
+            format!("{} bytes in the base model, {} in `base/`", a.len(), blen),
         )));
     }
     // Chunk by chunk, dropping the pages of both as it goes: the embedding alone is
-    // 778 MB on a 4B, twice over.
+    // 778 MB on a 4B, twice over. A rebuilt backbone hashes each chunk it hands over.
     let mut first = None;
-    for start in (0..a.len()).step_by(crate::io::pages::CHUNK) {
-        let end = (start + crate::io::pages::CHUNK).min(a.len());
-        if a[start..end] != b[start..end] {
-            let k = a[start..end]
-                .iter()
-                .zip(&b[start..end])
-                .position(|(x, y)| x != y);
-            first = k.map(|k| start + k);
-        }
-        cx.original.release_range(to, start..end);
-        cx.base.tensors().release_range(tb, start..end);
-        if first.is_some() {
-            break;
-        }
-    }
+    let mut at = 0;
+    cx.base
+        .stream(tb, 0..tb.numel(), |b: &[u8]| -> Result<()> {
+            if first.is_none() && a[at..at + b.len()] != *b {
+                let k = a[at..at + b.len()].iter().zip(b).position(|(x, y)| x != y);
+                first = k.map(|k| at + k);
+            }
+            cx.original.release_range(to, at..at + b.len());
+            at += b.len();
+            Ok(())
+        })?;
     let Some(at) = first else {
         return Ok(None);
     };

@@ -46,8 +46,12 @@ impl Run {
 /// machine running the tests, offline (`HF_HUB_OFFLINE=1`: no test reaches the
 /// network; `tests/it/hub.rs` lifts it for its local server), a fixed help width, no
 /// colours.
+///
+/// `GSE_TEST_BIN=PATH` runs the suite against another build of gse (to show that a
+/// test fails on an older binary); by default it is this build's.
 pub fn gse_cmd(cwd: &Path) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_gse"));
+    let bin = std::env::var_os("GSE_TEST_BIN").unwrap_or_else(|| env!("CARGO_BIN_EXE_gse").into());
+    let mut c = Command::new(bin);
     c.current_dir(cwd)
         .env_remove("HF_HUB_CACHE")
         .env_remove("HF_HOME")
@@ -599,4 +603,27 @@ pub fn bt(name: &str) -> String {
 /// Four f32 values (1, −2, 3.5, 0.25) as bytes.
 pub fn four_floats() -> Vec<u8> {
     f32_bytes(&[1.0, -2.0, 3.5, 0.25])
+}
+
+/// The file holding `tensor` in the model directory `dir`, and its data's byte range in
+/// that file (parsed from the headers by hand).
+pub fn tensor_range(dir: &Path, tensor: &str) -> (PathBuf, std::ops::Range<usize>) {
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if !p.to_string_lossy().ends_with(".safetensors") {
+            continue;
+        }
+        let b = std::fs::read(&p).unwrap();
+        let n = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+        let h: serde_json::Value = serde_json::from_slice(&b[8..8 + n]).unwrap();
+        if let Some(info) = h.get(tensor) {
+            let o = &info["data_offsets"];
+            let (s, e) = (
+                o[0].as_u64().unwrap() as usize,
+                o[1].as_u64().unwrap() as usize,
+            );
+            return (p, 8 + n + s..8 + n + e);
+        }
+    }
+    panic!("no tensor `{tensor}` in {}", dir.display())
 }

@@ -65,6 +65,10 @@ struct Faults {
     drop: Option<(String, usize, usize)>,
     /// A file whose bytes are served with one byte flipped.
     corrupt: Option<String>,
+    /// A file whose body is sent one byte per interval (a broken proxy).
+    dribble: Option<(String, Duration)>,
+    /// A file whose announced size is this instead of its own.
+    size: Option<(String, u64)>,
 }
 
 #[derive(Clone, Debug)]
@@ -353,10 +357,14 @@ fn route(req: &Req, is_cdn: bool, state: &State, out: &mut TcpStream) -> std::io
         } else {
             format!("/cdn/{sha}")
         };
+        let announced = match &state.faults.lock().unwrap().size {
+            Some((f, n)) if *f == file => *n,
+            _ => data.len() as u64,
+        };
         headers.extend([
             ("ETag".to_string(), format!("\"{sha}\"")),
             ("X-Linked-Etag".to_string(), format!("\"{sha}\"")),
-            ("X-Linked-Size".to_string(), data.len().to_string()),
+            ("X-Linked-Size".to_string(), announced.to_string()),
             ("Location".to_string(), location),
         ]);
         return respond(out, req, "302 Found", &headers, b"");
@@ -381,8 +389,14 @@ fn cdn(req: &Req, sha: &str, state: &State, out: &mut TcpStream) -> std::io::Res
     };
     let mut data = data.clone();
     let mut drop_after = None;
+    let mut dribble = None;
     {
         let mut f = state.faults.lock().unwrap();
+        if let Some((file, every)) = &f.dribble {
+            if file == name && req.method == "GET" {
+                dribble = Some(*every);
+            }
+        }
         if f.corrupt.as_deref() == Some(name.as_str()) {
             let mid = data.len() / 2;
             data[mid] ^= 0xff;
@@ -420,6 +434,26 @@ fn cdn(req: &Req, sha: &str, state: &State, out: &mut TcpStream) -> std::io::Res
     if req.method == "HEAD" {
         headers.push(("Content-Length".to_string(), body.len().to_string()));
         return respond(out, req, status, &headers, b"");
+    }
+    if let Some(every) = dribble {
+        // The whole body announced, then one byte per `every` until the client leaves.
+        headers.push(("Content-Length".to_string(), body.len().to_string()));
+        let mut head = format!("HTTP/1.1 {status}\r\nConnection: close\r\n");
+        for (k, v) in &headers {
+            head.push_str(&format!("{k}: {v}\r\n"));
+        }
+        head.push_str("\r\n");
+        out.write_all(head.as_bytes())?;
+        let start = Instant::now();
+        for b in body.iter().take(200) {
+            out.write_all(&[*b])?;
+            out.flush()?;
+            std::thread::sleep(every);
+            if start.elapsed() > Duration::from_secs(30) {
+                break;
+            }
+        }
+        return out.shutdown(std::net::Shutdown::Both);
     }
     match drop_after {
         // Announce the whole body, send part of it, close: a dropped connection.
@@ -976,5 +1010,113 @@ fn unknown_repositories_revisions_and_hosts_are_named() {
     assert!(
         err.contains("`--offline`") && err.contains("local cache"),
         "{err}"
+    );
+}
+
+#[test]
+fn planted_directory_symlinks_in_a_shared_cache_are_refused() {
+    let tmp = tmp();
+    let t = tmp.path();
+    let server = Server::start(vec![tiny_repo(t, "Org/Tiny")]);
+    let ep = server.endpoint();
+    for (i, rel) in [
+        "models--Org--Tiny",
+        "models--Org--Tiny/blobs",
+        "models--Org--Tiny/refs",
+        "models--Org--Tiny/snapshots",
+        ".locks",
+    ]
+    .iter()
+    .enumerate()
+    {
+        let cache = t.join(format!("cache-{i}"));
+        let elsewhere = t.join(format!("elsewhere-{i}"));
+        std::fs::create_dir_all(&elsewhere).unwrap();
+        let link = cache.join(rel);
+        std::fs::create_dir_all(link.parent().unwrap()).unwrap();
+        std::os::unix::fs::symlink(&elsewhere, &link).unwrap();
+        let err = inspect_json(t, &ep, &cache, &[]).fails();
+        assert!(
+            err.contains("refusing to write into the Hugging Face cache through")
+                && err.contains(&format!("{}`", link.display())),
+            "{rel}: {err}"
+        );
+        assert_eq!(
+            std::fs::read_dir(&elsewhere).unwrap().count(),
+            0,
+            "{rel}: wrote outside the cache"
+        );
+    }
+}
+
+#[test]
+fn a_body_dribbled_below_the_minimum_rate_fails_naming_the_file() {
+    let tmp = tmp();
+    let t = tmp.path();
+    let server = Server::start(vec![tiny_repo(t, "Org/Tiny")]);
+    let (ep, cache) = (server.endpoint(), t.join("cache"));
+    server.faults().dribble = Some((SHARD1.into(), Duration::from_millis(50)));
+    let mut c = hub_cmd(t, &ep, &cache, &["inspect", "Org/Tiny"]);
+    c.env("GSE_HUB_MIN_RATE", "10000")
+        .env("GSE_HUB_RATE_WINDOW", "1");
+    let start = Instant::now();
+    let err = run_cmd(c).fails();
+    // Four attempts of about one window each, never the 60 s per-read timeout.
+    assert!(
+        start.elapsed() < Duration::from_secs(25),
+        "{:?}",
+        start.elapsed()
+    );
+    assert!(
+        err.contains(&format!("download of `{SHARD1}` stopped at"))
+            && err.contains("minimum of 10000 bytes per second"),
+        "{err}"
+    );
+}
+
+#[test]
+fn implausible_indexes_and_sizes_are_refused_before_any_download() {
+    let tmp = tmp();
+    let t = tmp.path();
+    let mut repo = tiny_repo(t, "Org/Tiny");
+    let server_sizes = {
+        let server = Server::start(vec![repo.clone()]);
+        let (ep, cache) = (server.endpoint(), t.join("cache-size"));
+        server.faults().size = Some((SHARD1.into(), 1_000_000_000_000_000_000));
+        let err = inspect_json(t, &ep, &cache, &[]).fails();
+        assert!(
+            err.contains("announces 1000000000000000000 bytes") && err.contains(SHARD1),
+            "{err}"
+        );
+        assert!(!err.contains("not enough space"), "{err}");
+        server.requests().len()
+    };
+    assert!(server_sizes < 20, "{server_sizes} requests");
+    // An index naming 3,000 shards: refused once the index is read.
+    let weight_map: serde_json::Map<String, Value> = (0..3000)
+        .map(|i| {
+            (
+                format!("t{i}"),
+                json!(format!("model-{:05}-of-03000.safetensors", i + 1)),
+            )
+        })
+        .collect();
+    repo.files.insert(
+        "model.safetensors.index.json".into(),
+        json!({"metadata": {}, "weight_map": weight_map})
+            .to_string()
+            .into_bytes(),
+    );
+    let server = Server::start(vec![repo]);
+    let (ep, cache) = (server.endpoint(), t.join("cache-index"));
+    let err = inspect_json(t, &ep, &cache, &[]).fails();
+    assert!(
+        err.contains("names 3000 shard files, more than the 2048"),
+        "{err}"
+    );
+    assert!(
+        server.requests().len() < 20,
+        "{} requests",
+        server.requests().len()
     );
 }

@@ -173,9 +173,9 @@ fn a_killed_missing_duplicated_or_foreign_shard_is_refused() {
     k.wait().unwrap();
     assert!(!d.join("p1").exists(), "a killed shard left a part");
     let e = gse(d, &["join", "p0", "p2", "--out", "j"]).fails();
-    assert!(e.contains("shard(s) 1 of 3 are missing"), "{e}");
+    assert!(e.contains("part(s) 1 of 3 are missing"), "{e}");
     let e = gse(d, &["join", "p0", "p2", "p2", "--out", "j"]).fails();
-    assert!(e.contains("shard 2 is given twice"), "{e}");
+    assert!(e.contains("part 2 is given twice"), "{e}");
     // Another seed is another plan.
     run_cmd(shard_cmd(d, &m, "q1", "1/3", &["--seed", "1"])).ok();
     let e = gse(d, &["join", "p0", "q1", "p2", "--out", "j"]).fails();
@@ -187,7 +187,7 @@ fn a_killed_missing_duplicated_or_foreign_shard_is_refused() {
     // Not a part at all.
     let e = gse(d, &["join", "p0", s(&m), "p2", "--out", "j"]).fails();
     assert!(e.contains("shard.json"), "{e}");
-    // The checkpoint changed since the parts were made: its digest no longer matches.
+    // The checkpoint changed since the parts were made: its targets' hashes no longer match.
     run_cmd(shard_cmd(d, &m, "p1", "1/3", &[])).ok();
     let other = d.join("other");
     synth(&other, "bf16", 2, 4, 1);
@@ -198,8 +198,63 @@ fn a_killed_missing_duplicated_or_foreign_shard_is_refused() {
         std::fs::copy(other.join(f), m.join(f)).unwrap();
     }
     let e = gse(d, &["join", "p0", "p1", "p2", "--out", "j"]).fails();
-    assert!(e.contains("another checkpoint"), "{e}");
+    assert!(
+        e.contains("changed since") && e.contains("initialize that part again"),
+        "{e}"
+    );
     assert!(!d.join("j").exists());
+}
+
+/// What a part wrote and read is hashed: a flipped bit in a part file, a byte of a
+/// target changed in its middle after the split, and a manifest claiming a million
+/// parts are each refused, before anything is written (they joined, exit 0, and the
+/// million-part manifest listed every missing index in a 7.9 MB line).
+#[test]
+fn tampered_parts_and_changed_targets_are_refused() {
+    let t = tmp();
+    let d = t.path();
+    let m = model(d);
+    for i in 0..2 {
+        run_cmd(shard_cmd(d, &m, &format!("p{i}"), &format!("{i}/2"), &[])).ok();
+    }
+    let flip = |path: &std::path::Path, at: usize| {
+        let mut b = std::fs::read(path).unwrap();
+        let k = b.len() - at;
+        b[k] ^= 1;
+        std::fs::write(path, b).unwrap();
+    };
+    for file in ["adapter_part.safetensors", "base_part.safetensors"] {
+        let part = d.join("p0").join(file);
+        flip(&part, 8);
+        let e = gse(d, &["join", "p0", "p1", "--out", "j"]).fails();
+        assert!(
+            e.contains(file) && e.contains("not the file this part wrote"),
+            "{e}"
+        );
+        flip(&part, 8);
+    }
+    gse(d, &["-q", "join", "p0", "p1", "--out", "ok"]).ok();
+    // One byte in the middle of a target (layer 0's down_proj, far from its ends).
+    let target = "model.language_model.layers.0.mlp.down_proj.weight";
+    let (file, range) = crate::common::tensor_range(&m, target);
+    let mut b = std::fs::read(&file).unwrap();
+    b[(range.start + range.end) / 2] ^= 0x10;
+    std::fs::write(&file, b).unwrap();
+    let e = gse(d, &["join", "p0", "p1", "--out", "j"]).fails();
+    assert!(e.contains(target) && e.contains("changed since"), "{e}");
+    assert!(!d.join("j").exists());
+    // A manifest that claims 1,000,001 parts.
+    let manifest = d.join("p1/shard.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
+    v["shards"] = 1_000_001.into();
+    std::fs::write(&manifest, v.to_string()).unwrap();
+    let e = gse(d, &["join", "p0", "p1", "--out", "j"]).fails();
+    assert!(
+        e.contains("is not a part gse writes") && e.len() < 1000,
+        "{} bytes: {e}",
+        e.len()
+    );
 }
 
 #[test]

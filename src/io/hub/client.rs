@@ -46,7 +46,8 @@ pub fn token_from_env() -> Option<String> {
                 .join(".cache/huggingface/token"),
         },
     };
-    let text = std::fs::read_to_string(path).ok()?;
+    // A token is a few dozen bytes: a special or huge file at the path is no token.
+    let text = crate::io::file::read_text_capped(&path, crate::io::file::REF_CAP).ok()?;
     let t = text.trim();
     (!t.is_empty()).then(|| t.to_string())
 }

@@ -33,8 +33,88 @@ use crate::error::{Error, IoContext, Result};
 use crate::io::file::is_regular;
 use crate::io::index::{read_index, INDEX_FILE, SINGLE_FILE};
 
+/// Creates (or checks) the directory `dir`, which lies under the cache root `root`,
+/// one component at a time: every component below `root` must be a real directory,
+/// never a symbolic link or anything else, so that a shared cache with a planted link
+/// (`models--org--m/blobs` → elsewhere) cannot make a run (as root) write outside it.
+/// The root itself may be a link (a cache moved to another disk).
+pub(crate) fn real_dir(root: &Path, dir: &Path) -> Result<()> {
+    let rel = dir.strip_prefix(root).map_err(|_| Error::UnsafeCachePath {
+        path: dir.to_path_buf(),
+        kind: "outside the cache root",
+    })?;
+    let mut at = root.to_path_buf();
+    if !root.as_os_str().is_empty() {
+        std::fs::create_dir_all(root).at("create directory", root)?;
+    }
+    for c in rel.components() {
+        at.push(c);
+        match std::fs::symlink_metadata(&at) {
+            Ok(md) if md.file_type().is_dir() => {}
+            Ok(md) => {
+                return Err(Error::UnsafeCachePath {
+                    path: at,
+                    kind: crate::io::file::kind_of(&md),
+                })
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                match std::fs::create_dir(&at) {
+                    Ok(()) => {}
+                    // Created by another process meanwhile: checked again below.
+                    Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+                    Err(e) => return Err(Error::io("create directory", &at, e)),
+                }
+                let md = std::fs::symlink_metadata(&at).at("stat", &at)?;
+                if !md.file_type().is_dir() {
+                    return Err(Error::UnsafeCachePath {
+                        path: at,
+                        kind: crate::io::file::kind_of(&md),
+                    });
+                }
+            }
+            Err(e) => return Err(Error::io("stat", &at, e)),
+        }
+    }
+    Ok(())
+}
+
 /// Connection losses tolerated per file in one run; each retry resumes with `Range`.
 const ATTEMPTS: usize = 4;
+
+/// The most shard files an index may name for a download (no published model uses
+/// more than a few hundred); each costs two requests.
+pub const MAX_INDEX_FILES: usize = 2048;
+
+/// The largest file size a hub may announce (1 TiB; the largest published shards are
+/// tens of GB). More is an error naming the file, not a request for that much space.
+pub const MAX_FILE_BYTES: u64 = 1 << 40;
+
+/// The slowest transfer a download accepts: at least this many bytes in every
+/// [`RateFloor::window`] of a file's body, else the attempt counts as a lost
+/// connection (resumed, then failed naming the file). A broken proxy that dribbles a
+/// byte every few seconds never trips the per-read timeout; this ends it.
+/// `GSE_HUB_MIN_RATE` (bytes per second, default 10,240; 0 turns it off) and
+/// `GSE_HUB_RATE_WINDOW` (seconds, default 60) set it (formats/hub-cache.md).
+#[derive(Clone, Copy, Debug)]
+struct RateFloor {
+    bytes_per_sec: u64,
+    window: std::time::Duration,
+}
+
+impl RateFloor {
+    fn from_env() -> RateFloor {
+        let num = |k: &str, d: u64| {
+            std::env::var(k)
+                .ok()
+                .and_then(|v| v.trim().parse::<u64>().ok())
+                .unwrap_or(d)
+        };
+        RateFloor {
+            bytes_per_sec: num("GSE_HUB_MIN_RATE", 10 << 10),
+            window: std::time::Duration::from_secs(num("GSE_HUB_RATE_WINDOW", 60).max(1)),
+        }
+    }
+}
 
 /// Extensions of weight formats gse neither reads nor writes: never downloaded.
 const OTHER_WEIGHTS: &[&str] = &[
@@ -95,7 +175,20 @@ pub fn download(id: &str, revision: &str, opts: &Options) -> Result<PathBuf> {
     let repo_dir = root.join(&folder);
     // Created with its first file: a failed lookup leaves no empty snapshot.
     let snapshot = repo_dir.join("snapshots").join(&commit);
+    // Every folder the download writes into must be a real directory: checked (and
+    // created) before anything is fetched, and again where each file goes.
+    for dir in [
+        root.join(".locks"),
+        repo_dir.clone(),
+        repo_dir.join("snapshots"),
+    ] {
+        real_dir(&root, &dir)?;
+    }
+    if std::fs::symlink_metadata(&snapshot).is_ok() {
+        real_dir(&root, &snapshot)?;
+    }
     let dl = Downloader {
+        root: &root,
         client: &client,
         id,
         commit: &commit,
@@ -117,6 +210,15 @@ pub fn download(id: &str, revision: &str, opts: &Options) -> Result<PathBuf> {
         dl.ensure(INDEX_FILE)?;
         let index_path = snapshot.join(INDEX_FILE);
         let index = read_index(&index_path)?;
+        if index.shard_order().len() > MAX_INDEX_FILES {
+            return Err(Error::BadIndex {
+                path: index_path,
+                reason: format!(
+                    "it names {} shard files, more than the {MAX_INDEX_FILES} gse downloads",
+                    index.shard_order().len()
+                ),
+            });
+        }
         for shard in index.shard_order() {
             if !valid_revision(shard) {
                 return Err(Error::BadIndex {
@@ -149,14 +251,14 @@ pub fn download(id: &str, revision: &str, opts: &Options) -> Result<PathBuf> {
         dl.ensure(shard)?;
     }
     if revision != commit && !revision.eq_ignore_ascii_case(&commit) {
-        write_ref(&repo_dir, revision, &commit)?;
+        write_ref(&root, &repo_dir, revision, &commit)?;
     }
     Ok(snapshot)
 }
 
 /// The `path` entries of a `modules.json` that stay inside the model directory.
 fn module_folders(path: &Path) -> Result<Vec<String>> {
-    let text = crate::io::file::read_to_string(path)?;
+    let text = crate::io::file::read_text_capped(path, crate::io::file::JSON_CAP)?;
     let Ok(serde_json::Value::Array(items)) = serde_json::from_str(&text) else {
         return Ok(Vec::new());
     };
@@ -177,6 +279,8 @@ struct Meta {
 }
 
 struct Downloader<'a> {
+    /// The cache root: every folder below it is checked ([`real_dir`]).
+    root: &'a Path,
     client: &'a Client,
     id: &'a str,
     commit: &'a str,
@@ -205,14 +309,15 @@ impl Downloader<'_> {
         let meta = self.meta(&target)?;
         let blob = self.blobs.join(&meta.etag);
         if !is_regular(&blob)? {
-            std::fs::create_dir_all(&self.blobs).at("create directory", &self.blobs)?;
+            real_dir(self.root, &self.blobs)?;
+            real_dir(self.root, &self.locks)?;
             let _lock = lock(&self.locks, &meta.etag)?;
             // Another process may have finished it while this one waited.
             if !is_regular(&blob)? {
                 self.fetch(&target, &meta, &blob)?;
             }
         }
-        link(&self.snapshot, file, &meta.etag)
+        link(self.root, &self.snapshot, file, &meta.etag)
     }
 
     fn meta(&self, target: &Target) -> Result<Meta> {
@@ -249,6 +354,12 @@ impl Downloader<'_> {
             .number("x-linked-size")
             .or_else(|| reply.number("content-length"))
             .ok_or_else(|| bad("no size (X-Linked-Size or Content-Length)"))?;
+        if size > MAX_FILE_BYTES {
+            return Err(bad(&format!(
+                "it announces {size} bytes for `{}`, more than any model file gse downloads ({MAX_FILE_BYTES} bytes, 1 TiB)",
+                target.file.unwrap_or_default()
+            )));
+        }
         Ok(Meta { etag, size, sha256 })
     }
 
@@ -292,6 +403,7 @@ impl Downloader<'_> {
             super::client::quote(file, true)
         );
         let mut buf = vec![0u8; 1 << 20];
+        let floor = RateFloor::from_env();
         let mut attempt = 0;
         while done < meta.size {
             attempt += 1;
@@ -343,10 +455,24 @@ impl Downloader<'_> {
                 }
             }
             let mut body = reply.body.into_reader();
+            // Bytes received since the current rate window began.
+            let (mut since, mut got) = (std::time::Instant::now(), 0u64);
             let failure = loop {
                 match body.read(&mut buf) {
                     Ok(0) => break None,
                     Ok(n) => {
+                        got += n as u64;
+                        if since.elapsed() >= floor.window {
+                            let want = floor.bytes_per_sec * floor.window.as_secs();
+                            if got < want {
+                                break Some(format!(
+                                    "{got} bytes in {} s, below the minimum of {} bytes per second (GSE_HUB_MIN_RATE)",
+                                    since.elapsed().as_secs(),
+                                    floor.bytes_per_sec
+                                ));
+                            }
+                            (since, got) = (std::time::Instant::now(), 0);
+                        }
                         if done + n as u64 > meta.size {
                             return Err(Error::HubBadResponse {
                                 url: url.clone(),
@@ -471,7 +597,6 @@ fn check_space(part: &Path, needed: u64) -> Result<()> {
 /// huggingface_hub's lock of one blob, `.locks/models--org--name/<etag>.lock`, taken
 /// with `flock` (what its `filelock` uses), waiting for a holder to finish.
 fn lock(dir: &Path, etag: &str) -> Result<File> {
-    std::fs::create_dir_all(dir).at("create directory", dir)?;
     let path = dir.join(format!("{etag}.lock"));
     let f = std::fs::OpenOptions::new()
         .read(true)
@@ -541,10 +666,10 @@ fn rename_noreplace(from: &Path, to: &Path) -> Result<()> {
 }
 
 /// `snapshots/<commit>/<file>` → `../../blobs/<etag>` (one more `../` per folder).
-fn link(snapshot: &Path, file: &str, etag: &str) -> Result<()> {
+fn link(root: &Path, snapshot: &Path, file: &str, etag: &str) -> Result<()> {
     let entry = snapshot.join(file);
     if let Some(parent) = entry.parent() {
-        std::fs::create_dir_all(parent).at("create directory", parent)?;
+        real_dir(root, parent)?;
     }
     let up = "../".repeat(2 + file.matches('/').count());
     let target = format!("{up}blobs/{etag}");
@@ -566,11 +691,11 @@ fn link(snapshot: &Path, file: &str, etag: &str) -> Result<()> {
 }
 
 /// `refs/<revision>` := `commit`, atomically (a temporary file renamed over it).
-fn write_ref(repo_dir: &Path, revision: &str, commit: &str) -> Result<()> {
+fn write_ref(root: &Path, repo_dir: &Path, revision: &str, commit: &str) -> Result<()> {
     let path = repo_dir.join("refs").join(revision);
     match std::fs::symlink_metadata(&path) {
         Ok(md) if md.is_file() => {
-            let now = crate::io::file::read_to_string(&path)?;
+            let now = crate::io::file::read_text_capped(&path, crate::io::file::REF_CAP)?;
             if now.trim() == commit {
                 return Ok(());
             }
@@ -584,7 +709,7 @@ fn write_ref(repo_dir: &Path, revision: &str, commit: &str) -> Result<()> {
         Err(_) => {}
     }
     let dir = path.parent().unwrap_or(repo_dir);
-    std::fs::create_dir_all(dir).at("create directory", dir)?;
+    real_dir(root, dir)?;
     let name = path.file_name().unwrap_or_default().to_string_lossy();
     let tmp = dir.join(format!(".{name}.gse-{}.tmp", std::process::id()));
     let mut f = std::fs::OpenOptions::new()
@@ -603,6 +728,25 @@ fn write_ref(repo_dir: &Path, revision: &str, commit: &str) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_folder_under_the_cache_root_must_be_a_real_directory() {
+        let d = tempfile::tempdir().unwrap();
+        let (root, elsewhere) = (d.path().join("hub"), d.path().join("elsewhere"));
+        std::fs::create_dir_all(&elsewhere).unwrap();
+        real_dir(&root, &root.join("models--a--b/blobs")).unwrap();
+        assert!(root.join("models--a--b/blobs").is_dir());
+        std::os::unix::fs::symlink(&elsewhere, root.join("models--a--b/refs")).unwrap();
+        let e = real_dir(&root, &root.join("models--a--b/refs/pr")).unwrap_err();
+        assert!(matches!(e, Error::UnsafeCachePath { .. }), "{e}");
+        assert!(e.to_string().contains("models--a--b/refs`"), "{e}");
+        assert_eq!(std::fs::read_dir(&elsewhere).unwrap().count(), 0);
+        // The root itself may be a link.
+        let linked = d.path().join("linked");
+        std::os::unix::fs::symlink(&root, &linked).unwrap();
+        real_dir(&linked, &linked.join("models--a--b/snapshots")).unwrap();
+        assert!(real_dir(&root, &d.path().join("x")).is_err());
+    }
 
     #[test]
     fn carried_files_are_the_small_top_level_ones() {
@@ -644,26 +788,27 @@ mod tests {
     #[test]
     fn links_are_relative_and_never_replace() {
         let d = tempfile::tempdir().unwrap();
+        let root = d.path();
         let repo = d.path().join("models--a--b");
         let snap = repo.join("snapshots").join("c".repeat(40));
         std::fs::create_dir_all(repo.join("blobs")).unwrap();
         std::fs::create_dir_all(&snap).unwrap();
         std::fs::write(repo.join("blobs/e1"), b"one").unwrap();
-        link(&snap, "sub/f.json", "e1").unwrap();
+        link(root, &snap, "sub/f.json", "e1").unwrap();
         assert_eq!(
             std::fs::read_link(snap.join("sub/f.json")).unwrap(),
             Path::new("../../../blobs/e1")
         );
         assert_eq!(std::fs::read(snap.join("sub/f.json")).unwrap(), b"one");
         // An existing entry is kept as it is.
-        link(&snap, "sub/f.json", "other").unwrap();
+        link(root, &snap, "sub/f.json", "other").unwrap();
         assert_eq!(
             std::fs::read_link(snap.join("sub/f.json")).unwrap(),
             Path::new("../../../blobs/e1")
         );
         // refs: written, rewritten when the branch moved, no temporary left.
-        write_ref(&repo, "refs/pr/1", &"a".repeat(40)).unwrap();
-        write_ref(&repo, "refs/pr/1", &"b".repeat(40)).unwrap();
+        write_ref(root, &repo, "refs/pr/1", &"a".repeat(40)).unwrap();
+        write_ref(root, &repo, "refs/pr/1", &"b".repeat(40)).unwrap();
         assert_eq!(
             std::fs::read_to_string(repo.join("refs/refs/pr/1")).unwrap(),
             "b".repeat(40)

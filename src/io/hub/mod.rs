@@ -53,6 +53,7 @@ pub fn folder_name(id: &str) -> String {
 /// all in the cache yet (and the network may be used).
 pub fn snapshot(id: &str, opts: &Options) -> Result<PathBuf> {
     let revision = opts.revision();
+    check_ref_name(revision)?;
     let offline = opts.is_offline();
     match resolve(id, revision) {
         Ok(snap) if offline || has_weights(&snap)? => Ok(snap),
@@ -125,6 +126,41 @@ pub(crate) fn valid_revision(rev: &str) -> bool {
             .all(|c| !c.is_empty() && c != "." && c != "..")
 }
 
+/// A revision must be a Git ref name or a commit hash before it names a file under
+/// `refs/` or goes into a URL or a message: no control characters (a CR/LF would be
+/// written into a ref file and echoed raw), no spaces or `~^:?*[\`, no `..` or `@{`,
+/// no component starting with `.` or ending in `.lock` (git check-ref-format).
+pub fn check_ref_name(rev: &str) -> Result<()> {
+    let bad = |why: &str| {
+        Err(Error::Usage(format!(
+            "`--revision {}` is not a branch, tag or commit name: {why}",
+            rev.escape_debug()
+        )))
+    };
+    if rev.is_empty() || rev.len() > 255 {
+        return bad("it must be 1 to 255 characters");
+    }
+    if let Some(c) = rev
+        .chars()
+        .find(|c| c.is_control() || c.is_whitespace() || "~^:?*[\\".contains(*c))
+    {
+        return bad(&format!("it holds `{}`", c.escape_debug()));
+    }
+    if rev.contains("..") || rev.contains("@{") || rev.contains("//") {
+        return bad("it holds `..`, `@{` or `//`");
+    }
+    if rev.starts_with('/') || rev.ends_with('/') || rev.ends_with('.') {
+        return bad("it starts or ends with `/`, or ends with `.`");
+    }
+    if rev
+        .split('/')
+        .any(|c| c.starts_with('.') || c.ends_with(".lock"))
+    {
+        return bad("a component starts with `.` or ends with `.lock`");
+    }
+    Ok(())
+}
+
 /// The snapshot directory of `id` at `revision`.
 ///
 /// `refs/<revision>` must hold a 40-hex commit hash (a trailing newline is allowed),
@@ -142,7 +178,7 @@ pub fn resolve(id: &str, revision: &str) -> Result<PathBuf> {
         });
     }
     let sha = if crate::io::file::is_regular(&ref_file)? {
-        let text = crate::io::file::read_to_string(&ref_file)?;
+        let text = crate::io::file::read_text_capped(&ref_file, crate::io::file::REF_CAP)?;
         let sha = text.trim();
         if !is_commit_hash(sha) {
             let shown: String = sha.chars().take(80).collect();
@@ -192,6 +228,23 @@ mod tests {
     #[test]
     fn hub_id_shapes() {
         assert!(looks_like_hub_id("Qwen/Qwen3-VL-4B-Instruct"));
+        for ok in ["main", "v1.0", "refs/pr/1", &"a".repeat(40)] {
+            assert!(check_ref_name(ok).is_ok(), "{ok}");
+        }
+        for bad in [
+            "main\r\nx",
+            "a b",
+            "a..b",
+            "a/.x",
+            "x.lock",
+            "a~1",
+            "/a",
+            "a/",
+            "",
+        ] {
+            let e = check_ref_name(bad).unwrap_err().to_string();
+            assert!(!e.contains('\n') && !e.contains('\r'), "{e:?}");
+        }
         assert!(!looks_like_hub_id("./model"));
         assert!(!looks_like_hub_id("a/b/c"));
         assert!(!looks_like_hub_id("model.safetensors"));
