@@ -501,8 +501,9 @@ pub fn copy_tree(from: &Path, to: &Path) -> Result<()> {
             let dest = to.join(entry.file_name());
             let mut into = crate::io::file::create_output(&dest).at("create", &dest)?;
             std::io::copy(&mut src, &mut into).at("copy", &p)?;
-        } else {
-            // A FIFO, socket, device or a link to one (or to nothing) is named, never
+        } else if !(ty.is_symlink() && std::fs::metadata(&p).is_ok_and(|m| m.is_dir())) {
+            // A link to a directory is not followed (a copy stays inside the folder);
+            // a FIFO, socket, device or a link to one (or to nothing) is named, never
             // silently left out of a copy that claims to be complete.
             return Err(not_regular(&p));
         }
