@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The main job on the built-in default input: synthesize a tiny Qwen3-VL-4B-shaped
 # checkpoint (real tensor names and structure, generated weights), plan and budget
-# it, initialize the GSE experts, verify the invariants, and fold the experts back.
+# it, initialize the GSE experts, verify the invariants, fold the experts back, and
+# write the init's report page (open gse-demo/report.html in a browser).
 # Usage: bash scripts/demo.sh [WORKDIR]   (default: ./gse-demo)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,3 +17,4 @@ set -x
 "$gse" init "$work/model" --out "$work/gse" --force
 "$gse" verify "$work/gse" --original "$work/model"
 "$gse" merge "$work/gse" --out "$work/merged" --force
+"$gse" report "$work/gse" --out "$work/report.html" --force

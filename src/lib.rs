@@ -12,8 +12,8 @@
 //! - [`svd`]: the certified truncated SVD;
 //! - [`gse`]: the method itself: expert layout, scales, factors, the expected weight,
 //!   the layer's forward/backward, the adapter format, the init run, budgets;
-//! - [`verify`], [`export`], [`lab`]: checking an adapter, writing it in other formats
-//!   (dense merge, PEFT LoRA), the reference training run;
+//! - [`verify`], [`export`], [`lab`], [`report`]: checking an adapter, writing it in
+//!   other formats (dense merge, PEFT LoRA), the reference training run, the HTML report;
 //! - [`cli`], [`commands`]: what the user typed, resolved into settings, and one
 //!   orchestration module per verb.
 pub mod error;
@@ -27,6 +27,7 @@ pub mod gse;
 
 pub mod export;
 pub mod lab;
+pub mod report;
 pub mod verify;
 
 pub mod cli;

@@ -21,7 +21,9 @@ pub struct Cli {
     pub global: GlobalArgs,
 }
 
+/// The flags of every verb, shown under their own heading after each verb's own.
 #[derive(Debug, Args, Clone)]
+#[command(next_help_heading = "Global options")]
 pub struct GlobalArgs {
     /// Print nothing but the requested data and errors
     #[arg(short, long, global = true)]
@@ -132,6 +134,8 @@ pub enum Command {
     Import(ImportArgs),
     /// Run one target's GSE layer on a batch of inputs and write golden vectors
     Forward(ForwardArgs),
+    /// Write one self-contained HTML page of an adapter: spectra, expert energy, scales, certificates, timings, routing
+    Report(ReportArgs),
     /// Reference training run of GSE and baselines on a synthetic multi-skill task
     Train(TrainArgs),
 }
@@ -521,6 +525,19 @@ pub struct ForwardArgs {
     #[arg(long, value_name = "Y.safetensors")]
     pub out: PathBuf,
     /// Replace an existing output file
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ReportArgs {
+    /// Adapter directory written by `gse init`, `gse join`, `gse import` or gse_torch
+    #[arg(value_name = "ADAPTER")]
+    pub dir: PathBuf,
+    /// Output HTML file (self-contained: no network needed to view it)
+    #[arg(long, value_name = "FILE.html")]
+    pub out: PathBuf,
+    /// Replace an existing report that gse wrote
     #[arg(long)]
     pub force: bool,
 }

@@ -20,7 +20,14 @@ pub fn run(ctx: &Context, args: ImportArgs) -> crate::Result<Outcome> {
     let mut inputs = vec![path, args.init.as_path()];
     inputs.extend(original.as_deref());
     let (out, summary) = staged(&args.out, &inputs, args.force, |dir| {
-        crate::export::vla_gse::import_vla_gse(&file, &init, &backbone, &args.prefix, dir)
+        crate::export::vla_gse::import_vla_gse(
+            &file,
+            &init,
+            &backbone,
+            &args.prefix,
+            dir,
+            &ctx.reporter,
+        )
     })?;
     if ctx.json {
         print_json(&json!({

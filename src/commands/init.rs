@@ -94,6 +94,11 @@ pub fn run(ctx: &Context, args: InitArgs) -> crate::Result<Outcome> {
             st.backbone,
             st.write
         ));
+        ctx.reporter.info(&format!(
+            "spectra, expert energy and certificates of every target: gse report {} --out {}.html",
+            out.display(),
+            out.display()
+        ));
     }
     Ok(Outcome::Ok)
 }

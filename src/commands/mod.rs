@@ -22,6 +22,7 @@ pub mod init;
 pub mod inspect;
 pub mod join;
 pub mod merge;
+pub mod report;
 pub mod synth;
 pub mod train;
 pub mod verify;
@@ -46,6 +47,7 @@ pub fn run(cli: Cli) -> crate::Result<Outcome> {
         Command::Join(a) => join::run(&ctx, a),
         Command::Import(a) => import::run(&ctx, a),
         Command::Forward(a) => forward::run(&ctx, a),
+        Command::Report(a) => report::run(&ctx, a),
         Command::Train(a) => train::run(&ctx, a),
     }
 }
@@ -96,8 +98,11 @@ pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> 
     if ctx.json {
         print_json(&serde_json::Value::Object(written.json));
     } else {
-        for row in &written.rows {
-            println!("{row}");
+        // Per-target rows are a report, not requested data: `-q` leaves them out.
+        if !ctx.reporter.quiet {
+            for row in &written.rows {
+                println!("{row}");
+            }
         }
         ctx.reporter.info(&written.summary);
     }

@@ -244,9 +244,15 @@ impl Job for VlaJob<'_> {
         dest: Dest<'_>,
         out: &Path,
         _threads: usize,
-        _rep: &Reporter,
+        rep: &Reporter,
     ) -> Result<Written> {
         let (adapter, base) = (self.src.adapter, self.src.backbone);
+        let total: u64 = self
+            .entries
+            .iter()
+            .map(|(m, _)| crate::io::writer::tensor_bytes(m.dtype, &m.shape) as u64)
+            .sum();
+        let bar = rep.bytes_bar(total, "vla-gse");
         let (path, file) = dest.file()?;
         let metadata: HashMap<String, String> = [
             ("format".to_string(), "pt".to_string()),
@@ -268,8 +274,10 @@ impl Job for VlaJob<'_> {
                 ),
             };
             w.write(&meta.name, &bytes)?;
+            bar.inc(bytes.len() as u64);
         }
         let written = w.finish()?;
+        bar.finish_and_clear();
         let targets = adapter.config.target_modules.len();
         let keys = self.entries.len();
         let mut json = serde_json::Map::new();
@@ -315,8 +323,10 @@ pub fn import_vla_gse(
     base: &Backbone,
     prefix: &str,
     out_dir: &Path,
+    rep: &Reporter,
 ) -> Result<ImportSummary> {
     let cfg = &init.config;
+    let bar = rep.count_bar(cfg.target_modules.len() as u64, "import");
     let src = |t: &TensorInfo| file.shard_path(t).to_path_buf();
     let mut used = std::collections::HashSet::new();
     let mut summary = ImportSummary {
@@ -446,7 +456,9 @@ pub fn import_vla_gse(
                 cfg.num_specialized_experts
             )));
         }
+        bar.inc(1);
     }
+    bar.finish_and_clear();
     summary.keys_ignored = file.tensors.len() - used.len();
     // adapter_model.safetensors: the init's header, the new values.
     let specs: Vec<TensorMeta> = init.tensors.metas();

@@ -67,6 +67,10 @@ pub struct TargetReport {
     pub scaling: Vec<f64>,
     pub skipped: Option<String>,
     pub seconds: Timing,
+    /// `‖W0‖_F`, so that a reader can tell how much of the weight the kept
+    /// singular values hold (`Σσ²/‖W0‖²`, `gse report`).
+    #[serde(default)]
+    pub frobenius: f64,
 }
 
 /// The result of one target: its adapter tensors, W̃0 bytes, and report.
@@ -187,6 +191,11 @@ pub fn init_target(
         scaling: Vec::new(),
         skipped: None,
         seconds: timing,
+        frobenius: w0
+            .iter()
+            .map(|&x| f64::from(x) * f64::from(x))
+            .sum::<f64>()
+            .sqrt(),
     };
     // A weight whose σ₁ is near the bottom of f32's normal range cannot be factored in
     // f32 storage (σ and the factors lose their precision to subnormals, and no

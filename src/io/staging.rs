@@ -127,6 +127,10 @@ fn marker_problem(dir: &Path) -> Option<String> {
 /// that carries one (the value of `exported_by` is matched as a prefix).
 pub const FILE_MARKERS: &[(&str, &str)] = &[("format", "gse-forward"), ("exported_by", "gse ")];
 
+/// The marker of a text output (`gse report`'s HTML): its second line, right after the
+/// doctype.
+pub const TEXT_MARKER: &str = "<!DOCTYPE html>\n<!-- gse-output: ";
+
 /// The most header bytes read to look for a file marker (the safetensors crate's own
 /// limit on a header).
 const MAX_HEADER: u64 = 100_000_000;
@@ -137,7 +141,7 @@ fn file_marker_problem(path: &Path) -> Option<String> {
     use std::io::Read;
     let not_gse = || {
         Some(
-            "it is a file without a gse marker in its safetensors header (`__metadata__`), so gse did not write it"
+            "it is a file without a gse marker (in its safetensors header, or a report's first line), so gse did not write it"
                 .to_string(),
         )
     };
@@ -146,6 +150,19 @@ fn file_marker_problem(path: &Path) -> Option<String> {
         Err(e) => return Some(format!("it cannot be read: {e}")),
     };
     let mut len = [0u8; 8];
+    if f.read_exact(&mut len).is_err() {
+        return not_gse();
+    }
+    // A text output says so in its first bytes.
+    let mut head = len.to_vec();
+    if (&mut f).take(64).read_to_end(&mut head).is_ok() && head.starts_with(TEXT_MARKER.as_bytes())
+    {
+        return None;
+    }
+    let mut f = match crate::io::file::open_regular(path) {
+        Ok(f) => f,
+        Err(e) => return Some(format!("it cannot be read: {e}")),
+    };
     if f.read_exact(&mut len).is_err() {
         return not_gse();
     }

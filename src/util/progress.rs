@@ -42,6 +42,21 @@ impl Reporter {
         pb
     }
 
+    /// A bar over `total` items (targets, tensors), labelled `what`.
+    pub fn count_bar(&self, total: u64, what: &str) -> ProgressBar {
+        if !self.show_progress {
+            return ProgressBar::hidden();
+        }
+        let pb = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
+        pb.set_style(
+            ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} eta {eta}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        pb.set_message(what.to_string());
+        pb
+    }
+
     /// A warning line on stderr (shown unless `-q`).
     pub fn warn(&self, msg: &str) {
         if !self.quiet {

@@ -31,6 +31,7 @@ const RANKS: &[(&str, u32)] = &[
     ("verify", 5),
     ("export", 5),
     ("lab", 5),
+    ("report", 5),
     ("cli", 6),
     ("commands", 7),
 ];

@@ -247,7 +247,7 @@ fn a_trained_directory_s_initial_factors_are_hash_checked() {
 
 /// A checkpoint that changes while a merge reads it: a run either fails (the bytes it
 /// used do not hash to the record) or writes exactly the merge of the recorded
-/// original; never exit 0 with another result (2 of 8 runs did before).
+/// original; never exit 0 with another result (1 of 16 to 2 of 8 runs did before).
 #[test]
 fn an_original_changing_during_a_merge_never_gives_a_wrong_merge() {
     let t = tmp();
@@ -269,41 +269,57 @@ fn an_original_changing_during_a_merge_never_gives_a_wrong_merge() {
     let mut byte = [0u8; 1];
     f.read_exact_at(&mut byte, at).unwrap();
     let stop = AtomicBool::new(false);
-    let (mut failed, mut ok) = (0, 0);
-    std::thread::scope(|sc| {
+    // Outcomes are collected and checked after the toggling thread has stopped, so a
+    // failing check cannot leave it running.
+    let runs: Vec<(usize, Run, bool)> = std::thread::scope(|sc| {
         sc.spawn(|| {
-            // Flip the byte and back, as fast as the file allows.
+            // Flip the byte and back, each state held a few microseconds, so that a
+            // run reading the tensor twice sees both about as often.
+            let hold = |t: std::time::Duration| {
+                let s = std::time::Instant::now();
+                while s.elapsed() < t {
+                    std::hint::spin_loop();
+                }
+            };
             while !stop.load(Ordering::SeqCst) {
                 f.write_all_at(&[byte[0] ^ 0x40], at).unwrap();
+                hold(std::time::Duration::from_micros(5));
                 f.write_all_at(&byte, at).unwrap();
+                hold(std::time::Duration::from_micros(5));
             }
         });
-        for i in 0..8 {
-            let out = d.join(format!("m{i}"));
-            let r = guarded(d, &["-q", "merge", s(&nb), "--out", s(&out)]);
-            match r.code {
-                0 => {
-                    ok += 1;
-                    assert_eq!(
-                        std::fs::read(out.join("model.safetensors")).unwrap(),
-                        reference,
-                        "run {i} exited 0 with another merge"
-                    );
-                }
-                2 => {
-                    failed += 1;
-                    assert!(
-                        r.stderr.contains("is not the checkpoint"),
-                        "run {i}: {}",
-                        r.stderr
-                    );
-                    assert!(!out.exists());
-                }
-                c => panic!("run {i}: exit {c}: {}", r.stderr),
-            }
-        }
+        let runs = (0..32)
+            .map(|i| {
+                let out = d.join(format!("m{i}"));
+                let r = guarded(d, &["-q", "merge", s(&nb), "--out", s(&out)]);
+                let same = r.code == 0
+                    && std::fs::read(out.join("model.safetensors")).ok().as_deref()
+                        == Some(&reference[..]);
+                (i, r, same)
+            })
+            .collect();
         stop.store(true, Ordering::SeqCst);
+        runs
     });
+    let (mut failed, mut ok) = (0, 0);
+    for (i, r, same) in runs {
+        match r.code {
+            0 => {
+                ok += 1;
+                assert!(same, "run {i} exited 0 with another merge");
+            }
+            2 => {
+                failed += 1;
+                assert!(
+                    r.stderr.contains("is not the checkpoint"),
+                    "run {i}: {}",
+                    r.stderr
+                );
+                assert!(!d.join(format!("m{i}")).exists());
+            }
+            c => panic!("run {i}: exit {c}: {}", r.stderr),
+        }
+    }
     f.write_all_at(&byte, at).unwrap();
     eprintln!("changing original: {ok} runs matched the reference, {failed} refused");
 }

@@ -127,28 +127,52 @@ fn force_never_replaces_a_special_file_a_symlink_or_a_foreign_file() {
 fn concurrent_exports_to_one_file_leave_one_complete_file() {
     let t = tmp();
     let d = t.path();
-    let (_, adapter, nb) = fixture(d);
+    let (_, adapter, _) = fixture(d);
     let out = d.join("vla.safetensors");
-    // Two different adapters (with base/, and rebuilt from the original), so a file
-    // mixing their header and data would not parse or would hold wrong bytes.
-    for trial in 0..4 {
-        let a = spawn(d, &vla_export(&adapter, &out));
-        let b = spawn(d, &vla_export(&nb, &out));
-        let (sa, _, ea) = finish(a, "export a");
-        let (sb, _, eb) = finish(b, "export b");
-        for (st, e) in [(sa, &ea), (sb, &eb)] {
-            assert!(
-                st.code() == Some(0)
-                    || (st.code() == Some(2)
-                        && (e.contains("is being written by another gse run")
-                            || e.contains("--force"))),
-                "trial {trial}: {st:?}\n{e}"
-            );
-        }
-        assert_valid_export(d, &out);
-        assert!(leftovers(d).is_empty(), "trial {trial}: {:?}", leftovers(d));
-        std::fs::remove_file(&out).unwrap();
+    let with_prefix = |p: &'static str| {
+        let mut a = vla_export(&adapter, &out);
+        a.extend(["--prefix", p]);
+        a
+    };
+    // The first run is stopped (SIGSTOP) while it writes, so the second surely runs
+    // in the middle of it; the two exports differ (another key prefix).
+    let a = spawn(d, &with_prefix("model."));
+    let start = Instant::now();
+    while !leftovers(d).iter().any(|n| n.contains(".gse-partial")) {
+        assert!(start.elapsed() < HANG, "no staging appeared");
+        std::thread::sleep(Duration::from_micros(50));
     }
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(a.id() as i32, libc::SIGSTOP) };
+    let b = guarded(d, &with_prefix("a.much.longer.key.prefix."));
+    // SAFETY: as above.
+    unsafe { libc::kill(a.id() as i32, libc::SIGCONT) };
+    let (sa, _, ea) = finish(a, "export a");
+    assert!(
+        b.code == 2 && b.stderr.contains("is being written by another gse run"),
+        "the second run did not wait its turn: exit {}\n{}",
+        b.code,
+        b.stderr
+    );
+    assert_eq!(sa.code(), Some(0), "{ea}");
+    // One complete file, the first run's.
+    assert_valid_export(d, &out);
+    let j = guarded(
+        d,
+        &[
+            "--output-format",
+            "json",
+            "inspect",
+            s(&out),
+            "--all-tensors",
+        ],
+    )
+    .ok();
+    assert!(
+        j.contains("\"model.model.") && !j.contains("a.much.longer"),
+        "not the first run's file"
+    );
+    assert!(leftovers(d).is_empty(), "{:?}", leftovers(d));
 }
 
 #[test]
