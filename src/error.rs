@@ -61,6 +61,13 @@ pub enum Error {
         expected: &'static str,
     },
 
+    #[error("tensor `{tensor}` in `{path}`: {reason}")]
+    Mismatch {
+        tensor: String,
+        path: PathBuf,
+        reason: String,
+    },
+
     #[error("tensor `{tensor}` in `{path}` has shape {got:?}, expected {expected:?}")]
     Shape {
         tensor: String,

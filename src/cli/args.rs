@@ -134,6 +134,8 @@ pub enum Command {
     Import(ImportArgs),
     /// Run one target's GSE layer on a batch of inputs and write golden vectors
     Forward(ForwardArgs),
+    /// Extract a PEFT LoRA adapter from a base model and its full fine-tune (ΔW's certified truncated SVD)
+    Extract(ExtractArgs),
     /// Write one self-contained HTML page of an adapter: spectra, expert energy, scales, certificates, timings, routing
     Report(ReportArgs),
     /// Reference training run of GSE and baselines on a synthetic multi-skill task
@@ -525,6 +527,58 @@ pub struct ForwardArgs {
     #[arg(long, value_name = "Y.safetensors")]
     pub out: PathBuf,
     /// Replace an existing output file
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Args)]
+#[command(group = clap::ArgGroup::new("how").required(true).args(["rank", "energy"]))]
+pub struct ExtractArgs {
+    /// The base model (directory, `.safetensors` file or hub id)
+    #[arg(value_name = "BASE")]
+    pub base: String,
+    /// Its full fine-tune: the same tensors, shapes and dtypes
+    #[arg(value_name = "TUNED")]
+    pub tuned: String,
+    /// Output directory: a PEFT LoRA adapter (adapter_config.json, adapter_model.safetensors)
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// LoRA rank R of every target (less where ΔW's spectrum ends first)
+    #[arg(long, value_name = "R", value_parser = positive())]
+    pub rank: Option<usize>,
+    /// Per target, the fewest triplets holding this share of ‖ΔW‖²_F (0 < E ≤ 1)
+    #[arg(long, value_name = "E")]
+    pub energy: Option<f64>,
+    /// With --energy: at most this rank per target
+    #[arg(long, value_name = "R", requires = "energy", value_parser = positive())]
+    pub max_rank: Option<usize>,
+    /// Keep only modules whose path matches REGEX (repeatable; default all-linear)
+    #[arg(long = "target", value_name = "REGEX")]
+    pub targets: Vec<String>,
+    /// Drop modules whose path matches REGEX (repeatable)
+    #[arg(long = "exclude", value_name = "REGEX")]
+    pub excludes: Vec<String>,
+    /// Also extract the fused MoE expert tensors (PEFT `target_parameters`)
+    #[arg(long)]
+    pub moe_experts: bool,
+    /// Carry the modules of changed tensors that are no target (norms, embeddings) whole
+    /// from TUNED (PEFT `modules_to_save`); without it they are listed and left out
+    #[arg(long)]
+    pub modules_to_save: bool,
+    /// Truncated (certified Krylov) or exact (dense f64) SVD
+    #[arg(long, value_enum, default_value_t = SvdArg::Truncated)]
+    pub svd: SvdArg,
+    /// Certificate tolerance: residuals of every triplet relative to σ₁
+    #[arg(long, default_value_t = 1e-5, value_name = "T")]
+    pub svd_tol: f64,
+    /// `base_model_name_or_path` written into adapter_config.json (default: the hub id
+    /// when BASE was one, else its absolute path)
+    #[arg(long, value_name = "NAME")]
+    pub base_model_name: Option<String>,
+    /// Never use the network: hub ids must be in the local cache (as HF_HUB_OFFLINE=1)
+    #[arg(long)]
+    pub offline: bool,
+    /// Replace an existing output directory that gse wrote
     #[arg(long)]
     pub force: bool,
 }

@@ -8,10 +8,12 @@ use std::path::Path;
 
 use crate::cli::{
     AblationArg, ActionHeadArg, AdapterDtypeArg, BaseDtypeArg, BudgetArgs, ConventionArg,
-    ExportArgs, GlobalArgs, ImportArgs, ImportFormatArg, InitArgs, MergeArgs, MergeDtypeArg,
-    OutputFormat, RoutingArg, ScaleArg, ScalingArg, Simd, SvdArg, SynthArgs, TrainArgs,
+    ExportArgs, ExtractArgs, GlobalArgs, ImportArgs, ImportFormatArg, InitArgs, MergeArgs,
+    MergeDtypeArg, OutputFormat, RoutingArg, ScaleArg, ScalingArg, Simd, SvdArg, SynthArgs,
+    TrainArgs,
 };
 use crate::error::{Error, Result};
+use crate::export::extract::RankRule;
 use crate::export::{Format, Options as ExportOptions};
 use crate::gse::adapter::{
     AdapterConfig, AdapterDtype, AdapterSpec, BaseDtype, Convention, Init, SpecializedScaling,
@@ -134,12 +136,7 @@ pub fn init_spec(
             )));
         }
     }
-    if !(args.svd_tol.is_finite() && args.svd_tol > 0.0 && args.svd_tol < 1.0) {
-        return Err(Error::Usage(format!(
-            "`--svd-tol` {} must be a number between 0 and 1 (relative to σ₁)",
-            args.svd_tol
-        )));
-    }
+    let svd = svd_options(args.svd, args.svd_tol)?;
     if args.gradient_scale_balancing && args.convention == ConventionArg::Paper {
         return Err(Error::Usage(
             "`--gradient-scale-balancing` applies to `--convention reference` only; the paper convention balances \
@@ -169,10 +166,6 @@ pub fn init_spec(
         (Convention::Reference, _, true) => SpecializedScaling::TraceInverse,
         (Convention::Reference, _, false) => SpecializedScaling::Sqrt3EtaNOverR,
     };
-    let method = match args.svd {
-        SvdArg::Truncated => SvdMethod::Truncated,
-        SvdArg::Exact => SvdMethod::Exact,
-    };
     let spec = AdapterSpec {
         convention,
         init: if args.ablation == Some(AblationArg::NoSvd) {
@@ -193,11 +186,7 @@ pub fn init_spec(
             BaseDtypeArg::Same => BaseDtype::Same,
             BaseDtypeArg::F32 => BaseDtype::F32,
         },
-        svd: SvdOptions {
-            method,
-            tol: args.svd_tol,
-            ..SvdOptions::default()
-        },
+        svd,
         seed,
         base_model: args.model.model.clone(),
     };
@@ -592,6 +581,72 @@ pub fn init(
         plan,
         part,
     })
+}
+
+/// `--svd` and `--svd-tol` (in (0, 1), relative to σ₁) as the SVD's options.
+fn svd_options(svd: SvdArg, tol: f64) -> Result<SvdOptions> {
+    if !(tol.is_finite() && tol > 0.0 && tol < 1.0) {
+        return Err(Error::Usage(format!(
+            "`--svd-tol` {tol} must be a number between 0 and 1 (relative to σ₁)"
+        )));
+    }
+    Ok(SvdOptions {
+        method: match svd {
+            SvdArg::Truncated => SvdMethod::Truncated,
+            SvdArg::Exact => SvdMethod::Exact,
+        },
+        tol,
+        ..SvdOptions::default()
+    })
+}
+
+/// `gse extract`'s flags resolved against BASE.
+pub struct ExtractRequest {
+    pub rank: RankRule,
+    pub svd: SvdOptions,
+    /// The targets (at least one), resolved on BASE.
+    pub plan: Plan,
+}
+
+/// Resolves `gse extract`'s flags: the rank rule (`--rank R`, or `--energy E` with
+/// `0 < E ≤ 1` and an optional `--max-rank`), the SVD options, and the target plan on
+/// `base` (every linear weight, whatever its size: a target's rank is capped at
+/// `min(out, in)`; an error when it holds none).
+pub fn extract(args: &ExtractArgs, base: &Checkpoint) -> Result<ExtractRequest> {
+    let rank = match (args.rank, args.energy) {
+        (Some(r), None) => RankRule::Fixed(r),
+        (None, Some(e)) if e > 0.0 && e <= 1.0 => RankRule::Energy {
+            share: e,
+            max: args.max_rank,
+        },
+        (None, Some(e)) => {
+            return Err(Error::Usage(format!(
+                "`--energy {e}`: expected a share of ‖ΔW‖² in (0, 1]"
+            )))
+        }
+        _ => {
+            return Err(Error::Usage(
+                "give one of `--rank R` and `--energy E`".into(),
+            ))
+        }
+    };
+    let svd = svd_options(args.svd, args.svd_tol)?;
+    let rule = TargetRule {
+        rank: 0,
+        include: args.targets.clone(),
+        exclude: args.excludes.clone(),
+        include_routers: false,
+        moe_experts: args.moe_experts,
+    };
+    let plan = Plan::resolve(&base.metas(), &rule)?;
+    if plan.targets.is_empty() {
+        return Err(Error::Usage(format!(
+            "no target weights in `{}` ({} linear weights skipped)",
+            args.base,
+            plan.skipped.len()
+        )));
+    }
+    Ok(ExtractRequest { rank, svd, plan })
 }
 
 /// `gse synth`'s flags resolved: the plan of the checkpoint to write, and where its

@@ -16,6 +16,7 @@ pub use crate::cli::settings::Context;
 
 pub mod budget;
 pub mod export;
+pub mod extract;
 pub mod forward;
 pub mod import;
 pub mod init;
@@ -47,6 +48,7 @@ pub fn run(cli: Cli) -> crate::Result<Outcome> {
         Command::Join(a) => join::run(&ctx, a),
         Command::Import(a) => import::run(&ctx, a),
         Command::Forward(a) => forward::run(&ctx, a),
+        Command::Extract(a) => extract::run(&ctx, a),
         Command::Report(a) => report::run(&ctx, a),
         Command::Train(a) => train::run(&ctx, a),
     }

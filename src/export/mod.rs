@@ -28,6 +28,7 @@ use crate::io::staging::{Output, Staging};
 use crate::util::progress::Reporter;
 
 pub mod dense;
+pub mod extract;
 pub mod peft_lora;
 pub mod vla_gse;
 

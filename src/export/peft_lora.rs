@@ -449,32 +449,15 @@ pub fn export_lora(
         .iter()
         .map(|(key, k)| (key.to_string(), serde_json::Value::from(*k)))
         .collect();
-    let (task, auto_mapping) = task_type(set.model_config);
-    let mut config = serde_json::json!({
-        "peft_type": "LORA",
-        "task_type": task,
-        "auto_mapping": auto_mapping,
-        "base_model_name_or_path": set.base_model_name,
-        "revision": null,
-        "r": r,
-        "lora_alpha": r,
-        "lora_dropout": 0.0,
-        "target_modules": target_modules,
-        "bias": "none",
-        "fan_in_fan_out": false,
-        "use_rslora": false,
-        "use_dora": false,
-        "init_lora_weights": true,
-        "inference_mode": true,
-        "modules_to_save": null,
-        "layers_to_transform": null,
-        "layers_pattern": null,
-        "rank_pattern": pattern,
-        "alpha_pattern": pattern,
-    });
-    if !target_parameters.is_empty() {
-        config["target_parameters"] = serde_json::json!(target_parameters);
-    }
+    let config = lora_config(
+        r,
+        &target_modules,
+        &target_parameters,
+        &pattern,
+        &[],
+        set.base_model_name,
+        set.model_config,
+    );
     crate::io::writer::write_json(&out_dir.join("adapter_config.json"), &config)?;
     let max_rel_error = reports.iter().map(|t| t.rel_error).fold(0.0, f64::max);
     Ok(LoraSummary {
@@ -486,32 +469,73 @@ pub fn export_lora(
     })
 }
 
+/// The `adapter_config.json` of a plain PEFT LoRA at scaling 1 (`lora_alpha = r`,
+/// each target's own rank in `rank_pattern` and `alpha_pattern`): the one this export
+/// and `gse extract` write. `modules_to_save` is `null` when empty.
+pub(super) fn lora_config(
+    r: usize,
+    target_modules: &[&str],
+    target_parameters: &[&str],
+    pattern: &serde_json::Map<String, serde_json::Value>,
+    modules_to_save: &[&str],
+    base_model_name: &str,
+    model_config: Option<&serde_json::Value>,
+) -> serde_json::Value {
+    let (task, auto_mapping) = task_type(model_config);
+    let mut config = serde_json::json!({
+        "peft_type": "LORA",
+        "task_type": task,
+        "auto_mapping": auto_mapping,
+        "base_model_name_or_path": base_model_name,
+        "revision": null,
+        "r": r,
+        "lora_alpha": r,
+        "lora_dropout": 0.0,
+        "target_modules": target_modules,
+        "bias": "none",
+        "fan_in_fan_out": false,
+        "use_rslora": false,
+        "use_dora": false,
+        "init_lora_weights": true,
+        "inference_mode": true,
+        "modules_to_save": if modules_to_save.is_empty() { serde_json::Value::Null } else { serde_json::json!(modules_to_save) },
+        "layers_to_transform": null,
+        "layers_pattern": null,
+        "rank_pattern": pattern,
+        "alpha_pattern": pattern,
+    });
+    if !target_parameters.is_empty() {
+        config["target_parameters"] = serde_json::json!(target_parameters);
+    }
+    config
+}
+
 /// A tensor of the export: its infos in the backbone and the original, its targets.
-struct Item<'a> {
-    tb: &'a TensorInfo,
-    to: &'a TensorInfo,
-    targets: &'a [Target],
+pub(super) struct Item<'a> {
+    pub(super) tb: &'a TensorInfo,
+    pub(super) to: &'a TensorInfo,
+    pub(super) targets: &'a [Target],
 }
 
 /// What one tensor becomes in the LoRA file: a LoRA on the module `P` of a whole
 /// target, or on the parameter of a fused expert tensor (PEFT's `ParamWrapper`, one
 /// rank for all its experts).
-struct Unit {
-    experts: bool,
+pub(super) struct Unit {
+    pub(super) experts: bool,
     /// The rank of each expert (a whole target: its own), `min(R, out, in)`.
-    kept: usize,
+    pub(super) kept: usize,
     /// Experts of the tensor (1 for a whole target).
-    count: usize,
-    m: usize,
-    n: usize,
-    key_a: String,
-    key_b: String,
+    pub(super) count: usize,
+    pub(super) m: usize,
+    pub(super) n: usize,
+    pub(super) key_a: String,
+    pub(super) key_b: String,
     /// The module (`target_modules`, `rank_pattern`) or parameter (`target_parameters`).
-    pattern_key: String,
+    pub(super) pattern_key: String,
 }
 
 impl Unit {
-    fn of(it: &Item, r: usize, nested: &HashMap<&str, usize>) -> Unit {
+    pub(super) fn of(it: &Item, r: usize, nested: &HashMap<&str, usize>) -> Unit {
         let t = &it.targets[0];
         let (m, n) = (t.shape[0], t.shape[1]);
         let kept = r.min(m.min(n));
@@ -548,7 +572,7 @@ impl Unit {
     }
 
     /// `[lora_A, lora_B]` shapes: `[k·E, n]` and `[m, k·E]`.
-    fn shapes(&self) -> [[usize; 2]; 2] {
+    pub(super) fn shapes(&self) -> [[usize; 2]; 2] {
         let q = self.kept * self.count;
         [[q, self.n], [self.m, q]]
     }
@@ -557,7 +581,7 @@ impl Unit {
 /// How many `base_layer`s below its module each fused expert tensor's LoRA is: the
 /// targeted fused tensors of the same module defined after it
 /// ([`crate::model::family::FusedExperts`] lists them in definition order).
-fn nesting<'a>(items: &[Item<'a>]) -> HashMap<&'a str, usize> {
+pub(super) fn nesting<'a>(items: &[Item<'a>]) -> HashMap<&'a str, usize> {
     let fused: Vec<&str> = items
         .iter()
         .filter(|it| matches!(it.targets[0].slot, Slot::Expert { .. }))

@@ -6,6 +6,7 @@ mod common;
 mod adapter_rules;
 mod budget;
 mod digests;
+mod extract;
 mod forward;
 mod hostile;
 mod hub;

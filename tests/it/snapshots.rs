@@ -46,7 +46,7 @@ fn every_verb_has_a_help_snapshot() {
         .filter_map(|l| l.split_whitespace().next())
         .filter(|v| *v != "help")
         .collect();
-    assert_eq!(verbs.len(), 12, "{verbs:?}");
+    assert_eq!(verbs.len(), 13, "{verbs:?}");
     for v in verbs {
         snapshot_in("help", &format!("{v}.txt"), &gse(t, &[v, "--help"]).ok());
     }
