@@ -258,6 +258,16 @@ pub enum ScalingArg {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MethodArg {
+    /// Generalized and specialized experts (VLA-GSE)
+    Gse,
+    /// PEFT's `init_lora_weights="pissa"`
+    Pissa,
+    /// PEFT's `init_lora_weights="olora"`
+    Olora,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum SvdArg {
     Truncated,
     Exact,
@@ -334,6 +344,14 @@ pub struct InitArgs {
     /// part directory that `gse join` assembles
     #[arg(long = "part", value_name = "I/N", alias = "shard")]
     pub shard: Option<String>,
+    /// What to initialize: GSE experts, or a plain PEFT LoRA adapter by PiSSA (the top-R
+    /// singular triplets) or OLoRA (the leading R columns of a QR), with `base/` the
+    /// residual `W − (α/R)·B·A` (formats/pissa.md)
+    #[arg(long, value_enum, default_value_t = MethodArg::Gse)]
+    pub method: MethodArg,
+    /// LoRA α of `--method pissa|olora`: the scaling is α/R (default R, scaling 1)
+    #[arg(long, value_name = "A")]
+    pub alpha: Option<f64>,
     /// Write the adapter without `base/`: `adapter_config.json` records MODEL (hub id or
     /// absolute path) and a hash of each tensor, and verify, merge, export and gse_torch
     /// rebuild W̃0 from it, byte for byte as init would have written it

@@ -6,6 +6,7 @@
 
 use std::path::Path;
 
+use crate::cli::MethodArg;
 use crate::cli::{
     AblationArg, ActionHeadArg, AdapterDtypeArg, BaseDtypeArg, BudgetArgs, ConventionArg,
     ExportArgs, ExtractArgs, GlobalArgs, ImportArgs, ImportFormatArg, InitArgs, MergeArgs,
@@ -16,7 +17,8 @@ use crate::error::{Error, Result};
 use crate::export::extract::RankRule;
 use crate::export::{Format, Options as ExportOptions};
 use crate::gse::adapter::{
-    AdapterConfig, AdapterDtype, AdapterSpec, BaseDtype, Convention, Init, SpecializedScaling,
+    AdapterConfig, AdapterDtype, AdapterSpec, BaseDtype, Convention, FileLayout, Init,
+    SpecializedScaling,
 };
 use crate::gse::init::InitSettings;
 use crate::gse::layout::ExpertLayout;
@@ -110,6 +112,14 @@ pub fn init_spec(
     model_config: Option<&serde_json::Value>,
     seed: u64,
 ) -> Result<AdapterSpec> {
+    if args.method != MethodArg::Gse {
+        return plain_lora_spec(args, seed);
+    }
+    if let Some(a) = args.alpha {
+        return Err(Error::Usage(format!(
+            "`--alpha {a}` is the LoRA α of `--method pissa|olora`; GSE's scales are `--s-g` and `--s-base`"
+        )));
+    }
     let layout = init_layout(args)?;
     let initializer_range = match (args.router_std, model_config) {
         // `--router-std` wins: the config's value is not read.
@@ -189,8 +199,87 @@ pub fn init_spec(
         svd,
         seed,
         base_model: args.model.model.clone(),
+        file_layout: FileLayout::Gse,
     };
     Ok(spec)
+}
+
+/// The spec of `--method pissa|olora`: one generalized expert of rank R and no
+/// specialized ones, convention `paper`, `s_g = α/R`, factors in f32, stored in PEFT's
+/// LoRA layout. PiSSA is then exactly GSE's generalized expert (`B = U·(Σ/s)^{1/2}`,
+/// `A = (Σ/s)^{1/2}·Vᵀ`, residual `W − s·B·A`: PEFT's `pissa_init`); OLoRA takes
+/// `B = Q[:, :R]`, `A = R[:R]` (PEFT's `olora_init`). Flags of GSE's method are refused.
+fn plain_lora_spec(args: &InitArgs, seed: u64) -> Result<AdapterSpec> {
+    let method = match args.method {
+        MethodArg::Pissa => "pissa",
+        MethodArg::Olora => "olora",
+        MethodArg::Gse => unreachable!("plain_lora_spec is for pissa and olora"),
+    };
+    let gse_only = [
+        (
+            "--convention reference",
+            args.convention != ConventionArg::Paper,
+        ),
+        ("--ablation", args.ablation.is_some()),
+        ("--router-std", args.router_std.is_some()),
+        ("--gradient-scale-balancing", args.gradient_scale_balancing),
+        ("--top-k", args.experts.top_k.is_some()),
+        ("--experts", args.experts.experts != 8),
+        ("--generalized", args.experts.generalized != 1),
+        ("--s-g", args.s_g != 2.0),
+        ("--s-base", args.s_base != 2.0),
+        (
+            "--specialized-scaling",
+            args.specialized_scaling != ScalingArg::TraceInverse,
+        ),
+        ("--no-base", args.no_base),
+        ("--part", args.shard.is_some()),
+        (
+            "--adapter-dtype bf16",
+            args.adapter_dtype != AdapterDtypeArg::F32,
+        ),
+    ];
+    if let Some((flag, _)) = gse_only.iter().find(|(_, given)| *given) {
+        return Err(Error::Usage(format!(
+            "`{flag}` does not apply to `--method {method}` (a plain LoRA: rank `--rank`, scaling `--alpha`/R){}",
+            if matches!(*flag, "--no-base" | "--part") {
+                "; an adapter-only or sharded PiSSA/OLoRA init is not supported yet"
+            } else {
+                ""
+            }
+        )));
+    }
+    let r = args.targets.rank;
+    let alpha = args.alpha.unwrap_or(r as f64);
+    let s_g = alpha / r as f64;
+    let normal = f64::from(f32::MIN_POSITIVE);
+    if !(alpha.is_finite() && (normal..=1e30).contains(&s_g)) {
+        return Err(Error::Usage(format!(
+            "`--alpha {alpha}` must be positive, with α/R from {normal:e} to 1e30"
+        )));
+    }
+    Ok(AdapterSpec {
+        convention: Convention::Paper,
+        init: if args.method == MethodArg::Olora {
+            Init::Qr
+        } else {
+            Init::Svd
+        },
+        layout: ExpertLayout::new(r, 1, 1, 0)?,
+        s_g,
+        s_base: 2.0,
+        specialized_scaling: SpecializedScaling::Constant,
+        router_std: 0.0,
+        adapter_dtype: AdapterDtype::F32,
+        base_dtype: match args.base_dtype {
+            BaseDtypeArg::Same => BaseDtype::Same,
+            BaseDtypeArg::F32 => BaseDtype::F32,
+        },
+        svd: svd_options(args.svd, args.svd_tol)?,
+        seed,
+        base_model: args.model.model.clone(),
+        file_layout: FileLayout::PeftLora,
+    })
 }
 
 /// How `--routing` (and `--stats FILE`) weight the routed experts of `cfg`'s adapter.
@@ -566,6 +655,13 @@ pub fn init(
         )));
     }
     let mut settings = InitSettings::new(&spec);
+    if spec.file_layout == FileLayout::PeftLora {
+        settings.peft = Some(crate::gse::init::PeftInit {
+            alpha: args.alpha.unwrap_or(args.targets.rank as f64),
+            base_model_name: ck.provenance()?.0,
+            model_config: ck.config()?,
+        });
+    }
     if args.no_base {
         let (source, revision) = ck.provenance()?;
         settings.config.original = Some(OriginalRecord::new(source, revision));

@@ -34,7 +34,7 @@ use crate::svd::SvdOptions;
 use crate::util::progress::Reporter;
 use crate::util::rng::Rng;
 
-use super::peft_lora::{lora_config, nesting, Item, Unit};
+use super::peft_lora::{lora_config, nesting, Item, LoraConfig, Unit};
 
 /// The file beside the adapter with every target's rank and error.
 pub const REPORT_FILE: &str = "extract_report.json";
@@ -349,15 +349,17 @@ pub fn extract(
         .map(|w| w.0.as_str())
         .collect();
     let to_save: Vec<&str> = summary.modules_to_save.iter().map(String::as_str).collect();
-    let config = lora_config(
+    let config = lora_config(&LoraConfig {
         r,
-        &modules,
-        &parameters,
-        &pattern,
-        &to_save,
-        set.base_model_name,
-        set.model_config,
-    );
+        alpha: r as f64,
+        target_modules: &modules,
+        target_parameters: &parameters,
+        rank_pattern: &pattern,
+        alpha_pattern: &pattern,
+        modules_to_save: &to_save,
+        base_model_name: set.base_model_name,
+        model_config: set.model_config,
+    });
     summary.bytes_written = writer.finish(Some(
         [
             ("format".to_string(), "pt".to_string()),

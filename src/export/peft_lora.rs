@@ -34,6 +34,7 @@ use crate::util::progress::Reporter;
 
 use super::dense::locate_targets;
 use super::{Dest, Format, Job, Opt, Options, Source, Written};
+pub use crate::gse::peft::{lora_config, peft_key, task_type, LoraConfig};
 
 /// Certificate tolerance of the SVD of ΔW in a LoRA export.
 pub const SVD_TOL: f64 = 1e-5;
@@ -176,11 +177,6 @@ impl Job for LoraJob<'_> {
     }
 }
 
-/// PEFT key of a LoRA factor: `base_model.model.P.lora_A.weight`.
-pub fn peft_key(module: &str, factor: &str) -> String {
-    format!("base_model.model.{module}.{factor}.weight")
-}
-
 /// One target of a LoRA export.
 #[derive(Clone, Debug, Serialize)]
 pub struct LoraTarget {
@@ -223,49 +219,6 @@ pub struct LoraSettings<'a> {
     /// Provenance, written to the safetensors `__metadata__` (PEFT does not read it).
     pub exported_by: String,
     pub svd_tol: f64,
-}
-
-/// PEFT's task type for a model whose `config.json` has `architectures`, and the
-/// `auto_mapping` PEFT's `AutoPeftModel` builds the base model from when there is none:
-/// `…ForCausalLM` → `CAUSAL_LM`, `…ForSequenceClassification` → `SEQ_CLS`,
-/// `…ForTokenClassification` → `TOKEN_CLS`, `…ForQuestionAnswering` → `QUESTION_ANS`,
-/// an encoder-decoder's `…ForConditionalGeneration` → `SEQ_2_SEQ_LM`. Anything else
-/// (a bare encoder such as `BertModel`, a vision-language
-/// `Qwen3VLForConditionalGeneration`) has no PEFT task type that fits: `task_type` is
-/// `null`, so `PeftModel.from_pretrained` builds a plain `PeftModel`, and
-/// `auto_mapping` names the architecture for `AutoPeftModel`.
-pub fn task_type(
-    config: Option<&serde_json::Value>,
-) -> (Option<&'static str>, Option<serde_json::Value>) {
-    let Some(cfg) = config else {
-        return (None, None);
-    };
-    let arch = cfg
-        .get("architectures")
-        .and_then(|a| a.as_array())
-        .and_then(|a| a.first())
-        .and_then(|a| a.as_str());
-    let Some(arch) = arch else {
-        return (None, None);
-    };
-    let enc_dec = cfg.get("is_encoder_decoder").and_then(|v| v.as_bool()) == Some(true);
-    let t = if arch.ends_with("ForCausalLM") {
-        Some("CAUSAL_LM")
-    } else if arch.ends_with("ForSequenceClassification") {
-        Some("SEQ_CLS")
-    } else if arch.ends_with("ForTokenClassification") {
-        Some("TOKEN_CLS")
-    } else if arch.ends_with("ForQuestionAnswering") {
-        Some("QUESTION_ANS")
-    } else if enc_dec && arch.ends_with("ForConditionalGeneration") {
-        Some("SEQ_2_SEQ_LM")
-    } else {
-        None
-    };
-    let auto = t
-        .is_none()
-        .then(|| serde_json::json!({"base_model_class": arch, "parent_library": "transformers"}));
-    (t, auto)
 }
 
 /// Exports the change `ΔW` of every target since init (module docs) as a PEFT LoRA adapter into `out_dir`
@@ -449,15 +402,17 @@ pub fn export_lora(
         .iter()
         .map(|(key, k)| (key.to_string(), serde_json::Value::from(*k)))
         .collect();
-    let config = lora_config(
+    let config = lora_config(&LoraConfig {
         r,
-        &target_modules,
-        &target_parameters,
-        &pattern,
-        &[],
-        set.base_model_name,
-        set.model_config,
-    );
+        alpha: r as f64,
+        target_modules: &target_modules,
+        target_parameters: &target_parameters,
+        rank_pattern: &pattern,
+        alpha_pattern: &pattern,
+        modules_to_save: &[],
+        base_model_name: set.base_model_name,
+        model_config: set.model_config,
+    });
     crate::io::writer::write_json(&out_dir.join("adapter_config.json"), &config)?;
     let max_rel_error = reports.iter().map(|t| t.rel_error).fold(0.0, f64::max);
     Ok(LoraSummary {
@@ -467,47 +422,6 @@ pub fn export_lora(
         bytes_written: written,
         wall_seconds: start.elapsed().as_secs_f64(),
     })
-}
-
-/// The `adapter_config.json` of a plain PEFT LoRA at scaling 1 (`lora_alpha = r`,
-/// each target's own rank in `rank_pattern` and `alpha_pattern`): the one this export
-/// and `gse extract` write. `modules_to_save` is `null` when empty.
-pub(super) fn lora_config(
-    r: usize,
-    target_modules: &[&str],
-    target_parameters: &[&str],
-    pattern: &serde_json::Map<String, serde_json::Value>,
-    modules_to_save: &[&str],
-    base_model_name: &str,
-    model_config: Option<&serde_json::Value>,
-) -> serde_json::Value {
-    let (task, auto_mapping) = task_type(model_config);
-    let mut config = serde_json::json!({
-        "peft_type": "LORA",
-        "task_type": task,
-        "auto_mapping": auto_mapping,
-        "base_model_name_or_path": base_model_name,
-        "revision": null,
-        "r": r,
-        "lora_alpha": r,
-        "lora_dropout": 0.0,
-        "target_modules": target_modules,
-        "bias": "none",
-        "fan_in_fan_out": false,
-        "use_rslora": false,
-        "use_dora": false,
-        "init_lora_weights": true,
-        "inference_mode": true,
-        "modules_to_save": if modules_to_save.is_empty() { serde_json::Value::Null } else { serde_json::json!(modules_to_save) },
-        "layers_to_transform": null,
-        "layers_pattern": null,
-        "rank_pattern": pattern,
-        "alpha_pattern": pattern,
-    });
-    if !target_parameters.is_empty() {
-        config["target_parameters"] = serde_json::json!(target_parameters);
-    }
-    config
 }
 
 /// A tensor of the export: its infos in the backbone and the original, its targets.

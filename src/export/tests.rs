@@ -57,6 +57,7 @@ fn fixture() -> Fixture {
         svd: SvdOptions::default(),
         seed: 0,
         base_model: model.to_string_lossy().into_owned(),
+        file_layout: crate::gse::adapter::FileLayout::Gse,
     };
     let rule = TargetRule {
         rank: 16,

@@ -186,6 +186,12 @@ impl Format for VlaGse {
         let prefix = opts.prefix.as_deref().unwrap_or(DEFAULT_PREFIX);
         check_prefix(prefix)?;
         let cfg = &src.adapter.config;
+        if cfg.file_layout == crate::gse::adapter::FileLayout::PeftLora {
+            return Err(Error::Usage(format!(
+                "`{}` is a PiSSA or OLoRA init, a PEFT LoRA adapter already (train it with PEFT); the VLA-GSE layout holds GSE's routed experts",
+                src.adapter.dir.display()
+            )));
+        }
         let mut entries = Vec::new();
         for module in &cfg.target_modules {
             entries.extend(target_entries(

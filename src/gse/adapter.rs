@@ -15,6 +15,13 @@
 //! | `P.gse.singular_values` | `[r]` | F32 |
 //!
 //! Expert e's effective weight is `s_e · B_e · A_e` (`[m, n]`).
+//!
+//! A plain-LoRA init (`gse init --method pissa|olora`, one generalized expert and no
+//! specialized ones) is stored in PEFT's LoRA layout instead ([`FileLayout::PeftLora`],
+//! formats/pissa.md): `adapter_config.json` is PEFT's, `adapter_model.safetensors` holds
+//! `base_model.model.P.lora_A.weight [r, n]` and `….lora_B.weight [m, r]` (F32), the
+//! scaling is `lora_alpha / r`, and gse's own config is [`GSE_CONFIG_FILE`]. Every verb
+//! reads both layouts through [`Adapter::open`] into the same [`TargetFactors`].
 
 use std::path::{Path, PathBuf};
 
@@ -35,6 +42,9 @@ pub const BASE_DIR: &str = "base";
 pub const REPORT_FILE: &str = "init_report.json";
 /// A trained directory's copy of its init's `adapter_model.safetensors` (the initial
 /// factors, byte for byte), which the LoRA export subtracts (formats/gse-adapter.md).
+/// gse's config of a directory in PEFT's LoRA layout (its `adapter_config.json` is
+/// PEFT's).
+pub const GSE_CONFIG_FILE: &str = "gse_init.json";
 pub const INIT_MODEL_FILE: &str = "init_adapter_model.safetensors";
 
 /// The public PyTorch code's constants (docs/gse-math.md, convention `reference`).
@@ -65,6 +75,34 @@ pub enum Init {
     Svd,
     /// Ablation "w/o SVD initialization": B Gaussian, A zero, W0 untouched.
     NoSvd,
+    /// OLoRA: `B = Q[:, :r]`, `A = R[:r]` of a Householder QR `W0 = QR` (one
+    /// generalized expert).
+    Qr,
+}
+
+impl Init {
+    /// Whether the init moves part of W0 into the experts, so that the backbone is
+    /// `W̃0 = W0 − E[ΔW]` rather than W0.
+    pub fn adjusts(self) -> bool {
+        matches!(self, Init::Svd | Init::Qr)
+    }
+}
+
+/// How the directory's files are laid out.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FileLayout {
+    /// gse's own (the module header's table).
+    #[default]
+    Gse,
+    /// PEFT's plain LoRA (one generalized expert, no specialized ones).
+    PeftLora,
+}
+
+impl FileLayout {
+    fn is_gse(&self) -> bool {
+        *self == FileLayout::Gse
+    }
 }
 
 /// Where each `W̃0` is stored: in its input's dtype (`same`), or in f32.
@@ -157,6 +195,9 @@ pub struct AdapterConfig {
     /// `true` for an init output; `gse train` writes `false`.
     #[serde(default = "yes")]
     pub at_init: bool,
+    /// `peft-lora` for a PiSSA or OLoRA init (omitted for gse's own layout).
+    #[serde(default, skip_serializing_if = "FileLayout::is_gse")]
+    pub file_layout: FileLayout,
     /// Present when the directory has no `base/` (`gse init --no-base`): the original
     /// checkpoint that `W̃0` is rebuilt from, and the hash of each of its tensors.
     #[serde(skip_serializing_if = "Option::is_none", default)]
@@ -191,6 +232,7 @@ pub struct AdapterSpec {
     pub svd: SvdOptions,
     pub seed: u64,
     pub base_model: String,
+    pub file_layout: FileLayout,
 }
 
 impl AdapterConfig {
@@ -235,6 +277,7 @@ impl AdapterConfig {
             eta: reference.then_some(REFERENCE_ETA),
             init_cof: reference.then_some(REFERENCE_INIT_COF),
             at_init,
+            file_layout: spec.file_layout,
             original: None,
         }
     }
@@ -345,6 +388,19 @@ impl AdapterConfig {
                 }
             }
         }
+        let plain = self.num_specialized_experts == 0
+            && self.num_generalized_experts == 1
+            && self.init.adjusts()
+            && self.convention == Convention::Paper;
+        if self.file_layout == FileLayout::PeftLora && !plain {
+            return Err(format!(
+                "`file_layout` `peft-lora` holds the one generalized expert of a PiSSA or OLoRA init (convention `paper`), not init `{:?}` with {} generalized and {} specialized experts",
+                self.init, self.num_generalized_experts, self.num_specialized_experts
+            ));
+        }
+        if self.init == Init::Qr && self.file_layout != FileLayout::PeftLora {
+            return Err("init `qr` (OLoRA) is stored in `file_layout` `peft-lora`".into());
+        }
         if self.target_modules.is_empty() {
             return Err("`target_modules` is empty: an adapter has at least one target".into());
         }
@@ -418,6 +474,37 @@ impl Keys {
         }
     }
 
+    /// The keys of a target in `cfg`'s file layout. In PEFT's, the generalized
+    /// expert's factors are PEFT's `lora_A`/`lora_B`; the other five are not stored
+    /// (their names say where the values come from, for messages).
+    pub fn of(module: &str, cfg: &AdapterConfig) -> Keys {
+        match cfg.file_layout {
+            FileLayout::Gse => Keys::new(module),
+            FileLayout::PeftLora => Keys {
+                gen_a: crate::gse::peft::peft_key(module, "lora_A"),
+                gen_b: crate::gse::peft::peft_key(module, "lora_B"),
+                spec_a: format!("{module} (no specialized experts)"),
+                spec_b: format!("{module} (no specialized experts)"),
+                router: format!("{module} (no router)"),
+                scaling: format!("{module}: lora_alpha / r of {CONFIG_FILE}"),
+                sigma: format!("{module}: singular_values of {REPORT_FILE}"),
+            },
+        }
+    }
+
+    /// The stored keys with their shapes for a target `[m, n]`: the seven of gse's
+    /// layout (in [`TargetFactors::values`] order), or PEFT's two, `lora_A [r, n]` and
+    /// `lora_B [m, r]`.
+    pub fn stored(&self, cfg: &AdapterConfig, m: usize, n: usize) -> Vec<(&str, Vec<usize>)> {
+        match cfg.file_layout {
+            FileLayout::Gse => self.with_shapes(cfg, m, n),
+            FileLayout::PeftLora => vec![
+                (&self.gen_a, vec![cfg.rank, n]),
+                (&self.gen_b, vec![m, cfg.rank]),
+            ],
+        }
+    }
+
     /// Every key with its expected shape for a target `[m, n]`.
     pub fn with_shapes(&self, cfg: &AdapterConfig, m: usize, n: usize) -> Vec<(&str, Vec<usize>)> {
         let (g, e) = (cfg.num_generalized_experts, cfg.num_specialized_experts);
@@ -449,7 +536,7 @@ pub struct TargetFactors {
     pub sigma: Vec<f32>,
 }
 
-/// `__metadata__` of `adapter_model.safetensors`.
+/// `__metadata__` of `adapter_model.safetensors` in gse's layout.
 pub fn file_metadata() -> std::collections::HashMap<String, String> {
     [
         ("format".to_string(), FORMAT.to_string()),
@@ -459,14 +546,25 @@ pub fn file_metadata() -> std::collections::HashMap<String, String> {
     .collect()
 }
 
+/// `__metadata__` of `adapter_model.safetensors` in `layout`: gse's, or PEFT's
+/// `{"format": "pt"}` (what `save_pretrained` writes).
+pub fn file_metadata_of(layout: FileLayout) -> std::collections::HashMap<String, String> {
+    match layout {
+        FileLayout::Gse => file_metadata(),
+        FileLayout::PeftLora => [("format".to_string(), "pt".to_string())]
+            .into_iter()
+            .collect(),
+    }
+}
+
 impl TargetFactors {
     /// The target's seven tensors in the format's key order, encoded for
     /// `adapter_model.safetensors`: factors and router in the adapter dtype (rounded
     /// once), scaling and singular values in F32.
     pub fn encode(&self, cfg: &AdapterConfig) -> Vec<(crate::io::TensorMeta, Vec<u8>)> {
         let values = self.values();
-        let keys = Keys::new(&self.module);
-        keys.with_shapes(cfg, self.m, self.n)
+        let keys = Keys::of(&self.module, cfg);
+        keys.stored(cfg, self.m, self.n)
             .into_iter()
             .zip(values)
             .enumerate()
@@ -544,6 +642,75 @@ impl TargetFactors {
     }
 }
 
+/// Checks that PEFT's `adapter_config.json` of a directory in PEFT's LoRA layout says
+/// what gse's config says: `peft_type` `LORA`, `r`, `lora_alpha = s_g·r`, the targets,
+/// and no option that changes the forward (`use_dora`, `use_rslora`, patterns).
+fn check_peft_config(path: &Path, cfg: &AdapterConfig) -> Result<()> {
+    let text = crate::io::file::read_text_capped(path, crate::io::file::JSON_CAP)?;
+    let bad = |reason: String| Error::BadConfig {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| bad(format!("not a PEFT adapter config: {e}")))?;
+    let get = |k: &str| v.get(k).cloned().unwrap_or(serde_json::Value::Null);
+    if get("peft_type") != "LORA" {
+        return Err(bad(format!(
+            "`peft_type` is {}, not \"LORA\"",
+            get("peft_type")
+        )));
+    }
+    if get("r").as_u64() != Some(cfg.rank as u64) {
+        return Err(bad(format!(
+            "`r` is {}, but `{GSE_CONFIG_FILE}` says rank {}",
+            get("r"),
+            cfg.rank
+        )));
+    }
+    let alpha = get("lora_alpha").as_f64().unwrap_or(f64::NAN);
+    if (alpha / cfg.rank as f64) as f32 != cfg.s_g as f32 {
+        return Err(bad(format!(
+            "`lora_alpha` {} over `r` {} is not the scaling {} of `{GSE_CONFIG_FILE}`",
+            get("lora_alpha"),
+            cfg.rank,
+            cfg.s_g
+        )));
+    }
+    let mut listed: Vec<String> = get("target_modules")
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|x| x.as_str().map(String::from))
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut want = cfg.target_modules.clone();
+    listed.sort();
+    want.sort();
+    if listed != want {
+        return Err(bad(format!(
+            "`target_modules` ({} modules) are not the {} targets of `{GSE_CONFIG_FILE}`",
+            listed.len(),
+            want.len()
+        )));
+    }
+    for k in ["use_dora", "use_rslora"] {
+        if get(k) == true {
+            return Err(bad(format!(
+                "`{k}` is true: the factors were made for a plain LoRA"
+            )));
+        }
+    }
+    for k in ["rank_pattern", "alpha_pattern"] {
+        if get(k).as_object().is_some_and(|o| !o.is_empty()) {
+            return Err(bad(format!(
+                "`{k}` is not empty: every target has rank `r` and alpha `lora_alpha`"
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// An adapter directory opened for reading.
 pub struct Adapter {
     pub dir: PathBuf,
@@ -559,7 +726,8 @@ impl Adapter {
     /// rules decides what a valid directory is; a violation is an error (exit 2)
     /// naming the file and the tensor or field.
     pub fn open(dir: &Path) -> Result<Adapter> {
-        let cfg_path = dir.join(CONFIG_FILE);
+        let peft = crate::io::file::is_regular(&dir.join(GSE_CONFIG_FILE))?;
+        let cfg_path = dir.join(if peft { GSE_CONFIG_FILE } else { CONFIG_FILE });
         let text = crate::io::file::read_text_capped(&cfg_path, crate::io::file::JSON_CAP)?;
         let bad_config = |reason: String| Error::BadConfig {
             path: cfg_path.clone(),
@@ -587,6 +755,16 @@ impl Adapter {
             ))
         })?;
         config.validate().map_err(bad_config)?;
+        if peft != (config.file_layout == FileLayout::PeftLora) {
+            return Err(bad_config(format!(
+                "`file_layout` `{}` does not fit a directory {} `{GSE_CONFIG_FILE}`",
+                if peft { "gse" } else { "peft-lora" },
+                if peft { "with" } else { "without" }
+            )));
+        }
+        if peft {
+            check_peft_config(&dir.join(CONFIG_FILE), &config)?;
+        }
         let model = dir.join(MODEL_FILE);
         let tensors = Checkpoint::open(&model.to_string_lossy(), None)?;
         let adapter = Adapter {
@@ -601,11 +779,12 @@ impl Adapter {
     /// `[m, n]` of a target, from its stored factors (`lora_B [G, m, r_g]`,
     /// `lora_A [G, r_g, n]`; present even when `G = 0`). Validated by [`Adapter::open`].
     pub fn target_shape(&self, module: &str) -> Result<[usize; 2]> {
-        let keys = Keys::new(module);
+        let keys = Keys::of(module, &self.config);
         let a = self.tensors.require(&keys.gen_a)?;
         let b = self.tensors.require(&keys.gen_b)?;
-        match (&a.shape[..], &b.shape[..]) {
-            ([_, _, n], [_, m, _]) => Ok([*m, *n]),
+        match (&a.shape[..], &b.shape[..], self.config.file_layout) {
+            ([_, _, n], [_, m, _], FileLayout::Gse) => Ok([*m, *n]),
+            ([_, n], [m, _], FileLayout::PeftLora) => Ok([*m, *n]),
             _ => Err(Error::Shape {
                 tensor: keys.gen_a.clone(),
                 path: self.tensors.shard_path(a).to_path_buf(),
@@ -625,7 +804,7 @@ impl Adapter {
             path: file.clone(),
             reason,
         };
-        let want = file_metadata();
+        let want = file_metadata_of(self.config.file_layout);
         match &self.tensors.shards[0].metadata {
             Some(m) if *m == want => {}
             Some(m) => {
@@ -646,8 +825,8 @@ impl Adapter {
         let mut expected = std::collections::HashSet::new();
         for module in &cfg.target_modules {
             let [m, n] = self.target_shape(module)?;
-            for (i, (key, shape)) in Keys::new(module)
-                .with_shapes(cfg, m, n)
+            for (i, (key, shape)) in Keys::of(module, cfg)
+                .stored(cfg, m, n)
                 .into_iter()
                 .enumerate()
             {
@@ -683,7 +862,7 @@ impl Adapter {
             .find(|t| !expected.contains(&t.name))
         {
             return Err(bad(format!(
-                "tensor `{}` is not one of the seven tensors of a target in `target_modules`",
+                "tensor `{}` is not one of the tensors of a target in `target_modules`",
                 t.name
             )));
         }
@@ -692,9 +871,9 @@ impl Adapter {
 
     /// Reads and shape-checks one target's tensors; `m`, `n` come from the base weight.
     pub fn factors(&self, module: &str, m: usize, n: usize) -> Result<TargetFactors> {
-        let keys = Keys::new(module);
+        let keys = Keys::of(module, &self.config);
         let mut vals: Vec<Vec<f32>> = Vec::with_capacity(7);
-        for (key, shape) in keys.with_shapes(&self.config, m, n) {
+        for (key, shape) in keys.stored(&self.config, m, n) {
             let t = self.tensors.require(key)?;
             if t.shape != shape {
                 return Err(Error::Shape {
@@ -705,6 +884,18 @@ impl Adapter {
                 });
             }
             vals.push(self.tensors.read_f32(t)?);
+        }
+        if self.config.file_layout == FileLayout::PeftLora {
+            // The one generalized expert; its scale is the config's `lora_alpha / r`
+            // (`s_g`), the spectrum is in the report.
+            let cfg = &self.config;
+            vals.extend([
+                Vec::new(),
+                Vec::new(),
+                Vec::new(),
+                vec![cfg.s_g as f32],
+                Vec::new(),
+            ]);
         }
         let mut it = vals.into_iter();
         let mut next = || it.next().unwrap_or_default();
@@ -823,6 +1014,7 @@ pub(crate) fn test_config(g: usize, e: usize, d: usize) -> AdapterConfig {
         svd: SvdOptions::default(),
         seed: 0,
         base_model: String::new(),
+        file_layout: crate::gse::adapter::FileLayout::Gse,
     };
     AdapterConfig::new(&spec, vec!["a".into(), "b".into()], true)
 }

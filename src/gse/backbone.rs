@@ -22,7 +22,7 @@ use std::path::Path;
 use std::path::PathBuf;
 
 use crate::error::{Error, Result};
-use crate::gse::adapter::{Adapter, Init, BASE_DIR, CONFIG_FILE};
+use crate::gse::adapter::{Adapter, BASE_DIR, CONFIG_FILE};
 use crate::gse::original::OriginalRecord;
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
@@ -417,7 +417,7 @@ impl Rebuilt {
     fn bytes(&self, t: &TensorInfo) -> Result<Cow<'_, [u8]>> {
         let all = 0..t.numel();
         let targets = match self.targets.get(&t.name) {
-            Some(ts) if self.init.config.init == Init::Svd => ts,
+            Some(ts) if self.init.config.init.adjusts() => ts,
             _ => return self.piece(t, all, None),
         };
         if let [only] = targets.as_slice() {
@@ -495,7 +495,7 @@ impl Rebuilt {
                 .is_some_and(|ts| ts.iter().any(|y| y.name == x.name))
         };
         match target {
-            Some(target) if self.init.config.init == Init::Svd && planned(target) => {
+            Some(target) if self.init.config.init.adjusts() && planned(target) => {
                 Ok(Cow::Owned(self.rebuild(t, target, &raw, dt)?))
             }
             _ if dt == input => Ok(Cow::Owned(raw)),

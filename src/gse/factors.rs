@@ -90,6 +90,21 @@ pub fn svd_experts(
         .collect()
 }
 
+/// OLoRA's one expert of an `[m, n]` target `w0`: `B = Q[:, :r]`, `A = R[:r]` of its
+/// Householder QR (PEFT's `olora_init`, whose residual `W0 − s·B·A` takes the scale
+/// as it is, without dividing the factors by it), rounded once.
+pub fn qr_experts(w0: MatRef<'_, f32>, rank: usize, scale: f64, rounding: Rounding) -> Vec<Expert> {
+    let (m, n) = w0.shape();
+    let (q, r) = crate::svd::householder::leading_qr(w0, rank);
+    let a = (0..rank * n)
+        .map(|k| rounding.apply(r[(k / n, k % n)]))
+        .collect();
+    let b = (0..m * rank)
+        .map(|k| rounding.apply(q[(k / rank, k % rank)]))
+        .collect();
+    vec![Expert { rank, a, b, scale }]
+}
+
 /// The no-SVD ablation's experts of an `[m, n]` target: `B ~ N(0, std²)` drawn from
 /// `rng` expert by expert, `A = 0`.
 pub fn no_svd_experts(

@@ -27,7 +27,7 @@ use faer::{Mat, MatRef};
 use serde::Serialize;
 
 use crate::error::{Error, Result};
-use crate::gse::adapter::{AdapterConfig, AdapterSpec, Init, TargetFactors};
+use crate::gse::adapter::{AdapterConfig, AdapterSpec, FileLayout, Init, TargetFactors};
 use crate::gse::factors::{self, Rounding, Spectrum, STREAM_NO_SVD_B, STREAM_ROUTER, STREAM_SVD};
 use crate::gse::fold::adjusted;
 use crate::gse::layer::Expert;
@@ -90,6 +90,19 @@ pub struct InitSettings {
     pub svd: SvdOptions,
     /// `None`: W̃0 keeps each target's input dtype.
     pub base_dtype: Option<FloatDtype>,
+    /// What PEFT's `adapter_config.json` of a PiSSA or OLoRA init needs.
+    pub peft: Option<PeftInit>,
+}
+
+/// The parts of PEFT's `adapter_config.json` that gse's config does not hold.
+#[derive(Clone, Debug)]
+pub struct PeftInit {
+    /// `lora_alpha` as the user gave it (`s_g = α/r` is its quotient).
+    pub alpha: f64,
+    /// `base_model_name_or_path`: the hub id, or the absolute path of the model.
+    pub base_model_name: String,
+    /// The model's `config.json` (its `architectures` give `task_type`).
+    pub model_config: Option<serde_json::Value>,
 }
 
 impl InitSettings {
@@ -100,6 +113,7 @@ impl InitSettings {
             config: AdapterConfig::new(spec, Vec::new(), true),
             svd: spec.svd.clone(),
             base_dtype: spec.base_dtype.dtype(),
+            peft: None,
         }
     }
 
@@ -114,6 +128,7 @@ impl InitSettings {
                 ..SvdOptions::default()
             },
             base_dtype: config.base_dtype.dtype(),
+            peft: None,
         }
     }
 
@@ -148,7 +163,17 @@ pub fn init_target(
 
     // 1. Truncated SVD (skipped by the no-SVD ablation).
     let t0 = Instant::now();
-    let (sigma, u, v, residuals, passes, converged) = if cfg.init == Init::Svd {
+    let (sigma, u, v, residuals, passes, converged) = if cfg.init == Init::Qr {
+        // OLoRA: no spectrum; the QR is computed with the factors (step 2).
+        (
+            Vec::new(),
+            Mat::zeros(m, 0),
+            Mat::zeros(n, 0),
+            Vec::new(),
+            0,
+            true,
+        )
+    } else if cfg.init == Init::Svd {
         let mut opts = set.svd.clone();
         opts.rank = cfg.rank;
         opts.seed = Rng::for_tensor(seed, &t.name, STREAM_SVD).next_u64();
@@ -226,7 +251,10 @@ pub fn init_target(
 
     // 2. Factors in f64, rounded once to the adapter dtype.
     let slices = layout.slices();
-    let experts = if cfg.init == Init::Svd {
+    let experts = if cfg.init == Init::Qr {
+        let w = MatRef::from_row_major_slice(w0, m, n);
+        factors::qr_experts(w, cfg.rank, s[0], rounding)
+    } else if cfg.init == Init::Svd {
         let spectrum = Spectrum {
             sigma: &sigma,
             u: u.as_ref(),
@@ -276,7 +304,7 @@ pub fn init_target(
     let base = if !set.store_base() {
         // Adapter-only: W̃0 is rebuilt from the original when it is needed.
         None
-    } else if cfg.init == Init::Svd {
+    } else if cfg.init.adjusts() {
         Some(
             adjusted(cfg, &factors, w0, base_dt).map_err(|reason| Error::Numeric {
                 tensor: t.name.clone(),
@@ -474,9 +502,10 @@ impl<'a> Assembler<'a> {
             }
             None => 0,
         };
+        let layout = self.settings.config.file_layout;
         let adapter_bytes = self
             .adapter
-            .finish(Some(crate::gse::adapter::file_metadata()))?;
+            .finish(Some(crate::gse::adapter::file_metadata_of(layout)))?;
         // An adapter-only directory records its initial factors' hash: they define W̃0.
         let adapter_hash = match self.settings.config.original {
             Some(_) => Some(crate::gse::original::file_hash(
@@ -539,10 +568,41 @@ impl<'a> Assembler<'a> {
         summary.bytes_read = self.ck.total_bytes();
         summary.bytes_written = base_bytes + adapter_bytes;
         summary.wall_seconds = self.start.elapsed().as_secs_f64();
-        crate::io::writer::write_json(
-            &self.dir.join(crate::gse::adapter::CONFIG_FILE),
-            &serde_json::to_value(&config).unwrap_or_default(),
-        )?;
+        let gse_config = serde_json::to_value(&config).unwrap_or_default();
+        match layout {
+            FileLayout::Gse => crate::io::writer::write_json(
+                &self.dir.join(crate::gse::adapter::CONFIG_FILE),
+                &gse_config,
+            )?,
+            FileLayout::PeftLora => {
+                let p = self.settings.peft.as_ref().ok_or_else(|| {
+                    Error::Usage("internal: a PEFT-layout init without its PEFT settings".into())
+                })?;
+                // PEFT's config for PEFT, gse's beside it (PEFT warns about keys it
+                // does not know, so gse's record is a file of its own).
+                let modules: Vec<&str> = config.target_modules.iter().map(String::as_str).collect();
+                let empty = serde_json::Map::new();
+                let peft = crate::gse::peft::lora_config(&crate::gse::peft::LoraConfig {
+                    r: config.rank,
+                    alpha: p.alpha,
+                    target_modules: &modules,
+                    target_parameters: &[],
+                    rank_pattern: &empty,
+                    alpha_pattern: &empty,
+                    modules_to_save: &[],
+                    base_model_name: &p.base_model_name,
+                    model_config: p.model_config.as_ref(),
+                });
+                crate::io::writer::write_json(
+                    &self.dir.join(crate::gse::adapter::CONFIG_FILE),
+                    &peft,
+                )?;
+                crate::io::writer::write_json(
+                    &self.dir.join(crate::gse::adapter::GSE_CONFIG_FILE),
+                    &gse_config,
+                )?;
+            }
+        }
         crate::io::writer::write_json(
             &self.dir.join(crate::gse::adapter::REPORT_FILE),
             &serde_json::json!({ "schema": 1, "summary": summary, "targets": reports }),

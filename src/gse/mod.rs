@@ -26,6 +26,7 @@ pub mod kernels;
 pub mod layer;
 pub mod layout;
 pub mod original;
+pub mod peft;
 pub mod routing;
 pub mod scales;
 pub mod shard;

@@ -182,6 +182,7 @@ pub fn write_adapter(
         svd: SvdOptions::default(),
         seed: cfg.seed,
         base_model: base_model.to_string(),
+        file_layout: crate::gse::adapter::FileLayout::Gse,
     };
     let targets = run.model.layers().map(|l| l.module.clone()).collect();
     let config = AdapterConfig::new(&spec, targets, false);

@@ -147,6 +147,7 @@ fn init_layer_matches_init_target() {
             svd: SvdOptions::default(),
             seed: 3,
             base_model: "x".into(),
+            file_layout: crate::gse::adapter::FileLayout::Gse,
         };
         let set = InitSettings::new(&spec);
         let target = crate::model::plan::Target {

@@ -519,6 +519,7 @@ fn normalize_signs(mut u: MatMut<'_, f64>, mut v: MatMut<'_, f64>) {
 }
 
 mod dense;
+pub mod householder;
 mod lanczos;
 mod qr;
 #[cfg(test)]

@@ -16,7 +16,7 @@ pub(super) fn certificate(
     let cfg = cx.cfg;
     let (m, n) = (t.shape[0], t.shape[1]);
     let module = t.module.as_str();
-    let keys = Keys::new(module);
+    let keys = Keys::of(module, cfg);
     let r = cfg.rank;
     let rho = match cfg.convention {
         Convention::Paper => 1.0,
@@ -143,6 +143,10 @@ pub(super) fn certificate(
                 ),
             );
         }
+    }
+    // PEFT's layout stores no singular values: the recovered ones are the reference.
+    if f.sigma.is_empty() {
+        return (cert, sh, false);
     }
     // Certified components must match the stored singular values.
     let tol_rel = 4.0 * ua + 4.0 * f64::from(f32::EPSILON) / 2.0;

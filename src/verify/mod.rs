@@ -315,6 +315,7 @@ pub fn run(
         init: match cfg.init {
             Init::Svd => "svd".into(),
             Init::NoSvd => "no-svd".into(),
+            Init::Qr => "qr".into(),
         },
         at_init: cfg.at_init,
         strict: opts.strict,

@@ -60,7 +60,7 @@ pub(super) fn adapter_tensors(
         if built_for != t.shape {
             fails.push(fail(
                 Check::Shape,
-                Keys::new(&t.module).gen_b,
+                Keys::of(&t.module, &adapter.config).gen_b,
                 &paths.adapter,
                 Some(&t.module),
                 format!(
@@ -199,7 +199,7 @@ pub(super) fn param_count(
     let counted: u64 = targets
         .iter()
         .flat_map(|t| {
-            let k = Keys::new(&t.module);
+            let k = Keys::of(&t.module, cfg);
             [k.gen_a, k.gen_b, k.spec_a, k.spec_b, k.router]
         })
         .filter_map(|k| adapter.tensors.get(&k).map(|t| t.numel() as u64))

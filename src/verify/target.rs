@@ -28,7 +28,7 @@ pub(super) fn check_target(
     let cfg = cx.cfg;
     let (m, n) = (t.shape[0], t.shape[1]);
     let module = t.module.as_str();
-    let keys = Keys::new(module);
+    let keys = Keys::of(module, cfg);
     let mut fails = Vec::new();
     let mut tc = TargetCheck {
         module: module.to_string(),
@@ -109,6 +109,9 @@ pub(super) fn check_target(
             sigma_ref = sigma_hat;
             scale_tol += 8.0 * cfg.adapter_dtype.dtype().unit_roundoff();
         }
+    } else if cfg.init == Init::Qr {
+        // OLoRA: no spectrum; the invariant below is the whole check.
+        sigma_ref = Vec::new();
     } else {
         if let Some(i) = f.sigma.iter().position(|&x| x != 0.0) {
             fails.push(fail(

@@ -21,6 +21,7 @@ mod moe;
 mod no_base;
 mod original;
 mod page_cache;
+mod pissa;
 mod plan;
 mod reading;
 mod readme;
