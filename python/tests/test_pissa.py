@@ -182,3 +182,64 @@ def test_bf16_residual_is_one_rounding_from_w0_and_tampering_fails_verify(gse, m
     proc = gse.run("verify", out, "--original", model_dir, check=False)
     assert proc.returncode == 1, proc.stdout + proc.stderr
     assert cfg["target_modules"][0] in proc.stdout + proc.stderr
+
+
+def test_a_peft_trained_pissa_adapter_exports_to_a_lora_on_the_original(gse, f32_model, inits, tmp_path):
+    """PEFT trains the PiSSA init (3 AdamW steps) and saves it; `gse export --init`
+    writes ΔW since init on the original weights, rank 2r by default (exact: s·(B·A −
+    B⁰·A⁰) has rank ≤ 2r), with r and α saying so (scaling 1, no doubled α); the LoRA
+    on the original computes what the trained adapter on the residual computes."""
+    from peft import PeftModel
+
+    init = inits["pissa"]
+    pm = PeftModel.from_pretrained(load_hf_model(init / "base"), str(init), is_trainable=True)
+    opt = torch.optim.AdamW([p for p in pm.parameters() if p.requires_grad], lr=1e-2)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        ids = torch.randint(0, 500, (2, 10), generator=gen)
+        loss = pm(input_ids=ids, labels=ids).loss
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    trained = tmp_path / "trained"
+    pm.save_pretrained(str(trained))
+    assert not (trained / "gse_init.json").exists()
+    # Without --init the directory is refused with the hint.
+    proc = gse.run("export", trained, "--format", "peft-lora", "--out", tmp_path / "x", check=False)
+    assert proc.returncode == 2 and "--init" in proc.stderr, proc.stderr
+    out = tmp_path / "lora"
+    proc = gse.run("export", trained, "--init", init, "--format", "peft-lora", "--out", out,
+                   "--original", f32_model, "--output-format", "json")
+    report = json.loads(proc.stdout)["summary"]
+    cfg = json.loads((out / "adapter_config.json").read_text())
+    assert (cfg["r"], cfg["lora_alpha"]) == (2 * R, 2 * R)
+    assert report["max_rel_error"] <= 1e-5, report["max_rel_error"]
+    lora = PeftModel.from_pretrained(load_hf_model(f32_model), str(out), strict_adapter_check="error").eval()
+    ids = torch.randint(0, 500, (2, 9), generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        a = lora(input_ids=ids).logits
+        b = pm.eval()(input_ids=ids).logits
+    assert float((a - b).abs().max()) <= 1e-4 * float(b.abs().max())
+    # Truncated to r: each target's error is reported, and it is the measured one.
+    out_r = tmp_path / "lora-r"
+    proc = gse.run("export", trained, "--init", init, "--format", "peft-lora", "--out", out_r,
+                   "--original", f32_model, "--rank", R, "--output-format", "json")
+    rows = {t["module"]: t for t in json.loads(proc.stdout)["summary"]["targets"]}
+    ad = load_file(str(out_r / "adapter_model.safetensors"))
+    tr = load_file(str(trained / "adapter_model.safetensors"))
+    i0 = load_file(str(init / "adapter_model.safetensors"))
+    for mod, t in rows.items():
+        k = f"base_model.model.{mod}.lora_"
+        dw = S * (tr[k + "B.weight"].astype(np.float64) @ tr[k + "A.weight"]
+                  - i0[k + "B.weight"].astype(np.float64) @ i0[k + "A.weight"])
+        got = ad[k + "B.weight"].astype(np.float64) @ ad[k + "A.weight"]
+        if not dw.any():
+            # Text-only steps leave the vision tower as it was: its LoRA is zero.
+            assert not got.any() and t["rel_error"] == 0, mod
+            continue
+        err = np.linalg.norm(dw - got) / np.linalg.norm(dw)
+        # numpy's optimal rank-r error (Eckart–Young) bounds it from below.
+        sv = np.linalg.svd(dw, compute_uv=False)
+        best = np.sqrt(np.sum(sv[R:] ** 2)) / np.linalg.norm(dw)
+        assert abs(err - t["rel_error"]) <= 1e-5 + 1e-3 * err, (mod, err, t["rel_error"])
+        assert best - 1e-6 <= err <= best * (1 + 1e-4) + 1e-6, (mod, err, best)

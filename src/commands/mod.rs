@@ -72,7 +72,7 @@ pub fn staged<T>(
 /// and `gse merge` (open the adapter, its routing and its backbone, then
 /// `crate::export::run`: prepare, stage, write, commit), and the report.
 pub fn export_with(ctx: &Context, req: ExportRequest) -> crate::Result<Outcome> {
-    let adapter = Adapter::open(req.dir)?;
+    let adapter = Adapter::open_with(req.dir, req.options.init.as_deref())?;
     let routing = settings::routing(req.routing, req.stats, &adapter.config)?;
     let hub = ctx.hub(None, false);
     let given = req

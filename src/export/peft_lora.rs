@@ -56,10 +56,17 @@ impl Format for PeftLora {
         &[Opt::Rank, Opt::Init, Opt::BaseModelName, Opt::Routing]
     }
     fn prepare<'a>(&self, src: &'a Source<'a>, opts: &'a Options) -> Result<Box<dyn Job + 'a>> {
-        let rank = opts
-            .rank
-            .ok_or_else(|| Error::Usage("`--format peft-lora` needs `--rank R`".into()))?;
         let cfg = &src.adapter.config;
+        // A trained PiSSA/OLoRA adapter's ΔW = s·(B·A − B⁰·A⁰) has rank ≤ 2r: that
+        // rank is exact and the default; anything else has to be asked for.
+        let plain = cfg.file_layout == crate::gse::adapter::FileLayout::PeftLora;
+        let rank = match (opts.rank, plain) {
+            (Some(r), _) => r,
+            (None, true) => 2 * cfg.rank,
+            (None, false) => {
+                return Err(Error::Usage("`--format peft-lora` needs `--rank R`".into()))
+            }
+        };
         let spec = opts
             .original
             .clone()
@@ -152,8 +159,28 @@ impl Job for LoraJob<'_> {
                 )
             })
             .collect();
+        let cfg = &self.src.adapter.config;
+        let bound = if cfg.file_layout == crate::gse::adapter::FileLayout::PeftLora {
+            // The change since a plain-LoRA init: two rank-r terms.
+            let exact = 2 * cfg.rank;
+            format!(
+                "; ΔW since the {} init has rank ≤ 2r = {exact}{}",
+                if cfg.init == crate::gse::adapter::Init::Qr {
+                    "OLoRA"
+                } else {
+                    "PiSSA"
+                },
+                if rank >= exact {
+                    ", kept whole".to_string()
+                } else {
+                    format!(", truncated to {rank} (per-target errors above)")
+                }
+            )
+        } else {
+            String::new()
+        };
         let text = format!(
-            "exported {} targets as a PEFT LoRA adapter of rank {rank} into `{}` ({}) in {:.1} s; worst relative error {:.3e}",
+            "exported {} targets as a PEFT LoRA adapter of rank {rank} (lora_alpha {rank}, scaling 1) into `{}` ({}) in {:.1} s; worst relative error {:.3e}{bound}",
             summary.targets.len(),
             out.display(),
             crate::util::progress::human_bytes(summary.bytes_written),

@@ -642,6 +642,14 @@ impl TargetFactors {
     }
 }
 
+/// Whether `path` is a PEFT LoRA `adapter_config.json` (`peft_type` `LORA`).
+fn is_peft_lora(path: &Path) -> bool {
+    crate::io::file::read_text_capped(path, crate::io::file::JSON_CAP)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .is_some_and(|v| v.get("peft_type").and_then(|p| p.as_str()) == Some("LORA"))
+}
+
 /// Checks that PEFT's `adapter_config.json` of a directory in PEFT's LoRA layout says
 /// what gse's config says: `peft_type` `LORA`, `r`, `lora_alpha = s_g·r`, the targets,
 /// and no option that changes the forward (`use_dora`, `use_rslora`, patterns).
@@ -676,22 +684,36 @@ fn check_peft_config(path: &Path, cfg: &AdapterConfig) -> Result<()> {
             cfg.s_g
         )));
     }
-    let mut listed: Vec<String> = get("target_modules")
-        .as_array()
-        .map(|a| {
-            a.iter()
+    // PEFT saves `target_modules` as it matches them: a list of names, each a module
+    // path or a suffix after a `.` (it shortens the list on save), or one regex that
+    // must match the whole path. Every target must be one of them.
+    let targets = get("target_modules");
+    let matches: Box<dyn Fn(&str) -> bool> = match &targets {
+        serde_json::Value::String(re) => {
+            let re = regex::Regex::new(&format!("^(?:{re})$"))
+                .map_err(|e| bad(format!("`target_modules` is not a regex: {e}")))?;
+            Box::new(move |m: &str| re.is_match(m))
+        }
+        serde_json::Value::Array(a) => {
+            let names: Vec<String> = a
+                .iter()
                 .filter_map(|x| x.as_str().map(String::from))
-                .collect()
-        })
-        .unwrap_or_default();
-    let mut want = cfg.target_modules.clone();
-    listed.sort();
-    want.sort();
-    if listed != want {
+                .collect();
+            Box::new(move |m: &str| {
+                names
+                    .iter()
+                    .any(|t| m == t || m.ends_with(&format!(".{t}")))
+            })
+        }
+        other => {
+            return Err(bad(format!(
+                "`target_modules` is {other}, not a list or a regex"
+            )))
+        }
+    };
+    if let Some(m) = cfg.target_modules.iter().find(|m| !matches(m)) {
         return Err(bad(format!(
-            "`target_modules` ({} modules) are not the {} targets of `{GSE_CONFIG_FILE}`",
-            listed.len(),
-            want.len()
+            "`target_modules` does not name `{m}`, a target of `{GSE_CONFIG_FILE}`"
         )));
     }
     for k in ["use_dora", "use_rslora"] {
@@ -716,6 +738,9 @@ pub struct Adapter {
     pub dir: PathBuf,
     pub config: AdapterConfig,
     pub tensors: Checkpoint,
+    /// A directory trained by PEFT from a PiSSA or OLoRA init ([`Adapter::open_with`]):
+    /// that init, which holds the record, the initial factors and `base/`.
+    pub trained_from: Option<PathBuf>,
 }
 
 impl Adapter {
@@ -741,10 +766,16 @@ impl Adapter {
         {
             let show =
                 |v: Option<&serde_json::Value>| v.map_or("(none)".to_string(), |v| v.to_string());
+            let peft = value.get("peft_type").and_then(|p| p.as_str()) == Some("LORA");
             return Err(bad_config(format!(
-                "format {} version {} is not `{FORMAT}` version {FORMAT_VERSION}",
+                "format {} version {} is not `{FORMAT}` version {FORMAT_VERSION}{}",
                 show(format),
-                show(version)
+                show(version),
+                if peft {
+                    " (a PEFT LoRA config: a directory PEFT trained from a `gse init --method pissa|olora` init is read with `--init INIT`)"
+                } else {
+                    ""
+                }
             )));
         }
         let config: AdapterConfig = serde_path_to_error::deserialize(value).map_err(|e| {
@@ -771,9 +802,57 @@ impl Adapter {
             dir: dir.to_path_buf(),
             config,
             tensors,
+            trained_from: None,
         };
         adapter.validate_tensors()?;
         Ok(adapter)
+    }
+
+    /// [`Adapter::open`], or, for a plain PEFT LoRA directory (no gse config) trained
+    /// from the PiSSA or OLoRA init `init`, that directory read with the init's record
+    /// (`at_init: false`): its `adapter_config.json` must say what the record says and
+    /// its tensors be PEFT's two per target; the initial factors and `base/` are the
+    /// init's. Without `init` such a directory is an error saying to pass it.
+    pub fn open_with(dir: &Path, init: Option<&Path>) -> Result<Adapter> {
+        let gse_config = crate::io::file::is_regular(&dir.join(GSE_CONFIG_FILE))?;
+        if gse_config || !is_peft_lora(&dir.join(CONFIG_FILE)) {
+            return Adapter::open(dir);
+        }
+        let Some(init) = init else {
+            return Err(Error::Usage(format!(
+                "`{}` is a PEFT LoRA directory without gse's record (`{GSE_CONFIG_FILE}`)\nhint: if PEFT trained it from a `gse init --method pissa|olora` directory, pass that directory as `--init INIT`",
+                dir.display()
+            )));
+        };
+        let from = Adapter::open(init)?;
+        if from.config.file_layout != FileLayout::PeftLora || !from.config.at_init {
+            return Err(Error::Usage(format!(
+                "`--init {}` is not a PiSSA or OLoRA init (`gse init --method pissa|olora`), which `{}` would have been trained from",
+                init.display(),
+                dir.display()
+            )));
+        }
+        let mut config = from.config.clone();
+        config.at_init = false;
+        check_peft_config(&dir.join(CONFIG_FILE), &config)?;
+        let model = dir.join(MODEL_FILE);
+        let adapter = Adapter {
+            dir: dir.to_path_buf(),
+            config,
+            tensors: Checkpoint::open(&model.to_string_lossy(), None)?,
+            trained_from: Some(init.to_path_buf()),
+        };
+        adapter.validate_tensors()?;
+        Ok(adapter)
+    }
+
+    /// Where the backbone is stored: `DIR/base/`, or the init's for a directory
+    /// PEFT trained from it.
+    pub fn base_dir(&self) -> PathBuf {
+        self.trained_from
+            .as_deref()
+            .unwrap_or(&self.dir)
+            .join(BASE_DIR)
     }
 
     /// `[m, n]` of a target, from its stored factors (`lora_B [G, m, r_g]`,
@@ -921,7 +1000,7 @@ impl Adapter {
     /// factors are the initial ones). A trained adapter with neither is an error.
     /// The init must have the same targets and expert layout.
     pub fn initial(&self, init: Option<&Path>) -> Result<Option<Adapter>> {
-        let found = match init {
+        let found = match init.or(self.trained_from.as_deref()) {
             Some(dir) => {
                 let a = Adapter::open(dir)?;
                 if a.config.at_init {
@@ -970,6 +1049,7 @@ impl Adapter {
             dir: self.dir.clone(),
             config,
             tensors,
+            trained_from: None,
         }))
     }
 

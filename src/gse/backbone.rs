@@ -22,7 +22,7 @@ use std::path::Path;
 use std::path::PathBuf;
 
 use crate::error::{Error, Result};
-use crate::gse::adapter::{Adapter, BASE_DIR, CONFIG_FILE};
+use crate::gse::adapter::{Adapter, CONFIG_FILE};
 use crate::gse::original::OriginalRecord;
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
@@ -69,7 +69,7 @@ impl Backbone {
         original: Option<Checkpoint>,
         hub: &crate::io::hub::Options,
     ) -> Result<Backbone> {
-        let base_dir = adapter.dir.join(BASE_DIR);
+        let base_dir = adapter.base_dir();
         let Some(record) = adapter.config.original.clone() else {
             if !base_dir.is_dir() {
                 return Err(Error::NotFound { path: base_dir });

@@ -210,7 +210,7 @@ pub fn collect(dir: &Path) -> Result<Value> {
 /// The parameters of the adapter's original (headers only): `base/` when there is
 /// one, else a recorded original on a local path; `None` when neither can be read.
 fn base_params(adapter: &Adapter) -> Option<u64> {
-    let base = adapter.dir.join(crate::gse::adapter::BASE_DIR);
+    let base = adapter.base_dir();
     let spec = if base.is_dir() {
         base.to_string_lossy().into_owned()
     } else {
