@@ -238,6 +238,10 @@ fn plain_lora_spec(args: &InitArgs, seed: u64) -> Result<AdapterSpec> {
             "--adapter-dtype bf16",
             args.adapter_dtype != AdapterDtypeArg::F32,
         ),
+        // PEFT's plain LoRA of a fused expert tensor is a `ParamWrapper` at one rank
+        // for all experts (formats/peft-lora.md), not one LoRA per expert.
+        ("--moe-experts", args.targets.moe_experts),
+        ("--include-routers", args.targets.include_routers),
     ];
     if let Some((flag, _)) = gse_only.iter().find(|(_, given)| *given) {
         return Err(Error::Usage(format!(

@@ -137,6 +137,7 @@ fn gse_s_flags_are_refused_with_a_plain_lora_method() {
             "--convention reference",
         ),
         (&["--method", "pissa", "--alpha", "0"][..], "--alpha 0"),
+        (&["--method", "pissa", "--moe-experts"][..], "--moe-experts"),
         (&["--alpha", "8"][..], "--alpha 8"),
     ] {
         let out = dir.path().join("out");
