@@ -28,6 +28,7 @@ use crate::gse::factors::STREAM_SVD;
 use crate::gse::fold::rows_per_block;
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
+use crate::io::pages::CHUNK;
 use crate::io::writer::DeferredSafetensorsWriter;
 use crate::model::plan::{Piece, Plan, Slot, Target};
 use crate::svd::SvdOptions;
@@ -144,6 +145,28 @@ pub fn check_pair(base: &Checkpoint, tuned: &Checkpoint) -> Result<()> {
     Ok(())
 }
 
+/// Whether `tb` of `base` and `to` of `tuned` hold the same bytes, compared
+/// [`CHUNK`] at a time with both sides released once compared, so that a large tensor
+/// that is no target (the 778 MB embedding of a 4B, twice) is never resident whole.
+fn same_bytes(base: &Checkpoint, tb: &TensorInfo, tuned: &Checkpoint, to: &TensorInfo) -> bool {
+    let (a, b) = (base.bytes(tb), tuned.bytes(to));
+    if a.len() != b.len() {
+        return false;
+    }
+    let mut start = 0;
+    while start < a.len() {
+        let end = (start + CHUNK).min(a.len());
+        let same = a[start..end] == b[start..end];
+        base.release_range(tb, start..end);
+        tuned.release_range(to, start..end);
+        if !same {
+            return false;
+        }
+        start = end;
+    }
+    true
+}
+
 /// What one piece (a whole tensor) of the pass gives.
 enum Done {
     /// The LoRA of a tensor holding targets: `(lora_A [k·E, n], lora_B [m, k·E], k,
@@ -224,7 +247,7 @@ pub fn extract(
             let to = tuned.require(&tb.name)?;
             match p.target {
                 Some(k) => extract_unit(base, tuned, set, &items[k], &units[k]),
-                None => Ok(Done::Other(base.bytes(tb) != tuned.bytes(to))),
+                None => Ok(Done::Other(!same_bytes(base, tb, tuned, to))),
             }
         },
         |p, done| {
