@@ -112,8 +112,10 @@ pub fn init_spec(
     model_config: Option<&serde_json::Value>,
     seed: u64,
 ) -> Result<AdapterSpec> {
-    if args.method != MethodArg::Gse {
-        return plain_lora_spec(args, seed);
+    match args.method {
+        MethodArg::Gse => {}
+        MethodArg::Pissa => return plain_lora_spec(args, seed, "pissa", Init::Svd),
+        MethodArg::Olora => return plain_lora_spec(args, seed, "olora", Init::Qr),
     }
     if let Some(a) = args.alpha {
         return Err(Error::Usage(format!(
@@ -209,12 +211,7 @@ pub fn init_spec(
 /// LoRA layout. PiSSA is then exactly GSE's generalized expert (`B = U·(Σ/s)^{1/2}`,
 /// `A = (Σ/s)^{1/2}·Vᵀ`, residual `W − s·B·A`: PEFT's `pissa_init`); OLoRA takes
 /// `B = Q[:, :R]`, `A = R[:R]` (PEFT's `olora_init`). Flags of GSE's method are refused.
-fn plain_lora_spec(args: &InitArgs, seed: u64) -> Result<AdapterSpec> {
-    let method = match args.method {
-        MethodArg::Pissa => "pissa",
-        MethodArg::Olora => "olora",
-        MethodArg::Gse => unreachable!("plain_lora_spec is for pissa and olora"),
-    };
+fn plain_lora_spec(args: &InitArgs, seed: u64, method: &str, init: Init) -> Result<AdapterSpec> {
     let gse_only = [
         (
             "--convention reference",
@@ -264,11 +261,7 @@ fn plain_lora_spec(args: &InitArgs, seed: u64) -> Result<AdapterSpec> {
     }
     Ok(AdapterSpec {
         convention: Convention::Paper,
-        init: if args.method == MethodArg::Olora {
-            Init::Qr
-        } else {
-            Init::Svd
-        },
+        init,
         layout: ExpertLayout::new(r, 1, 1, 0)?,
         s_g,
         s_base: 2.0,

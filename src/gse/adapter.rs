@@ -40,11 +40,11 @@ pub const CONFIG_FILE: &str = "adapter_config.json";
 pub const MODEL_FILE: &str = "adapter_model.safetensors";
 pub const BASE_DIR: &str = "base";
 pub const REPORT_FILE: &str = "init_report.json";
-/// A trained directory's copy of its init's `adapter_model.safetensors` (the initial
-/// factors, byte for byte), which the LoRA export subtracts (formats/gse-adapter.md).
 /// gse's config of a directory in PEFT's LoRA layout (its `adapter_config.json` is
 /// PEFT's).
 pub const GSE_CONFIG_FILE: &str = "gse_init.json";
+/// A trained directory's copy of its init's `adapter_model.safetensors` (the initial
+/// factors, byte for byte), which the LoRA export subtracts (formats/gse-adapter.md).
 pub const INIT_MODEL_FILE: &str = "init_adapter_model.safetensors";
 
 /// The public PyTorch code's constants (docs/gse-math.md, convention `reference`).
