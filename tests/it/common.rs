@@ -256,6 +256,25 @@ pub fn python(script: &str, args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// Runs `tests/reference/SCRIPT` in the pinned venv with `args` and parses the JSON it
+/// prints (the numpy references of merge, verify and extract).
+pub fn reference_json(script: &str, args: &[&str]) -> serde_json::Value {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/reference")
+        .join(script);
+    let out = python_command()
+        .arg(path)
+        .args(args)
+        .output()
+        .expect("the pinned venv's python runs");
+    assert!(
+        out.status.success(),
+        "{script} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("the reference prints JSON")
+}
+
 /// Compares `actual` with `tests/snapshots/inspect/NAME` ([`snapshot_in`]).
 pub fn snapshot(name: &str, actual: &str) {
     snapshot_in("inspect", name, actual)

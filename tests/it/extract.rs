@@ -24,18 +24,7 @@ const TUNED: &[&str] = &[
 ];
 
 fn reference(args: &[&str]) -> Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/reference/extract_reference.py");
-    let out = python_command()
-        .arg(script)
-        .args(args)
-        .output()
-        .expect("the pinned venv's python runs");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("the reference prints JSON")
+    reference_json("extract_reference.py", args)
 }
 
 /// A tiny f32 synth (one file) and its tuned copy, built once.

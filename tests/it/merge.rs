@@ -32,18 +32,7 @@ fn merge(adapter: &Path, out: &Path, extra: &[&str]) -> Run {
 }
 
 fn reference(args: &[&str]) -> Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/reference/merge_reference.py");
-    let out = crate::common::python_command()
-        .arg(script)
-        .args(args)
-        .output()
-        .expect("the pinned venv's python runs");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
+    crate::common::reference_json("merge_reference.py", args)
 }
 
 fn check_merge(adapter: &Path, merged: &Path, model: &Path, routing: &[&str]) -> Value {

@@ -53,19 +53,9 @@ fn verify_json(dir: &Path, model: &Path, extra: &[&str]) -> (i32, Value, String)
 }
 
 fn reference(cmd: &str, args: &[&Path]) -> Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/reference/verify_reference.py");
-    let mut a: Vec<&str> = vec![script.to_str().unwrap(), cmd];
+    let mut a: Vec<&str> = vec![cmd];
     a.extend(args.iter().map(|p| s(p)));
-    let out = crate::common::python_command()
-        .args(&a)
-        .output()
-        .expect("the pinned venv's python runs");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
+    crate::common::reference_json("verify_reference.py", &a)
 }
 
 /// (dtype, shape, absolute byte range) of `name` in a safetensors file, from its header.
