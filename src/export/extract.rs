@@ -19,7 +19,7 @@ use std::collections::HashMap;
 use std::path::Path;
 use std::time::Instant;
 
-use faer::{Accum, Mat, MatMut, MatRef, Par};
+use faer::MatRef;
 use safetensors::Dtype;
 use serde::Serialize;
 
@@ -35,7 +35,7 @@ use crate::svd::SvdOptions;
 use crate::util::progress::Reporter;
 use crate::util::rng::Rng;
 
-use super::peft_lora::{lora_config, nesting, Item, LoraConfig, Unit};
+use super::peft_lora::{error_sq, factors_of, lora_config, nesting, Item, LoraConfig, Unit};
 
 /// The file beside the adapter with every target's rank and error.
 pub const REPORT_FILE: &str = "extract_report.json";
@@ -521,45 +521,21 @@ fn extract_target(
     // and carry nothing: the spectrum ends there.
     let floor = svd.s[0] * f64::from(f32::EPSILON);
     let k = (0..want).take_while(|&c| svd.s[c] > floor).count();
-    let mut a = vec![0f32; k * n];
-    let mut b = vec![0f32; m * k];
-    for c in 0..k {
-        let h = svd.s[c].sqrt();
-        for j in 0..n {
-            a[c * n + j] = (h * svd.v[(j, c)]) as f32;
-        }
-        for row in 0..m {
-            b[row * k + c] = (h * svd.u[(row, c)]) as f32;
-        }
-    }
+    let (a, b) = factors_of(&svd, k, k, m, n);
     // ‖ΔW − B·A‖_F with the stored factors, ΔW exact, row block by row block.
-    let at = Mat::<f64>::from_fn(n, k, |j, c| f64::from(a[c * n + j]));
-    let bt = Mat::<f64>::from_fn(k, m, |c, row| f64::from(b[row * k + c]));
-    let rows = rows_per_block(m, n);
-    let mut ba = vec![0f64; rows * n];
-    let mut esq = 0f64;
-    let mut r0 = 0;
-    while r0 < m {
-        let nr = rows.min(m - r0);
-        let blk = &mut ba[..nr * n];
-        if k == 0 {
-            blk.fill(0.0);
-        } else {
-            faer::linalg::matmul::matmul(
-                MatMut::from_column_major_slice_mut(blk, n, nr),
-                Accum::Replace,
-                at.as_ref(),
-                bt.as_ref().subcols(r0, nr),
-                1.0,
-                Par::Seq,
-            );
+    let esq = error_sq(&a, &b, k, k, m, n, |f| {
+        let rows = rows_per_block(m, n);
+        let mut blk = vec![0f64; rows * n];
+        let mut r0 = 0;
+        while r0 < m {
+            let nr = rows.min(m - r0);
+            for (i, x) in blk[..nr * n].iter_mut().enumerate() {
+                *x = delta(r0 * n + i);
+            }
+            f(r0, nr, &blk[..nr * n]);
+            r0 += nr;
         }
-        for (i, p) in blk.iter().enumerate() {
-            let e = delta(r0 * n + i) - p;
-            esq += e * e;
-        }
-        r0 += nr;
-    }
+    });
     let residuals = &svd.residuals[..k];
     report.rank = k;
     report.rel_error = esq.sqrt() / dsq.sqrt();

@@ -659,23 +659,64 @@ fn lora_target(
     };
     svd.residuals.truncate(k);
     svd.converged = svd.residuals.iter().all(|&x| x <= set.svd_tol);
-    let mut a = vec![0f32; kept * n];
-    let mut b = vec![0f32; m * kept];
+    let (a, b) = factors_of(&svd, k, kept, m, n);
+    // ‖ΔW − B·A‖_F with the stored (f32) factors, ΔW recomputed in f64.
+    let esq = error_sq(&a, &b, k, kept, m, n, |f| delta.each(m, f));
+    let err = esq.sqrt();
+    let report = LoraTarget {
+        module: module.clone(),
+        shape: [m, n],
+        kept_rank: k,
+        delta_fro: dsq.sqrt(),
+        rel_error: if dsq > 0.0 { err / dsq.sqrt() } else { 0.0 },
+        rel_error_to_w0: if w0sq > 0.0 { err / w0sq.sqrt() } else { 0.0 },
+        svd_max_residual: svd.residuals.iter().copied().fold(0.0, f64::max),
+        svd_converged: svd.converged,
+    };
+    Ok((a, b, report))
+}
+
+/// PEFT's factors of the first `k` triplets of `svd` in f32: `lora_A = Σ^{1/2}Vᵀ`
+/// `[ldb, n]` and `lora_B = UΣ^{1/2}` `[m, ldb]`, rows (columns) `k..ldb` zero (the LoRA
+/// export and `gse extract`).
+pub(super) fn factors_of(
+    svd: &crate::svd::Svd,
+    k: usize,
+    ldb: usize,
+    m: usize,
+    n: usize,
+) -> (Vec<f32>, Vec<f32>) {
+    let mut a = vec![0f32; ldb * n];
+    let mut b = vec![0f32; m * ldb];
     for c in 0..k {
         let h = svd.s[c].max(0.0).sqrt();
         for j in 0..n {
             a[c * n + j] = (h * svd.v[(j, c)]) as f32;
         }
         for row in 0..m {
-            b[row * kept + c] = (h * svd.u[(row, c)]) as f32;
+            b[row * ldb + c] = (h * svd.u[(row, c)]) as f32;
         }
     }
-    // ‖ΔW − B·A‖_F with the stored (f32) factors, ΔW recomputed in f64.
-    let at = Mat::<f64>::from_fn(n, k, |j, c| a[c * n + j] as f64);
-    let bt = Mat::<f64>::from_fn(k, m, |c, row| b[row * kept + c] as f64);
+    (a, b)
+}
+
+/// `‖ΔW − B·A‖²_F` of factors laid out as [`factors_of`] writes them (the first `k` of
+/// `ldb`), the product in f64 block by block; `rows` feeds ΔW to its argument as
+/// `(r0, nr, rows r0..r0+nr in f64)`.
+pub(super) fn error_sq(
+    a: &[f32],
+    b: &[f32],
+    k: usize,
+    ldb: usize,
+    m: usize,
+    n: usize,
+    rows: impl FnOnce(&mut dyn FnMut(usize, usize, &[f64])),
+) -> f64 {
+    let at = Mat::<f64>::from_fn(n, k, |j, c| f64::from(a[c * n + j]));
+    let bt = Mat::<f64>::from_fn(k, m, |c, row| f64::from(b[row * ldb + c]));
     let mut ba = vec![0f64; rows_per_block(m, n) * n];
     let mut esq = 0f64;
-    delta.each(m, |r0, nr, blk| {
+    rows(&mut |r0, nr, blk| {
         let ba = &mut ba[..nr * n];
         if k == 0 {
             ba.fill(0.0);
@@ -694,18 +735,7 @@ fn lora_target(
             esq += e * e;
         }
     });
-    let err = esq.sqrt();
-    let report = LoraTarget {
-        module: module.clone(),
-        shape: [m, n],
-        kept_rank: k,
-        delta_fro: dsq.sqrt(),
-        rel_error: if dsq > 0.0 { err / dsq.sqrt() } else { 0.0 },
-        rel_error_to_w0: if w0sq > 0.0 { err / w0sq.sqrt() } else { 0.0 },
-        svd_max_residual: svd.residuals.iter().copied().fold(0.0, f64::max),
-        svd_converged: svd.converged,
-    };
-    Ok((a, b, report))
+    esq
 }
 
 /// `ΔW = trained − init` (two expert sums), row block by row block in f64.
