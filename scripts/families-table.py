@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""Print the README's table of model families: for every published size of every family
-file (python/gse_torch/families/*.json), what `gse budget CONFIG --output-format json`
+"""Print the README's table of model families: for every published size (one with a hub
+id) of every family file (python/gse_torch/families/*.json), what `gse budget CONFIG --output-format json`
 says of its fixture config at the defaults (rank 16, 8 experts), without and with the
 OpenVLA-OFT action head (action dimension 7).
 
@@ -52,6 +52,11 @@ def main() -> None:
     for path in sorted((REPO / "python" / "gse_torch" / "families").glob("*.json")):
         family = json.loads(path.read_text(encoding="utf-8"))
         for size in family["sizes"]:
+            # A size without a hub id is a config of gse's own (the vLLM-sized tiny
+            # Qwen3-VLs), a few million parameters: its budget says nothing about a
+            # published model, which is what the table is for.
+            if size.get("hub") is None:
+                continue
             config = REPO / "fixtures" / "configs" / size["fixture"] / "config.json"
             plain = budget(gse, config)
             oft = budget(gse, config, "--action-head", "oft")

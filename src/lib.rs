@@ -12,6 +12,7 @@
 //! - [`svd`]: the certified truncated SVD;
 //! - [`gse`]: the method itself: expert layout, scales, factors, the expected weight,
 //!   the layer's forward/backward, the adapter format, the init run, budgets;
+//!   [`serve`]: what a serving runtime (vLLM) does with a PEFT LoRA adapter;
 //! - [`verify`], [`export`], [`lab`], [`report`]: checking an adapter, writing it in
 //!   other formats (dense merge, PEFT LoRA), the reference training run, the HTML report;
 //! - [`cli`], [`commands`]: what the user typed, resolved into settings, and one
@@ -24,6 +25,7 @@ pub mod model;
 pub mod svd;
 
 pub mod gse;
+pub mod serve;
 
 pub mod export;
 pub mod lab;

@@ -6,7 +6,7 @@
   (and, for ``init --moe-experts``, its fused MoE experts: :class:`GSEExperts`).
 - :func:`save_adapter`: write a trained adapter directory that ``gse verify`` and
   ``gse merge`` accept.
-- :func:`aux_loss`: ``α · Σ_layers L_bal`` of the latest forward.
+- :func:`aux_loss`: ``α · Σ_layers L_bal`` of the layers that ran since its previous call.
 - :func:`apply_residual`: the residual model of an adapter-only PiSSA/OLoRA init
   (``gse init --method pissa|olora --no-base``), rebuilt in place for PEFT.
 - With peft installed, ``import gse_torch`` registers GSE as a PEFT method

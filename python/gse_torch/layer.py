@@ -144,6 +144,8 @@ class GSELinear(nn.Module):
         self.dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
         self.collect_stats: Optional[bool] = None  # None: follow self.training
         self.last_routing: Optional[Routing] = None
+        # Whether `last_routing.l_bal` is still to be counted by `aux_loss`.
+        self.aux_pending = False
         self.module_path: Optional[str] = None  # P, set by the loader
         self.reset_routing_stats()
 
@@ -168,6 +170,7 @@ class GSELinear(nn.Module):
         # The latest routing holds autograd graph tensors, which neither copy nor pickle.
         state = self.__dict__.copy()
         state["last_routing"] = None
+        state["aux_pending"] = False
         return state
 
     # ---- routing statistics -------------------------------------------------------
@@ -225,6 +228,7 @@ class GSELinear(nn.Module):
                 p_mean = probs.sum(dim=0)  # zeros, still attached to the graph
             l_bal = e * torch.sum(f * p_mean)
             self.last_routing = Routing(idx, wk.detach(), probs.detach(), f, p_mean, l_bal)
+            self.aux_pending = True
             collect = self.training if self.collect_stats is None else self.collect_stats
             if collect and tokens > 0:
                 with torch.no_grad():
@@ -265,7 +269,11 @@ def gse_layers(model: nn.Module):
 
 
 def aux_loss(model: nn.Module, alpha: float = 0.01) -> torch.Tensor:
-    """``α · Σ_layers L_bal`` of the latest forward of every GSE layer.
+    """``α · Σ_layers L_bal`` of the layers that ran since the previous call.
+
+    Each forward's ``L_bal`` is counted once: a layer that did not run in this step
+    (the vision tower on a text-only batch of a VLM) adds nothing, rather than the
+    ``L_bal`` of an earlier step whose graph a ``backward`` has already freed.
 
     The paper's training loss is ``L = task + α Σ_layers L_bal`` with ``α = 0.01``;
     the public code **sums** (does not average) ``L_bal`` over the adapted layers
@@ -275,8 +283,9 @@ def aux_loss(model: nn.Module, alpha: float = 0.01) -> torch.Tensor:
     total = None
     for _, layer in gse_layers(model):
         r = layer.last_routing
-        if r is None:
+        if r is None or not layer.aux_pending:
             continue
+        layer.aux_pending = False
         term = r.l_bal
         total = term if total is None else total + term.to(total.device)
     if total is None:

@@ -43,6 +43,21 @@ def gse() -> Gse:
 
 
 @pytest.fixture(scope="session")
+def synth(gse, tmp_path_factory):
+    """`gse synth --model NAME` at the size's default scale, once per name and session."""
+    made = {}
+
+    def get(name):
+        if name not in made:
+            out = tmp_path_factory.mktemp(name) / "model"
+            gse.run("synth", "--model", name, "--out", out, "-q")
+            made[name] = out
+        return made[name]
+
+    return get
+
+
+@pytest.fixture(scope="session")
 def model_dir(gse, tmp_path_factory) -> Path:
     """A tiny Qwen3-VL-4B-shaped checkpoint (``gse synth``)."""
     out = tmp_path_factory.mktemp("synth") / "model"

@@ -163,3 +163,21 @@ def test_ablations_match_gse_forward(gse, model_dir, tmp_path_factory, tmp_path,
     # f64 on both sides, each rounded once to f32 (2u|y|); 1e-12 absolute covers the
     # f64 summation differences (≈ 2⁻⁵² Σ|terms| ≈ 1e-16 here) near cancellations.
     assert ((y - yref).abs() <= 2 * U32 * yref.abs() + 1e-12).all()
+
+
+def test_aux_loss_counts_each_forward_once(init_paper):
+    # A VLM trained on text and image batches: the vision layers run only on image
+    # steps. aux_loss of a text step must not reach back into an image step's graph
+    # (freed by its backward: "Trying to backward through the graph a second time").
+    a, b = (gse_torch.load_layer(init_paper, m) for m in MODULES[:2])
+    gen = torch.Generator().manual_seed(0)
+    x = lambda layer: torch.randn(8, layer.in_features, generator=gen)  # noqa: E731
+    (a(x(a)).sum() + b(x(b)).sum() + gse_torch.aux_loss(torch.nn.ModuleList([a, b]))).backward()
+    y = b(x(b))
+    loss = gse_torch.aux_loss(torch.nn.ModuleList([a, b]))
+    # Only b ran: its L_bal, by hand α · E · Σ f·p̄ of its latest routing.
+    r = b.last_routing
+    assert torch.equal(loss.detach(), 0.01 * (b.num_specialized * torch.sum(r.f * r.P)).detach())
+    (y.sum() + loss).backward()
+    # Counted once: a second call in the same step adds nothing.
+    assert float(gse_torch.aux_loss(torch.nn.ModuleList([a, b]))) == 0.0

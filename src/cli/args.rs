@@ -128,6 +128,8 @@ pub enum Command {
     Merge(MergeArgs),
     /// Write an adapter in another format, one of the `--format` values (a dense checkpoint, a PEFT LoRA adapter, …)
     Export(ExportArgs),
+    /// Replay a serving runtime's loading of a PEFT LoRA adapter: list every tensor it would ignore or refuse (exit 1 if any)
+    Check(CheckArgs),
     /// Assemble the parts of a split `gse init --part I/N` or `gse extract --part I/N` into one directory
     Join(JoinArgs),
     /// Read a trained checkpoint of another format (the public VLA-GSE code's) back into a gse adapter directory
@@ -185,7 +187,7 @@ impl From<FloatDtypeArg> for crate::io::dtype::FloatDtype {
 
 #[derive(Debug, Args)]
 pub struct SynthArgs {
-    /// A built-in config: the name of a published size of a family file (`gse synth --model x` lists them)
+    /// A built-in config: the name of a size of a family file (`gse synth --model x` lists them)
     #[arg(
         long,
         value_name = "NAME",
@@ -199,9 +201,9 @@ pub struct SynthArgs {
     /// Output directory (created; must not exist unless empty or --force)
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// tiny: same names and structure, few MB; full: the config's real sizes
-    #[arg(long, value_enum, default_value_t = ScaleArg::Tiny)]
-    pub scale: ScaleArg,
+    /// tiny: same names and structure, few MB; full: the config's real sizes (default: tiny, but full for a built-in size that is already small, such as qwen3-vl-vllm-tiny)
+    #[arg(long, value_enum)]
+    pub scale: Option<ScaleArg>,
     /// Storage dtype of every tensor
     #[arg(long, value_enum, default_value_t = FloatDtypeArg::Bf16)]
     pub dtype: FloatDtypeArg,
@@ -437,6 +439,14 @@ pub struct MergeArgs {
 
 /// The `--format` values of `gse export`: the names of `crate::export::FORMATS`,
 /// each with its one-line help.
+fn runtimes() -> clap::builder::PossibleValuesParser {
+    clap::builder::PossibleValuesParser::new(
+        crate::serve::RUNTIMES
+            .iter()
+            .map(|r| clap::builder::PossibleValue::new(r.name).help(r.release)),
+    )
+}
+
 fn export_formats() -> clap::builder::PossibleValuesParser {
     clap::builder::PossibleValuesParser::new(
         crate::export::FORMATS
@@ -517,9 +527,43 @@ pub struct ExportArgs {
     /// `--modules language` leaves the vision tower out
     #[arg(long, value_name = "KINDS", value_delimiter = ',')]
     pub modules: Option<Vec<String>>,
+    /// Write for a serving runtime (peft-lora): only targets it applies, named as it maps
+    /// them, the others named on stderr; prints the server options the adapter needs
+    #[arg(long = "for", value_name = "RUNTIME", value_parser = runtimes())]
+    pub runtime: Option<String>,
     /// Replace an existing output that gse wrote
     #[arg(long)]
     pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct CheckArgs {
+    /// A PEFT LoRA adapter directory (adapter_config.json, adapter_model.safetensors)
+    #[arg(value_name = "ADAPTER")]
+    pub dir: PathBuf,
+    /// The serving runtime whose loading is replayed
+    #[arg(long = "for", value_name = "RUNTIME", value_parser = runtimes(), default_value = "vllm")]
+    pub runtime: String,
+    /// The model it is served on: a checkpoint directory or file, a hub id, or its
+    /// config.json (default: the adapter's base_model_name_or_path)
+    #[arg(long, value_name = "MODEL")]
+    pub model: Option<String>,
+    /// The server runs with tower and connector LoRA enabled (vLLM:
+    /// --enable-tower-connector-lora)
+    #[arg(long, conflicts_with = "language_model_only")]
+    pub tower_connector_lora: bool,
+    /// The server builds the language model only (vLLM: --language-model-only)
+    #[arg(long)]
+    pub language_model_only: bool,
+    /// The server's --max-lora-rank (default: the smallest that holds the adapter)
+    #[arg(long, value_name = "N", value_parser = positive())]
+    pub max_lora_rank: Option<usize>,
+    /// Revision of a hub id (branch, tag or commit)
+    #[arg(long, value_name = "REV")]
+    pub revision: Option<String>,
+    /// Never use the network: a hub id must be in the local cache (as HF_HUB_OFFLINE=1)
+    #[arg(long)]
+    pub offline: bool,
 }
 
 #[derive(Debug, Args)]

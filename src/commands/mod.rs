@@ -15,6 +15,7 @@ use crate::io::staging::Staging;
 pub use crate::cli::settings::Context;
 
 pub mod budget;
+pub mod check;
 pub mod export;
 pub mod extract;
 pub mod forward;
@@ -45,6 +46,7 @@ pub fn run(cli: Cli) -> crate::Result<Outcome> {
         Command::Verify(a) => verify::run(&ctx, a),
         Command::Merge(a) => merge::run(&ctx, a),
         Command::Export(a) => export::run(&ctx, a),
+        Command::Check(a) => check::run(&ctx, a),
         Command::Join(a) => join::run(&ctx, a),
         Command::Import(a) => import::run(&ctx, a),
         Command::Forward(a) => forward::run(&ctx, a),

@@ -32,6 +32,7 @@ pub mod dense;
 pub mod extract;
 mod lora_layout;
 pub mod peft_lora;
+mod serving;
 pub mod vla_gse;
 
 /// Every output format, in the order `--help` lists them.
@@ -79,6 +80,8 @@ pub enum Opt {
     Routing,
     /// `--modules KINDS`.
     Modules,
+    /// `--for RUNTIME`.
+    Runtime,
 }
 
 impl Opt {
@@ -92,6 +95,7 @@ impl Opt {
             Opt::Prefix => "--prefix",
             Opt::Routing => "--routing",
             Opt::Modules => "--modules",
+            Opt::Runtime => "--for",
         }
     }
 }
@@ -111,6 +115,8 @@ pub struct Options {
     pub prefix: Option<String>,
     /// The module kinds (or kind prefixes) whose targets an export keeps.
     pub modules: Option<Vec<String>>,
+    /// The serving runtime an export is written for (`--for`).
+    pub runtime: Option<&'static crate::serve::Runtime>,
 }
 
 impl Options {
@@ -124,6 +130,7 @@ impl Options {
             (self.base_model_name.is_some(), Opt::BaseModelName),
             (self.prefix.is_some(), Opt::Prefix),
             (self.modules.is_some(), Opt::Modules),
+            (self.runtime.is_some(), Opt::Runtime),
         ];
         for (given, opt) in pairs {
             if given {

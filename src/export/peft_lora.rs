@@ -60,6 +60,7 @@ impl Format for PeftLora {
             Opt::BaseModelName,
             Opt::Routing,
             Opt::Modules,
+            Opt::Runtime,
         ]
     }
     fn prepare<'a>(&self, src: &'a Source<'a>, opts: &'a Options) -> Result<Box<dyn Job + 'a>> {
@@ -88,6 +89,7 @@ impl Format for PeftLora {
         let modules = opts.modules.as_deref().map(kind_filter).transpose()?;
         Ok(Box::new(LoraJob {
             modules,
+            runtime: opts.runtime,
             src,
             rank,
             spec,
@@ -113,6 +115,8 @@ struct LoraJob<'a> {
     initial: Option<Adapter>,
     /// `--modules`: the module-kind prefixes whose targets are kept.
     modules: Option<Vec<String>>,
+    /// `--for`: the serving runtime.
+    runtime: Option<&'static crate::serve::Runtime>,
 }
 
 /// The kind prefixes of `--modules` (`language` is `text`; `all` keeps everything,
@@ -177,6 +181,7 @@ impl Job for LoraJob<'_> {
             ),
             svd_tol: SVD_TOL,
             modules: self.modules.as_deref(),
+            runtime: self.runtime,
         };
         let summary = export_lora(
             src.adapter,
@@ -223,7 +228,7 @@ impl Job for LoraJob<'_> {
         } else {
             String::new()
         };
-        let text = format!(
+        let mut text = format!(
             "exported {} targets as a PEFT LoRA adapter of rank {rank} (lora_alpha {rank}, scaling 1) into `{}` ({}) in {:.1} s; worst relative error {:.3e}{bound}",
             summary.targets.len(),
             out.display(),
@@ -231,6 +236,18 @@ impl Job for LoraJob<'_> {
             summary.wall_seconds,
             summary.max_rel_error
         );
+        if let Some(rt) = self.runtime {
+            for n in &summary.notes {
+                text.push_str(&format!("\nnote: {n}"));
+            }
+            text.push_str(&format!(
+                "\nserve with {}: {} (the adapter on the original `{}`; `gse check {}` replays its loading)",
+                rt.release,
+                summary.server_options.join(" "),
+                self.spec,
+                out.display()
+            ));
+        }
         let mut json = serde_json::Map::new();
         json.insert("mode".into(), "lora".into());
         json.insert("routing".into(), routing.into());
@@ -274,6 +291,12 @@ pub struct LoraSummary {
     pub max_rel_error: f64,
     pub bytes_written: u64,
     pub wall_seconds: f64,
+    /// `--for`: the options the server needs.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub server_options: Vec<String>,
+    /// `--for`: what the user should know about serving it.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub notes: Vec<String>,
 }
 
 /// What a LoRA export needs besides the adapter.
@@ -292,6 +315,8 @@ pub struct LoraSettings<'a> {
     pub svd_tol: f64,
     /// `--modules`: keep only targets of these module-kind prefixes (`None`: all).
     pub modules: Option<&'a [String]>,
+    /// `--for`: keep only what this runtime applies, named as it maps them.
+    pub runtime: Option<&'static crate::serve::Runtime>,
 }
 
 /// Exports the change `ΔW` of every target since init (module docs) as a PEFT LoRA adapter into `out_dir`
@@ -372,6 +397,36 @@ pub fn export_lora(
         .iter()
         .map(|it| Unit::of(it, r, &nested, prefixes))
         .collect();
+    // `--for`: what the runtime applies, each named as it maps it; checked again on
+    // exactly the units written.
+    let (items, units, served) = match set.runtime {
+        None => (items, units, None),
+        Some(rt) => {
+            let stored = items
+                .iter()
+                .map(|it| Unit::of(it, r, &nested, &[]))
+                .collect();
+            let (kept, served) = super::serving::restrict(
+                rt,
+                set.model_config,
+                original,
+                items,
+                units,
+                stored,
+                r,
+                rep,
+            )?;
+            let (items, by_stored): (Vec<Item>, Vec<bool>) = kept.into_iter().unzip();
+            let nested = nesting(&items);
+            let units: Vec<Unit> = items
+                .iter()
+                .zip(&by_stored)
+                .map(|(it, &s)| Unit::of(it, r, &nested, if s { &[] } else { prefixes }))
+                .collect();
+            super::serving::confirm(rt, set.model_config, original, &units, r)?;
+            (items, units, Some(served))
+        }
+    };
     let bytes = units.iter().try_fold(0u64, |acc, u| {
         let [a, b] = u.shapes();
         ((a[0] as u64).checked_mul(a[1] as u64))
@@ -520,6 +575,11 @@ pub fn export_lora(
         max_rel_error,
         bytes_written: written,
         wall_seconds: start.elapsed().as_secs_f64(),
+        server_options: served
+            .as_ref()
+            .map(|s| s.options.clone())
+            .unwrap_or_default(),
+        notes: served.map(|s| s.notes).unwrap_or_default(),
     })
 }
 

@@ -75,18 +75,95 @@ pub struct Family {
     pub tiny: TinyRewrites,
     /// Tensor-name templates, in module declaration order.
     pub tensors: Vec<Entry>,
+    /// What each serving runtime does with a PEFT LoRA adapter of the family, by
+    /// runtime name (`vllm`; [`crate::serve`]). A runtime without an entry is not
+    /// recorded for the family.
+    #[serde(default)]
+    pub serve: std::collections::BTreeMap<String, Serving>,
+    /// The processor a synthesized checkpoint gets beside its generic tokenizer
+    /// (`crate::model::tokenizer`); `None`: the tokenizer only.
+    #[serde(default)]
+    pub processor: Option<Processor>,
 }
 
-/// A published size.
+/// How a serving runtime names and groups the modules of a family's model, read from
+/// the runtime's model class (formats/family.md, `serve`).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Serving {
+    /// Where it was read (runtime version, file, lines) and whether it was run.
+    pub source: String,
+    /// `(checkpoint prefix, runtime prefix)` renames, applied in order, each to a name
+    /// that starts with its prefix at that point (vLLM's `WeightsMapper`
+    /// `orig_to_new_prefix`).
+    #[serde(default)]
+    pub renames: Vec<(String, String)>,
+    /// Runtime module-name prefix of the language model (`""`: every module).
+    pub language: String,
+    /// Prefixes of the vision tower's modules.
+    #[serde(default)]
+    pub tower: Vec<String>,
+    /// Prefixes of the connector's (projector's) modules.
+    #[serde(default)]
+    pub connector: Vec<String>,
+    /// `(runtime module path with indices folded to {i}, why)`: modules the runtime
+    /// builds but never wraps with a LoRA, so their adapter tensors are dropped.
+    #[serde(default)]
+    pub unwrapped: Vec<(String, String)>,
+    /// Whether fused MoE experts take a LoRA in PEFT's `target_parameters` layout
+    /// (`….experts.base_layer` the first fused parameter, `….experts` the second).
+    #[serde(default)]
+    pub experts_3d: bool,
+}
+
+/// A built-in size: a published one, or one of gse's own configs (no hub id).
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Size {
     /// `--model` name of `gse synth`, e.g. `qwen3-vl-4b`.
     pub name: String,
-    /// Hub id.
-    pub hub: String,
+    /// Hub id; `None` (`"hub": null`) for a config of gse's own, published nowhere.
+    pub hub: Option<String>,
     /// Folder under `fixtures/configs/` holding its `config.json`.
     pub fixture: String,
+    /// The scale `gse synth` writes it at unless `--scale` is given: `tiny`, or `full`
+    /// for a config that is already small.
+    #[serde(default)]
+    pub scale: Scale,
+}
+
+/// Which size a layout is built at (`gse synth --scale`; [`Size::scale`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Scale {
+    /// The config's own dimensions.
+    Full,
+    /// The same structure (layer counts, ratios, tying, MoE) with every width shrunk
+    /// by the family's `tiny` values, so a checkpoint is a few MB.
+    #[default]
+    Tiny,
+}
+
+/// The processor of a synthesized checkpoint (formats/family.md, "Processor"): what
+/// transformers' processor class looks up in the tokenizer, the chat template's
+/// multimodal content parts, and its preprocessor files.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Processor {
+    /// transformers' processor class (`processor_class` of `tokenizer_config.json`).
+    pub class: String,
+    /// The token string of a token-id key (a key of `tiny.token_ids`) where the
+    /// processor looks a token up by its string: `image_token_id` → `<|image_pad|>`.
+    #[serde(default)]
+    pub tokens: std::collections::BTreeMap<String, String>,
+    /// Content-part types of the chat template (`image`, `video`) and the token-id
+    /// keys whose tokens, in order, stand for one such part.
+    #[serde(default)]
+    pub chat: std::collections::BTreeMap<String, Vec<String>>,
+    /// Extra JSON files by file name, written as given except that a string
+    /// `"$(EXPR)"` becomes the value of the expression over the family's variables.
+    #[serde(default)]
+    pub files: serde_json::Map<String, serde_json::Value>,
 }
 
 /// One fused expert parameter of a family (see [`crate::model::plan::Slot::Expert`]).
@@ -296,19 +373,24 @@ pub fn of_config(cfg: &serde_json::Value) -> Result<&'static Family, String> {
     })
 }
 
-/// A published size by its short name or hub id (case-insensitive): the family, the
+/// A built-in size by its short name or hub id (case-insensitive): the family, the
 /// size and its config text.
 pub fn size(name: &str) -> Option<(&'static Family, &'static Size, &'static str)> {
     let key = name.to_ascii_lowercase();
     families().iter().find_map(|f| {
         f.sizes
             .iter()
-            .find(|s| s.name == key || s.hub.to_ascii_lowercase() == key)
+            .find(|s| {
+                s.name == key
+                    || s.hub
+                        .as_ref()
+                        .is_some_and(|h| h.to_ascii_lowercase() == key)
+            })
             .and_then(|s| f.config_of(s).map(|c| (f, s, c)))
     })
 }
 
-/// Every published size's short name, in family order.
+/// Every built-in size's short name, in family order.
 pub fn size_names() -> Vec<&'static str> {
     families()
         .iter()

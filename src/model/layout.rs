@@ -20,15 +20,7 @@ use crate::model::family::{Entry, Family, VarType, Variable};
 /// The largest integer a variable may hold unless its `max` says otherwise.
 const DEFAULT_MAX: i64 = 1 << 40;
 
-/// Which size a layout is built at.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Scale {
-    /// The config's own dimensions.
-    Full,
-    /// The same structure (layer counts, ratios, tying, MoE) with every width shrunk
-    /// by the family's `tiny` values, so a checkpoint is a few MB.
-    Tiny,
-}
+pub use crate::model::family::Scale;
 
 /// A family's dimensions resolved for one config at one scale.
 #[derive(Clone, Debug)]

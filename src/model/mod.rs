@@ -1,5 +1,6 @@
 //! What a model looks like: the tensor layout of a family from its `config.json`,
-//! the kind of each module, the target plan, synthesized checkpoints, and the module
+//! the kind of each module, the target plan, synthesized checkpoints (with their tokenizer and processor
+//! files), and the module
 //! folders a mirror of the model carries.
 pub mod config;
 pub mod expr;
@@ -9,3 +10,4 @@ pub mod modules;
 pub mod pass;
 pub mod plan;
 pub mod synth;
+pub mod tokenizer;

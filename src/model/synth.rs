@@ -11,7 +11,9 @@
 //! MoE expert tensor (`mlp.experts.gate_up_proj [E, a, b]`) is such a matrix. Norm weights are
 //! `1 + 0.02·z`, everything else `0.02·z`. Every tensor is generated from its own
 //! stream (`--seed` + tensor name), one tensor at a time, so memory stays bounded by
-//! the largest tensor and the output is deterministic for a seed.
+//! the largest tensor and the output is deterministic for a seed. Beside the weights
+//! and configs go a tokenizer over the config's vocabulary and, for a family with a
+//! processor, its preprocessor files and chat template (`crate::model::tokenizer`).
 
 use std::path::Path;
 
@@ -21,7 +23,7 @@ use serde_json::Value;
 use crate::error::{Error, Result};
 use crate::io::dtype::FloatDtype;
 use crate::io::staging::Staging;
-use crate::io::writer::{write_index, write_json, SafetensorsWriter};
+use crate::io::writer::{write_file, write_index, write_json, SafetensorsWriter};
 use crate::io::TensorMeta;
 use crate::model::layout::Layout;
 pub use crate::model::layout::Scale;
@@ -38,6 +40,9 @@ pub struct SynthPlan {
     pub shards: usize,
     pub seed: u64,
     pub layout: Vec<TensorMeta>,
+    /// The tokenizer and processor files, `(file name, text)`
+    /// (`crate::model::tokenizer`).
+    pub extras: Vec<(String, String)>,
 }
 
 impl SynthPlan {
@@ -58,6 +63,7 @@ impl SynthPlan {
         if shards == 0 || shards > layout.len() {
             return Err(format!("`--files` must be between 1 and {}", layout.len()));
         }
+        let extras = crate::model::tokenizer::files(&dims, &config)?;
         Ok(SynthPlan {
             config,
             dims,
@@ -65,6 +71,7 @@ impl SynthPlan {
             shards,
             seed,
             layout,
+            extras,
         })
     }
 
@@ -262,6 +269,9 @@ pub fn write(
         "_note": "written by gse synth: a synthesized checkpoint with generated weights",
     });
     write_json(&dir.join("generation_config.json"), &gen)?;
+    for (name, text) in &plan.extras {
+        write_file(&dir.join(name), text.as_bytes())?;
+    }
     staging.commit()?;
     Ok(written)
 }

@@ -203,36 +203,82 @@ pub fn bf16_bits_to_f32(lo: u8, hi: u8) -> f32 {
 /// shared with `torch.rs`; never the system's `python3`, which need not have numpy.
 pub fn venv_python() -> &'static Path {
     static PY: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    PY.get_or_init(|| {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-        let env = Command::new("bash")
-            .arg(root.join("scripts/python-env.sh"))
-            .current_dir(root)
-            .output()
-            .expect("bash runs scripts/python-env.sh");
-        let stderr = String::from_utf8_lossy(&env.stderr);
-        assert!(
-            env.status.success(),
-            "scripts/python-env.sh could not build the pinned venv (exit {:?}):\n{stderr}",
-            env.status.code()
-        );
-        let stdout = String::from_utf8_lossy(&env.stdout);
-        let py = PathBuf::from(
-            stdout
-                .lines()
-                .last()
-                .unwrap_or_else(|| {
-                    panic!("scripts/python-env.sh printed no interpreter:\n{stderr}")
-                })
-                .trim(),
-        );
-        assert!(
-            py.is_file(),
-            "`{}` (from scripts/python-env.sh) is not a file",
-            py.display()
-        );
-        py
-    })
+    PY.get_or_init(|| built_python("scripts/python-env.sh"))
+}
+
+/// The interpreter of the pinned vLLM venv (`scripts/vllm-env.sh`: vLLM's CPU build,
+/// torch, transformers and PEFT), built once (`vllm.rs`).
+pub fn vllm_python() -> &'static Path {
+    static PY: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    PY.get_or_init(|| built_python("scripts/vllm-env.sh"))
+}
+
+/// Runs a venv script of `scripts/`, which builds its venv once and prints the
+/// interpreter's path as its last line; a failure fails the test, never skips it.
+fn built_python(script: &str) -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let env = Command::new("bash")
+        .arg(root.join(script))
+        .current_dir(root)
+        .output()
+        .unwrap_or_else(|e| panic!("bash cannot run {script}: {e}"));
+    let stderr = String::from_utf8_lossy(&env.stderr);
+    assert!(
+        env.status.success(),
+        "{script} could not build its venv (exit {:?}):\n{stderr}",
+        env.status.code()
+    );
+    let stdout = String::from_utf8_lossy(&env.stdout);
+    let py = PathBuf::from(
+        stdout
+            .lines()
+            .last()
+            .unwrap_or_else(|| panic!("{script} printed no interpreter:\n{stderr}"))
+            .trim(),
+    );
+    assert!(
+        py.is_file(),
+        "`{}` (from {script}) is not a file",
+        py.display()
+    );
+    py
+}
+
+/// Runs pytest on `tests` (a folder of `python/`) with `py` against this build's `gse`
+/// binary, offline; fails on a failing, skipped, expected-failing or deselected test.
+pub fn pytest_passes(py: &Path, tests: &str) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = Command::new(py)
+        .args(["-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", tests])
+        .current_dir(root.join("python"))
+        .env("GSE_BIN", env!("CARGO_BIN_EXE_gse"))
+        .env("HF_HUB_OFFLINE", "1")
+        .env("TRANSFORMERS_OFFLINE", "1")
+        .env("PYTHONDONTWRITEBYTECODE", "1")
+        .output()
+        .expect("the venv's python runs");
+    let text = format!(
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        out.status.success(),
+        "pytest {tests} failed (exit {:?}):\n{text}",
+        out.status.code()
+    );
+    let summary = text
+        .lines()
+        .rev()
+        .find(|l| l.contains(" passed"))
+        .unwrap_or_else(|| panic!("no pytest summary line:\n{text}"));
+    assert!(
+        !summary.contains("skipped")
+            && !summary.contains("xfail")
+            && !summary.contains("deselected"),
+        "python tests must not be skipped: {summary}\n{text}"
+    );
+    eprintln!("python/{tests}: {summary}");
 }
 
 /// A command running the pinned venv's interpreter ([`venv_python`]).

@@ -491,7 +491,16 @@ fn tiny_repo(t: &Path, id: &str) -> Repo {
     for e in std::fs::read_dir(&model).unwrap() {
         let p = e.unwrap().path();
         let name = p.file_name().unwrap().to_string_lossy().into_owned();
-        if !name.starts_with('.') {
+        // The weights and configs; the repo's small files are the ones below (synth's
+        // own tokenizer and processor files left out, so the request counts stay).
+        let synth_extra = [
+            "tokenizer.json",
+            "tokenizer_config.json",
+            "chat_template.jinja",
+            "preprocessor_config.json",
+            "video_preprocessor_config.json",
+        ];
+        if !name.starts_with('.') && !synth_extra.contains(&name.as_str()) {
             files.insert(name, std::fs::read(&p).unwrap());
         }
     }

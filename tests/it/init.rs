@@ -399,11 +399,16 @@ fn outputs_are_byte_identical_across_threads_and_reruns() {
             ".gse-output",
             "adapter_config.json",
             "adapter_model.safetensors",
+            "base/chat_template.jinja",
             "base/config.json",
             "base/generation_config.json",
             "base/model-00001-of-00002.safetensors",
             "base/model-00002-of-00002.safetensors",
             "base/model.safetensors.index.json",
+            "base/preprocessor_config.json",
+            "base/tokenizer.json",
+            "base/tokenizer_config.json",
+            "base/video_preprocessor_config.json",
         ]
     );
     for other in [&two, &again] {

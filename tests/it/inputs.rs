@@ -181,7 +181,11 @@ fn a_special_file_among_the_non_weight_files_is_named_not_left_out() {
     let model = d.join("model");
     synth(&model, "bf16", 1, 0, 2);
     for (name, make) in [
-        ("tokenizer.json", &(|p: &Path| mkfifo(p)) as &dyn Fn(&Path)),
+        // A name synth does not write (it writes `tokenizer.json` itself).
+        (
+            "special_tokens_map.json",
+            &(|p: &Path| mkfifo(p)) as &dyn Fn(&Path),
+        ),
         ("chat_template.json", &|p: &Path| {
             std::os::unix::fs::symlink("/nonexistent/x", p).unwrap()
         }),

@@ -36,6 +36,7 @@ const RANKS: &[(&str, u32)] = &[
     ("model", 3),
     ("svd", 3),
     ("gse", 4),
+    ("serve", 4),
     ("verify", 5),
     ("export", 5),
     ("lab", 5),
