@@ -73,6 +73,33 @@ pub struct TargetReport {
     pub frobenius: f64,
 }
 
+/// `Σ x²` in f64, in a fixed order: element `i` goes to lane `i mod 8`, the lanes are
+/// added pairwise at the end. Eight independent chains instead of one (a single f64
+/// chain costs an add's latency per element: 28 ms of a 9728×2560 weight, measured), the
+/// same bits at every `--simd` level since each lane is a fixed sequence of IEEE operations.
+fn sum_of_squares(x: &[f32]) -> f64 {
+    const LANES: usize = 8;
+    crate::util::simd::dispatch(
+        #[inline(always)]
+        || {
+            let mut acc = [0.0f64; LANES];
+            let mut chunks = x.chunks_exact(LANES);
+            for c in &mut chunks {
+                for (a, &v) in acc.iter_mut().zip(c) {
+                    let v = f64::from(v);
+                    *a += v * v;
+                }
+            }
+            for (a, &v) in acc.iter_mut().zip(chunks.remainder()) {
+                let v = f64::from(v);
+                *a += v * v;
+            }
+            let [a0, a1, a2, a3, a4, a5, a6, a7] = acc;
+            ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7))
+        },
+    )
+}
+
 /// The result of one target: its adapter tensors, W̃0 bytes, and report.
 pub struct TargetOutcome {
     pub adapter: Vec<(crate::io::TensorMeta, Vec<u8>)>,
@@ -216,11 +243,7 @@ pub fn init_target(
         scaling: Vec::new(),
         skipped: None,
         seconds: timing,
-        frobenius: w0
-            .iter()
-            .map(|&x| f64::from(x) * f64::from(x))
-            .sum::<f64>()
-            .sqrt(),
+        frobenius: sum_of_squares(w0).sqrt(),
     };
     // A weight whose σ₁ is near the bottom of f32's normal range cannot be factored in
     // f32 storage (σ and the factors lose their precision to subnormals, and no
@@ -674,4 +697,23 @@ pub fn run(
         |p, outcome| out.put(&ck.tensors[p.tensor], p.bytes.clone(), outcome),
     )?;
     out.finish()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::sum_of_squares;
+
+    #[test]
+    fn sum_of_squares_is_exact_on_integers_and_covers_the_remainder() {
+        // Σ_{i=1}^{n} i² = n(n+1)(2n+1)/6; every partial sum is an integer below 2⁵³,
+        // so the f64 lanes are exact whatever the order. n = 1003 leaves a remainder of 3.
+        for n in [0u64, 1, 7, 8, 9, 1003] {
+            let x: Vec<f32> = (1..=n).map(|i| i as f32).collect();
+            assert_eq!(
+                sum_of_squares(&x),
+                (n * (n + 1) * (2 * n + 1) / 6) as f64,
+                "n = {n}"
+            );
+        }
+    }
 }
