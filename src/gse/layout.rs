@@ -49,7 +49,7 @@ impl ExpertLayout {
                 "`--generalized` {generalized} exceeds `--experts` {experts}"
             )));
         }
-        if rank == 0 || rank % experts != 0 {
+        if rank == 0 || !rank.is_multiple_of(experts) {
             let below = rank / experts * experts;
             // The multiple above may not exist (near usize::MAX): never suggest a wrap.
             let such_as = match (below, below.checked_add(experts)) {

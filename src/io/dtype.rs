@@ -305,7 +305,7 @@ pub fn dtype_name(dtype: Dtype) -> String {
 /// Bytes of one element, for dtypes of a whole number of bytes (None for sub-byte types).
 pub fn dtype_bytes(dtype: Dtype) -> Option<usize> {
     let bits = dtype.bitsize();
-    (bits % 8 == 0).then_some(bits / 8)
+    bits.is_multiple_of(8).then_some(bits / 8)
 }
 
 #[cfg(test)]

@@ -3,58 +3,67 @@
 
 use super::*;
 
-/// `a · x` as an f32 GEMM (x rounded to f32), returned in f64, with its largest column norm.
+/// `a · x` in f32 (x rounded to f32, [`kernel`]'s fixed FMA chains), returned in f64,
+/// with its largest column norm. `None` when a product is not finite.
 pub(super) fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64>, f64)> {
-    let (m, w) = (a.nrows(), x.ncols());
-    let x32 = Mat::<f32>::from_fn(x.nrows(), w, |i, j| x[(i, j)] as f32);
-    let mut p = Mat::<f64>::zeros(m, w);
-    let mut sq = vec![0.0f64; w];
-    let mut finite = true;
-    if a.col_stride().unsigned_abs() == 1 {
-        // Rows of `a` are contiguous: a row-major destination lets the GEMM stream
-        // `a` as dot products without packing it (measured 1.7× faster at b = 32).
-        let mut pt = Mat::<f32>::zeros(w, m);
-        matmul(
-            pt.as_mut().transpose_mut(),
-            Accum::Replace,
-            a,
-            x32.as_ref(),
-            1.0f32,
-            PAR,
-        );
-        // Blocked transpose into the column-major f64 result.
+    let ((m, n), w) = (a.shape(), x.ncols());
+    let ld = kernel::stride(w);
+    SCRATCH.with_borrow_mut(|(x32, p32)| {
+        // The block rounded to f32, row-major with the kernels' stride, 0 beyond w.
+        x32.clear();
+        x32.resize(n * ld, 0.0);
+        for j in 0..w {
+            for (k, &v) in x.col(j).iter().enumerate() {
+                x32[k * ld + j] = v as f32;
+            }
+        }
+        p32.clear();
+        p32.resize(m * ld, 0.0);
+        if m > 0 && n > 0 {
+            if a.col_stride() == 1 && a.row_stride() == n as isize {
+                // SAFETY: rows contiguous and packed: the m·n elements are one slice.
+                let s = unsafe { std::slice::from_raw_parts(a.as_ptr(), m * n) };
+                kernel::rows(s, m, n, x32, ld, p32);
+            } else if a.row_stride() == 1 && a.col_stride() == m as isize {
+                // `a` is the transpose of a packed row-major n × m matrix.
+                // SAFETY: as above, columns contiguous and packed.
+                let s = unsafe { std::slice::from_raw_parts(a.as_ptr(), m * n) };
+                kernel::cols(s, n, m, x32, ld, p32);
+            } else {
+                // Any other strides: a packed row-major copy (not on gse's own paths).
+                let packed: Vec<f32> = (0..m)
+                    .flat_map(|i| (0..n).map(move |k| a[(i, k)]))
+                    .collect();
+                kernel::rows(&packed, m, n, x32, ld, p32);
+            }
+        }
+        // Into the column-major f64 result by blocks of rows (the block of p32 stays in
+        // L1 while its columns are written).
+        let mut p = Mat::<f64>::zeros(m, w);
+        let mut sq = vec![0.0f64; w];
+        let mut finite = true;
         const CHUNK: usize = 64;
-        let mut i0 = 0;
-        while i0 < m {
+        for i0 in (0..m).step_by(CHUNK) {
             let h = CHUNK.min(m - i0);
             for (j, sqj) in sq.iter_mut().enumerate() {
                 let dst = &mut p.col_as_slice_mut(j)[i0..i0 + h];
-                let mut acc = 0.0f64;
                 for (ii, d) in dst.iter_mut().enumerate() {
-                    let s = pt.col_as_slice(i0 + ii)[j];
+                    let s = p32[(i0 + ii) * ld + j];
                     finite &= s.is_finite();
-                    *d = s as f64;
-                    acc += *d * *d;
+                    *d = f64::from(s);
+                    *sqj += *d * *d;
                 }
-                *sqj += acc;
-            }
-            i0 += h;
-        }
-    } else {
-        let mut p32 = Mat::<f32>::zeros(m, w);
-        matmul(p32.as_mut(), Accum::Replace, a, x32.as_ref(), 1.0f32, PAR);
-        for (j, sqj) in sq.iter_mut().enumerate() {
-            for (d, &s) in p.col_as_slice_mut(j).iter_mut().zip(p32.col_as_slice(j)) {
-                finite &= s.is_finite();
-                *d = s as f64;
-                *sqj += *d * *d;
             }
         }
-    }
-    if !finite {
-        return None;
-    }
-    Some((p, sq.iter().copied().fold(0.0f64, f64::max).sqrt()))
+        finite.then(|| (p, sq.iter().copied().fold(0.0f64, f64::max).sqrt()))
+    })
+}
+
+thread_local! {
+    /// [`product`]'s f32 block and result, reused from pass to pass on a worker (at most
+    /// `(m + n)·stride(b)` floats: a pass no longer maps and faults in fresh pages).
+    static SCRATCH: core::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+        const { core::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
 /// Ritz triplets of a projection `X Θ Yᵀ`: `(θᵢ, U xᵢ, V[:, ..v_cols] yᵢ)`.

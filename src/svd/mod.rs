@@ -520,6 +520,7 @@ fn normalize_signs(mut u: MatMut<'_, f64>, mut v: MatMut<'_, f64>) {
 
 mod dense;
 pub mod householder;
+mod kernel;
 mod lanczos;
 mod qr;
 #[cfg(test)]

@@ -526,7 +526,7 @@ fn write_sparse_safetensors(path: &Path, tensors: &[(String, Vec<usize>)]) -> u6
         offset += bytes;
     }
     let mut text = serde_json::to_string(&Value::Object(header)).unwrap();
-    while (8 + text.len()) % 8 != 0 {
+    while !(8 + text.len()).is_multiple_of(8) {
         text.push(' ');
     }
     let mut head = (text.len() as u64).to_le_bytes().to_vec();

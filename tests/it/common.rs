@@ -177,7 +177,7 @@ pub fn st_file(tensors: &[Raw], metadata: Option<&[(&str, &str)]>) -> Vec<u8> {
 /// A file from a literal header text (padded to 8 bytes) and a data section.
 pub fn raw_file(header: &str, data: &[u8]) -> Vec<u8> {
     let mut h = header.as_bytes().to_vec();
-    while h.len() % 8 != 0 {
+    while !h.len().is_multiple_of(8) {
         h.push(b' ');
     }
     let mut out = (h.len() as u64).to_le_bytes().to_vec();
