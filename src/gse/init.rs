@@ -662,11 +662,18 @@ pub fn compute(
     t: &TensorInfo,
     target: &Target,
 ) -> Result<TargetOutcome> {
+    thread_local! {
+        /// The worker's W0 buffer, reused from target to target: a fresh 100 MB
+        /// allocation per target was mapped and zeroed page by page each time.
+        static W0: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
     let t0 = Instant::now();
     let input = ck.float_dtype(t)?;
-    let w0 = target.read(ck, t)?;
-    let decode = t0.elapsed().as_secs_f64();
-    let mut o = init_target(settings, target, &w0, decode)?;
+    let mut o = W0.with_borrow_mut(|w0| {
+        target.read_into(ck, t, w0)?;
+        let decode = t0.elapsed().as_secs_f64();
+        init_target(settings, target, w0, decode)
+    })?;
     let size = settings.base_dtype_of(input).size();
     o.base = o.base.map(|b| target.stored(b, size));
     Ok(o)

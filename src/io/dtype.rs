@@ -96,12 +96,21 @@ impl FloatDtype {
     /// that reuses freed memory would otherwise clear a tensor-sized buffer only for it
     /// to be overwritten.
     pub fn decode(self, bytes: &[u8]) -> Vec<f32> {
+        let mut out = Vec::new();
+        self.decode_to(bytes, &mut out);
+        out
+    }
+
+    /// Decodes little-endian `bytes` into `out`, replacing its contents and reusing its
+    /// capacity (a worker that decodes tensor after tensor into one buffer faults its
+    /// pages in once, not once per tensor).
+    pub fn decode_to(self, bytes: &[u8], out: &mut Vec<f32>) {
         let n = bytes.len() / self.size();
-        let mut out = Vec::with_capacity(n);
+        out.clear();
+        out.reserve(n);
         self.decode_uninit(bytes, &mut out.spare_capacity_mut()[..n]);
         // SAFETY: `decode_uninit` has written all `n` elements.
         unsafe { out.set_len(n) };
-        out
     }
 
     /// Writes every element of `out` (`out.len()` of them) from `bytes`.

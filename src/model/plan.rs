@@ -112,17 +112,34 @@ impl Target {
         }
     }
 
-    /// The target's W0 `[m, n]` decoded from tensor `t` of `ck`; a non-finite element
-    /// is an error naming the target, the file and the element.
+    /// The target's W0 `[m, n]` decoded from tensor `t` of `ck` into a new buffer
+    /// ([`Target::read_into`]).
     pub fn read(
         &self,
         ck: &crate::io::checkpoint::Checkpoint,
         t: &crate::io::checkpoint::TensorInfo,
     ) -> Result<Vec<f32>> {
+        let mut out = Vec::new();
+        self.read_into(ck, t, &mut out)?;
+        Ok(out)
+    }
+
+    /// The target's W0 `[m, n]` decoded from tensor `t` of `ck` into `out` (its
+    /// contents replaced, its capacity reused); a non-finite element is an error naming
+    /// the target, the file and the element.
+    pub fn read_into(
+        &self,
+        ck: &crate::io::checkpoint::Checkpoint,
+        t: &crate::io::checkpoint::TensorInfo,
+        out: &mut Vec<f32>,
+    ) -> Result<()> {
         let dt = ck.float_dtype(t)?;
         let bytes = self.matrix(ck.bytes(t), dt.size());
         match dt.first_non_finite(&bytes) {
-            None => Ok(dt.decode(&bytes)),
+            None => {
+                dt.decode_to(&bytes, out);
+                Ok(())
+            }
             Some(index) => Err(Error::NonFinite {
                 tensor: self.name.clone(),
                 path: ck.shard_path(t).to_path_buf(),
