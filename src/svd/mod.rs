@@ -15,8 +15,9 @@
 //! and the projection `H = Uᵀ A V₁..ⱼ` (jb × jb) such that
 //!   `A V₁..ⱼ = U H` and `Aᵀ U = V₁..ⱼ Hᵀ + V_{j+1} L E_jᵀ`,
 //! where `L` (b × b) is the R factor of the last V remainder (`R_j` is that of U_j).
-//! One step costs two passes over `W` (one f32 GEMM `A·V_pending`, one `Aᵀ·U_j`, b
-//! columns each, the f64 vectors rounded to f32); everything else is f64. Orthogonalization
+//! One step costs two passes over `W` (one f32 product `A·V_pending`, one `Aᵀ·U_j`, b
+//! columns each, the f64 vectors rounded to f32, in [`kernel`]'s fixed FMA chains);
+//! everything else is f64. Orthogonalization
 //! subtracts the coupling the recurrence already knows (`Lᵀ` resp. `Rᵀ`), then one
 //! block classical Gram–Schmidt sweep against the whole basis (more while a sweep
 //! removes over half a column, Kahan–Parlett), then CholeskyQR2 (Householder QR when
@@ -38,7 +39,8 @@
 //!
 //! Invariants: total passes ≤ `max_passes` (certificate included, 2 passes, one read
 //! of `W` for both products); single-threaded (`Par::Seq`); same input, options and
-//! seed ⇒ bit-identical output on a given CPU (faer picks SIMD kernels at run time);
+//! seed ⇒ bit-identical output on a given CPU (faer, which does the f64 work, picks
+//! SIMD kernels at run time; the f32 products are the same at every `--simd` level);
 //! each triplet is sign-normalized so that the entry of largest |value| of `uᵢ` is
 //! positive (first such entry on ties), `vᵢ` flipped with it. `SvdMethod::Exact`, and
 //! matrices too small for the block iteration (min(m, n) < 3b), use faer's dense thin

@@ -5,7 +5,8 @@
 //! run time, gse's own loops (decode, encode, `W̃0`'s pass, verify's invariant) did
 //! not. [`dispatch`] compiles the closure it is given a second and third time, inside
 //! functions with `target_feature(enable = …)`, and calls the widest one the CPU
-//! supports and `--simd` allows ([`set_ceiling`]).
+//! supports and `--simd` allows ([`set_ceiling`]). The SVD's block products
+//! (`svd::kernel`) are written with intrinsics for each level and read [`level`].
 //!
 //! Results do not depend on the instruction set: Rust never contracts `a * b + c`
 //! into a fused multiply-add and never reorders floating-point sums, so every
