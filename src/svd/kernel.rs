@@ -1,52 +1,118 @@
-//! The block products of the Lanczos passes: `A·X` and `Aᵀ·Y` for an f32 matrix `A`
-//! stored by rows and a narrow block (the `b = k + p` columns of one step).
+//! The block products of the SVD: `A·X` and `Aᵀ·Y` for an f32 matrix `A` stored by
+//! rows and a narrow block, in f32 (the `b = k + p` columns of a Lanczos pass) or f64
+//! (the k columns of the certificate, `A`'s entries exact in f64).
 //!
 //! faer's GEMM reaches 160–200 GFLOP/s on wide blocks but pays a fixed cost per pass
 //! at this width (a 9728×2560 `A·X` took 11.8 ms for 16 columns and 12.5 ms for 24 on
 //! an AMD EPYC with AVX-512, docs/PERFORMANCE.md), so the pass was neither memory- nor
 //! flop-bound. These kernels keep a tile of outputs in vector registers and stream
-//! `A` once per group of at most [`GROUP`] columns.
+//! `A` once per group of at most [`Elem::GROUP`] columns.
 //!
 //! Every output element is one chain of fused multiply-adds in a fixed order starting
 //! from 0: `out[i, j] = fma(a[i, n−1], x[n−1, j], … fma(a[i, 0], x[0, j], 0))` (`k`
-//! ascending; `i` ascending for `Aᵀ·Y`), whatever the tile, the vector width or the
-//! [`level`], so the products, and the SVD built on them, are bit-identical at every
-//! `--simd` level. Without AVX2 the same fused operation is computed by `f32::mul_add`
-//! (in software on an x86-64 CPU without FMA: correct, slow).
+//! ascending; `i` ascending for `Aᵀ·Y`; `a` converted exactly to the element type),
+//! whatever the tile, the vector width or the [`level`], so the products, and the SVD
+//! built on them, are bit-identical at every `--simd` level. Without AVX2 the same
+//! fused operation is computed by `mul_add` (in software on an x86-64 CPU without FMA:
+//! correct, slow).
 
 #[cfg(target_arch = "x86_64")]
 use core::arch::x86_64::*;
 
 use crate::util::simd::{level, Level};
 
-/// Widest column group one sweep over `A` computes; wider blocks take several sweeps.
-const GROUP: usize = 32;
-/// Chain steps per block, per form. `A·X`: 4096 rows of a 32-column `X` (512 KiB) stay
-/// in L2 while every tile reads them. `Aᵀ·Y`: a tile reads `R` neighbouring columns of
-/// `A` down the block, so 256 rows keep the block's cache lines of `A` in L1 for the
+/// Chain steps per block, per form. `A·X`: 4096 rows of a 32-column f32 `X` (512 KiB)
+/// stay in L2 while every tile reads them. `Aᵀ·Y`: a tile reads `R` neighbouring columns
+/// of `A` down the block, so 256 rows keep the block's cache lines of `A` in L1 for the
 /// next tile, which reads the rest of each line (measured on the 4B's MLP shapes: 256
 /// took 7.4–7.7 ms a pass, 2048 19.6 ms, unblocked 29.7 ms; `A·X` within noise of
 /// unblocked from 512 up).
 const ROWS_CHAIN_BLOCK: usize = 4096;
 const COLS_CHAIN_BLOCK: usize = 256;
 
-/// Row stride of a block of `w` columns in [`rows`] and [`cols`] at the current level:
-/// `w` rounded up to the vector width (the columns beyond `w` must be 0 in the input;
-/// they come out 0 or NaN and are not part of the result).
-pub(super) fn stride(w: usize) -> usize {
-    stride_at(level(), w)
+/// An element type of the blocks: f32 or f64.
+pub(super) trait Elem: Copy + Default + 'static {
+    /// Widest column group one sweep over `A` computes; wider blocks take several.
+    const GROUP: usize;
+    /// `a·x + c`, fused (`a` converted exactly).
+    fn fma(a: f32, x: Self, c: Self) -> Self;
+    /// The level's kernel on one group.
+    #[cfg(target_arch = "x86_64")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn kernel(
+        at: Level,
+        form: Form,
+        a: &[f32],
+        m: usize,
+        n: usize,
+        x: &[Self],
+        g: Group,
+        out: &mut [Self],
+    );
 }
 
-fn stride_at(at: Level, w: usize) -> usize {
-    w.div_ceil(lanes(at)) * lanes(at)
-}
-
-fn lanes(at: Level) -> usize {
-    match at {
-        Level::Avx512 => 16,
-        Level::Avx2 => 8,
-        Level::Baseline => 1,
+impl Elem for f32 {
+    const GROUP: usize = 32;
+    #[inline(always)]
+    fn fma(a: f32, x: f32, c: f32) -> f32 {
+        a.mul_add(x, c)
     }
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn kernel(
+        at: Level,
+        form: Form,
+        a: &[f32],
+        m: usize,
+        n: usize,
+        x: &[f32],
+        g: Group,
+        out: &mut [f32],
+    ) {
+        match at {
+            Level::Avx512 => avx512_f32(form, a, m, n, x, g, out),
+            _ => avx2_f32(form, a, m, n, x, g, out),
+        }
+    }
+}
+
+impl Elem for f64 {
+    const GROUP: usize = 16;
+    #[inline(always)]
+    fn fma(a: f32, x: f64, c: f64) -> f64 {
+        f64::from(a).mul_add(x, c)
+    }
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn kernel(
+        at: Level,
+        form: Form,
+        a: &[f32],
+        m: usize,
+        n: usize,
+        x: &[f64],
+        g: Group,
+        out: &mut [f64],
+    ) {
+        match at {
+            Level::Avx512 => avx512_f64(form, a, m, n, x, g, out),
+            _ => avx2_f64(form, a, m, n, x, g, out),
+        }
+    }
+}
+
+/// Row stride of a block of `w` columns of `E` in [`rows`] and [`cols`] at the current
+/// level: `w` rounded up to the vector width (the columns beyond `w` must be 0 in the
+/// input; they come out 0 or NaN and are not part of the result).
+pub(super) fn stride<E: Elem>(w: usize) -> usize {
+    stride_at::<E>(level(), w)
+}
+
+fn stride_at<E: Elem>(at: Level, w: usize) -> usize {
+    let lanes = match at {
+        Level::Avx512 => 64 / size_of::<E>(),
+        Level::Avx2 => 32 / size_of::<E>(),
+        Level::Baseline => 1,
+    };
+    w.div_ceil(lanes) * lanes
 }
 
 /// `out = A·X` with `A` m × n row-major (packed), `X` n × w and `out` m × w, both
@@ -55,7 +121,7 @@ fn lanes(at: Level) -> usize {
 ///
 /// # Panics
 /// If a slice is shorter than its shape needs or `ld` is not [`stride`]`(ld)`.
-pub(super) fn rows(a: &[f32], m: usize, n: usize, x: &[f32], ld: usize, out: &mut [f32]) {
+pub(super) fn rows<E: Elem>(a: &[f32], m: usize, n: usize, x: &[E], ld: usize, out: &mut [E]) {
     run(Form::Rows, level(), a, m, n, x, ld, out);
 }
 
@@ -64,30 +130,30 @@ pub(super) fn rows(a: &[f32], m: usize, n: usize, x: &[f32], ld: usize, out: &mu
 ///
 /// # Panics
 /// As [`rows`].
-pub(super) fn cols(a: &[f32], m: usize, n: usize, y: &[f32], ld: usize, out: &mut [f32]) {
+pub(super) fn cols<E: Elem>(a: &[f32], m: usize, n: usize, y: &[E], ld: usize, out: &mut [E]) {
     run(Form::Cols, level(), a, m, n, y, ld, out);
 }
 
-#[derive(Clone, Copy, PartialEq)]
-enum Form {
+#[derive(Clone, Copy, PartialEq, Debug)]
+pub(super) enum Form {
     /// `A·X`: the chains run along a row of `A`.
     Rows,
     /// `Aᵀ·Y`: the chains run down a column of `A`.
     Cols,
 }
 
-/// Runs the kernel of `at` (at most the detected level) on groups of at most [`GROUP`]
-/// of the `ld` columns, one sweep over `A` each.
+/// Runs the kernel of `at` (at most the detected level) on groups of at most
+/// [`Elem::GROUP`] of the `ld` columns, one sweep over `A` each.
 #[allow(clippy::too_many_arguments)]
-fn run(
+fn run<E: Elem>(
     form: Form,
     at: Level,
     a: &[f32],
     m: usize,
     n: usize,
-    x: &[f32],
+    x: &[E],
     ld: usize,
-    out: &mut [f32],
+    out: &mut [E],
 ) {
     let (rows_x, rows_out) = match form {
         Form::Rows => (n, m),
@@ -98,7 +164,7 @@ fn run(
         "kernel: {at:?} is not supported here"
     );
     assert!(
-        ld == stride_at(at, ld),
+        ld == stride_at::<E>(at, ld),
         "kernel: row stride {ld} is not a multiple of the vector width"
     );
     assert!(
@@ -114,16 +180,13 @@ fn run(
         let g = Group {
             c0,
             ld,
-            w: GROUP.min(ld - c0),
+            w: E::GROUP.min(ld - c0),
         };
         // SAFETY: `at` does not exceed what the CPU supports; the slices hold the
         // shapes asserted above and the group lies within the stride.
         #[cfg(target_arch = "x86_64")]
         unsafe {
-            match at {
-                Level::Avx512 => avx512(form, a, m, n, x, g, out),
-                _ => avx2(form, a, m, n, x, g, out),
-            }
+            E::kernel(at, form, a, m, n, x, g, out);
         }
         c0 += g.w;
     }
@@ -131,26 +194,26 @@ fn run(
 
 /// Columns `c0 .. c0 + w` of blocks with row stride `ld`.
 #[derive(Clone, Copy)]
-struct Group {
+pub(super) struct Group {
     c0: usize,
     ld: usize,
     w: usize,
 }
 
 /// The chains one element at a time, for CPUs without AVX2 and FMA.
-fn baseline(form: Form, a: &[f32], m: usize, n: usize, x: &[f32], w: usize, out: &mut [f32]) {
+fn baseline<E: Elem>(form: Form, a: &[f32], m: usize, n: usize, x: &[E], w: usize, out: &mut [E]) {
     // At this level the stride is the width (one lane).
     out[..match form {
         Form::Rows => m,
         Form::Cols => n,
     } * w]
-        .fill(0.0);
+        .fill(E::default());
     match form {
         Form::Rows => {
             for (row, o) in a.chunks_exact(n).zip(out.chunks_exact_mut(w)).take(m) {
                 for (&av, xk) in row.iter().zip(x.chunks_exact(w)) {
                     for (d, &xv) in o.iter_mut().zip(xk) {
-                        *d = av.mul_add(xv, *d);
+                        *d = E::fma(av, xv, *d);
                     }
                 }
             }
@@ -159,7 +222,7 @@ fn baseline(form: Form, a: &[f32], m: usize, n: usize, x: &[f32], w: usize, out:
             for (row, yi) in a.chunks_exact(n).zip(x.chunks_exact(w)).take(m) {
                 for (&av, o) in row.iter().zip(out.chunks_exact_mut(w)) {
                     for (d, &yv) in o.iter_mut().zip(yi) {
-                        *d = av.mul_add(yv, *d);
+                        *d = E::fma(av, yv, *d);
                     }
                 }
             }
@@ -169,70 +232,105 @@ fn baseline(form: Form, a: &[f32], m: usize, n: usize, x: &[f32], w: usize, out:
 
 /// One vector type: what the tiles need of it.
 trait Vector: Copy {
+    type E;
     const LANES: usize;
     unsafe fn zero() -> Self;
-    unsafe fn load(p: *const f32) -> Self;
-    unsafe fn splat(x: f32) -> Self;
+    unsafe fn load(p: *const Self::E) -> Self;
+    /// `a`, converted exactly, in every lane.
+    unsafe fn splat(a: f32) -> Self;
     /// `a·b + c`, fused, per lane.
     unsafe fn fma(a: Self, b: Self, c: Self) -> Self;
-    unsafe fn store(self, p: *mut f32);
+    unsafe fn store(self, p: *mut Self::E);
 }
 
-#[cfg(target_arch = "x86_64")]
-impl Vector for __m512 {
-    const LANES: usize = 16;
-    #[inline(always)]
-    unsafe fn zero() -> Self {
-        _mm512_setzero_ps()
-    }
-    #[inline(always)]
-    unsafe fn load(p: *const f32) -> Self {
-        _mm512_loadu_ps(p)
-    }
-    #[inline(always)]
-    unsafe fn splat(x: f32) -> Self {
-        _mm512_set1_ps(x)
-    }
-    #[inline(always)]
-    unsafe fn fma(a: Self, b: Self, c: Self) -> Self {
-        _mm512_fmadd_ps(a, b, c)
-    }
-    #[inline(always)]
-    unsafe fn store(self, p: *mut f32) {
-        _mm512_storeu_ps(p, self)
-    }
+macro_rules! vector {
+    ($v:ty, $e:ty, $lanes:expr, $zero:ident, $load:ident, $splat:expr, $fma:ident, $store:ident) => {
+        #[cfg(target_arch = "x86_64")]
+        impl Vector for $v {
+            type E = $e;
+            const LANES: usize = $lanes;
+            #[inline(always)]
+            unsafe fn zero() -> Self {
+                $zero()
+            }
+            #[inline(always)]
+            unsafe fn load(p: *const $e) -> Self {
+                $load(p)
+            }
+            #[inline(always)]
+            unsafe fn splat(a: f32) -> Self {
+                $splat(a)
+            }
+            #[inline(always)]
+            unsafe fn fma(a: Self, b: Self, c: Self) -> Self {
+                $fma(a, b, c)
+            }
+            #[inline(always)]
+            unsafe fn store(self, p: *mut $e) {
+                $store(p, self)
+            }
+        }
+    };
 }
 
-#[cfg(target_arch = "x86_64")]
-impl Vector for __m256 {
-    const LANES: usize = 8;
-    #[inline(always)]
-    unsafe fn zero() -> Self {
-        _mm256_setzero_ps()
-    }
-    #[inline(always)]
-    unsafe fn load(p: *const f32) -> Self {
-        _mm256_loadu_ps(p)
-    }
-    #[inline(always)]
-    unsafe fn splat(x: f32) -> Self {
-        _mm256_set1_ps(x)
-    }
-    #[inline(always)]
-    unsafe fn fma(a: Self, b: Self, c: Self) -> Self {
-        _mm256_fmadd_ps(a, b, c)
-    }
-    #[inline(always)]
-    unsafe fn store(self, p: *mut f32) {
-        _mm256_storeu_ps(p, self)
-    }
-}
+vector!(
+    __m512,
+    f32,
+    16,
+    _mm512_setzero_ps,
+    _mm512_loadu_ps,
+    _mm512_set1_ps,
+    _mm512_fmadd_ps,
+    _mm512_storeu_ps
+);
+vector!(
+    __m256,
+    f32,
+    8,
+    _mm256_setzero_ps,
+    _mm256_loadu_ps,
+    _mm256_set1_ps,
+    _mm256_fmadd_ps,
+    _mm256_storeu_ps
+);
+vector!(
+    __m512d,
+    f64,
+    8,
+    _mm512_setzero_pd,
+    _mm512_loadu_pd,
+    |a: f32| _mm512_set1_pd(f64::from(a)),
+    _mm512_fmadd_pd,
+    _mm512_storeu_pd
+);
+vector!(
+    __m256d,
+    f64,
+    4,
+    _mm256_setzero_pd,
+    _mm256_loadu_pd,
+    |a: f32| _mm256_set1_pd(f64::from(a)),
+    _mm256_fmadd_pd,
+    _mm256_storeu_pd
+);
+
+// Tile shapes: accumulators (rows × vectors) that keep both FMA units busy without
+// spilling: 32 vector registers with AVX-512 (8 rows of 2 vectors, or 16 of 1: for
+// `Aᵀ·Y` a whole cache line of each row of `A` per tile), 16 with AVX2, with room for
+// one row of the block and the broadcast (12 accumulators for 24 f32 columns spilled:
+// 21.6 ms a pass against 13.1 with 9, measured on the 9728×2560 shape).
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-unsafe fn avx512(form: Form, a: &[f32], m: usize, n: usize, x: &[f32], g: Group, out: &mut [f32]) {
-    // 32 registers: 8 rows of 2 vectors or 16 of 1 (`Aᵀ·Y`: a whole cache line of
-    // each row of `A` per tile).
+unsafe fn avx512_f32(
+    form: Form,
+    a: &[f32],
+    m: usize,
+    n: usize,
+    x: &[f32],
+    g: Group,
+    out: &mut [f32],
+) {
     match g.w {
         16 => tiles::<__m512, 1, 16>(form, a, m, n, x, g, out),
         _ => tiles::<__m512, 2, 8>(form, a, m, n, x, g, out),
@@ -241,15 +339,56 @@ unsafe fn avx512(form: Form, a: &[f32], m: usize, n: usize, x: &[f32], g: Group,
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn avx2(form: Form, a: &[f32], m: usize, n: usize, x: &[f32], g: Group, out: &mut [f32]) {
-    // 16 registers: accumulators, one row of the block and the broadcast, with room
-    // to spare (12 accumulators for 24 columns spilled: 21.6 ms a pass against 13.1
-    // with 9, measured on the 9728×2560 shape).
+unsafe fn avx2_f32(
+    form: Form,
+    a: &[f32],
+    m: usize,
+    n: usize,
+    x: &[f32],
+    g: Group,
+    out: &mut [f32],
+) {
     match g.w {
         8 => tiles::<__m256, 1, 8>(form, a, m, n, x, g, out),
         16 => tiles::<__m256, 2, 4>(form, a, m, n, x, g, out),
         24 => tiles::<__m256, 3, 3>(form, a, m, n, x, g, out),
         _ => tiles::<__m256, 4, 2>(form, a, m, n, x, g, out),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+unsafe fn avx512_f64(
+    form: Form,
+    a: &[f32],
+    m: usize,
+    n: usize,
+    x: &[f64],
+    g: Group,
+    out: &mut [f64],
+) {
+    match g.w {
+        8 => tiles::<__m512d, 1, 16>(form, a, m, n, x, g, out),
+        _ => tiles::<__m512d, 2, 8>(form, a, m, n, x, g, out),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn avx2_f64(
+    form: Form,
+    a: &[f32],
+    m: usize,
+    n: usize,
+    x: &[f64],
+    g: Group,
+    out: &mut [f64],
+) {
+    match g.w {
+        4 => tiles::<__m256d, 1, 8>(form, a, m, n, x, g, out),
+        8 => tiles::<__m256d, 2, 4>(form, a, m, n, x, g, out),
+        12 => tiles::<__m256d, 3, 3>(form, a, m, n, x, g, out),
+        _ => tiles::<__m256d, 4, 2>(form, a, m, n, x, g, out),
     }
 }
 
@@ -263,9 +402,9 @@ unsafe fn tiles<V: Vector, const NV: usize, const R: usize>(
     a: &[f32],
     m: usize,
     n: usize,
-    x: &[f32],
+    x: &[V::E],
     g: Group,
-    out: &mut [f32],
+    out: &mut [V::E],
 ) {
     debug_assert_eq!(g.w, NV * V::LANES);
     let (outs, len, block) = match form {
@@ -296,9 +435,9 @@ unsafe fn tile<V: Vector, const NV: usize, const R: usize>(
     form: Form,
     a: &[f32],
     n: usize,
-    x: &[f32],
+    x: &[V::E],
     g: Group,
-    out: &mut [f32],
+    out: &mut [V::E],
     o0: usize,
     ts: core::ops::Range<usize>,
 ) {
@@ -347,21 +486,21 @@ mod tests {
     use crate::util::simd::detected;
 
     /// The definition, one element at a time: `fma` chains over the shared index.
-    fn reference(form: Form, a: &[f32], m: usize, n: usize, x: &[f32], w: usize) -> Vec<f32> {
+    fn reference<E: Elem>(form: Form, a: &[f32], m: usize, n: usize, x: &[E], w: usize) -> Vec<E> {
         let (outs, len) = match form {
             Form::Rows => (m, n),
             Form::Cols => (n, m),
         };
-        let mut out = vec![0.0f32; outs * w];
+        let mut out = vec![E::default(); outs * w];
         for o in 0..outs {
             for j in 0..w {
-                let mut c = 0.0f32;
+                let mut c = E::default();
                 for t in 0..len {
                     let av = match form {
                         Form::Rows => a[o * n + t],
                         Form::Cols => a[t * n + o],
                     };
-                    c = av.mul_add(x[t * w + j], c);
+                    c = E::fma(av, x[t * w + j], c);
                 }
                 out[o * w + j] = c;
             }
@@ -369,33 +508,36 @@ mod tests {
         out
     }
 
-    #[test]
-    fn every_level_computes_the_same_fma_chains_bit_for_bit() {
+    /// Every level against [`reference`], bit for bit, on shapes around the tiles
+    /// (1–16 rows), the groups (w up to 2·GROUP + 1) and the chain blocks (a chain of
+    /// 600 crosses COLS_CHAIN_BLOCK twice).
+    fn same_at_every_level<E: Elem + PartialEq + core::fmt::Debug>(
+        bits: impl Fn(E) -> u64,
+        from: impl Fn(f64) -> E,
+    ) {
         let levels: Vec<Level> = [Level::Baseline, Level::Avx2, Level::Avx512]
             .into_iter()
             .filter(|&l| l <= detected())
             .collect();
         let mut rng = Rng::new(7);
-        // Shapes around the tiles (1–16 rows), the groups (w up to 2·GROUP + 1) and
-        // the chain blocks (a chain of 600 crosses COLS_CHAIN_BLOCK twice).
         for &(m, n) in &[(1, 1), (5, 3), (17, 9), (33, 600), (600, 20)] {
             let a: Vec<f32> = (0..m * n).map(|_| rng.normal() as f32).collect();
-            for w in [1, 7, 8, 16, 24, 31, 32, 40, 65] {
+            for w in [1, 4, 7, 8, 12, 16, 24, 31, 32, 40, 65] {
                 for form in [Form::Rows, Form::Cols] {
                     let (rows_x, outs) = if form == Form::Rows { (n, m) } else { (m, n) };
-                    let x: Vec<f32> = (0..rows_x * w).map(|_| rng.normal() as f32).collect();
+                    let x: Vec<E> = (0..rows_x * w).map(|_| from(rng.normal())).collect();
                     let want = reference(form, &a, m, n, &x, w);
                     for &at in &levels {
-                        let ld = stride_at(at, w);
-                        let mut xp = vec![0.0f32; rows_x * ld];
+                        let ld = stride_at::<E>(at, w);
+                        let mut xp = vec![E::default(); rows_x * ld];
                         for (d, s) in xp.chunks_exact_mut(ld).zip(x.chunks_exact(w)) {
                             d[..w].copy_from_slice(s);
                         }
-                        let mut got = vec![f32::NAN; outs * ld];
+                        let mut got = vec![from(f64::NAN); outs * ld];
                         run(form, at, &a, m, n, &xp, ld, &mut got);
-                        let same = (0..outs * w)
-                            .all(|e| got[e / w * ld + e % w].to_bits() == want[e].to_bits());
-                        assert!(same, "{m}×{n}, w {w}, {:?} at {at:?}", form as u8);
+                        let same =
+                            (0..outs * w).all(|e| bits(got[e / w * ld + e % w]) == bits(want[e]));
+                        assert!(same, "{m}×{n}, w {w}, {form:?} at {at:?}");
                     }
                 }
             }
@@ -403,42 +545,65 @@ mod tests {
     }
 
     #[test]
+    fn every_level_computes_the_same_fma_chains_bit_for_bit() {
+        same_at_every_level::<f32>(|v| u64::from(v.to_bits()), |v| v as f32);
+        same_at_every_level::<f64>(f64::to_bits, |v| v);
+    }
+
+    #[test]
     fn products_match_exact_sums_within_f32_rounding() {
-        // Small integers: every partial sum is an integer below 2²⁴, exact in f32, so the
-        // products must equal the integer matrix product computed here in i64.
+        // Small integers: every partial sum is an integer below 2²⁴, exact in f32 (and
+        // f64), so the products must equal the integer matrix product computed here in i64.
         let (m, n, w) = (19, 37, 24);
-        let ld = stride(w);
         let ai: Vec<i64> = (0..m * n).map(|i| (i as i64 * 7919) % 11 - 5).collect();
         let xi: Vec<i64> = (0..n * w).map(|i| (i as i64 * 104729) % 13 - 6).collect();
         let yi: Vec<i64> = (0..m * w).map(|i| (i as i64 * 1299709) % 9 - 4).collect();
+        let a: Vec<f32> = ai.iter().map(|&z| z as f32).collect();
+        check::<f32>(&ai, &xi, &yi, &a, m, n, w, |z| z as f32, |v| v as f64);
+        check::<f64>(&ai, &xi, &yi, &a, m, n, w, |z| z as f64, |v| v);
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn check<E: Elem>(
+        ai: &[i64],
+        xi: &[i64],
+        yi: &[i64],
+        a: &[f32],
+        m: usize,
+        n: usize,
+        w: usize,
+        from: impl Fn(i64) -> E,
+        to: impl Fn(E) -> f64,
+    ) {
+        let ld = stride::<E>(w);
         // Blocks stored with row stride ld, zero beyond w.
-        let f = |v: &[i64], wv: usize, ldv: usize| -> Vec<f32> {
-            let rows = v.len() / wv;
-            (0..rows * ldv)
+        let pad = |v: &[i64]| -> Vec<E> {
+            let rows = v.len() / w;
+            (0..rows * ld)
                 .map(|e| {
-                    if e % ldv < wv {
-                        v[e / ldv * wv + e % ldv] as f32
+                    if e % ld < w {
+                        from(v[e / ld * w + e % ld])
                     } else {
-                        0.0
+                        E::default()
                     }
                 })
                 .collect()
         };
-        let (a, x, y) = (f(&ai, n, n), f(&xi, w, ld), f(&yi, w, ld));
-        let mut ax = vec![0.0f32; m * ld];
-        rows(&a, m, n, &x, ld, &mut ax);
-        let mut aty = vec![0.0f32; n * ld];
-        cols(&a, m, n, &y, ld, &mut aty);
+        let (x, y) = (pad(xi), pad(yi));
+        let mut ax = vec![E::default(); m * ld];
+        rows(a, m, n, &x, ld, &mut ax);
+        let mut aty = vec![E::default(); n * ld];
+        cols(a, m, n, &y, ld, &mut aty);
         for i in 0..m {
             for j in 0..w {
                 let e: i64 = (0..n).map(|k| ai[i * n + k] * xi[k * w + j]).sum();
-                assert_eq!(ax[i * ld + j], e as f32, "A·X[{i}, {j}]");
+                assert_eq!(to(ax[i * ld + j]), e as f64, "A·X[{i}, {j}]");
             }
         }
         for k in 0..n {
             for j in 0..w {
                 let e: i64 = (0..m).map(|i| ai[i * n + k] * yi[i * w + j]).sum();
-                assert_eq!(aty[k * ld + j], e as f32, "Aᵀ·Y[{k}, {j}]");
+                assert_eq!(to(aty[k * ld + j]), e as f64, "Aᵀ·Y[{k}, {j}]");
             }
         }
     }

@@ -7,7 +7,7 @@ use super::*;
 /// with its largest column norm. `None` when a product is not finite.
 pub(super) fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64>, f64)> {
     let ((m, n), w) = (a.shape(), x.ncols());
-    let ld = kernel::stride(w);
+    let ld = kernel::stride::<f32>(w);
     SCRATCH.with_borrow_mut(|(x32, p32)| {
         // The block rounded to f32, row-major with the kernels' stride, 0 beyond w.
         x32.clear();

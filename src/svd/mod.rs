@@ -69,8 +69,6 @@ const MAX_BASIS_BLOCKS: usize = 10;
 /// treated as deficient and replaced by a random orthonormal direction. It is far
 /// below the f32 rounding level of the products, so no information is lost.
 const DEFICIENT: f64 = 1e-9;
-/// f64 elements of `W` converted at a time by [`residuals`].
-const RESIDUAL_BLOCK_ELEMS: usize = 1 << 18;
 /// Passes one certificate costs (one read of `W`, both products).
 const CERTIFICATE_PASSES: usize = 2;
 /// Passes one Lanczos step costs.
@@ -327,9 +325,10 @@ pub fn product_svd(l: MatRef<'_, f64>, r: MatRef<'_, f64>) -> Result<Svd, SvdErr
 }
 
 /// Certificate residuals of given triplets: `max(‖W vᵢ − sᵢ uᵢ‖₂, ‖Wᵀ uᵢ − sᵢ vᵢ‖₂) / σ₁`
-/// with `σ₁ = maxᵢ sᵢ`, accumulated in f64 (W's f32 entries are exact in f64) in one
-/// read of `W` (row or column blocks, whichever is contiguous). When `σ₁ = 0` a zero
-/// residual is reported as 0 and a non-zero one as +∞. NaN in `W` gives NaN.
+/// with `σ₁ = maxᵢ sᵢ`, the products accumulated in f64 (W's f32 entries are exact in
+/// f64; [`kernel`]'s fixed FMA chains, the same bits at every `--simd` level). When
+/// `σ₁ = 0` a zero residual is reported as 0 and a non-zero one as +∞. NaN in `W` gives
+/// NaN.
 ///
 /// # Panics
 /// If `u` is not m × k, `v` not n × k, with `k = s.len()`.
@@ -349,81 +348,73 @@ pub fn residuals(
         v.nrows(),
         v.ncols()
     );
-    // Both residuals are symmetric under (W, u, v) → (Wᵀ, v, u): read along the
-    // contiguous direction.
-    if w.row_stride().unsigned_abs() == 1 && w.col_stride().unsigned_abs() != 1 {
-        residuals_by_rows(w.transpose(), s, v, u)
+    if k == 0 {
+        return Vec::new();
+    }
+    if m == 0 || n == 0 {
+        return vec![0.0; k];
+    }
+    // Both residuals are symmetric under (W, u, v) → (Wᵀ, v, u): work on whichever
+    // orientation is packed row-major, or on a packed copy.
+    if w.col_stride() == 1 && w.row_stride() == n as isize {
+        // SAFETY: rows contiguous and packed: the m·n elements are one slice.
+        let a = unsafe { std::slice::from_raw_parts(w.as_ptr(), m * n) };
+        residuals_packed(a, m, n, s, u, v)
+    } else if w.row_stride() == 1 && w.col_stride() == m as isize {
+        // SAFETY: as above, for the transpose.
+        let a = unsafe { std::slice::from_raw_parts(w.as_ptr(), m * n) };
+        residuals_packed(a, n, m, s, v, u)
     } else {
-        residuals_by_rows(w, s, u, v)
+        let a: Vec<f32> = (0..m)
+            .flat_map(|i| (0..n).map(move |j| w[(i, j)]))
+            .collect();
+        residuals_packed(&a, m, n, s, u, v)
     }
 }
 
-fn residuals_by_rows(
-    a: MatRef<'_, f32>,
+/// [`residuals`] of a packed row-major m × n `a`: `A·V` and `Aᵀ·U`, one sweep each.
+fn residuals_packed(
+    a: &[f32],
+    m: usize,
+    n: usize,
     s: &[f64],
     u: MatRef<'_, f64>,
     v: MatRef<'_, f64>,
 ) -> Vec<f64> {
-    let (m, n) = a.shape();
     let k = s.len();
     let sigma1 = s.iter().copied().fold(0.0f64, f64::max);
-    if k == 0 {
-        return Vec::new();
-    }
-    let rb = (RESIDUAL_BLOCK_ELEMS / n.max(1)).clamp(1, m.max(1));
-    // bt holds a block of rows of A, transposed (n × rb, column-major = A's rows).
-    let mut bt = Mat::<f64>::zeros(n, rb);
-    let mut av = Mat::<f64>::zeros(rb, k);
-    let mut atu = Mat::<f64>::zeros(n, k);
-    let mut left = vec![0.0f64; k];
-    let mut r0 = 0;
-    while r0 < m {
-        let h = rb.min(m - r0);
-        crate::util::simd::dispatch(
-            #[inline(always)]
-            || {
-                for ii in 0..h {
-                    let dst = bt.col_as_slice_mut(ii);
-                    let row = a.row(r0 + ii);
-                    match row.try_as_row_major() {
-                        Some(row) => {
-                            for (d, &x) in dst.iter_mut().zip(row.as_slice()) {
-                                *d = x as f64;
-                            }
-                        }
-                        None => {
-                            for (j, d) in dst.iter_mut().enumerate() {
-                                *d = row[j] as f64;
-                            }
-                        }
-                    }
-                }
-            },
-        );
-        let blk = bt.as_ref().subcols(0, h);
-        let mut avh = av.as_mut().subrows_mut(0, h);
-        matmul(avh.rb_mut(), Accum::Replace, blk.transpose(), v, 1.0, PAR);
-        for i in 0..k {
-            let ucol = u.col(i);
-            let mut acc = 0.0;
-            for ii in 0..h {
-                let d = avh[(ii, i)] - s[i] * ucol[r0 + ii];
-                acc += d * d;
+    let ld = kernel::stride::<f64>(k);
+    // The triplets' vectors row-major with the kernels' stride, 0 beyond k.
+    let block = |x: MatRef<'_, f64>| -> Vec<f64> {
+        let mut b = vec![0.0f64; x.nrows() * ld];
+        for j in 0..k {
+            for (i, &e) in x.col(j).iter().enumerate() {
+                b[i * ld + j] = e;
             }
-            left[i] += acc;
         }
-        matmul(atu.as_mut(), Accum::Add, blk, u.subrows(r0, h), 1.0, PAR);
-        r0 += h;
-    }
-    (0..k)
-        .map(|i| {
-            let vcol = v.col(i);
-            let mut right = 0.0;
-            for j in 0..n {
-                let d = atu[(j, i)] - s[i] * vcol[j];
-                right += d * d;
+        b
+    };
+    let (ub, vb) = (block(u), block(v));
+    let mut av = vec![0.0f64; m * ld];
+    kernel::rows(a, m, n, &vb, ld, &mut av);
+    let mut atu = vec![0.0f64; n * ld];
+    kernel::cols(a, m, n, &ub, ld, &mut atu);
+    // ‖P[:, i] − sᵢ X[:, i]‖² for a product P and its vectors X, row by row.
+    let misfit = |p: &[f64], x: &[f64]| -> Vec<f64> {
+        let mut sq = vec![0.0f64; k];
+        for (pr, xr) in p.chunks_exact(ld).zip(x.chunks_exact(ld)) {
+            for (i, q) in sq.iter_mut().enumerate() {
+                let d = pr[i] - s[i] * xr[i];
+                *q += d * d;
             }
-            let abs = left[i].sqrt().max(right.sqrt());
+        }
+        sq
+    };
+    let (left, right) = (misfit(&av, &ub), misfit(&atu, &vb));
+    left.iter()
+        .zip(&right)
+        .map(|(&l, &r)| {
+            let abs = l.sqrt().max(r.sqrt());
             if abs.is_nan() {
                 f64::NAN
             } else if sigma1 > 0.0 {
