@@ -43,7 +43,7 @@ pub struct GlobalArgs {
     /// Format of reports on stdout
     #[arg(long, global = true, value_enum, default_value_t = OutputFormat::Text)]
     pub output_format: OutputFormat,
-    /// Widest vector instructions gse's own loops may use (default: the widest the CPU has); outputs do not depend on it
+    /// Widest vector instructions gse's own loops may use (default: the widest the CPU has; the SVD's block products keep AVX2 under `baseline`); outputs do not depend on it
     #[arg(long, global = true, value_enum, value_name = "LEVEL")]
     pub simd: Option<Simd>,
 }

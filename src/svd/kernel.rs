@@ -13,13 +13,13 @@
 //! ascending; `i` ascending for `Aᵀ·Y`; `a` converted exactly to the element type),
 //! whatever the tile, the vector width or the [`level`], so the products, and the SVD
 //! built on them, are bit-identical at every `--simd` level. Without AVX2 the same
-//! fused operation is computed by `mul_add` (in software on an x86-64 CPU without FMA:
-//! correct, slow).
+//! fused operation is computed by `mul_add`, one call at a time (correct, slow: a CPU
+//! that has AVX2 and FMA keeps them under `--simd baseline`, see [`kernel_level`]).
 
 #[cfg(target_arch = "x86_64")]
 use core::arch::x86_64::*;
 
-use crate::util::simd::{level, Level};
+use crate::util::simd::{detected, level, Level};
 
 /// Chain steps per block, per form. `A·X`: 4096 rows of a 32-column f32 `X` (512 KiB)
 /// stay in L2 while every tile reads them. `Aᵀ·Y`: a tile reads `R` neighbouring columns
@@ -99,11 +99,22 @@ impl Elem for f64 {
     }
 }
 
-/// Row stride of a block of `w` columns of `E` in [`rows`] and [`cols`] at the current
+/// The level the kernels run at: [`level`] (the CPU's, capped by `--simd`), but AVX2 for
+/// a cap of `baseline` on a CPU that has AVX2 and FMA. The bits are the same either way;
+/// at the baseline every fused multiply-add is a call into the C library, 140× slower
+/// (18.2 s against 0.128 s for a 9728×2560 target's SVD, measured on the AMD EPYC).
+fn kernel_level() -> Level {
+    match level() {
+        Level::Baseline if detected() >= Level::Avx2 => Level::Avx2,
+        l => l,
+    }
+}
+
+/// Row stride of a block of `w` columns of `E` in [`rows`] and [`cols`] at the kernels'
 /// level: `w` rounded up to the vector width (the columns beyond `w` must be 0 in the
 /// input; they come out 0 or NaN and are not part of the result).
 pub(super) fn stride<E: Elem>(w: usize) -> usize {
-    stride_at::<E>(level(), w)
+    stride_at::<E>(kernel_level(), w)
 }
 
 fn stride_at<E: Elem>(at: Level, w: usize) -> usize {
@@ -122,7 +133,7 @@ fn stride_at<E: Elem>(at: Level, w: usize) -> usize {
 /// # Panics
 /// If a slice is shorter than its shape needs or `ld` is not [`stride`]`(ld)`.
 pub(super) fn rows<E: Elem>(a: &[f32], m: usize, n: usize, x: &[E], ld: usize, out: &mut [E]) {
-    run(Form::Rows, level(), a, m, n, x, ld, out);
+    run(Form::Rows, kernel_level(), a, m, n, x, ld, out);
 }
 
 /// `out = Aᵀ·Y` with `A` m × n row-major (packed), `Y` m × w and `out` n × w with row
@@ -131,7 +142,7 @@ pub(super) fn rows<E: Elem>(a: &[f32], m: usize, n: usize, x: &[E], ld: usize, o
 /// # Panics
 /// As [`rows`].
 pub(super) fn cols<E: Elem>(a: &[f32], m: usize, n: usize, y: &[E], ld: usize, out: &mut [E]) {
-    run(Form::Cols, level(), a, m, n, y, ld, out);
+    run(Form::Cols, kernel_level(), a, m, n, y, ld, out);
 }
 
 #[derive(Clone, Copy, PartialEq, Debug)]
