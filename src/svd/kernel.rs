@@ -69,8 +69,8 @@ impl Elem for f32 {
         out: &mut [f32],
     ) {
         match at {
-            Level::Avx512 => avx512_f32(form, a, m, n, x, g, out),
-            _ => avx2_f32(form, a, m, n, x, g, out),
+            Level::Avx512 => avx512::<__m512>(form, a, m, n, x, g, out),
+            _ => avx2::<__m256>(form, a, m, n, x, g, out),
         }
     }
 }
@@ -93,8 +93,8 @@ impl Elem for f64 {
         out: &mut [f64],
     ) {
         match at {
-            Level::Avx512 => avx512_f64(form, a, m, n, x, g, out),
-            _ => avx2_f64(form, a, m, n, x, g, out),
+            Level::Avx512 => avx512::<__m512d>(form, a, m, n, x, g, out),
+            _ => avx2::<__m256d>(form, a, m, n, x, g, out),
         }
     }
 }
@@ -331,75 +331,41 @@ vector!(
 // one row of the block and the broadcast (12 accumulators for 24 f32 columns spilled:
 // 21.6 ms a pass against 13.1 with 9, measured on the 9728×2560 shape).
 
+/// The AVX-512 kernel for a vector type (`__m512` or `__m512d`), by vectors per row.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-unsafe fn avx512_f32(
+unsafe fn avx512<V: Vector>(
     form: Form,
     a: &[f32],
     m: usize,
     n: usize,
-    x: &[f32],
+    x: &[V::E],
     g: Group,
-    out: &mut [f32],
+    out: &mut [V::E],
 ) {
-    match g.w {
-        16 => tiles::<__m512, 1, 16>(form, a, m, n, x, g, out),
-        _ => tiles::<__m512, 2, 8>(form, a, m, n, x, g, out),
+    match g.w / V::LANES {
+        1 => tiles::<V, 1, 16>(form, a, m, n, x, g, out),
+        _ => tiles::<V, 2, 8>(form, a, m, n, x, g, out),
     }
 }
 
+/// The AVX2 kernel for a vector type (`__m256` or `__m256d`), by vectors per row.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn avx2_f32(
+unsafe fn avx2<V: Vector>(
     form: Form,
     a: &[f32],
     m: usize,
     n: usize,
-    x: &[f32],
+    x: &[V::E],
     g: Group,
-    out: &mut [f32],
+    out: &mut [V::E],
 ) {
-    match g.w {
-        8 => tiles::<__m256, 1, 8>(form, a, m, n, x, g, out),
-        16 => tiles::<__m256, 2, 4>(form, a, m, n, x, g, out),
-        24 => tiles::<__m256, 3, 3>(form, a, m, n, x, g, out),
-        _ => tiles::<__m256, 4, 2>(form, a, m, n, x, g, out),
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-unsafe fn avx512_f64(
-    form: Form,
-    a: &[f32],
-    m: usize,
-    n: usize,
-    x: &[f64],
-    g: Group,
-    out: &mut [f64],
-) {
-    match g.w {
-        8 => tiles::<__m512d, 1, 16>(form, a, m, n, x, g, out),
-        _ => tiles::<__m512d, 2, 8>(form, a, m, n, x, g, out),
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn avx2_f64(
-    form: Form,
-    a: &[f32],
-    m: usize,
-    n: usize,
-    x: &[f64],
-    g: Group,
-    out: &mut [f64],
-) {
-    match g.w {
-        4 => tiles::<__m256d, 1, 8>(form, a, m, n, x, g, out),
-        8 => tiles::<__m256d, 2, 4>(form, a, m, n, x, g, out),
-        12 => tiles::<__m256d, 3, 3>(form, a, m, n, x, g, out),
-        _ => tiles::<__m256d, 4, 2>(form, a, m, n, x, g, out),
+    match g.w / V::LANES {
+        1 => tiles::<V, 1, 8>(form, a, m, n, x, g, out),
+        2 => tiles::<V, 2, 4>(form, a, m, n, x, g, out),
+        3 => tiles::<V, 3, 3>(form, a, m, n, x, g, out),
+        _ => tiles::<V, 4, 2>(form, a, m, n, x, g, out),
     }
 }
 
