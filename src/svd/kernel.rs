@@ -19,6 +19,8 @@
 #[cfg(target_arch = "x86_64")]
 use core::arch::x86_64::*;
 
+use std::borrow::Cow;
+
 use crate::util::simd::{detected, level, Level};
 
 /// Chain steps per block, per form. `A·X`: 4096 rows of a 32-column f32 `X` (512 KiB)
@@ -143,6 +145,33 @@ pub(super) fn rows<E: Elem>(a: &[f32], m: usize, n: usize, x: &[E], ld: usize, o
 /// As [`rows`].
 pub(super) fn cols<E: Elem>(a: &[f32], m: usize, n: usize, y: &[E], ld: usize, out: &mut [E]) {
     run(Form::Cols, kernel_level(), a, m, n, y, ld, out);
+}
+
+/// `a` (m × n, any strides) as the packed row-major matrix the kernels read: `a`
+/// itself when its rows are packed, its transpose (n × m, `true`) when its columns are,
+/// else a packed copy of `a` (not on gse's own paths, which read row-major weights).
+pub(super) fn packed<'a>(a: faer::MatRef<'a, f32>) -> (Cow<'a, [f32]>, bool) {
+    let (m, n) = a.shape();
+    if m == 0 || n == 0 {
+        return (Cow::Owned(Vec::new()), false);
+    }
+    // SAFETY (both views): the m·n elements of a packed matrix are one slice.
+    if a.col_stride() == 1 && a.row_stride() == n as isize {
+        (
+            Cow::Borrowed(unsafe { std::slice::from_raw_parts(a.as_ptr(), m * n) }),
+            false,
+        )
+    } else if a.row_stride() == 1 && a.col_stride() == m as isize {
+        (
+            Cow::Borrowed(unsafe { std::slice::from_raw_parts(a.as_ptr(), m * n) }),
+            true,
+        )
+    } else {
+        let copy = (0..m)
+            .flat_map(|i| (0..n).map(move |k| a[(i, k)]))
+            .collect();
+        (Cow::Owned(copy), false)
+    }
 }
 
 #[derive(Clone, Copy, PartialEq, Debug)]

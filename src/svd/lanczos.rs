@@ -20,21 +20,10 @@ pub(super) fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64
         p32.clear();
         p32.resize(m * ld, 0.0);
         if m > 0 && n > 0 {
-            if a.col_stride() == 1 && a.row_stride() == n as isize {
-                // SAFETY: rows contiguous and packed: the m·n elements are one slice.
-                let s = unsafe { std::slice::from_raw_parts(a.as_ptr(), m * n) };
-                kernel::rows(s, m, n, x32, ld, p32);
-            } else if a.row_stride() == 1 && a.col_stride() == m as isize {
+            match kernel::packed(a) {
+                (s, false) => kernel::rows(&s, m, n, x32, ld, p32),
                 // `a` is the transpose of a packed row-major n × m matrix.
-                // SAFETY: as above, columns contiguous and packed.
-                let s = unsafe { std::slice::from_raw_parts(a.as_ptr(), m * n) };
-                kernel::cols(s, n, m, x32, ld, p32);
-            } else {
-                // Any other strides: a packed row-major copy (not on gse's own paths).
-                let packed: Vec<f32> = (0..m)
-                    .flat_map(|i| (0..n).map(move |k| a[(i, k)]))
-                    .collect();
-                kernel::rows(&packed, m, n, x32, ld, p32);
+                (s, true) => kernel::cols(&s, n, m, x32, ld, p32),
             }
         }
         // Into the column-major f64 result by blocks of rows (the block of p32 stays in

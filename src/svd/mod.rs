@@ -355,20 +355,10 @@ pub fn residuals(
         return vec![0.0; k];
     }
     // Both residuals are symmetric under (W, u, v) → (Wᵀ, v, u): work on whichever
-    // orientation is packed row-major, or on a packed copy.
-    if w.col_stride() == 1 && w.row_stride() == n as isize {
-        // SAFETY: rows contiguous and packed: the m·n elements are one slice.
-        let a = unsafe { std::slice::from_raw_parts(w.as_ptr(), m * n) };
-        residuals_packed(a, m, n, s, u, v)
-    } else if w.row_stride() == 1 && w.col_stride() == m as isize {
-        // SAFETY: as above, for the transpose.
-        let a = unsafe { std::slice::from_raw_parts(w.as_ptr(), m * n) };
-        residuals_packed(a, n, m, s, v, u)
-    } else {
-        let a: Vec<f32> = (0..m)
-            .flat_map(|i| (0..n).map(move |j| w[(i, j)]))
-            .collect();
-        residuals_packed(&a, m, n, s, u, v)
+    // orientation is packed row-major.
+    match kernel::packed(w) {
+        (a, false) => residuals_packed(&a, m, n, s, u, v),
+        (a, true) => residuals_packed(&a, n, m, s, v, u),
     }
 }
 
