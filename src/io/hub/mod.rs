@@ -15,6 +15,7 @@
 
 pub mod client;
 pub mod download;
+mod store;
 
 use std::path::PathBuf;
 
