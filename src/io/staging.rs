@@ -296,27 +296,12 @@ fn reclaim_stale(parent: &Path, out_name: &str) -> Result<()> {
 /// `renameat2(from, to, flags)`: `Ok(false)` where the filesystem (or kernel) does
 /// not support the flag, so the caller falls back to a plain rename.
 fn rename2(from: &Path, to: &Path, flags: libc::c_uint) -> Result<bool> {
-    use std::os::unix::ffi::OsStrExt;
-    let c = |p: &Path| std::ffi::CString::new(p.as_os_str().as_bytes()).ok();
-    let (Some(a), Some(b)) = (c(from), c(to)) else {
-        return Ok(false);
-    };
-    // SAFETY: two valid NUL-terminated paths.
-    let rc = unsafe {
-        libc::syscall(
-            libc::SYS_renameat2,
-            libc::AT_FDCWD,
-            a.as_ptr(),
-            libc::AT_FDCWD,
-            b.as_ptr(),
-            flags,
-        )
-    };
-    if rc == 0 {
+    let Err(e) = crate::io::file::renameat2(from, to, flags) else {
         return Ok(true);
-    }
-    let e = std::io::Error::last_os_error();
+    };
     match e.raw_os_error() {
+        // No raw error: a path renameat2 cannot take; the plain rename decides.
+        None => Ok(false),
         Some(libc::EINVAL) | Some(libc::ENOSYS) | Some(libc::EOPNOTSUPP) => Ok(false),
         Some(libc::EEXIST) => Err(Error::Usage(format!(
             "output `{}` appeared while this run was writing it; nothing was replaced",

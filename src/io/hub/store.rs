@@ -146,30 +146,9 @@ pub(super) fn lock(dir: &Path, etag: &str) -> Result<File> {
 /// Renames `from` to `to` unless `to` exists; a blob another process completed in the
 /// meantime wins, and this run's own partial file is then removed.
 pub(super) fn rename_noreplace(from: &Path, to: &Path) -> Result<()> {
-    use std::os::unix::ffi::OsStrExt;
-    let c = |p: &Path| std::ffi::CString::new(p.as_os_str().as_bytes());
-    let (Ok(a), Ok(b)) = (c(from), c(to)) else {
-        return Err(Error::io(
-            "rename",
-            to,
-            std::io::Error::from(std::io::ErrorKind::InvalidInput),
-        ));
-    };
-    // SAFETY: two valid NUL-terminated paths.
-    let rc = unsafe {
-        libc::syscall(
-            libc::SYS_renameat2,
-            libc::AT_FDCWD,
-            a.as_ptr(),
-            libc::AT_FDCWD,
-            b.as_ptr(),
-            libc::RENAME_NOREPLACE,
-        )
-    };
-    if rc == 0 {
+    let Err(e) = crate::io::file::renameat2(from, to, libc::RENAME_NOREPLACE) else {
         return Ok(());
-    }
-    let e = std::io::Error::last_os_error();
+    };
     match e.raw_os_error() {
         Some(libc::EEXIST) if is_regular(to)? => {
             std::fs::remove_file(from).at("remove", from)?;
