@@ -38,19 +38,11 @@ pub(super) trait Elem: Copy + Default + 'static {
     const GROUP: usize;
     /// `a·x + c`, fused (`a` converted exactly).
     fn fma(a: f32, x: Self, c: Self) -> Self;
-    /// The level's kernel on one group.
+    /// Its AVX-512 and AVX2 vector types.
     #[cfg(target_arch = "x86_64")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn kernel(
-        at: Level,
-        form: Form,
-        a: &[f32],
-        m: usize,
-        n: usize,
-        x: &[Self],
-        g: Group,
-        out: &mut [Self],
-    );
+    type Wide: Vector<E = Self>;
+    #[cfg(target_arch = "x86_64")]
+    type Narrow: Vector<E = Self>;
 }
 
 impl Elem for f32 {
@@ -60,21 +52,9 @@ impl Elem for f32 {
         a.mul_add(x, c)
     }
     #[cfg(target_arch = "x86_64")]
-    unsafe fn kernel(
-        at: Level,
-        form: Form,
-        a: &[f32],
-        m: usize,
-        n: usize,
-        x: &[f32],
-        g: Group,
-        out: &mut [f32],
-    ) {
-        match at {
-            Level::Avx512 => avx512::<__m512>(form, a, m, n, x, g, out),
-            _ => avx2::<__m256>(form, a, m, n, x, g, out),
-        }
-    }
+    type Wide = __m512;
+    #[cfg(target_arch = "x86_64")]
+    type Narrow = __m256;
 }
 
 impl Elem for f64 {
@@ -84,21 +64,9 @@ impl Elem for f64 {
         f64::from(a).mul_add(x, c)
     }
     #[cfg(target_arch = "x86_64")]
-    unsafe fn kernel(
-        at: Level,
-        form: Form,
-        a: &[f32],
-        m: usize,
-        n: usize,
-        x: &[f64],
-        g: Group,
-        out: &mut [f64],
-    ) {
-        match at {
-            Level::Avx512 => avx512::<__m512d>(form, a, m, n, x, g, out),
-            _ => avx2::<__m256d>(form, a, m, n, x, g, out),
-        }
-    }
+    type Wide = __m512d;
+    #[cfg(target_arch = "x86_64")]
+    type Narrow = __m256d;
 }
 
 /// The level the kernels run at: [`level`] (the CPU's, capped by `--simd`), but AVX2 for
@@ -175,7 +143,7 @@ pub(super) fn packed<'a>(a: faer::MatRef<'a, f32>) -> (Cow<'a, [f32]>, bool) {
 }
 
 #[derive(Clone, Copy, PartialEq, Debug)]
-pub(super) enum Form {
+enum Form {
     /// `A·X`: the chains run along a row of `A`.
     Rows,
     /// `Aᵀ·Y`: the chains run down a column of `A`.
@@ -226,7 +194,10 @@ fn run<E: Elem>(
         // shapes asserted above and the group lies within the stride.
         #[cfg(target_arch = "x86_64")]
         unsafe {
-            E::kernel(at, form, a, m, n, x, g, out);
+            match at {
+                Level::Avx512 => avx512::<E::Wide>(form, a, m, n, x, g, out),
+                _ => avx2::<E::Narrow>(form, a, m, n, x, g, out),
+            }
         }
         c0 += g.w;
     }
@@ -234,7 +205,7 @@ fn run<E: Elem>(
 
 /// Columns `c0 .. c0 + w` of blocks with row stride `ld`.
 #[derive(Clone, Copy)]
-pub(super) struct Group {
+struct Group {
     c0: usize,
     ld: usize,
     w: usize,
@@ -271,7 +242,7 @@ fn baseline<E: Elem>(form: Form, a: &[f32], m: usize, n: usize, x: &[E], w: usiz
 }
 
 /// One vector type: what the tiles need of it.
-trait Vector: Copy {
+pub(super) trait Vector: Copy {
     type E;
     const LANES: usize;
     unsafe fn zero() -> Self;
