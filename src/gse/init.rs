@@ -35,7 +35,7 @@ use crate::gse::scales::{noise_floor_per_rank, scales};
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
 use crate::io::writer::{DeferredSafetensorsWriter, MirrorWriter};
-use crate::model::plan::{Plan, Target};
+use crate::model::plan::{Plan, Slot, Target};
 use crate::svd::SvdOptions;
 use crate::util::progress::Reporter;
 use crate::util::rng::Rng;
@@ -108,6 +108,10 @@ pub struct TargetOutcome {
     /// skipped (W0 is then kept as it is).
     pub base: Option<Vec<u8>>,
     pub report: TargetReport,
+    /// BLAKE3 of the target's tensor (its stored bytes, hex) when the worker hashed it
+    /// while reading it: an adapter-only init of a whole-tensor target, whose writer
+    /// then need not read the tensor a second time for `original.tensors`.
+    pub hash: Option<String>,
 }
 
 /// Settings of a run that the per-target computation needs.
@@ -267,6 +271,7 @@ pub fn init_target(
                 adapter: Vec::new(),
                 base: None,
                 report,
+                hash: None,
             });
         }
     };
@@ -347,6 +352,7 @@ pub fn init_target(
         adapter: factors.encode(cfg),
         base,
         report,
+        hash: None,
     })
 }
 
@@ -455,7 +461,10 @@ impl<'a> Assembler<'a> {
         let (ck, tw) = (self.ck, Instant::now());
         let Some(mirror) = &mut self.mirror else {
             if part.start == 0 {
-                let hash = crate::gse::original::tensor_hash(ck, t);
+                let hash = match outcome.as_ref().and_then(|o| o.hash.clone()) {
+                    Some(h) => h,
+                    None => crate::gse::original::tensor_hash(ck, t),
+                };
                 self.hashes.insert(t.name.clone(), hash.into());
             }
             return self.put_adapter(part, outcome, tw);
@@ -669,11 +678,16 @@ pub fn compute(
     }
     let t0 = Instant::now();
     let input = ck.float_dtype(t)?;
+    // An adapter-only init records every input tensor's hash; a whole-tensor target's
+    // is taken here, in the read that decodes it.
+    let mut hasher =
+        (!settings.store_base() && target.slot == Slot::Whole).then(blake3::Hasher::new);
     let mut o = W0.with_borrow_mut(|w0| {
-        target.read_into(ck, t, w0)?;
+        target.read_into(ck, t, w0, hasher.as_mut())?;
         let decode = t0.elapsed().as_secs_f64();
         init_target(settings, target, w0, decode)
     })?;
+    o.hash = hasher.map(|h| h.finalize().to_hex().to_string());
     let size = settings.base_dtype_of(input).size();
     o.base = o.base.map(|b| target.stored(b, size));
     Ok(o)

@@ -611,6 +611,7 @@ pub fn join(
             adapter,
             base,
             report,
+            hash: None,
         }))
     };
     let items = plan.pieces(ck.storage_order());

@@ -101,6 +101,39 @@ impl FloatDtype {
         out
     }
 
+    /// [`FloatDtype::decode_to`] of finite `bytes`, in one read of them: chunk by chunk
+    /// (small enough to stay in the core's cache), each chunk is checked
+    /// ([`FloatDtype::first_non_finite`]), handed to `feed` (a hash of the bytes, say)
+    /// and decoded. The index of the first non-finite element is the error; `out` is
+    /// then empty, and `feed` has seen the chunks before it.
+    pub fn decode_finite_to(
+        self,
+        bytes: &[u8],
+        out: &mut Vec<f32>,
+        mut feed: impl FnMut(&[u8]),
+    ) -> Result<(), usize> {
+        const CHUNK_ELEMENTS: usize = 1 << 16;
+        let size = self.size();
+        let n = bytes.len() / size;
+        out.clear();
+        out.reserve(n);
+        let spare = &mut out.spare_capacity_mut()[..n];
+        for (i, (b, o)) in bytes
+            .chunks(CHUNK_ELEMENTS * size)
+            .zip(spare.chunks_mut(CHUNK_ELEMENTS))
+            .enumerate()
+        {
+            if let Some(j) = self.first_non_finite(b) {
+                return Err(i * CHUNK_ELEMENTS + j);
+            }
+            feed(b);
+            self.decode_uninit(b, o);
+        }
+        // SAFETY: every chunk of the `n` elements has been written.
+        unsafe { out.set_len(n) };
+        Ok(())
+    }
+
     /// Decodes little-endian `bytes` into `out`, replacing its contents and reusing its
     /// capacity (a worker that decodes tensor after tensor into one buffer faults its
     /// pages in once, not once per tensor).
@@ -319,6 +352,47 @@ pub fn dtype_bytes(dtype: Dtype) -> Option<usize> {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    #[test]
+    fn decode_finite_to_reads_once_in_chunks_and_stops_at_the_first_non_finite() {
+        // 70 000 bf16 elements: more than one chunk (2¹⁶ elements). The values are
+        // k/64 − 512 for k < 2¹⁶, exact in bf16 only where representable, so the
+        // reference is the element-wise bf16 → f32 conversion done here by shifting.
+        let n = 70_000usize;
+        let bits: Vec<u16> = (0..n)
+            .map(|k| half::bf16::from_f32(k as f32 / 64.0 - 512.0).to_bits())
+            .collect();
+        let bytes: Vec<u8> = bits.iter().flat_map(|b| b.to_le_bytes()).collect();
+        let mut fed = Vec::new();
+        let mut out = vec![1.0f32; 3];
+        FloatDtype::Bf16
+            .decode_finite_to(&bytes, &mut out, |c| fed.extend_from_slice(c))
+            .unwrap();
+        assert_eq!(fed, bytes, "every byte fed once, in order");
+        let want: Vec<u32> = bits.iter().map(|&b| u32::from(b) << 16).collect();
+        let got: Vec<u32> = out.iter().map(|v| v.to_bits()).collect();
+        assert_eq!(got, want);
+        // A NaN in the second chunk (element 65 540) and an infinity after it: the
+        // first is reported; the chunks before it were fed, nothing is decoded.
+        let mut bad = bytes.clone();
+        bad[65_540 * 2..][..2].copy_from_slice(&0x7FC0u16.to_le_bytes());
+        bad[69_000 * 2..][..2].copy_from_slice(&0x7F80u16.to_le_bytes());
+        let mut fed = Vec::new();
+        let err = FloatDtype::Bf16.decode_finite_to(&bad, &mut out, |c| fed.extend_from_slice(c));
+        assert_eq!(err, Err(65_540));
+        assert!(out.is_empty());
+        assert_eq!(fed, &bytes[..(1 << 16) * 2]);
+        // f32: the element size is taken into account in the chunking and the index.
+        let f: Vec<u8> = (0..n)
+            .flat_map(|k| if k == 66_001 { f32::INFINITY } else { k as f32 }.to_le_bytes())
+            .collect();
+        assert_eq!(
+            FloatDtype::F32.decode_finite_to(&f, &mut out, |_| ()),
+            Err(66_001)
+        );
+    }
+
     #[test]
     fn round_to_odd_picks_the_odd_neighbour() {
         // Reference: x itself when it is an f32; else, of the two f32 values around x
@@ -388,8 +462,6 @@ mod tests {
             }
         }
     }
-
-    use super::*;
 
     #[test]
     fn bf16_round_trip_and_rounding() {

@@ -120,33 +120,43 @@ impl Target {
         t: &crate::io::checkpoint::TensorInfo,
     ) -> Result<Vec<f32>> {
         let mut out = Vec::new();
-        self.read_into(ck, t, &mut out)?;
+        self.read_into(ck, t, &mut out, None)?;
         Ok(out)
     }
 
     /// The target's W0 `[m, n]` decoded from tensor `t` of `ck` into `out` (its
     /// contents replaced, its capacity reused); a non-finite element is an error naming
-    /// the target, the file and the element.
+    /// the target, the file and the element. With `hasher`, the tensor's stored bytes
+    /// are also hashed in the same read (only for a target that is its whole tensor:
+    /// an expert's slice is not the tensor's bytes).
+    ///
+    /// # Panics
+    /// With a `hasher` for an expert slot.
     pub fn read_into(
         &self,
         ck: &crate::io::checkpoint::Checkpoint,
         t: &crate::io::checkpoint::TensorInfo,
         out: &mut Vec<f32>,
+        hasher: Option<&mut blake3::Hasher>,
     ) -> Result<()> {
+        assert!(
+            hasher.is_none() || self.slot == Slot::Whole,
+            "read_into: only a whole-tensor target can hash its tensor"
+        );
         let dt = ck.float_dtype(t)?;
         let bytes = self.matrix(ck.bytes(t), dt.size());
-        match dt.first_non_finite(&bytes) {
-            None => {
-                dt.decode_to(&bytes, out);
-                Ok(())
-            }
-            Some(index) => Err(Error::NonFinite {
-                tensor: self.name.clone(),
-                path: ck.shard_path(t).to_path_buf(),
-                index,
-                value: dt.decode(&bytes[index * dt.size()..][..dt.size()])[0],
+        let decoded = match hasher {
+            Some(h) => dt.decode_finite_to(&bytes, out, |c| {
+                h.update(c);
             }),
-        }
+            None => dt.decode_finite_to(&bytes, out, |_| ()),
+        };
+        decoded.map_err(|index| Error::NonFinite {
+            tensor: self.name.clone(),
+            path: ck.shard_path(t).to_path_buf(),
+            index,
+            value: dt.decode(&bytes[index * dt.size()..][..dt.size()])[0],
+        })
     }
 
     /// The target's W0 `[m, n]` decoded from `raw`, the bytes of its elements in its

@@ -77,6 +77,30 @@ fn adapter_only_outputs_equal_those_from_base() {
             names, recorded,
             "{case}: one hash per tensor of the checkpoint"
         );
+        // Each hash is BLAKE3 of the tensor's stored bytes, whether the writer took it
+        // (untouched tensors) or the worker that decoded the target: checked here with
+        // the safetensors crate's reading of the shards.
+        let shards: std::collections::BTreeSet<&str> = index["weight_map"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|v| v.as_str().unwrap())
+            .collect();
+        let mut checked = 0;
+        for shard in shards {
+            let raw = std::fs::read(model.join(shard)).unwrap();
+            let st = safetensors::SafeTensors::deserialize(&raw).unwrap();
+            for (name, view) in st.tensors() {
+                let want = blake3::hash(view.data()).to_hex().to_string();
+                assert_eq!(
+                    original["tensors"][&name],
+                    Value::from(want),
+                    "{case}: {name}"
+                );
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, names.len(), "{case}");
 
         // The VLA-GSE export holds every target's W̃0 (`base_layer.weight`): equal files
         // mean the rebuilt W̃0 is base/'s, byte for byte. Merge and forward likewise.
