@@ -304,13 +304,17 @@ vector!(
     _mm256_fmadd_ps,
     _mm256_storeu_ps
 );
+// The f64 broadcasts convert a broadcast f32 vector (`vbroadcastss` + `vcvtps2pd`):
+// `set1_pd(f64::from(a))` compiled to a scalar `vcvtss2sd` that merges into its own
+// destination, a false dependency from one broadcast to the next (the certificate's
+// `A·V` 8.4–9.1 → 7.6–8.4 ms, 9728×2560, 16 columns, AMD EPYC Zen 5). Same values.
 vector!(
     __m512d,
     f64,
     8,
     _mm512_setzero_pd,
     _mm512_loadu_pd,
-    |a: f32| _mm512_set1_pd(f64::from(a)),
+    |a: f32| _mm512_cvtps_pd(_mm256_set1_ps(a)),
     _mm512_fmadd_pd,
     _mm512_storeu_pd
 );
@@ -320,7 +324,7 @@ vector!(
     4,
     _mm256_setzero_pd,
     _mm256_loadu_pd,
-    |a: f32| _mm256_set1_pd(f64::from(a)),
+    |a: f32| _mm256_cvtps_pd(_mm_set1_ps(a)),
     _mm256_fmadd_pd,
     _mm256_storeu_pd
 );
