@@ -26,25 +26,35 @@ pub(super) fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64
                 (s, true) => kernel::cols(&s, n, m, x32, ld, p32),
             }
         }
+        // The squared column norms row by row: w independent sums (each still over the
+        // rows in order), where one column at a time made every addition wait for the
+        // one before (1.6 ns an element, 0.37 ms of a 9728-row pass).
+        let mut sq = vec![0.0f64; w];
+        let mut finite = true;
+        for row in p32.chunks_exact(ld).take(m) {
+            for (q, &s) in sq.iter_mut().zip(&row[..w]) {
+                finite &= s.is_finite();
+                let d = f64::from(s);
+                *q += d * d;
+            }
+        }
+        if !finite {
+            return None;
+        }
         // Into the column-major f64 result by blocks of rows (the block of p32 stays in
         // L1 while its columns are written).
         let mut p = Mat::<f64>::zeros(m, w);
-        let mut sq = vec![0.0f64; w];
-        let mut finite = true;
         const CHUNK: usize = 64;
         for i0 in (0..m).step_by(CHUNK) {
             let h = CHUNK.min(m - i0);
-            for (j, sqj) in sq.iter_mut().enumerate() {
+            for j in 0..w {
                 let dst = &mut p.col_as_slice_mut(j)[i0..i0 + h];
                 for (ii, d) in dst.iter_mut().enumerate() {
-                    let s = p32[(i0 + ii) * ld + j];
-                    finite &= s.is_finite();
-                    *d = f64::from(s);
-                    *sqj += *d * *d;
+                    *d = f64::from(p32[(i0 + ii) * ld + j]);
                 }
             }
         }
-        finite.then(|| (p, sq.iter().copied().fold(0.0f64, f64::max).sqrt()))
+        Some((p, sq.iter().copied().fold(0.0f64, f64::max).sqrt()))
     })
 }
 
