@@ -145,34 +145,39 @@ impl Target {
         );
         let dt = ck.float_dtype(t)?;
         let bytes = self.matrix(ck.bytes(t), dt.size());
-        let decoded = match hasher {
-            Some(h) => dt.decode_finite_to(&bytes, out, |c| {
-                h.update(c);
-            }),
-            None => dt.decode_finite_to(&bytes, out, |_| ()),
-        };
-        decoded.map_err(|index| Error::NonFinite {
-            tensor: self.name.clone(),
-            path: ck.shard_path(t).to_path_buf(),
-            index,
-            value: dt.decode(&bytes[index * dt.size()..][..dt.size()])[0],
-        })
+        self.decode_matrix(&bytes, dt, ck.shard_path(t), out, hasher)
     }
 
     /// The target's W0 `[m, n]` decoded from `raw`, the bytes of its elements in its
     /// tensor (dtype `dt`, stored in `path`); a non-finite element is an error naming
     /// the target, the file and the element.
     pub fn decode(&self, raw: &[u8], dt: FloatDtype, path: &std::path::Path) -> Result<Vec<f32>> {
-        let bytes = self.slice_matrix(raw, dt.size());
-        match dt.first_non_finite(&bytes) {
-            None => Ok(dt.decode(&bytes)),
-            Some(index) => Err(Error::NonFinite {
-                tensor: self.name.clone(),
-                path: path.to_path_buf(),
-                index,
-                value: dt.decode(&bytes[index * dt.size()..][..dt.size()])[0],
-            }),
-        }
+        let mut out = Vec::new();
+        self.decode_matrix(&self.slice_matrix(raw, dt.size()), dt, path, &mut out, None)?;
+        Ok(out)
+    }
+
+    /// `bytes` (the target's `[m, n]` matrix in `dt`) checked and decoded into `out` in
+    /// one read ([`FloatDtype::decode_finite_to`]), hashed on the way with `hasher`.
+    fn decode_matrix(
+        &self,
+        bytes: &[u8],
+        dt: FloatDtype,
+        path: &std::path::Path,
+        out: &mut Vec<f32>,
+        mut hasher: Option<&mut blake3::Hasher>,
+    ) -> Result<()> {
+        dt.decode_finite_to(bytes, out, |c| {
+            if let Some(h) = hasher.as_mut() {
+                h.update(c);
+            }
+        })
+        .map_err(|index| Error::NonFinite {
+            tensor: self.name.clone(),
+            path: path.to_path_buf(),
+            index,
+            value: dt.decode(&bytes[index * dt.size()..][..dt.size()])[0],
+        })
     }
 
     /// The inverse of [`Target::matrix`]: the bytes of the target's elements in its

@@ -307,7 +307,7 @@ vector!(
 // The f64 broadcasts convert a broadcast f32 vector (`vbroadcastss` + `vcvtps2pd`):
 // `set1_pd(f64::from(a))` compiled to a scalar `vcvtss2sd` that merges into its own
 // destination, a false dependency from one broadcast to the next (the certificate's
-// `A·V` 8.4–9.1 → 7.6–8.4 ms, 9728×2560, 16 columns, AMD EPYC Zen 5). Same values.
+// `A·V` 8.4–9.6 → 7.6–8.4 ms, 9728×2560, 16 columns, AMD EPYC Zen 5). Same values.
 vector!(
     __m512d,
     f64,
