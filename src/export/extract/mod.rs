@@ -268,12 +268,8 @@ pub fn extract(
         it.targets
             .iter()
             .map(|t| {
-                let (a, b, report) = extract_target(
-                    set,
-                    t,
-                    &read_target(base, it.tb, t)?,
-                    &read_target(tuned, it.to, t)?,
-                )?;
+                let (a, b, report) =
+                    extract_target(set, t, &t.read(base, it.tb)?, &t.read(tuned, it.to)?)?;
                 Ok((expert_index(t), a, b, report))
             })
             .collect()
@@ -289,17 +285,6 @@ fn expert_index(t: &Target) -> usize {
         Slot::Whole => 0,
         Slot::Expert { index, .. } => index,
     }
-}
-
-/// Target `t`'s `[out, in]` matrix out of tensor `info` of `ck`, decoded.
-fn read_target(ck: &Checkpoint, info: &TensorInfo, t: &Target) -> Result<Vec<f32>> {
-    let dt = ck.float_dtype(info)?;
-    let r = t.elements();
-    t.decode(
-        &ck.bytes(info)[r.start * dt.size()..r.end * dt.size()],
-        dt,
-        ck.shard_path(info),
-    )
 }
 
 fn warn_unconverged(rep: &Reporter, report: &ExtractTarget, tol: f64) {

@@ -81,12 +81,7 @@ pub fn run_part(
                 shard::input_hash(base, tb, t),
                 shard::input_hash(tuned, to, t),
             );
-            let factors = extract_target(
-                set,
-                t,
-                &read_target(base, tb, t)?,
-                &read_target(tuned, to, t)?,
-            )?;
+            let factors = extract_target(set, t, &t.read(base, tb)?, &t.read(tuned, to)?)?;
             Ok((hashes, factors))
         },
         |p, ((hb, ht), (a, b, report))| {
