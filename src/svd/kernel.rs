@@ -6,7 +6,10 @@
 //! at this width (a 9728×2560 `A·X` took 11.8 ms for 16 columns and 12.5 ms for 24 on
 //! an AMD EPYC with AVX-512, docs/PERFORMANCE.md), so the pass was neither memory- nor
 //! flop-bound. These kernels keep a tile of outputs in vector registers and stream
-//! `A` once per group of at most [`Elem::GROUP`] columns.
+//! `A` once per group of at most [`Elem::GROUP`] columns. A group whose columns end in
+//! half a vector (the Lanczos block's 24 columns in a 32-column stride) shares that
+//! half between two output rows ([`paired`]) instead of padding it: a quarter fewer
+//! fused multiply-adds, the same chains.
 //!
 //! Every output element is one chain of fused multiply-adds in a fixed order starting
 //! from 0: `out[i, j] = fma(a[i, n−1], x[n−1, j], … fma(a[i, 0], x[0, j], 0))` (`k`
@@ -43,6 +46,25 @@ pub(super) trait Elem: Copy + Default + 'static {
     type Wide: Vector<E = Self>;
     #[cfg(target_arch = "x86_64")]
     type Narrow: Vector<E = Self>;
+    /// Runs a group at the AVX-512 level with [`paired`] tiles when its `need` columns
+    /// end in half a vector, else returns false.
+    ///
+    /// # Safety
+    /// As [`avx512`]: AVX-512 is supported and the slices hold the group's shapes.
+    #[cfg(target_arch = "x86_64")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn paired(
+        _form: Form,
+        _a: &[f32],
+        _m: usize,
+        _n: usize,
+        _x: &[Self],
+        _g: Group,
+        _need: usize,
+        _out: &mut [Self],
+    ) -> bool {
+        false
+    }
 }
 
 impl Elem for f32 {
@@ -55,6 +77,24 @@ impl Elem for f32 {
     type Wide = __m512;
     #[cfg(target_arch = "x86_64")]
     type Narrow = __m256;
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn paired(
+        form: Form,
+        a: &[f32],
+        m: usize,
+        n: usize,
+        x: &[f32],
+        g: Group,
+        need: usize,
+        out: &mut [f32],
+    ) -> bool {
+        match (need / 16, need % 16) {
+            (0, 1..=8) => paired::<0, 8>(form, a, m, n, x, g, out),
+            (1, 1..=8) => paired::<1, 4>(form, a, m, n, x, g, out),
+            _ => return false,
+        }
+        true
+    }
 }
 
 impl Elem for f64 {
@@ -98,12 +138,23 @@ fn stride_at<E: Elem>(at: Level, w: usize) -> usize {
 
 /// `out = A·X` with `A` m × n row-major (packed), `X` n × w and `out` m × w, both
 /// row-major with row stride `ld` = [`stride`]`(w)`: `out[i, j] = Σₖ a[i, k]·x[k, j]`,
-/// `k` ascending.
+/// `k` ascending. The columns of `out` from `w` to `ld` are left as they are or
+/// overwritten (with 0 or NaN: the inputs there must be 0).
 ///
 /// # Panics
-/// If a slice is shorter than its shape needs or `ld` is not [`stride`]`(ld)`.
-pub(super) fn rows<E: Elem>(a: &[f32], m: usize, n: usize, x: &[E], ld: usize, out: &mut [E]) {
-    run(Form::Rows, kernel_level(), a, m, n, x, ld, out);
+/// If a slice is shorter than its shape needs, `w > ld` or `ld` is not
+/// [`stride`]`(ld)`.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn rows<E: Elem>(
+    a: &[f32],
+    m: usize,
+    n: usize,
+    x: &[E],
+    w: usize,
+    ld: usize,
+    out: &mut [E],
+) {
+    run(Form::Rows, kernel_level(), a, m, n, x, w, ld, out);
 }
 
 /// `out = Aᵀ·Y` with `A` m × n row-major (packed), `Y` m × w and `out` n × w with row
@@ -111,8 +162,17 @@ pub(super) fn rows<E: Elem>(a: &[f32], m: usize, n: usize, x: &[E], ld: usize, o
 ///
 /// # Panics
 /// As [`rows`].
-pub(super) fn cols<E: Elem>(a: &[f32], m: usize, n: usize, y: &[E], ld: usize, out: &mut [E]) {
-    run(Form::Cols, kernel_level(), a, m, n, y, ld, out);
+#[allow(clippy::too_many_arguments)]
+pub(super) fn cols<E: Elem>(
+    a: &[f32],
+    m: usize,
+    n: usize,
+    y: &[E],
+    w: usize,
+    ld: usize,
+    out: &mut [E],
+) {
+    run(Form::Cols, kernel_level(), a, m, n, y, w, ld, out);
 }
 
 /// `a` (m × n, any strides) as the packed row-major matrix the kernels read: `a`
@@ -143,7 +203,7 @@ pub(super) fn packed<'a>(a: faer::MatRef<'a, f32>) -> (Cow<'a, [f32]>, bool) {
 }
 
 #[derive(Clone, Copy, PartialEq, Debug)]
-enum Form {
+pub(super) enum Form {
     /// `A·X`: the chains run along a row of `A`.
     Rows,
     /// `Aᵀ·Y`: the chains run down a column of `A`.
@@ -151,7 +211,7 @@ enum Form {
 }
 
 /// Runs the kernel of `at` (at most the detected level) on groups of at most
-/// [`Elem::GROUP`] of the `ld` columns, one sweep over `A` each.
+/// [`Elem::GROUP`] of the first `w` of the `ld` columns, one sweep over `A` each.
 #[allow(clippy::too_many_arguments)]
 fn run<E: Elem>(
     form: Form,
@@ -160,6 +220,7 @@ fn run<E: Elem>(
     m: usize,
     n: usize,
     x: &[E],
+    w: usize,
     ld: usize,
     out: &mut [E],
 ) {
@@ -176,7 +237,7 @@ fn run<E: Elem>(
         "kernel: row stride {ld} is not a multiple of the vector width"
     );
     assert!(
-        a.len() >= m * n && x.len() >= rows_x * ld && out.len() >= rows_out * ld,
+        a.len() >= m * n && x.len() >= rows_x * ld && out.len() >= rows_out * ld && w <= ld,
         "kernel: short slice"
     );
     if at == Level::Baseline {
@@ -184,19 +245,22 @@ fn run<E: Elem>(
         return;
     }
     let mut c0 = 0;
-    while c0 < ld {
+    while c0 < w {
         let g = Group {
             c0,
             ld,
             w: E::GROUP.min(ld - c0),
         };
+        let need = (w - c0).min(g.w);
         // SAFETY: `at` does not exceed what the CPU supports; the slices hold the
         // shapes asserted above and the group lies within the stride.
         #[cfg(target_arch = "x86_64")]
         unsafe {
-            match at {
-                Level::Avx512 => avx512::<E::Wide>(form, a, m, n, x, g, out),
-                _ => avx2::<E::Narrow>(form, a, m, n, x, g, out),
+            if !(at == Level::Avx512 && E::paired(form, a, m, n, x, g, need, out)) {
+                match at {
+                    Level::Avx512 => avx512::<E::Wide>(form, a, m, n, x, g, out),
+                    _ => avx2::<E::Narrow>(form, a, m, n, x, g, out),
+                }
             }
         }
         c0 += g.w;
@@ -205,7 +269,7 @@ fn run<E: Elem>(
 
 /// Columns `c0 .. c0 + w` of blocks with row stride `ld`.
 #[derive(Clone, Copy)]
-struct Group {
+pub(super) struct Group {
     c0: usize,
     ld: usize,
     w: usize,
@@ -460,6 +524,116 @@ unsafe fn tile<V: Vector, const NV: usize, const R: usize>(
     }
 }
 
+/// Groups whose needed columns end in half a vector (24 of a 32-column stride, or 8 of
+/// 16), f32 at the AVX-512 level: each pair of output rows shares one vector for that
+/// half, its lanes 0–7 row 2s's and 8–15 row 2s + 1's, multiplied by the two rows'
+/// entries blended into one vector. Tiles of `2·P` rows with `NV` full vectors each;
+/// the same chains as [`tile`] (a 9728×2560 pass at 24 columns 8.1–8.8 → 7.1–8.3 ms,
+/// AMD EPYC Zen 5; docs/PERFORMANCE.md), one FMA in four saved.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+unsafe fn paired<const NV: usize, const P: usize>(
+    form: Form,
+    a: &[f32],
+    m: usize,
+    n: usize,
+    x: &[f32],
+    g: Group,
+    out: &mut [f32],
+) {
+    let (outs, len, block) = match form {
+        Form::Rows => (m, n, ROWS_CHAIN_BLOCK),
+        Form::Cols => (n, m, COLS_CHAIN_BLOCK),
+    };
+    let mut t0 = 0;
+    while t0 < len {
+        let t1 = (t0 + block).min(len);
+        let mut i = 0;
+        while i + 2 * P <= outs {
+            paired_tile::<NV, P>(form, a, n, x, g, out, i, t0..t1);
+            i += 2 * P;
+        }
+        // The last rows one at a time, all of the group's columns.
+        while i < outs {
+            match g.w {
+                16 => tile::<__m512, 1, 1>(form, a, n, x, g, out, i, t0..t1),
+                _ => tile::<__m512, 2, 1>(form, a, n, x, g, out, i, t0..t1),
+            }
+            i += 1;
+        }
+        t0 = t1;
+    }
+}
+
+/// Output rows `o0 .. o0 + 2P` of [`paired`]: `NV` vectors per row and one shared half
+/// vector per pair of rows.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn paired_tile<const NV: usize, const P: usize>(
+    form: Form,
+    a: &[f32],
+    n: usize,
+    x: &[f32],
+    g: Group,
+    out: &mut [f32],
+    o0: usize,
+    ts: core::ops::Range<usize>,
+) {
+    let w = g.ld;
+    let op = out.as_mut_ptr().add(o0 * w + g.c0);
+    let h = 16 * NV;
+    let mut main = [[[_mm512_setzero_ps(); NV]; 2]; P];
+    let mut half = [_mm512_setzero_ps(); P];
+    if ts.start > 0 {
+        for (s, (main, half)) in main.iter_mut().zip(&mut half).enumerate() {
+            for (r, main) in main.iter_mut().enumerate() {
+                for (v, c) in main.iter_mut().enumerate() {
+                    *c = _mm512_loadu_ps(op.add((2 * s + r) * w + 16 * v));
+                }
+            }
+            let lo = _mm256_loadu_ps(op.add(2 * s * w + h));
+            let hi = _mm256_loadu_ps(op.add((2 * s + 1) * w + h));
+            *half = _mm512_insertf32x8::<1>(_mm512_castps256_ps512(lo), hi);
+        }
+    }
+    let (ap, xp) = (a.as_ptr(), x.as_ptr().add(g.c0));
+    let (a_step, a_next) = match form {
+        Form::Rows => (1, n),
+        Form::Cols => (n, 1),
+    };
+    for t in ts {
+        let xt = xp.add(t * w);
+        let mut xv = [_mm512_setzero_ps(); NV];
+        for (v, xv) in xv.iter_mut().enumerate() {
+            *xv = _mm512_loadu_ps(xt.add(16 * v));
+        }
+        let xh = _mm512_broadcast_f32x8(_mm256_loadu_ps(xt.add(h)));
+        let at = ap.add(t * a_step + o0 * a_next);
+        for (s, (main, half)) in main.iter_mut().zip(&mut half).enumerate() {
+            let b0 = _mm512_set1_ps(*at.add(2 * s * a_next));
+            let b1 = _mm512_set1_ps(*at.add((2 * s + 1) * a_next));
+            for (v, &xv) in xv.iter().enumerate() {
+                main[0][v] = _mm512_fmadd_ps(b0, xv, main[0][v]);
+                main[1][v] = _mm512_fmadd_ps(b1, xv, main[1][v]);
+            }
+            *half = _mm512_fmadd_ps(_mm512_mask_blend_ps(0xFF00, b0, b1), xh, *half);
+        }
+    }
+    for (s, (main, half)) in main.iter().zip(&half).enumerate() {
+        for (r, main) in main.iter().enumerate() {
+            for (v, c) in main.iter().enumerate() {
+                _mm512_storeu_ps(op.add((2 * s + r) * w + 16 * v), *c);
+            }
+        }
+        _mm256_storeu_ps(op.add(2 * s * w + h), _mm512_castps512_ps256(*half));
+        _mm256_storeu_ps(
+            op.add((2 * s + 1) * w + h),
+            _mm512_extractf32x8_ps::<1>(*half),
+        );
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -515,7 +689,7 @@ mod tests {
                             d[..w].copy_from_slice(s);
                         }
                         let mut got = vec![from(f64::NAN); outs * ld];
-                        run(form, at, &a, m, n, &xp, ld, &mut got);
+                        run(form, at, &a, m, n, &xp, w, ld, &mut got);
                         let same =
                             (0..outs * w).all(|e| bits(got[e / w * ld + e % w]) == bits(want[e]));
                         assert!(same, "{m}×{n}, w {w}, {form:?} at {at:?}");
@@ -572,9 +746,9 @@ mod tests {
         };
         let (x, y) = (pad(xi), pad(yi));
         let mut ax = vec![E::default(); m * ld];
-        rows(a, m, n, &x, ld, &mut ax);
+        rows(a, m, n, &x, w, ld, &mut ax);
         let mut aty = vec![E::default(); n * ld];
-        cols(a, m, n, &y, ld, &mut aty);
+        cols(a, m, n, &y, w, ld, &mut aty);
         for i in 0..m {
             for j in 0..w {
                 let e: i64 = (0..n).map(|k| ai[i * n + k] * xi[k * w + j]).sum();

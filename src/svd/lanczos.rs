@@ -21,9 +21,9 @@ pub(super) fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64
         p32.resize(m * ld, 0.0);
         if m > 0 && n > 0 {
             match kernel::packed(a) {
-                (s, false) => kernel::rows(&s, m, n, x32, ld, p32),
+                (s, false) => kernel::rows(&s, m, n, x32, w, ld, p32),
                 // `a` is the transpose of a packed row-major n × m matrix.
-                (s, true) => kernel::cols(&s, n, m, x32, ld, p32),
+                (s, true) => kernel::cols(&s, n, m, x32, w, ld, p32),
             }
         }
         // The squared column norms row by row: w independent sums (each still over the

@@ -386,9 +386,9 @@ fn residuals_packed(
     };
     let (ub, vb) = (block(u), block(v));
     let mut av = vec![0.0f64; m * ld];
-    kernel::rows(a, m, n, &vb, ld, &mut av);
+    kernel::rows(a, m, n, &vb, k, ld, &mut av);
     let mut atu = vec![0.0f64; n * ld];
-    kernel::cols(a, m, n, &ub, ld, &mut atu);
+    kernel::cols(a, m, n, &ub, k, ld, &mut atu);
     // ‖P[:, i] − sᵢ X[:, i]‖² for a product P and its vectors X, row by row.
     let misfit = |p: &[f64], x: &[f64]| -> Vec<f64> {
         let mut sq = vec![0.0f64; k];
