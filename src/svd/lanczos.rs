@@ -65,6 +65,25 @@ thread_local! {
         const { core::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
+/// Writes `block` into columns `at ..` of `basis` (which has at least `at` columns),
+/// appending the columns it lacks filled from `block` directly (never zeroed first).
+fn put_cols(basis: &mut Mat<f64>, at: usize, block: MatRef<'_, f64>) {
+    let (rows, w) = block.shape();
+    let have = basis.ncols();
+    assert!(
+        have >= at && basis.nrows() == rows,
+        "put_cols: no column {at}"
+    );
+    let keep = (have - at).min(w);
+    basis
+        .as_mut()
+        .subcols_mut(at, keep)
+        .copy_from(block.subcols(0, keep));
+    if at + w > have {
+        basis.resize_with(rows, at + w, |i, j| block[(i, j - at)]);
+    }
+}
+
 /// Ritz triplets of a projection `X Θ Yᵀ`: `(θᵢ, U xᵢ, V[:, ..v_cols] yᵢ)`.
 pub(super) struct Ritz {
     theta: Vec<f64>,
@@ -108,13 +127,19 @@ impl<'a> Lanczos<'a> {
         let mut start = Mat::<f64>::from_fn(n, b, |_, _| rng.normal());
         let empty = Mat::<f64>::zeros(n, 0);
         orthonormalize(empty.as_ref(), &mut start, None, 0.0, &mut rng);
-        let mut v = Mat::<f64>::zeros(n, cap);
-        v.as_mut().subcols_mut(0, b).copy_from(&start);
+        // The bases reserve their whole capacity but grow column by column as the
+        // iteration fills them: the pages of columns never used (half of them in a
+        // 5-step run) are never touched, where zeroing all of them took 10 % of a
+        // 1024×2560 target's SVD (docs/PERFORMANCE.md).
+        let (mut u, mut v) = (Mat::with_capacity(m, cap), Mat::with_capacity(n, cap));
+        u.resize_with(m, 0, |_, _| 0.0);
+        v.resize_with(n, 0, |_, _| 0.0);
+        put_cols(&mut v, 0, start.as_ref());
         Lanczos {
             a,
             b,
             cap,
-            u: Mat::zeros(m, cap),
+            u,
             v,
             h: Mat::zeros(cap, cap),
             cu: 0,
@@ -149,7 +174,7 @@ impl<'a> Lanczos<'a> {
             .submatrix_mut(0, cu, cu, b)
             .copy_from(&coeff);
         self.h.as_mut().submatrix_mut(cu, cu, b, b).copy_from(&r);
-        self.u.as_mut().subcols_mut(cu, b).copy_from(&p);
+        put_cols(&mut self.u, cu, p.as_ref());
         self.cu = cu + b;
         self.r_norm = dense_svd(r.as_ref(), false, false).map_or(f64::INFINITY, |d| d.s[0]);
 
@@ -166,7 +191,7 @@ impl<'a> Lanczos<'a> {
             thr,
             &mut self.rng,
         );
-        self.v.as_mut().subcols_mut(cu + b, b).copy_from(&z);
+        put_cols(&mut self.v, cu + b, z.as_ref());
         self.coupling = (cu, l.transpose().to_owned());
         self.tail = l;
         Some(())
@@ -250,9 +275,9 @@ impl<'a> Lanczos<'a> {
         let ritz = self.ritz_square()?;
         let (u, v) = self.vectors(&ritz, r);
         let pending = self.v.as_ref().subcols(c, b).to_owned();
-        self.u.as_mut().subcols_mut(0, r).copy_from(&u);
-        self.v.as_mut().subcols_mut(0, r).copy_from(&v);
-        self.v.as_mut().subcols_mut(r, b).copy_from(&pending);
+        put_cols(&mut self.u, 0, u.as_ref());
+        put_cols(&mut self.v, 0, v.as_ref());
+        put_cols(&mut self.v, r, pending.as_ref());
         self.h.as_mut().submatrix_mut(0, 0, c, c).fill(0.0);
         for i in 0..r {
             self.h[(i, i)] = ritz.theta[i];
