@@ -5,7 +5,8 @@
 # threads, same run, same machine. Prints both, the ratio gse / torch and the CPU model.
 # torch's figure excludes reading and decoding the weights (gse's includes them, and
 # its whole run: plan, decode, SVD, factors, write); gse's SVD stage worker-seconds
-# are printed beside it.
+# are printed beside it. The shards are read once first, so both run with the page
+# cache full.
 #
 # Usage: bash scripts/bench-svd-lowrank.sh [WORKDIR]   (default ./gse-bench-extract; the
 #   full-size base model is synthesized there once, 8.9 GB)
@@ -16,6 +17,13 @@ cd "$(dirname "$0")/.."
 # shellcheck source=bench-common.sh
 . scripts/bench-common.sh
 runs=${RUNS:-1}
+# The figures are for the page cache full, as after earlier jobs: read the shards once
+# (gse leaves the cache as it finds it, so a run that finds the model uncached drops
+# what it read, and the next run finds it uncached again).
+cat "$base"/*.safetensors >/dev/null
+if command -v fincore >/dev/null; then
+  echo "== page cache: $(fincore --noheadings --output RES,SIZE "$base"/*.safetensors | awk '{print $1 " of " $2}' | paste -sd ' ' -) resident"
+fi
 for i in $(seq 1 "$runs"); do
   rm -rf "$work/nb"
   timed "gse-no-base-$i" "$gse" --threads "$threads" --no-progress init "$base" --no-base \
