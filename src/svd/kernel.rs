@@ -528,7 +528,7 @@ unsafe fn tile<V: Vector, const NV: usize, const R: usize>(
 /// 16), f32 at the AVX-512 level: each pair of output rows shares one vector for that
 /// half, its lanes 0–7 row 2s's and 8–15 row 2s + 1's, multiplied by the two rows'
 /// entries blended into one vector. Tiles of `2·P` rows with `NV` full vectors each;
-/// the same chains as [`tile`] (a 9728×2560 pass at 24 columns 8.1–8.8 → 7.1–8.3 ms,
+/// the same chains as [`tile`] (a 9728×2560 pass at 24 columns 8.1–8.9 → 7.1–8.0 ms,
 /// AMD EPYC Zen 5; docs/PERFORMANCE.md), one FMA in four saved.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
