@@ -362,7 +362,7 @@ pub fn residuals(
     }
 }
 
-/// [`residuals`] of a packed row-major m × n `a`: `A·V` and `Aᵀ·U`, one sweep each.
+/// [`residuals`] of a packed row-major m × n `a`: `A·V` and `Aᵀ·U` ([`kernel::both`]).
 fn residuals_packed(
     a: &[f32],
     m: usize,
@@ -386,9 +386,8 @@ fn residuals_packed(
     };
     let (ub, vb) = (block(u), block(v));
     let mut av = vec![0.0f64; m * ld];
-    kernel::rows(a, m, n, &vb, k, ld, &mut av);
     let mut atu = vec![0.0f64; n * ld];
-    kernel::cols(a, m, n, &ub, k, ld, &mut atu);
+    kernel::both(a, m, n, &vb, &ub, k, ld, &mut av, &mut atu);
     // ‖P[:, i] − sᵢ X[:, i]‖² for a product P and its vectors X, row by row.
     let misfit = |p: &[f64], x: &[f64]| -> Vec<f64> {
         let mut sq = vec![0.0f64; k];
