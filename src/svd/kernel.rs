@@ -9,7 +9,8 @@
 //! `A` once per group of at most [`Elem::GROUP`] columns. A group whose columns end in
 //! half a vector (the Lanczos block's 24 columns in a 32-column stride) shares that
 //! half between two output rows ([`paired`]) instead of padding it: a quarter fewer
-//! fused multiply-adds, the same chains.
+//! fused multiply-adds, the same chains. The certificate's two f64 products are
+//! independent and run in one sweep over `A` ([`both`]).
 //!
 //! Every output element is one chain of fused multiply-adds in a fixed order starting
 //! from 0: `out[i, j] = fma(a[i, n−1], x[n−1, j], … fma(a[i, 0], x[0, j], 0))` (`k`
