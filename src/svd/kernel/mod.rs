@@ -1,0 +1,533 @@
+//! The block products of the SVD: `A·X` and `Aᵀ·Y` for an f32 matrix `A` stored by
+//! rows and a narrow block, in f32 (the `b = k + p` columns of a Lanczos pass) or f64
+//! (the k columns of the certificate, `A`'s entries exact in f64).
+//!
+//! faer's GEMM reaches 160–200 GFLOP/s on wide blocks but pays a fixed cost per pass
+//! at this width (a 9728×2560 `A·X` took 11.8 ms for 16 columns and 12.5 ms for 24 on
+//! an AMD EPYC with AVX-512, docs/PERFORMANCE.md), so the pass was neither memory- nor
+//! flop-bound. These kernels keep a tile of outputs in vector registers and stream
+//! `A` once per group of at most [`Elem::GROUP`] columns. A group whose columns end in
+//! half a vector (the Lanczos block's 24 columns in a 32-column stride) shares that
+//! half between two output rows ([`paired`]) instead of padding it: a quarter fewer
+//! fused multiply-adds, the same chains. The certificate's two f64 products are
+//! independent and run in one sweep over `A` ([`both`], in [`fused`]).
+//!
+//! Every output element is one chain of fused multiply-adds in a fixed order starting
+//! from 0: `out[i, j] = fma(a[i, n−1], x[n−1, j], … fma(a[i, 0], x[0, j], 0))` (`k`
+//! ascending; `i` ascending for `Aᵀ·Y`; `a` converted exactly to the element type),
+//! whatever the tile, the vector width or the [`level`], so the products, and the SVD
+//! built on them, are bit-identical at every `--simd` level. Without AVX2 the same
+//! fused operation is computed by `mul_add`, one call at a time (correct, slow: a CPU
+//! that has AVX2 and FMA keeps them under `--simd baseline`, see [`kernel_level`]).
+
+#[cfg(target_arch = "x86_64")]
+use core::arch::x86_64::*;
+
+use std::borrow::Cow;
+
+use crate::util::simd::{detected, level, Level};
+
+mod fused;
+mod paired;
+#[cfg(test)]
+mod tests;
+
+pub(in crate::svd) use fused::both;
+
+/// Chain steps per block, per form. `A·X`: 4096 rows of a 32-column f32 `X` (512 KiB)
+/// stay in L2 while every tile reads them. `Aᵀ·Y`: a tile reads `R` neighbouring columns
+/// of `A` down the block, so 256 rows keep the block's cache lines of `A` in L1 for the
+/// next tile, which reads the rest of each line (measured on the 4B's MLP shapes: 256
+/// took 7.4–7.7 ms a pass, 2048 19.6 ms, unblocked 29.7 ms; `A·X` within noise of
+/// unblocked from 512 up).
+const ROWS_CHAIN_BLOCK: usize = 4096;
+const COLS_CHAIN_BLOCK: usize = 256;
+
+/// An element type of the blocks: f32 or f64.
+pub(super) trait Elem: Copy + Default + 'static {
+    /// Widest column group one sweep over `A` computes; wider blocks take several.
+    const GROUP: usize;
+    /// `a·x + c`, fused (`a` converted exactly).
+    fn fma(a: f32, x: Self, c: Self) -> Self;
+    /// Its AVX-512 and AVX2 vector types.
+    #[cfg(target_arch = "x86_64")]
+    type Wide: Vector<E = Self>;
+    #[cfg(target_arch = "x86_64")]
+    type Narrow: Vector<E = Self>;
+    /// Runs a group at the AVX-512 level with [`paired::tiles`] when its `need` columns
+    /// end in half a vector, else returns false.
+    ///
+    /// # Safety
+    /// As [`avx512`]: AVX-512 is supported and the slices hold the group's shapes.
+    #[cfg(target_arch = "x86_64")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn paired(
+        _form: Form,
+        _a: &[f32],
+        _m: usize,
+        _n: usize,
+        _x: &[Self],
+        _g: Group,
+        _need: usize,
+        _out: &mut [Self],
+    ) -> bool {
+        false
+    }
+}
+
+impl Elem for f32 {
+    const GROUP: usize = 32;
+    #[inline(always)]
+    fn fma(a: f32, x: f32, c: f32) -> f32 {
+        a.mul_add(x, c)
+    }
+    #[cfg(target_arch = "x86_64")]
+    type Wide = __m512;
+    #[cfg(target_arch = "x86_64")]
+    type Narrow = __m256;
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn paired(
+        form: Form,
+        a: &[f32],
+        m: usize,
+        n: usize,
+        x: &[f32],
+        g: Group,
+        need: usize,
+        out: &mut [f32],
+    ) -> bool {
+        match (need / 16, need % 16) {
+            (0, 1..=8) => paired::tiles::<0, 8>(form, a, m, n, x, g, out),
+            (1, 1..=8) => paired::tiles::<1, 4>(form, a, m, n, x, g, out),
+            _ => return false,
+        }
+        true
+    }
+}
+
+impl Elem for f64 {
+    const GROUP: usize = 16;
+    #[inline(always)]
+    fn fma(a: f32, x: f64, c: f64) -> f64 {
+        f64::from(a).mul_add(x, c)
+    }
+    #[cfg(target_arch = "x86_64")]
+    type Wide = __m512d;
+    #[cfg(target_arch = "x86_64")]
+    type Narrow = __m256d;
+}
+
+/// The level the kernels run at: [`level`] (the CPU's, capped by `--simd`), but AVX2 for
+/// a cap of `baseline` on a CPU that has AVX2 and FMA. The bits are the same either way;
+/// at the baseline every fused multiply-add is a call into the C library, 140× slower
+/// (18.2 s against 0.128 s for a 9728×2560 target's SVD, measured on the AMD EPYC).
+fn kernel_level() -> Level {
+    match level() {
+        Level::Baseline if detected() >= Level::Avx2 => Level::Avx2,
+        l => l,
+    }
+}
+
+/// Row stride of a block of `w` columns of `E` in [`rows`] and [`cols`] at the kernels'
+/// level: `w` rounded up to the vector width (the columns beyond `w` must be 0 in the
+/// input; they come out 0 or NaN and are not part of the result).
+pub(super) fn stride<E: Elem>(w: usize) -> usize {
+    stride_at::<E>(kernel_level(), w)
+}
+
+fn stride_at<E: Elem>(at: Level, w: usize) -> usize {
+    let lanes = match at {
+        Level::Avx512 => 64 / size_of::<E>(),
+        Level::Avx2 => 32 / size_of::<E>(),
+        Level::Baseline => 1,
+    };
+    w.div_ceil(lanes) * lanes
+}
+
+/// `out = A·X` with `A` m × n row-major (packed), `X` n × w and `out` m × w, both
+/// row-major with row stride `ld` = [`stride`]`(w)`: `out[i, j] = Σₖ a[i, k]·x[k, j]`,
+/// `k` ascending. The columns of `out` from `w` to `ld` are left as they are or
+/// overwritten (with 0 or NaN: the inputs there must be 0).
+///
+/// # Panics
+/// If a slice is shorter than its shape needs, `w > ld` or `ld` is not
+/// [`stride`]`(ld)`.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn rows<E: Elem>(
+    a: &[f32],
+    m: usize,
+    n: usize,
+    x: &[E],
+    w: usize,
+    ld: usize,
+    out: &mut [E],
+) {
+    run(Form::Rows, kernel_level(), a, m, n, x, w, ld, out);
+}
+
+/// `out = Aᵀ·Y` with `A` m × n row-major (packed), `Y` m × w and `out` n × w with row
+/// stride `ld` as in [`rows`]: `out[k, j] = Σᵢ a[i, k]·y[i, j]`, `i` ascending.
+///
+/// # Panics
+/// As [`rows`].
+#[allow(clippy::too_many_arguments)]
+pub(super) fn cols<E: Elem>(
+    a: &[f32],
+    m: usize,
+    n: usize,
+    y: &[E],
+    w: usize,
+    ld: usize,
+    out: &mut [E],
+) {
+    run(Form::Cols, kernel_level(), a, m, n, y, w, ld, out);
+}
+
+/// `a` (m × n, any strides) as the packed row-major matrix the kernels read: `a`
+/// itself when its rows are packed, its transpose (n × m, `true`) when its columns are,
+/// else a packed copy of `a` (not on gse's own paths, which read row-major weights).
+pub(super) fn packed<'a>(a: faer::MatRef<'a, f32>) -> (Cow<'a, [f32]>, bool) {
+    let (m, n) = a.shape();
+    if m == 0 || n == 0 {
+        return (Cow::Owned(Vec::new()), false);
+    }
+    // SAFETY (both views): the m·n elements of a packed matrix are one slice.
+    if a.col_stride() == 1 && a.row_stride() == n as isize {
+        (
+            Cow::Borrowed(unsafe { std::slice::from_raw_parts(a.as_ptr(), m * n) }),
+            false,
+        )
+    } else if a.row_stride() == 1 && a.col_stride() == m as isize {
+        (
+            Cow::Borrowed(unsafe { std::slice::from_raw_parts(a.as_ptr(), m * n) }),
+            true,
+        )
+    } else {
+        let copy = (0..m)
+            .flat_map(|i| (0..n).map(move |k| a[(i, k)]))
+            .collect();
+        (Cow::Owned(copy), false)
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, Debug)]
+pub(super) enum Form {
+    /// `A·X`: the chains run along a row of `A`.
+    Rows,
+    /// `Aᵀ·Y`: the chains run down a column of `A`.
+    Cols,
+}
+
+/// Runs the kernel of `at` (at most the detected level) on groups of at most
+/// [`Elem::GROUP`] of the first `w` of the `ld` columns, one sweep over `A` each.
+#[allow(clippy::too_many_arguments)]
+fn run<E: Elem>(
+    form: Form,
+    at: Level,
+    a: &[f32],
+    m: usize,
+    n: usize,
+    x: &[E],
+    w: usize,
+    ld: usize,
+    out: &mut [E],
+) {
+    let (rows_x, rows_out) = match form {
+        Form::Rows => (n, m),
+        Form::Cols => (m, n),
+    };
+    assert!(
+        at <= crate::util::simd::detected(),
+        "kernel: {at:?} is not supported here"
+    );
+    assert!(
+        ld == stride_at::<E>(at, ld),
+        "kernel: row stride {ld} is not a multiple of the vector width"
+    );
+    assert!(
+        a.len() >= m * n && x.len() >= rows_x * ld && out.len() >= rows_out * ld && w <= ld,
+        "kernel: short slice"
+    );
+    if at == Level::Baseline {
+        baseline(form, a, m, n, x, ld, out);
+        return;
+    }
+    let mut c0 = 0;
+    while c0 < w {
+        let g = Group {
+            c0,
+            ld,
+            w: E::GROUP.min(ld - c0),
+        };
+        let need = (w - c0).min(g.w);
+        // SAFETY: `at` does not exceed what the CPU supports; the slices hold the
+        // shapes asserted above and the group lies within the stride.
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            if !(at == Level::Avx512 && E::paired(form, a, m, n, x, g, need, out)) {
+                match at {
+                    Level::Avx512 => avx512::<E::Wide>(form, a, m, n, x, g, out),
+                    _ => avx2::<E::Narrow>(form, a, m, n, x, g, out),
+                }
+            }
+        }
+        c0 += g.w;
+    }
+}
+
+/// Columns `c0 .. c0 + w` of blocks with row stride `ld`.
+#[derive(Clone, Copy)]
+pub(super) struct Group {
+    c0: usize,
+    ld: usize,
+    w: usize,
+}
+
+/// The chains one element at a time, for CPUs without AVX2 and FMA.
+fn baseline<E: Elem>(form: Form, a: &[f32], m: usize, n: usize, x: &[E], w: usize, out: &mut [E]) {
+    // At this level the stride is the width (one lane).
+    out[..match form {
+        Form::Rows => m,
+        Form::Cols => n,
+    } * w]
+        .fill(E::default());
+    match form {
+        Form::Rows => {
+            for (row, o) in a.chunks_exact(n).zip(out.chunks_exact_mut(w)).take(m) {
+                for (&av, xk) in row.iter().zip(x.chunks_exact(w)) {
+                    for (d, &xv) in o.iter_mut().zip(xk) {
+                        *d = E::fma(av, xv, *d);
+                    }
+                }
+            }
+        }
+        Form::Cols => {
+            for (row, yi) in a.chunks_exact(n).zip(x.chunks_exact(w)).take(m) {
+                for (&av, o) in row.iter().zip(out.chunks_exact_mut(w)) {
+                    for (d, &yv) in o.iter_mut().zip(yi) {
+                        *d = E::fma(av, yv, *d);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One vector type: what the tiles need of it.
+pub(super) trait Vector: Copy {
+    type E;
+    const LANES: usize;
+    unsafe fn zero() -> Self;
+    unsafe fn load(p: *const Self::E) -> Self;
+    /// `a`, converted exactly, in every lane.
+    unsafe fn splat(a: f32) -> Self;
+    /// `a·b + c`, fused, per lane.
+    unsafe fn fma(a: Self, b: Self, c: Self) -> Self;
+    unsafe fn store(self, p: *mut Self::E);
+}
+
+macro_rules! vector {
+    ($v:ty, $e:ty, $lanes:expr, $zero:ident, $load:ident, $splat:expr, $fma:ident, $store:ident) => {
+        #[cfg(target_arch = "x86_64")]
+        impl Vector for $v {
+            type E = $e;
+            const LANES: usize = $lanes;
+            #[inline(always)]
+            unsafe fn zero() -> Self {
+                $zero()
+            }
+            #[inline(always)]
+            unsafe fn load(p: *const $e) -> Self {
+                $load(p)
+            }
+            #[inline(always)]
+            unsafe fn splat(a: f32) -> Self {
+                $splat(a)
+            }
+            #[inline(always)]
+            unsafe fn fma(a: Self, b: Self, c: Self) -> Self {
+                $fma(a, b, c)
+            }
+            #[inline(always)]
+            unsafe fn store(self, p: *mut $e) {
+                $store(p, self)
+            }
+        }
+    };
+}
+
+vector!(
+    __m512,
+    f32,
+    16,
+    _mm512_setzero_ps,
+    _mm512_loadu_ps,
+    _mm512_set1_ps,
+    _mm512_fmadd_ps,
+    _mm512_storeu_ps
+);
+vector!(
+    __m256,
+    f32,
+    8,
+    _mm256_setzero_ps,
+    _mm256_loadu_ps,
+    _mm256_set1_ps,
+    _mm256_fmadd_ps,
+    _mm256_storeu_ps
+);
+// The f64 broadcasts convert a broadcast f32 vector (`vbroadcastss` + `vcvtps2pd`):
+// `set1_pd(f64::from(a))` compiled to a scalar `vcvtss2sd` that merges into its own
+// destination, a false dependency from one broadcast to the next (the certificate's
+// `A·V` 8.4–9.6 → 7.6–8.4 ms, 9728×2560, 16 columns, AMD EPYC Zen 5). Same values.
+vector!(
+    __m512d,
+    f64,
+    8,
+    _mm512_setzero_pd,
+    _mm512_loadu_pd,
+    |a: f32| _mm512_cvtps_pd(_mm256_set1_ps(a)),
+    _mm512_fmadd_pd,
+    _mm512_storeu_pd
+);
+vector!(
+    __m256d,
+    f64,
+    4,
+    _mm256_setzero_pd,
+    _mm256_loadu_pd,
+    |a: f32| _mm256_cvtps_pd(_mm_set1_ps(a)),
+    _mm256_fmadd_pd,
+    _mm256_storeu_pd
+);
+
+// Tile shapes: accumulators (rows × vectors) that keep both FMA units busy without
+// spilling: 32 vector registers with AVX-512 (8 rows of 2 vectors, or 16 of 1: for
+// `Aᵀ·Y` a whole cache line of each row of `A` per tile), 16 with AVX2, with room for
+// one row of the block and the broadcast (12 accumulators for 24 f32 columns spilled:
+// 21.6 ms a pass against 13.1 with 9, measured on the 9728×2560 shape).
+
+/// The AVX-512 kernel for a vector type (`__m512` or `__m512d`), by vectors per row.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+unsafe fn avx512<V: Vector>(
+    form: Form,
+    a: &[f32],
+    m: usize,
+    n: usize,
+    x: &[V::E],
+    g: Group,
+    out: &mut [V::E],
+) {
+    match g.w / V::LANES {
+        1 => tiles::<V, 1, 16>(form, a, m, n, x, g, out),
+        _ => tiles::<V, 2, 8>(form, a, m, n, x, g, out),
+    }
+}
+
+/// The AVX2 kernel for a vector type (`__m256` or `__m256d`), by vectors per row.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn avx2<V: Vector>(
+    form: Form,
+    a: &[f32],
+    m: usize,
+    n: usize,
+    x: &[V::E],
+    g: Group,
+    out: &mut [V::E],
+) {
+    match g.w / V::LANES {
+        1 => tiles::<V, 1, 8>(form, a, m, n, x, g, out),
+        2 => tiles::<V, 2, 4>(form, a, m, n, x, g, out),
+        3 => tiles::<V, 3, 3>(form, a, m, n, x, g, out),
+        _ => tiles::<V, 4, 2>(form, a, m, n, x, g, out),
+    }
+}
+
+/// Runs tiles of `R` output rows (the last ones one at a time) of `NV` vectors each,
+/// over the chain index in blocks ([`ROWS_CHAIN_BLOCK`], [`COLS_CHAIN_BLOCK`]) that keep
+/// what the tiles share in cache; a tile's accumulators go through `out` between blocks
+/// (stored and reloaded exactly, so the chains are unchanged).
+#[inline(always)]
+unsafe fn tiles<V: Vector, const NV: usize, const R: usize>(
+    form: Form,
+    a: &[f32],
+    m: usize,
+    n: usize,
+    x: &[V::E],
+    g: Group,
+    out: &mut [V::E],
+) {
+    debug_assert_eq!(g.w, NV * V::LANES);
+    let (outs, len, block) = match form {
+        Form::Rows => (m, n, ROWS_CHAIN_BLOCK),
+        Form::Cols => (n, m, COLS_CHAIN_BLOCK),
+    };
+    let mut t0 = 0;
+    while t0 < len {
+        let t1 = (t0 + block).min(len);
+        let mut i = 0;
+        while i + R <= outs {
+            tile::<V, NV, R>(form, a, n, x, g, out, i, t0..t1);
+            i += R;
+        }
+        while i < outs {
+            tile::<V, NV, 1>(form, a, n, x, g, out, i, t0..t1);
+            i += 1;
+        }
+        t0 = t1;
+    }
+}
+
+/// Output rows `o0 .. o0 + R`, chain steps `ts`: `R × NV` vector accumulators, one
+/// FMA chain per lane, started from 0 at step 0 and from `out` after it.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile<V: Vector, const NV: usize, const R: usize>(
+    form: Form,
+    a: &[f32],
+    n: usize,
+    x: &[V::E],
+    g: Group,
+    out: &mut [V::E],
+    o0: usize,
+    ts: core::ops::Range<usize>,
+) {
+    let w = g.ld;
+    let op = out.as_mut_ptr().add(o0 * w + g.c0);
+    let mut acc = [[V::zero(); NV]; R];
+    if ts.start > 0 {
+        for (r, acc) in acc.iter_mut().enumerate() {
+            for (v, c) in acc.iter_mut().enumerate() {
+                *c = V::load(op.add(r * w + v * V::LANES));
+            }
+        }
+    }
+    let (ap, xp) = (a.as_ptr(), x.as_ptr().add(g.c0));
+    // Rows: the chain runs along a row of A (step 1, rows n apart); Cols: down a
+    // column (step n, columns 1 apart).
+    let (a_step, a_next) = match form {
+        Form::Rows => (1, n),
+        Form::Cols => (n, 1),
+    };
+    for t in ts {
+        let xt = xp.add(t * w);
+        let mut xv = [V::zero(); NV];
+        for (v, xv) in xv.iter_mut().enumerate() {
+            *xv = V::load(xt.add(v * V::LANES));
+        }
+        let at = ap.add(t * a_step + o0 * a_next);
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let av = V::splat(*at.add(r * a_next));
+            for (c, &xv) in acc.iter_mut().zip(&xv) {
+                *c = V::fma(av, xv, *c);
+            }
+        }
+    }
+    for (r, acc) in acc.iter().enumerate() {
+        for (v, c) in acc.iter().enumerate() {
+            c.store(op.add(r * w + v * V::LANES));
+        }
+    }
+}

@@ -1,0 +1,117 @@
+//! AVX-512 f32 tiles for a group whose needed columns end in half a vector.
+
+#[cfg(target_arch = "x86_64")]
+use core::arch::x86_64::*;
+
+#[cfg(target_arch = "x86_64")]
+use super::{tile, Form, Group, COLS_CHAIN_BLOCK, ROWS_CHAIN_BLOCK};
+
+/// Groups whose needed columns end in half a vector (24 of a 32-column stride, or 8 of
+/// 16), f32 at the AVX-512 level: each pair of output rows shares one vector for that
+/// half, its lanes 0–7 row 2s's and 8–15 row 2s + 1's, multiplied by the two rows'
+/// entries blended into one vector. Tiles of `2·P` rows with `NV` full vectors each;
+/// the same chains as [`tile`] (a 9728×2560 pass at 24 columns 8.1–8.9 → 7.1–8.0 ms,
+/// AMD EPYC Zen 5; docs/PERFORMANCE.md), one FMA in four saved.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+pub(super) unsafe fn tiles<const NV: usize, const P: usize>(
+    form: Form,
+    a: &[f32],
+    m: usize,
+    n: usize,
+    x: &[f32],
+    g: Group,
+    out: &mut [f32],
+) {
+    let (outs, len, block) = match form {
+        Form::Rows => (m, n, ROWS_CHAIN_BLOCK),
+        Form::Cols => (n, m, COLS_CHAIN_BLOCK),
+    };
+    let mut t0 = 0;
+    while t0 < len {
+        let t1 = (t0 + block).min(len);
+        let mut i = 0;
+        while i + 2 * P <= outs {
+            paired_tile::<NV, P>(form, a, n, x, g, out, i, t0..t1);
+            i += 2 * P;
+        }
+        // The last rows one at a time, all of the group's columns.
+        while i < outs {
+            match g.w {
+                16 => tile::<__m512, 1, 1>(form, a, n, x, g, out, i, t0..t1),
+                _ => tile::<__m512, 2, 1>(form, a, n, x, g, out, i, t0..t1),
+            }
+            i += 1;
+        }
+        t0 = t1;
+    }
+}
+
+/// Output rows `o0 .. o0 + 2P` of [`tiles`]: `NV` vectors per row and one shared half
+/// vector per pair of rows.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn paired_tile<const NV: usize, const P: usize>(
+    form: Form,
+    a: &[f32],
+    n: usize,
+    x: &[f32],
+    g: Group,
+    out: &mut [f32],
+    o0: usize,
+    ts: core::ops::Range<usize>,
+) {
+    let w = g.ld;
+    let op = out.as_mut_ptr().add(o0 * w + g.c0);
+    let h = 16 * NV;
+    let mut main = [[[_mm512_setzero_ps(); NV]; 2]; P];
+    let mut half = [_mm512_setzero_ps(); P];
+    if ts.start > 0 {
+        for (s, (main, half)) in main.iter_mut().zip(&mut half).enumerate() {
+            for (r, main) in main.iter_mut().enumerate() {
+                for (v, c) in main.iter_mut().enumerate() {
+                    *c = _mm512_loadu_ps(op.add((2 * s + r) * w + 16 * v));
+                }
+            }
+            let lo = _mm256_loadu_ps(op.add(2 * s * w + h));
+            let hi = _mm256_loadu_ps(op.add((2 * s + 1) * w + h));
+            *half = _mm512_insertf32x8::<1>(_mm512_castps256_ps512(lo), hi);
+        }
+    }
+    let (ap, xp) = (a.as_ptr(), x.as_ptr().add(g.c0));
+    let (a_step, a_next) = match form {
+        Form::Rows => (1, n),
+        Form::Cols => (n, 1),
+    };
+    for t in ts {
+        let xt = xp.add(t * w);
+        let mut xv = [_mm512_setzero_ps(); NV];
+        for (v, xv) in xv.iter_mut().enumerate() {
+            *xv = _mm512_loadu_ps(xt.add(16 * v));
+        }
+        let xh = _mm512_broadcast_f32x8(_mm256_loadu_ps(xt.add(h)));
+        let at = ap.add(t * a_step + o0 * a_next);
+        for (s, (main, half)) in main.iter_mut().zip(&mut half).enumerate() {
+            let b0 = _mm512_set1_ps(*at.add(2 * s * a_next));
+            let b1 = _mm512_set1_ps(*at.add((2 * s + 1) * a_next));
+            for (v, &xv) in xv.iter().enumerate() {
+                main[0][v] = _mm512_fmadd_ps(b0, xv, main[0][v]);
+                main[1][v] = _mm512_fmadd_ps(b1, xv, main[1][v]);
+            }
+            *half = _mm512_fmadd_ps(_mm512_mask_blend_ps(0xFF00, b0, b1), xh, *half);
+        }
+    }
+    for (s, (main, half)) in main.iter().zip(&half).enumerate() {
+        for (r, main) in main.iter().enumerate() {
+            for (v, c) in main.iter().enumerate() {
+                _mm512_storeu_ps(op.add((2 * s + r) * w + 16 * v), *c);
+            }
+        }
+        _mm256_storeu_ps(op.add(2 * s * w + h), _mm512_castps512_ps256(*half));
+        _mm256_storeu_ps(
+            op.add((2 * s + 1) * w + h),
+            _mm512_extractf32x8_ps::<1>(*half),
+        );
+    }
+}
