@@ -39,6 +39,7 @@ use crate::model::plan::{Plan, Slot, Target};
 use crate::svd::SvdOptions;
 use crate::util::progress::Reporter;
 use crate::util::rng::Rng;
+use crate::util::sumsq::SquareSum;
 
 /// The smallest σ₁ a target may have to be initialized: 2⁻¹⁰⁰ ≈ 7.9e-31, so that
 /// `ε_f32·σ₁` is still a normal f32 (≥ 2⁻¹²⁶) and every certificate holds.
@@ -71,33 +72,6 @@ pub struct TargetReport {
     /// singular values hold (`Σσ²/‖W0‖²`, `gse report`).
     #[serde(default)]
     pub frobenius: f64,
-}
-
-/// `Σ x²` in f64, in a fixed order: element `i` goes to lane `i mod 8`, the lanes are
-/// added pairwise at the end. Eight independent chains instead of one (a single f64
-/// chain costs an add's latency per element: 28 ms of a 9728×2560 weight, measured), the
-/// same bits at every `--simd` level since each lane is a fixed sequence of IEEE operations.
-fn sum_of_squares(x: &[f32]) -> f64 {
-    const LANES: usize = 8;
-    crate::util::simd::dispatch(
-        #[inline(always)]
-        || {
-            let mut acc = [0.0f64; LANES];
-            let mut chunks = x.chunks_exact(LANES);
-            for c in &mut chunks {
-                for (a, &v) in acc.iter_mut().zip(c) {
-                    let v = f64::from(v);
-                    *a += v * v;
-                }
-            }
-            for (a, &v) in acc.iter_mut().zip(chunks.remainder()) {
-                let v = f64::from(v);
-                *a += v * v;
-            }
-            let [a0, a1, a2, a3, a4, a5, a6, a7] = acc;
-            ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7))
-        },
-    )
 }
 
 /// The result of one target: its adapter tensors, W̃0 bytes, and report.
@@ -174,11 +148,13 @@ impl InitSettings {
     }
 }
 
-/// Initializes one target from its decoded weight `w0` (`[m, n]` row-major f32).
+/// Initializes one target from its decoded weight `w0` (`[m, n]` row-major f32) and
+/// `Σ w0²` (`sumsq`, in [`SquareSum`]'s order: taken in the read that decodes `w0`).
 pub fn init_target(
     set: &InitSettings,
     t: &Target,
     w0: &[f32],
+    sumsq: f64,
     decode_s: f64,
 ) -> Result<TargetOutcome> {
     let cfg = &set.config;
@@ -247,7 +223,7 @@ pub fn init_target(
         scaling: Vec::new(),
         skipped: None,
         seconds: timing,
-        frobenius: sum_of_squares(w0).sqrt(),
+        frobenius: sumsq.sqrt(),
     };
     // A weight whose σ₁ is near the bottom of f32's normal range cannot be factored in
     // f32 storage (σ and the factors lose their precision to subnormals, and no
@@ -682,10 +658,13 @@ pub fn compute(
     // is taken here, in the read that decodes it.
     let mut hasher =
         (!settings.store_base() && target.slot == Slot::Whole).then(blake3::Hasher::new);
+    // ‖W0‖_F for the report, summed chunk by chunk in the read, while each chunk is in
+    // cache (afterwards a pass over W0 from memory: 6 ms of a 9728×2560 target).
+    let mut squares = SquareSum::default();
     let mut o = W0.with_borrow_mut(|w0| {
-        target.read_into(ck, t, w0, hasher.as_mut())?;
+        target.read_into(ck, t, w0, hasher.as_mut(), Some(&mut squares))?;
         let decode = t0.elapsed().as_secs_f64();
-        init_target(settings, target, w0, decode)
+        init_target(settings, target, w0, squares.total(), decode)
     })?;
     o.hash = hasher.map(|h| h.finalize().to_hex().to_string());
     let size = settings.base_dtype_of(input).size();
@@ -718,23 +697,4 @@ pub fn run(
         |p, outcome| out.put(&ck.tensors[p.tensor], p.bytes.clone(), outcome),
     )?;
     out.finish()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::sum_of_squares;
-
-    #[test]
-    fn sum_of_squares_is_exact_on_integers_and_covers_the_remainder() {
-        // Σ_{i=1}^{n} i² = n(n+1)(2n+1)/6; every partial sum is an integer below 2⁵³,
-        // so the f64 lanes are exact whatever the order. n = 1003 leaves a remainder of 3.
-        for n in [0u64, 1, 7, 8, 9, 1003] {
-            let x: Vec<f32> = (1..=n).map(|i| i as f32).collect();
-            assert_eq!(
-                sum_of_squares(&x),
-                (n * (n + 1) * (2 * n + 1) / 6) as f64,
-                "n = {n}"
-            );
-        }
-    }
 }

@@ -103,14 +103,16 @@ impl FloatDtype {
 
     /// [`FloatDtype::decode_to`] of finite `bytes`, in one read of them: chunk by chunk
     /// (small enough to stay in the core's cache), each chunk is checked
-    /// ([`FloatDtype::first_non_finite`]), handed to `feed` (a hash of the bytes, say)
-    /// and decoded. The index of the first non-finite element is the error; `out` is
-    /// then empty, and `feed` has seen the chunks before it.
+    /// ([`FloatDtype::first_non_finite`]), handed to `feed` (a hash of the bytes, say),
+    /// decoded, and its values handed to `decoded` (a sum of their squares, say) while
+    /// they are in cache. The index of the first non-finite element is the error; `out`
+    /// is then empty, and `feed` and `decoded` have seen the chunks before it.
     pub fn decode_finite_to(
         self,
         bytes: &[u8],
         out: &mut Vec<f32>,
         mut feed: impl FnMut(&[u8]),
+        mut decoded: impl FnMut(&[f32]),
     ) -> Result<(), usize> {
         const CHUNK_ELEMENTS: usize = 1 << 16;
         let size = self.size();
@@ -128,6 +130,8 @@ impl FloatDtype {
             }
             feed(b);
             self.decode_uninit(b, o);
+            // SAFETY: `decode_uninit` has written every element of `o`.
+            decoded(unsafe { &*(o as *const [MaybeUninit<f32>] as *const [f32]) });
         }
         // SAFETY: every chunk of the `n` elements has been written.
         unsafe { out.set_len(n) };
@@ -364,22 +368,32 @@ mod tests {
             .map(|k| half::bf16::from_f32(k as f32 / 64.0 - 512.0).to_bits())
             .collect();
         let bytes: Vec<u8> = bits.iter().flat_map(|b| b.to_le_bytes()).collect();
-        let mut fed = Vec::new();
+        let (mut fed, mut seen) = (Vec::new(), Vec::new());
         let mut out = vec![1.0f32; 3];
         FloatDtype::Bf16
-            .decode_finite_to(&bytes, &mut out, |c| fed.extend_from_slice(c))
+            .decode_finite_to(
+                &bytes,
+                &mut out,
+                |c| fed.extend_from_slice(c),
+                |v| seen.push(v.to_vec()),
+            )
             .unwrap();
         assert_eq!(fed, bytes, "every byte fed once, in order");
         let want: Vec<u32> = bits.iter().map(|&b| u32::from(b) << 16).collect();
         let got: Vec<u32> = out.iter().map(|v| v.to_bits()).collect();
         assert_eq!(got, want);
+        // Every decoded value handed on once, in order, a chunk at a time.
+        assert_eq!(seen.len(), 2, "two chunks");
+        let handed: Vec<u32> = seen.concat().iter().map(|v| v.to_bits()).collect();
+        assert_eq!(handed, want);
         // A NaN in the second chunk (element 65 540) and an infinity after it: the
         // first is reported; the chunks before it were fed, nothing is decoded.
         let mut bad = bytes.clone();
         bad[65_540 * 2..][..2].copy_from_slice(&0x7FC0u16.to_le_bytes());
         bad[69_000 * 2..][..2].copy_from_slice(&0x7F80u16.to_le_bytes());
         let mut fed = Vec::new();
-        let err = FloatDtype::Bf16.decode_finite_to(&bad, &mut out, |c| fed.extend_from_slice(c));
+        let err =
+            FloatDtype::Bf16.decode_finite_to(&bad, &mut out, |c| fed.extend_from_slice(c), |_| ());
         assert_eq!(err, Err(65_540));
         assert!(out.is_empty());
         assert_eq!(fed, &bytes[..(1 << 16) * 2]);
@@ -388,7 +402,7 @@ mod tests {
             .flat_map(|k| if k == 66_001 { f32::INFINITY } else { k as f32 }.to_le_bytes())
             .collect();
         assert_eq!(
-            FloatDtype::F32.decode_finite_to(&f, &mut out, |_| ()),
+            FloatDtype::F32.decode_finite_to(&f, &mut out, |_| (), |_| ()),
             Err(66_001)
         );
     }

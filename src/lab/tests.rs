@@ -160,7 +160,8 @@ fn init_layer_matches_init_target() {
             kind: "k".into(),
             pattern: "p".into(),
         };
-        let out = init_target(&set, &target, &t.w0, 0.0).unwrap();
+        let sumsq = crate::util::sumsq::sum_of_squares(&t.w0);
+        let out = init_target(&set, &target, &t.w0, sumsq, 0.0).unwrap();
         let plan = LayerPlan {
             gen_ranks: vec![2],
             spec_ranks: vec![2, 2, 2],

@@ -28,6 +28,7 @@ use safetensors::Dtype;
 use crate::error::{Error, Result};
 use crate::io::dtype::FloatDtype;
 use crate::io::TensorMeta;
+use crate::util::sumsq::SquareSum;
 
 /// What the user asked for, before resolution.
 #[derive(Clone, Debug, Default)]
@@ -120,7 +121,7 @@ impl Target {
         t: &crate::io::checkpoint::TensorInfo,
     ) -> Result<Vec<f32>> {
         let mut out = Vec::new();
-        self.read_into(ck, t, &mut out, None)?;
+        self.read_into(ck, t, &mut out, None, None)?;
         Ok(out)
     }
 
@@ -128,7 +129,8 @@ impl Target {
     /// contents replaced, its capacity reused); a non-finite element is an error naming
     /// the target, the file and the element. With `hasher`, the tensor's stored bytes
     /// are also hashed in the same read (only for a target that is its whole tensor:
-    /// an expert's slice is not the tensor's bytes).
+    /// an expert's slice is not the tensor's bytes). With `squares`, the decoded values'
+    /// squares are summed in the same read.
     ///
     /// # Panics
     /// With a `hasher` for an expert slot.
@@ -138,6 +140,7 @@ impl Target {
         t: &crate::io::checkpoint::TensorInfo,
         out: &mut Vec<f32>,
         hasher: Option<&mut blake3::Hasher>,
+        squares: Option<&mut SquareSum>,
     ) -> Result<()> {
         assert!(
             hasher.is_none() || self.slot == Slot::Whole,
@@ -145,7 +148,7 @@ impl Target {
         );
         let dt = ck.float_dtype(t)?;
         let bytes = self.matrix(ck.bytes(t), dt.size());
-        self.decode_matrix(&bytes, dt, ck.shard_path(t), out, hasher)
+        self.decode_matrix(&bytes, dt, ck.shard_path(t), out, hasher, squares)
     }
 
     /// The target's W0 `[m, n]` decoded from `raw`, the bytes of its elements in its
@@ -153,12 +156,20 @@ impl Target {
     /// the target, the file and the element.
     pub fn decode(&self, raw: &[u8], dt: FloatDtype, path: &std::path::Path) -> Result<Vec<f32>> {
         let mut out = Vec::new();
-        self.decode_matrix(&self.slice_matrix(raw, dt.size()), dt, path, &mut out, None)?;
+        self.decode_matrix(
+            &self.slice_matrix(raw, dt.size()),
+            dt,
+            path,
+            &mut out,
+            None,
+            None,
+        )?;
         Ok(out)
     }
 
     /// `bytes` (the target's `[m, n]` matrix in `dt`) checked and decoded into `out` in
-    /// one read ([`FloatDtype::decode_finite_to`]), hashed on the way with `hasher`.
+    /// one read ([`FloatDtype::decode_finite_to`]), hashed on the way with `hasher` and
+    /// its decoded values' squares summed into `squares`.
     fn decode_matrix(
         &self,
         bytes: &[u8],
@@ -166,12 +177,22 @@ impl Target {
         path: &std::path::Path,
         out: &mut Vec<f32>,
         mut hasher: Option<&mut blake3::Hasher>,
+        mut squares: Option<&mut SquareSum>,
     ) -> Result<()> {
-        dt.decode_finite_to(bytes, out, |c| {
-            if let Some(h) = hasher.as_mut() {
-                h.update(c);
-            }
-        })
+        dt.decode_finite_to(
+            bytes,
+            out,
+            |c| {
+                if let Some(h) = hasher.as_mut() {
+                    h.update(c);
+                }
+            },
+            |v| {
+                if let Some(s) = squares.as_mut() {
+                    s.add(v);
+                }
+            },
+        )
         .map_err(|index| Error::NonFinite {
             tensor: self.name.clone(),
             path: path.to_path_buf(),
