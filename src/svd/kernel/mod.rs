@@ -449,6 +449,11 @@ unsafe fn avx2<V: Vector>(
 /// over the chain index in blocks ([`ROWS_CHAIN_BLOCK`], [`COLS_CHAIN_BLOCK`]) that keep
 /// what the tiles share in cache; a tile's accumulators go through `out` between blocks
 /// (stored and reloaded exactly, so the chains are unchanged).
+///
+/// [`paired::tiles`] and [`fused`]'s sweep repeat this loop over blocks and tiles
+/// instead of sharing it through a closure: a closure defined in these
+/// `#[inline(always)]` functions is compiled on its own, without the caller's target
+/// features (tried: its fused multiply-adds became calls into the C library).
 #[inline(always)]
 unsafe fn tiles<V: Vector, const NV: usize, const R: usize>(
     form: Form,
