@@ -218,6 +218,26 @@ pub(super) enum Form {
     Cols,
 }
 
+impl Form {
+    /// Output rows, chain length and chain block of this form on an m × n `A`.
+    fn extent(self, m: usize, n: usize) -> (usize, usize, usize) {
+        match self {
+            Form::Rows => (m, n, ROWS_CHAIN_BLOCK),
+            Form::Cols => (n, m, COLS_CHAIN_BLOCK),
+        }
+    }
+
+    /// Distances in `A` (n columns) from one chain step to the next and from one output
+    /// row to the next: along a row of `A` (step 1, rows n apart) for `Rows`, down a
+    /// column (step n, columns 1 apart) for `Cols`.
+    fn steps(self, n: usize) -> (usize, usize) {
+        match self {
+            Form::Rows => (1, n),
+            Form::Cols => (n, 1),
+        }
+    }
+}
+
 /// Runs the kernel of `at` (at most the detected level) on groups of at most
 /// [`Elem::GROUP`] of the first `w` of the `ld` columns, one sweep over `A` each.
 #[allow(clippy::too_many_arguments)]
@@ -465,10 +485,7 @@ unsafe fn tiles<V: Vector, const NV: usize, const R: usize>(
     out: &mut [V::E],
 ) {
     debug_assert_eq!(g.w, NV * V::LANES);
-    let (outs, len, block) = match form {
-        Form::Rows => (m, n, ROWS_CHAIN_BLOCK),
-        Form::Cols => (n, m, COLS_CHAIN_BLOCK),
-    };
+    let (outs, len, block) = form.extent(m, n);
     let mut t0 = 0;
     while t0 < len {
         let t1 = (t0 + block).min(len);
@@ -510,12 +527,7 @@ unsafe fn tile<V: Vector, const NV: usize, const R: usize>(
         }
     }
     let (ap, xp) = (a.as_ptr(), x.as_ptr().add(g.c0));
-    // Rows: the chain runs along a row of A (step 1, rows n apart); Cols: down a
-    // column (step n, columns 1 apart).
-    let (a_step, a_next) = match form {
-        Form::Rows => (1, n),
-        Form::Cols => (n, 1),
-    };
+    let (a_step, a_next) = form.steps(n);
     for t in ts {
         let xt = xp.add(t * w);
         let mut xv = [V::zero(); NV];

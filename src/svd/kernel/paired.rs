@@ -4,7 +4,7 @@
 use core::arch::x86_64::*;
 
 #[cfg(target_arch = "x86_64")]
-use super::{tile, Form, Group, COLS_CHAIN_BLOCK, ROWS_CHAIN_BLOCK};
+use super::{tile, Form, Group};
 
 /// Groups whose needed columns end in half a vector (24 of a 32-column stride, or 8 of
 /// 16), f32 at the AVX-512 level: each pair of output rows shares one vector for that
@@ -23,10 +23,7 @@ pub(super) unsafe fn tiles<const NV: usize, const P: usize>(
     g: Group,
     out: &mut [f32],
 ) {
-    let (outs, len, block) = match form {
-        Form::Rows => (m, n, ROWS_CHAIN_BLOCK),
-        Form::Cols => (n, m, COLS_CHAIN_BLOCK),
-    };
+    let (outs, len, block) = form.extent(m, n);
     let mut t0 = 0;
     while t0 < len {
         let t1 = (t0 + block).min(len);
@@ -80,10 +77,7 @@ unsafe fn paired_tile<const NV: usize, const P: usize>(
         }
     }
     let (ap, xp) = (a.as_ptr(), x.as_ptr().add(g.c0));
-    let (a_step, a_next) = match form {
-        Form::Rows => (1, n),
-        Form::Cols => (n, 1),
-    };
+    let (a_step, a_next) = form.steps(n);
     for t in ts {
         let xt = xp.add(t * w);
         let mut xv = [_mm512_setzero_ps(); NV];
