@@ -494,12 +494,18 @@ fn sigint_and_sigterm_leave_nothing_behind() {
             unsafe { libc::kill(child.id() as i32, sig) };
             let (st, _, e) = finish(child, "init (signalled)");
             assert!(leftovers(t).is_empty(), "signal {sig}: {:?}", leftovers(t));
-            if st.code() == Some(0) {
+            assert!(
+                st.code() == Some(0) || st.signal() == Some(sig),
+                "status {st:?}:\n{e}"
+            );
+            if out.exists() {
+                // The run finished, or the signal came after the rename into place
+                // (the output is then whole): retry with an earlier signal.
+                assert_complete_adapter(t, &out);
                 std::fs::remove_dir_all(&out).unwrap();
                 continue;
             }
             assert_eq!(st.signal(), Some(sig), "status {st:?}:\n{e}");
-            assert!(!out.exists());
             signalled = true;
             break;
         }
@@ -521,8 +527,12 @@ fn kill_9_leaves_the_output_absent_or_complete_and_the_next_run_reclaims() {
         std::thread::sleep(Duration::from_millis(delay_ms));
         let _ = child.kill(); // SIGKILL
         let st = child.wait().unwrap();
+        assert!(
+            st.code() == Some(0) || st.signal() == Some(libc::SIGKILL),
+            "status {st:?}"
+        );
         if out.exists() {
-            assert_eq!(st.code(), Some(0), "a killed run left `out`");
+            // Finished, or killed after the rename into place: either way whole.
             assert_complete_adapter(t, &out);
             std::fs::remove_dir_all(&out).unwrap();
         }
