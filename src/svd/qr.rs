@@ -2,12 +2,16 @@
 //! against a basis (twice, for stability).
 
 use super::*;
+use crate::util::sumsq::sum_of_squares;
 
-/// ‖a[:, j]‖₂ by a plain sum of squares (f64 holds any f32-range value squared).
+/// ‖a[:, j]‖₂ by a sum of squares (f64 holds any f32-range value squared), in
+/// [`sum_of_squares`]' eight lanes when the column is contiguous: one chain of adds
+/// waited an add's latency per element (2 % of a whole `init`'s samples, in the
+/// Gram–Schmidt sweeps' norms).
 pub(super) fn col_norm(a: MatRef<'_, f64>, j: usize) -> f64 {
     let col = a.col(j);
     match col.try_as_col_major() {
-        Some(c) => c.as_slice().iter().map(|x| x * x).sum::<f64>().sqrt(),
+        Some(c) => sum_of_squares(c.as_slice()).sqrt(),
         None => (0..col.nrows())
             .map(|i| col[i] * col[i])
             .sum::<f64>()

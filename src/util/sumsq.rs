@@ -1,4 +1,4 @@
-//! `Σ x²` of f32 values in f64, in a fixed order: element `i` (counted over everything
+//! `Σ x²` of f32 or f64 values in f64, in a fixed order: element `i` (counted over everything
 //! added) goes to lane `i mod 8`, each lane in element order, and the lanes are added
 //! pairwise at the end. Eight independent chains instead of one (a single f64 chain
 //! costs an add's latency per element: 28 ms of a 9728×2560 weight, measured); the same
@@ -17,11 +17,11 @@ pub struct SquareSum {
 
 impl SquareSum {
     /// Adds the squares of `x`, the next values in order.
-    pub fn add(&mut self, x: &[f32]) {
+    pub fn add<T: Copy + Into<f64>>(&mut self, x: &[T]) {
         // Up to the next multiple of 8 values one at a time, then 8 lanes at once.
         let head = ((LANES - self.seen % LANES) % LANES).min(x.len());
         for (i, &v) in x[..head].iter().enumerate() {
-            let v = f64::from(v);
+            let v: f64 = v.into();
             self.lanes[(self.seen + i) % LANES] += v * v;
         }
         let rest = &x[head..];
@@ -33,12 +33,12 @@ impl SquareSum {
                 let mut chunks = rest.chunks_exact(LANES);
                 for c in &mut chunks {
                     for (a, &v) in acc.iter_mut().zip(c) {
-                        let v = f64::from(v);
+                        let v: f64 = v.into();
                         *a += v * v;
                     }
                 }
                 for (a, &v) in acc.iter_mut().zip(chunks.remainder()) {
-                    let v = f64::from(v);
+                    let v: f64 = v.into();
                     *a += v * v;
                 }
                 *lanes = acc;
@@ -55,7 +55,7 @@ impl SquareSum {
 }
 
 /// `Σ x²` in f64, in [`SquareSum`]'s order.
-pub fn sum_of_squares(x: &[f32]) -> f64 {
+pub fn sum_of_squares<T: Copy + Into<f64>>(x: &[T]) -> f64 {
     let mut s = SquareSum::default();
     s.add(x);
     s.total()
