@@ -11,12 +11,23 @@
 # Usage: bash scripts/bench-svd-lowrank.sh [WORKDIR]   (default ./gse-bench-extract; the
 #   full-size base model is synthesized there once, 8.9 GB)
 # Environment: THREADS (default 2), RANK (default 16), SCALE=tiny for a smoke run,
-#   RUNS (default 1: gse then torch, repeated RUNS times, alternating).
+#   RUNS (default 1: gse then torch, repeated RUNS times, alternating), SIMD=avx2 to
+#   run both as on a CPU without AVX-512 (gse `--simd avx2`; torch with
+#   ATEN_CPU_CAPABILITY=avx2, and MKL_ENABLE_INSTRUCTIONS=AVX2 for its BLAS and LAPACK).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # shellcheck source=bench-common.sh
 . scripts/bench-common.sh
 runs=${RUNS:-1}
+gse_simd=()
+torch_env=()
+case ${SIMD:-} in
+  '') ;;
+  avx2) gse_simd=(--simd avx2)
+    torch_env=(ATEN_CPU_CAPABILITY=avx2 MKL_ENABLE_INSTRUCTIONS=AVX2 ONEDNN_MAX_CPU_ISA=AVX2) ;;
+  avx512) gse_simd=(--simd avx512) ;;
+  *) echo "$(basename "$0"): SIMD must be avx2 or avx512, got \`$SIMD\`" >&2; exit 2 ;;
+esac
 # The figures are for the page cache full, as after earlier jobs: read the shards once
 # (gse leaves the cache as it finds it, so a run that finds the model uncached drops
 # what it read, and the next run finds it uncached again).
@@ -26,10 +37,10 @@ if command -v fincore >/dev/null; then
 fi
 for i in $(seq 1 "$runs"); do
   rm -rf "$work/nb"
-  timed "gse-no-base-$i" "$gse" --threads "$threads" --no-progress init "$base" --no-base \
+  timed "gse-no-base-$i" "$gse" --threads "$threads" --no-progress "${gse_simd[@]}" init "$base" --no-base \
     --rank "$rank" --out "$work/nb"
   gse_wall=$("$py" -c 'import json,sys; s=json.load(open(sys.argv[1]))["summary"]; print(s["wall_seconds"], s["stage_seconds"]["svd"])' "$work/nb/init_report.json")
-  timed "torch-svd-lowrank-$i" "$py" scripts/bench_svd_lowrank.py "$base" "$work/nb/adapter_config.json" "$threads" \
+  timed "torch-svd-lowrank-$i" env "${torch_env[@]}" "$py" scripts/bench_svd_lowrank.py "$base" "$work/nb/adapter_config.json" "$threads" \
     "$work/nb/init_report.json"
   torch_s=$(sed -n 's/^svd_lowrank_seconds //p' "$work/torch-svd-lowrank-$i.log.out")
   read -r wall svd <<<"$gse_wall"
