@@ -474,6 +474,7 @@ unsafe fn avx2<V: Vector>(
 /// instead of sharing it through a closure: a closure defined in these
 /// `#[inline(always)]` functions is compiled on its own, without the caller's target
 /// features (tried: its fused multiply-adds became calls into the C library).
+#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 unsafe fn tiles<V: Vector, const NV: usize, const R: usize>(
     form: Form,
@@ -504,6 +505,7 @@ unsafe fn tiles<V: Vector, const NV: usize, const R: usize>(
 
 /// Output rows `o0 .. o0 + R`, chain steps `ts`: `R × NV` vector accumulators, one
 /// FMA chain per lane, started from 0 at step 0 and from `out` after it.
+#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 unsafe fn tile<V: Vector, const NV: usize, const R: usize>(
@@ -516,6 +518,61 @@ unsafe fn tile<V: Vector, const NV: usize, const R: usize>(
     o0: usize,
     ts: core::ops::Range<usize>,
 ) {
+    match form {
+        Form::Rows => tile_of::<V, NV, R, true>(a, n, x, g, out, o0, ts),
+        Form::Cols => tile_of::<V, NV, R, false>(a, n, x, g, out, o0, ts),
+    }
+}
+
+/// Chain steps between two of a `Rows` tile's requests for the next tile's rows: one
+/// cache line of f32 entries of A.
+#[cfg(target_arch = "x86_64")]
+pub(super) const PREFETCH_STEPS: usize = 16;
+
+/// Software prefetch of the entries of A a tile reads next: the hardware prefetcher
+/// follows a tile's streams late. A `Rows` tile reads its `r` rows of A along the
+/// chain; every [`PREFETCH_STEPS`] steps it asks for the next tile's `r` rows at the
+/// same columns (into L2), `rows_at` being the tile's own entry at that step. A `Cols`
+/// tile reads `r` neighbouring entries of each row down the chain; the first tile of a
+/// cache line asks for the next line of each row (into L1, [`prefetch_next_line`]).
+/// Hints only: they never fault, so the addresses may lie beyond A (formed with
+/// `wrapping_add`), and the bits are the same. One 9728×2560 pass at 24 columns, best
+/// of 8, three rounds alternated (AMD EPYC Zen 5, docs/PERFORMANCE.md): AVX-512 `A·X`
+/// 5.9–6.7 → 5.3–5.6 ms, `Aᵀ·Y` 6.8–7.2 → 6.2–6.7 ms (5.0–5.4 with A in L2); AVX2 `A·X`
+/// 11.6–12.7 → 9.2–9.6 ms. The certificate's one-sweep f64 tiles ([`fused`]) do not
+/// prefetch: the same requests made them slower (13.4–15.4 → 15.6–16.9 ms).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(super) unsafe fn prefetch_next_rows(rows_at: *const f32, n: usize, r: usize) {
+    for k in 0..r {
+        _mm_prefetch::<_MM_HINT_T1>(rows_at.wrapping_add((r + k) * n) as *const i8);
+    }
+}
+
+/// See [`prefetch_next_rows`]: the `Cols` tile at output row `o0` of `r`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(super) unsafe fn prefetch_next_line(cols_at: *const f32, o0: usize, r: usize) {
+    if o0 % 16 < r {
+        _mm_prefetch::<_MM_HINT_T0>(cols_at.wrapping_add(16) as *const i8);
+    }
+}
+
+/// [`tile`] for one form (`ROWS`: `Rows`), with [`prefetch_next_rows`] or
+/// [`prefetch_next_line`].
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile_of<V: Vector, const NV: usize, const R: usize, const ROWS: bool>(
+    a: &[f32],
+    n: usize,
+    x: &[V::E],
+    g: Group,
+    out: &mut [V::E],
+    o0: usize,
+    ts: core::ops::Range<usize>,
+) {
+    let form = if ROWS { Form::Rows } else { Form::Cols };
     let w = g.ld;
     let op = out.as_mut_ptr().add(o0 * w + g.c0);
     let mut acc = [[V::zero(); NV]; R];
@@ -528,19 +585,32 @@ unsafe fn tile<V: Vector, const NV: usize, const R: usize>(
     }
     let (ap, xp) = (a.as_ptr(), x.as_ptr().add(g.c0));
     let (a_step, a_next) = form.steps(n);
-    for t in ts {
-        let xt = xp.add(t * w);
-        let mut xv = [V::zero(); NV];
-        for (v, xv) in xv.iter_mut().enumerate() {
-            *xv = V::load(xt.add(v * V::LANES));
-        }
-        let at = ap.add(t * a_step + o0 * a_next);
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let av = V::splat(*at.add(r * a_next));
-            for (c, &xv) in acc.iter_mut().zip(&xv) {
-                *c = V::fma(av, xv, *c);
+    let mut t0 = ts.start;
+    while t0 < ts.end {
+        let t1 = if ROWS {
+            prefetch_next_rows(ap.add(t0 + o0 * n), n, R);
+            (t0 + PREFETCH_STEPS).min(ts.end)
+        } else {
+            ts.end
+        };
+        for t in t0..t1 {
+            let xt = xp.add(t * w);
+            let mut xv = [V::zero(); NV];
+            for (v, xv) in xv.iter_mut().enumerate() {
+                *xv = V::load(xt.add(v * V::LANES));
+            }
+            let at = ap.add(t * a_step + o0 * a_next);
+            if !ROWS {
+                prefetch_next_line(at, o0, R);
+            }
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let av = V::splat(*at.add(r * a_next));
+                for (c, &xv) in acc.iter_mut().zip(&xv) {
+                    *c = V::fma(av, xv, *c);
+                }
             }
         }
+        t0 = t1;
     }
     for (r, acc) in acc.iter().enumerate() {
         for (v, c) in acc.iter().enumerate() {

@@ -4,7 +4,7 @@
 use core::arch::x86_64::*;
 
 #[cfg(target_arch = "x86_64")]
-use super::{tile, Form, Group};
+use super::{prefetch_next_line, prefetch_next_rows, tile, Form, Group, PREFETCH_STEPS};
 
 /// Groups whose needed columns end in half a vector (24 of a 32-column stride, or 8 of
 /// 16), f32 at the AVX-512 level: each pair of output rows shares one vector for that
@@ -29,7 +29,10 @@ pub(super) unsafe fn tiles<const NV: usize, const P: usize>(
         let t1 = (t0 + block).min(len);
         let mut i = 0;
         while i + 2 * P <= outs {
-            paired_tile::<NV, P>(form, a, n, x, g, out, i, t0..t1);
+            match form {
+                Form::Rows => paired_tile::<NV, P, true>(a, n, x, g, out, i, t0..t1),
+                Form::Cols => paired_tile::<NV, P, false>(a, n, x, g, out, i, t0..t1),
+            }
             i += 2 * P;
         }
         // The last rows one at a time, all of the group's columns.
@@ -45,12 +48,11 @@ pub(super) unsafe fn tiles<const NV: usize, const P: usize>(
 }
 
 /// Output rows `o0 .. o0 + 2P` of [`tiles`]: `NV` vectors per row and one shared half
-/// vector per pair of rows.
+/// vector per pair of rows; the software prefetch of [`tile`]'s.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn paired_tile<const NV: usize, const P: usize>(
-    form: Form,
+unsafe fn paired_tile<const NV: usize, const P: usize, const ROWS: bool>(
     a: &[f32],
     n: usize,
     x: &[f32],
@@ -59,6 +61,7 @@ unsafe fn paired_tile<const NV: usize, const P: usize>(
     o0: usize,
     ts: core::ops::Range<usize>,
 ) {
+    let form = if ROWS { Form::Rows } else { Form::Cols };
     let w = g.ld;
     let op = out.as_mut_ptr().add(o0 * w + g.c0);
     let h = 16 * NV;
@@ -78,23 +81,36 @@ unsafe fn paired_tile<const NV: usize, const P: usize>(
     }
     let (ap, xp) = (a.as_ptr(), x.as_ptr().add(g.c0));
     let (a_step, a_next) = form.steps(n);
-    for t in ts {
-        let xt = xp.add(t * w);
-        let mut xv = [_mm512_setzero_ps(); NV];
-        for (v, xv) in xv.iter_mut().enumerate() {
-            *xv = _mm512_loadu_ps(xt.add(16 * v));
-        }
-        let xh = _mm512_broadcast_f32x8(_mm256_loadu_ps(xt.add(h)));
-        let at = ap.add(t * a_step + o0 * a_next);
-        for (s, (main, half)) in main.iter_mut().zip(&mut half).enumerate() {
-            let b0 = _mm512_set1_ps(*at.add(2 * s * a_next));
-            let b1 = _mm512_set1_ps(*at.add((2 * s + 1) * a_next));
-            for (v, &xv) in xv.iter().enumerate() {
-                main[0][v] = _mm512_fmadd_ps(b0, xv, main[0][v]);
-                main[1][v] = _mm512_fmadd_ps(b1, xv, main[1][v]);
+    let mut t0 = ts.start;
+    while t0 < ts.end {
+        let t1 = if ROWS {
+            prefetch_next_rows(ap.add(t0 + o0 * n), n, 2 * P);
+            (t0 + PREFETCH_STEPS).min(ts.end)
+        } else {
+            ts.end
+        };
+        for t in t0..t1 {
+            let xt = xp.add(t * w);
+            let mut xv = [_mm512_setzero_ps(); NV];
+            for (v, xv) in xv.iter_mut().enumerate() {
+                *xv = _mm512_loadu_ps(xt.add(16 * v));
             }
-            *half = _mm512_fmadd_ps(_mm512_mask_blend_ps(0xFF00, b0, b1), xh, *half);
+            let xh = _mm512_broadcast_f32x8(_mm256_loadu_ps(xt.add(h)));
+            let at = ap.add(t * a_step + o0 * a_next);
+            if !ROWS {
+                prefetch_next_line(at, o0, 2 * P);
+            }
+            for (s, (main, half)) in main.iter_mut().zip(&mut half).enumerate() {
+                let b0 = _mm512_set1_ps(*at.add(2 * s * a_next));
+                let b1 = _mm512_set1_ps(*at.add((2 * s + 1) * a_next));
+                for (v, &xv) in xv.iter().enumerate() {
+                    main[0][v] = _mm512_fmadd_ps(b0, xv, main[0][v]);
+                    main[1][v] = _mm512_fmadd_ps(b1, xv, main[1][v]);
+                }
+                *half = _mm512_fmadd_ps(_mm512_mask_blend_ps(0xFF00, b0, b1), xh, *half);
+            }
         }
+        t0 = t1;
     }
     for (s, (main, half)) in main.iter().zip(&half).enumerate() {
         for (r, main) in main.iter().enumerate() {
