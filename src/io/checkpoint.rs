@@ -506,6 +506,48 @@ impl Checkpoint {
         self.shards[t.shard].map.prefetch(self.absolute(t, part));
     }
 
+    /// Reads the bytes `part` of `t`'s data from its shard with `pread`, `chunk` bytes
+    /// at a time (the last piece shorter), handing each to `f` (not at all for an empty
+    /// part). For a pass that reads each byte once: the mapped pages cost more to
+    /// fault in and unmap than the copy (8.9 GB of cached shards checked for finite
+    /// values, one thread: 1.45–2.43 s mapped, 0.81–1.08 s read, AMD EPYC Zen 5). A
+    /// shard that ends early (truncated while gse reads it) is an error naming the
+    /// shard and the tensor. The page-cache advice ([`Checkpoint::release_range`])
+    /// works on these reads as on the map's.
+    pub fn read_chunks<E: From<Error>>(
+        &self,
+        t: &TensorInfo,
+        part: Range<usize>,
+        chunk: usize,
+        mut f: impl FnMut(&[u8]) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let range = self.absolute(t, part);
+        let map = &self.shards[t.shard].map;
+        let mut buf = vec![0u8; chunk.min(range.len())];
+        let mut at = range.start;
+        while at < range.end {
+            let len = chunk.min(range.end - at);
+            map.read_at(&mut buf[..len], at).map_err(|e| {
+                let e = if e.kind() == std::io::ErrorKind::UnexpectedEof {
+                    std::io::Error::new(
+                        e.kind(),
+                        format!(
+                            "the file ends before byte {} of tensor `{}` (truncated while gse read it?)",
+                            at + len,
+                            t.name
+                        ),
+                    )
+                } else {
+                    e
+                };
+                Error::io("read", self.shard_path(t), e)
+            })?;
+            f(&buf[..len])?;
+            at += len;
+        }
+        Ok(())
+    }
+
     /// Feeds the bytes `part` of `t`'s data to `f` [`CHUNK`] at a time (once, empty,
     /// for an empty part), releasing each chunk once fed, so a large tensor copied as
     /// it is (the 778 MB embedding of a 4B) is never mapped whole.

@@ -114,27 +114,11 @@ impl FloatDtype {
         mut feed: impl FnMut(&[u8]),
         mut decoded: impl FnMut(&[f32]),
     ) -> Result<(), usize> {
-        const CHUNK_ELEMENTS: usize = 1 << 16;
-        let size = self.size();
-        let n = bytes.len() / size;
-        out.clear();
-        out.reserve(n);
-        let spare = &mut out.spare_capacity_mut()[..n];
-        for (i, (b, o)) in bytes
-            .chunks(CHUNK_ELEMENTS * size)
-            .zip(spare.chunks_mut(CHUNK_ELEMENTS))
-            .enumerate()
-        {
-            if let Some(j) = self.first_non_finite(b) {
-                return Err(i * CHUNK_ELEMENTS + j);
-            }
-            feed(b);
-            self.decode_uninit(b, o);
-            // SAFETY: `decode_uninit` has written every element of `o`.
-            decoded(unsafe { &*(o as *const [MaybeUninit<f32>] as *const [f32]) });
+        let mut d = FiniteDecode::new(self, bytes.len() / self.size(), out);
+        for b in bytes.chunks(FiniteDecode::CHUNK_ELEMENTS * self.size()) {
+            d.push(b, &mut feed, &mut decoded)?;
         }
-        // SAFETY: every chunk of the `n` elements has been written.
-        unsafe { out.set_len(n) };
+        d.finish();
         Ok(())
     }
 
@@ -352,6 +336,83 @@ pub fn dtype_name(dtype: Dtype) -> String {
 pub fn dtype_bytes(dtype: Dtype) -> Option<usize> {
     let bits = dtype.bitsize();
     bits.is_multiple_of(8).then_some(bits / 8)
+}
+
+/// [`FloatDtype::decode_finite_to`] of bytes that arrive in pieces (read from a file
+/// rather than mapped): `n` elements decoded into `out` (its contents replaced, its
+/// capacity reused), each piece checked, handed to `feed`, decoded and its values
+/// handed to `decoded` in [`FiniteDecode::CHUNK_ELEMENTS`] at a time. `out` is empty
+/// until [`FiniteDecode::finish`] (and stays so after an error).
+pub struct FiniteDecode<'a> {
+    dt: FloatDtype,
+    out: &'a mut Vec<f32>,
+    n: usize,
+    done: usize,
+}
+
+impl<'a> FiniteDecode<'a> {
+    /// Elements per step: 128 KiB of bf16, small enough to stay in the core's cache
+    /// while it is checked, hashed and decoded.
+    pub const CHUNK_ELEMENTS: usize = 1 << 16;
+
+    pub fn new(dt: FloatDtype, n: usize, out: &'a mut Vec<f32>) -> Self {
+        out.clear();
+        out.reserve(n);
+        FiniteDecode {
+            dt,
+            out,
+            n,
+            done: 0,
+        }
+    }
+
+    /// The next `bytes` (whole elements, at most the `n` announced in all): the index
+    /// of the first non-finite element (counted from the first piece) is the error.
+    ///
+    /// # Panics
+    /// If `bytes` is not whole elements or goes beyond the `n` elements.
+    pub fn push(
+        &mut self,
+        bytes: &[u8],
+        feed: &mut impl FnMut(&[u8]),
+        decoded: &mut impl FnMut(&[f32]),
+    ) -> Result<(), usize> {
+        let size = self.dt.size();
+        assert!(
+            bytes.len().is_multiple_of(size) && self.done + bytes.len() / size <= self.n,
+            "FiniteDecode: {} bytes after {} of {} elements",
+            bytes.len(),
+            self.done,
+            self.n
+        );
+        let spare = &mut self.out.spare_capacity_mut()[self.done..self.n];
+        for (b, o) in bytes
+            .chunks(Self::CHUNK_ELEMENTS * size)
+            .zip(spare.chunks_mut(Self::CHUNK_ELEMENTS))
+        {
+            let o = &mut o[..b.len() / size];
+            if let Some(j) = self.dt.first_non_finite(b) {
+                return Err(self.done + j);
+            }
+            feed(b);
+            self.dt.decode_uninit(b, o);
+            // SAFETY: `decode_uninit` has written every element of `o`.
+            decoded(unsafe { &*(o as *const [MaybeUninit<f32>] as *const [f32]) });
+            self.done += o.len();
+        }
+        Ok(())
+    }
+
+    /// Ends the decode: `out` holds the `n` elements.
+    ///
+    /// # Panics
+    /// If fewer than the `n` elements announced were pushed.
+    pub fn finish(self) {
+        assert_eq!(self.done, self.n, "FiniteDecode: elements missing");
+        // SAFETY: the spare capacity's first `n` elements were written in order by
+        // `push` (each call after the last's).
+        unsafe { self.out.set_len(self.n) };
+    }
 }
 
 #[cfg(test)]

@@ -122,6 +122,14 @@ impl MappedFile {
         })
     }
 
+    /// Reads the bytes at `offset` into `buf` with `pread` (`read_exact_at`): the
+    /// same bytes as the map's, without mapping them (no page faults, nothing to unmap
+    /// after). A file that ends before `offset + buf.len()` is an `UnexpectedEof`.
+    pub(crate) fn read_at(&self, buf: &mut [u8], offset: usize) -> std::io::Result<()> {
+        use std::os::unix::fs::FileExt;
+        self.file.read_exact_at(buf, offset as u64)
+    }
+
     /// Tells the kernel that the bytes `range` are no longer needed, so the resident
     /// set of a streaming pass stays at the tensors in flight instead of growing to
     /// the whole file, and the pages the pass brought into the page cache leave it

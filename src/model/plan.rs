@@ -26,7 +26,7 @@ use regex::Regex;
 use safetensors::Dtype;
 
 use crate::error::{Error, Result};
-use crate::io::dtype::FloatDtype;
+use crate::io::dtype::{FiniteDecode, FloatDtype};
 use crate::io::TensorMeta;
 use crate::util::sumsq::SquareSum;
 
@@ -147,8 +147,47 @@ impl Target {
             "read_into: only a whole-tensor target can hash its tensor"
         );
         let dt = ck.float_dtype(t)?;
-        let bytes = self.matrix(ck.bytes(t), dt.size());
-        self.decode_matrix(&bytes, dt, ck.shard_path(t), out, hasher, squares)
+        if matches!(
+            self.slot,
+            Slot::Expert {
+                transposed: true,
+                ..
+            }
+        ) {
+            // A transposed expert is gathered from the map.
+            let bytes = self.matrix(ck.bytes(t), dt.size());
+            return self.decode_matrix(&bytes, dt, ck.shard_path(t), out, hasher, squares);
+        }
+        // The target's elements are one run of the tensor's bytes: read, not mapped
+        // ([`Checkpoint::read_chunks`]), checked, hashed and decoded piece by piece.
+        let (size, r) = (dt.size(), self.elements());
+        let mut d = FiniteDecode::new(dt, r.len(), out);
+        let (mut hasher, mut squares) = (hasher, squares);
+        let mut feed = |c: &[u8]| {
+            if let Some(h) = hasher.as_mut() {
+                h.update(c);
+            }
+        };
+        let mut decoded = |v: &[f32]| {
+            if let Some(s) = squares.as_mut() {
+                s.add(v);
+            }
+        };
+        let piece = FiniteDecode::CHUNK_ELEMENTS * size;
+        let mut seen = 0;
+        ck.read_chunks(t, r.start * size..r.end * size, piece, |b| {
+            d.push(b, &mut feed, &mut decoded)
+                .map_err(|index| Error::NonFinite {
+                    tensor: self.name.clone(),
+                    path: ck.shard_path(t).to_path_buf(),
+                    index,
+                    value: dt.decode(&b[(index - seen) * size..][..size])[0],
+                })?;
+            seen += b.len() / size;
+            Ok::<(), Error>(())
+        })?;
+        d.finish();
+        Ok(())
     }
 
     /// The target's W0 `[m, n]` decoded from `raw`, the bytes of its elements in its

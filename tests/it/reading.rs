@@ -568,3 +568,63 @@ fn non_float_tensors_are_refused_for_computation_and_carried_through() {
         );
     }
 }
+
+/// A target's bytes are read with `pread` (`Checkpoint::read_chunks`), not mapped: a
+/// shard cut short after it was opened is an error naming the shard and the tensor,
+/// and the pieces before the cut arrive whole and in order.
+#[test]
+fn a_shard_cut_short_after_opening_fails_the_read_naming_shard_and_tensor() {
+    let tmp = tmp();
+    let d = tmp.path().join("m");
+    let values: Vec<f32> = (0..4096).map(|i| i as f32).collect();
+    let tensors = vec![
+        raw(
+            "model.layers.0.a.weight",
+            "F32",
+            &[64, 64],
+            f32_bytes(&values),
+        ),
+        raw(
+            "model.layers.0.b.weight",
+            "F32",
+            &[64, 64],
+            f32_bytes(&values),
+        ),
+    ];
+    let file = d.join("model.safetensors");
+    write(&file, st_file(&tensors, Some(&[("format", "pt")])));
+    let ck = Checkpoint::open(s(&d), None).unwrap();
+    let b = ck.require("model.layers.0.b.weight").unwrap();
+    // Whole: 16 KiB in pieces of 4 KiB, the bytes numpy-free (the values written above).
+    let mut got = Vec::new();
+    ck.read_chunks(b, 0..b.range.len(), 4096, |p| {
+        assert!(p.len() <= 4096);
+        got.extend_from_slice(p);
+        Ok::<(), gse::error::Error>(())
+    })
+    .unwrap();
+    assert_eq!(got, f32_bytes(&values));
+    // Cut the file 100 bytes into b's data: one whole piece would need 4096.
+    let cut = b.range.start + 100;
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&file)
+        .unwrap()
+        .set_len(cut as u64)
+        .unwrap();
+    let mut pieces = 0;
+    let e = ck
+        .read_chunks(b, 0..b.range.len(), 4096, |_| {
+            pieces += 1;
+            Ok::<(), gse::error::Error>(())
+        })
+        .unwrap_err();
+    let msg = format!("{e}: {}", std::error::Error::source(&e).unwrap());
+    assert_eq!(pieces, 0, "no piece past the cut");
+    assert!(
+        msg.contains(&bt(s(&file)))
+            && msg.contains("`model.layers.0.b.weight`")
+            && msg.contains("truncated while gse read it"),
+        "{msg}"
+    );
+}

@@ -400,7 +400,8 @@ fn special_files_are_refused_without_hanging() {
 }
 
 // ---------------------------------------------------------------------------------
-// 8. A shard truncated under the map: SIGBUS becomes a message and exit 2.
+// 8. A shard truncated under the map or the reads: SIGBUS or the short read becomes
+// a message and exit 2.
 
 /// Waits until `pid` has `path` mapped (so the run is past opening it).
 fn wait_mapped(pid: u32, path: &Path) -> bool {
@@ -447,8 +448,11 @@ fn a_shard_truncated_during_a_run_is_reported_not_a_crash() {
             continue;
         }
         assert_eq!(st.code(), Some(2), "{e}");
+        // A target's bytes are read (`pread`: the file ends early), the others mapped
+        // (SIGBUS, caught).
         assert!(
-            e.contains(s(&shard)) && e.contains("memory map faulted"),
+            e.contains(s(&shard))
+                && (e.contains("memory map faulted") || e.contains("truncated while gse read it")),
             "{e}"
         );
         assert!(!out.exists());
