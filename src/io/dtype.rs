@@ -101,27 +101,6 @@ impl FloatDtype {
         out
     }
 
-    /// [`FloatDtype::decode_to`] of finite `bytes`, in one read of them: chunk by chunk
-    /// (small enough to stay in the core's cache), each chunk is checked
-    /// ([`FloatDtype::first_non_finite`]), handed to `feed` (a hash of the bytes, say),
-    /// decoded, and its values handed to `decoded` (a sum of their squares, say) while
-    /// they are in cache. The index of the first non-finite element is the error; `out`
-    /// is then empty, and `feed` and `decoded` have seen the chunks before it.
-    pub fn decode_finite_to(
-        self,
-        bytes: &[u8],
-        out: &mut Vec<f32>,
-        mut feed: impl FnMut(&[u8]),
-        mut decoded: impl FnMut(&[f32]),
-    ) -> Result<(), usize> {
-        let mut d = FiniteDecode::new(self, bytes.len() / self.size(), out);
-        for b in bytes.chunks(FiniteDecode::CHUNK_ELEMENTS * self.size()) {
-            d.push(b, &mut feed, &mut decoded)?;
-        }
-        d.finish();
-        Ok(())
-    }
-
     /// Decodes little-endian `bytes` into `out`, replacing its contents and reusing its
     /// capacity (a worker that decodes tensor after tensor into one buffer faults its
     /// pages in once, not once per tensor).
@@ -338,11 +317,15 @@ pub fn dtype_bytes(dtype: Dtype) -> Option<usize> {
     bits.is_multiple_of(8).then_some(bits / 8)
 }
 
-/// [`FloatDtype::decode_finite_to`] of bytes that arrive in pieces (read from a file
-/// rather than mapped): `n` elements decoded into `out` (its contents replaced, its
-/// capacity reused), each piece checked, handed to `feed`, decoded and its values
-/// handed to `decoded` in [`FiniteDecode::CHUNK_ELEMENTS`] at a time. `out` is empty
-/// until [`FiniteDecode::finish`] (and stays so after an error).
+/// [`FloatDtype::decode_to`] of finite bytes in one read of them, as they arrive in
+/// pieces (read from a file, or slices of a map): `n` elements decoded into `out` (its
+/// contents replaced, its capacity reused) [`FiniteDecode::CHUNK_ELEMENTS`] at a time
+/// (small enough to stay in the core's cache), each chunk checked
+/// ([`FloatDtype::first_non_finite`]), handed to `feed` (a hash of the bytes, say),
+/// decoded, and its values handed to `decoded` (a sum of their squares, say) while they
+/// are in cache. `out` is empty until [`FiniteDecode::finish`], and stays so after an
+/// error (the index of the first non-finite element; `feed` and `decoded` have then seen
+/// the chunks before it).
 pub struct FiniteDecode<'a> {
     dt: FloatDtype,
     out: &'a mut Vec<f32>,
@@ -419,8 +402,25 @@ impl<'a> FiniteDecode<'a> {
 mod tests {
     use super::*;
 
+    /// `bytes` through [`FiniteDecode`] in pieces of `piece` elements.
+    fn decode_in_pieces(
+        dt: FloatDtype,
+        bytes: &[u8],
+        piece: usize,
+        out: &mut Vec<f32>,
+        mut feed: impl FnMut(&[u8]),
+        mut decoded: impl FnMut(&[f32]),
+    ) -> Result<(), usize> {
+        let mut d = FiniteDecode::new(dt, bytes.len() / dt.size(), out);
+        for b in bytes.chunks(piece * dt.size()) {
+            d.push(b, &mut feed, &mut decoded)?;
+        }
+        d.finish();
+        Ok(())
+    }
+
     #[test]
-    fn decode_finite_to_reads_once_in_chunks_and_stops_at_the_first_non_finite() {
+    fn finite_decode_reads_once_in_chunks_and_stops_at_the_first_non_finite() {
         // 70 000 bf16 elements: more than one chunk (2¹⁶ elements). The values are
         // k/64 − 512 for k < 2¹⁶, exact in bf16 only where representable, so the
         // reference is the element-wise bf16 → f32 conversion done here by shifting.
@@ -429,41 +429,55 @@ mod tests {
             .map(|k| half::bf16::from_f32(k as f32 / 64.0 - 512.0).to_bits())
             .collect();
         let bytes: Vec<u8> = bits.iter().flat_map(|b| b.to_le_bytes()).collect();
-        let (mut fed, mut seen) = (Vec::new(), Vec::new());
-        let mut out = vec![1.0f32; 3];
-        FloatDtype::Bf16
-            .decode_finite_to(
+        let want: Vec<u32> = bits.iter().map(|&b| u32::from(b) << 16).collect();
+        // One piece (split into two chunks inside), and pieces of 3000 elements (24).
+        for (piece, chunks) in [(n, 2), (3000, 24)] {
+            let (mut fed, mut seen) = (Vec::new(), Vec::new());
+            let mut out = vec![1.0f32; 3];
+            decode_in_pieces(
+                FloatDtype::Bf16,
                 &bytes,
+                piece,
                 &mut out,
                 |c| fed.extend_from_slice(c),
                 |v| seen.push(v.to_vec()),
             )
             .unwrap();
-        assert_eq!(fed, bytes, "every byte fed once, in order");
-        let want: Vec<u32> = bits.iter().map(|&b| u32::from(b) << 16).collect();
-        let got: Vec<u32> = out.iter().map(|v| v.to_bits()).collect();
-        assert_eq!(got, want);
-        // Every decoded value handed on once, in order, a chunk at a time.
-        assert_eq!(seen.len(), 2, "two chunks");
-        let handed: Vec<u32> = seen.concat().iter().map(|v| v.to_bits()).collect();
-        assert_eq!(handed, want);
+            assert_eq!(fed, bytes, "every byte fed once, in order");
+            let got: Vec<u32> = out.iter().map(|v| v.to_bits()).collect();
+            assert_eq!(got, want);
+            // Every decoded value handed on once, in order, a chunk at a time.
+            assert_eq!(seen.len(), chunks, "pieces of {piece}");
+            let handed: Vec<u32> = seen.concat().iter().map(|v| v.to_bits()).collect();
+            assert_eq!(handed, want);
+        }
         // A NaN in the second chunk (element 65 540) and an infinity after it: the
-        // first is reported; the chunks before it were fed, nothing is decoded.
+        // first is reported, counted from the first piece; the chunks before it were
+        // fed, nothing is decoded.
         let mut bad = bytes.clone();
         bad[65_540 * 2..][..2].copy_from_slice(&0x7FC0u16.to_le_bytes());
         bad[69_000 * 2..][..2].copy_from_slice(&0x7F80u16.to_le_bytes());
-        let mut fed = Vec::new();
-        let err =
-            FloatDtype::Bf16.decode_finite_to(&bad, &mut out, |c| fed.extend_from_slice(c), |_| ());
-        assert_eq!(err, Err(65_540));
-        assert!(out.is_empty());
-        assert_eq!(fed, &bytes[..(1 << 16) * 2]);
+        let mut out = Vec::new();
+        for (piece, fed_before) in [(n, 1 << 16), (3000, 63_000)] {
+            let mut fed = Vec::new();
+            let err = decode_in_pieces(
+                FloatDtype::Bf16,
+                &bad,
+                piece,
+                &mut out,
+                |c| fed.extend_from_slice(c),
+                |_| (),
+            );
+            assert_eq!(err, Err(65_540));
+            assert!(out.is_empty());
+            assert_eq!(fed, &bytes[..fed_before * 2]);
+        }
         // f32: the element size is taken into account in the chunking and the index.
         let f: Vec<u8> = (0..n)
             .flat_map(|k| if k == 66_001 { f32::INFINITY } else { k as f32 }.to_le_bytes())
             .collect();
         assert_eq!(
-            FloatDtype::F32.decode_finite_to(&f, &mut out, |_| (), |_| ()),
+            decode_in_pieces(FloatDtype::F32, &f, n, &mut out, |_| (), |_| ()),
             Err(66_001)
         );
     }

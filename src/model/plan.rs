@@ -147,6 +147,7 @@ impl Target {
             "read_into: only a whole-tensor target can hash its tensor"
         );
         let dt = ck.float_dtype(t)?;
+        let path = ck.shard_path(t);
         if matches!(
             self.slot,
             Slot::Expert {
@@ -156,38 +157,14 @@ impl Target {
         ) {
             // A transposed expert is gathered from the map.
             let bytes = self.matrix(ck.bytes(t), dt.size());
-            return self.decode_matrix(&bytes, dt, ck.shard_path(t), out, hasher, squares);
+            return self.decode_matrix(&bytes, dt, path, out, hasher, squares);
         }
         // The target's elements are one run of the tensor's bytes: read, not mapped
         // ([`Checkpoint::read_chunks`]), checked, hashed and decoded piece by piece.
         let (size, r) = (dt.size(), self.elements());
-        let mut d = FiniteDecode::new(dt, r.len(), out);
-        let (mut hasher, mut squares) = (hasher, squares);
-        let mut feed = |c: &[u8]| {
-            if let Some(h) = hasher.as_mut() {
-                h.update(c);
-            }
-        };
-        let mut decoded = |v: &[f32]| {
-            if let Some(s) = squares.as_mut() {
-                s.add(v);
-            }
-        };
-        let piece = FiniteDecode::CHUNK_ELEMENTS * size;
-        let mut seen = 0;
-        ck.read_chunks(t, r.start * size..r.end * size, piece, |b| {
-            d.push(b, &mut feed, &mut decoded)
-                .map_err(|index| Error::NonFinite {
-                    tensor: self.name.clone(),
-                    path: ck.shard_path(t).to_path_buf(),
-                    index,
-                    value: dt.decode(&b[(index - seen) * size..][..size])[0],
-                })?;
-            seen += b.len() / size;
-            Ok::<(), Error>(())
-        })?;
-        d.finish();
-        Ok(())
+        self.decode_pieces(dt, r.len(), path, out, hasher, squares, |piece, f| {
+            ck.read_chunks(t, r.start * size..r.end * size, piece, f)
+        })
     }
 
     /// The target's W0 `[m, n]` decoded from `raw`, the bytes of its elements in its
@@ -207,37 +184,65 @@ impl Target {
     }
 
     /// `bytes` (the target's `[m, n]` matrix in `dt`) checked and decoded into `out` in
-    /// one read ([`FloatDtype::decode_finite_to`]), hashed on the way with `hasher` and
-    /// its decoded values' squares summed into `squares`.
+    /// one read, hashed on the way with `hasher` and its decoded values' squares summed
+    /// into `squares` ([`Target::decode_pieces`]).
     fn decode_matrix(
         &self,
         bytes: &[u8],
         dt: FloatDtype,
         path: &std::path::Path,
         out: &mut Vec<f32>,
+        hasher: Option<&mut blake3::Hasher>,
+        squares: Option<&mut SquareSum>,
+    ) -> Result<()> {
+        let n = bytes.len() / dt.size();
+        self.decode_pieces(dt, n, path, out, hasher, squares, |piece, f| {
+            bytes.chunks(piece).try_for_each(f)
+        })
+    }
+
+    /// `n` elements in `dt` (stored in `path`) that `pieces` hands, a piece of at most
+    /// the size it is given at a time, to the function it is given: each checked,
+    /// hashed with `hasher`, decoded into `out` and its squares summed into `squares`
+    /// while in cache ([`FiniteDecode`]); a non-finite element is an error naming the
+    /// target, the file and the element.
+    #[allow(clippy::too_many_arguments)]
+    fn decode_pieces(
+        &self,
+        dt: FloatDtype,
+        n: usize,
+        path: &std::path::Path,
+        out: &mut Vec<f32>,
         mut hasher: Option<&mut blake3::Hasher>,
         mut squares: Option<&mut SquareSum>,
+        pieces: impl FnOnce(usize, &mut dyn FnMut(&[u8]) -> Result<()>) -> Result<()>,
     ) -> Result<()> {
-        dt.decode_finite_to(
-            bytes,
-            out,
-            |c| {
-                if let Some(h) = hasher.as_mut() {
-                    h.update(c);
-                }
-            },
-            |v| {
-                if let Some(s) = squares.as_mut() {
-                    s.add(v);
-                }
-            },
-        )
-        .map_err(|index| Error::NonFinite {
-            tensor: self.name.clone(),
-            path: path.to_path_buf(),
-            index,
-            value: dt.decode(&bytes[index * dt.size()..][..dt.size()])[0],
-        })
+        let size = dt.size();
+        let mut d = FiniteDecode::new(dt, n, out);
+        let mut feed = |c: &[u8]| {
+            if let Some(h) = hasher.as_mut() {
+                h.update(c);
+            }
+        };
+        let mut decoded = |v: &[f32]| {
+            if let Some(s) = squares.as_mut() {
+                s.add(v);
+            }
+        };
+        let mut seen = 0;
+        pieces(FiniteDecode::CHUNK_ELEMENTS * size, &mut |b: &[u8]| {
+            d.push(b, &mut feed, &mut decoded)
+                .map_err(|index| Error::NonFinite {
+                    tensor: self.name.clone(),
+                    path: path.to_path_buf(),
+                    index,
+                    value: dt.decode(&b[(index - seen) * size..][..size])[0],
+                })?;
+            seen += b.len() / size;
+            Ok(())
+        })?;
+        d.finish();
+        Ok(())
     }
 
     /// The inverse of [`Target::matrix`]: the bytes of the target's elements in its
