@@ -10,7 +10,9 @@
 //! half a vector (the Lanczos block's 24 columns in a 32-column stride) shares that
 //! half between two output rows ([`paired`]) instead of padding it: a quarter fewer
 //! fused multiply-adds, the same chains. The certificate's two f64 products are
-//! independent and run in one sweep over `A` ([`both`], in [`fused`]).
+//! independent and run in one sweep over `A` ([`both`], in [`fused`]). The f32 tiles
+//! ask for the entries of `A` the next tile reads ahead of it ([`prefetch_next_rows`]),
+//! which the hardware prefetcher fetched late.
 //!
 //! Every output element is one chain of fused multiply-adds in a fixed order starting
 //! from 0: `out[i, j] = fma(a[i, n−1], x[n−1, j], … fma(a[i, 0], x[0, j], 0))` (`k`
