@@ -173,6 +173,8 @@ pub(super) fn reference_gap(
 
 /// Lanes of the vectorized pass ([`Acc::block`]).
 const LANES: usize = 8;
+/// `1 − 2⁻⁵⁰`, below one by more than two roundings ([`Lanes::add`]).
+const BELOW_ONE: f64 = 1.0 - 1.0 / (1u64 << 50) as f64;
 
 /// The running sums and maxima of [`invariant`] over a target's elements.
 #[derive(Default)]
@@ -192,7 +194,7 @@ struct Acc {
     lanes: Lanes,
 }
 
-#[derive(Default)]
+#[derive(Clone, Copy, Default)]
 struct Lanes {
     es_sq: [f64; LANES],
     hu_sq: [f64; LANES],
@@ -217,9 +219,11 @@ fn fmax(a: f64, b: f64) -> f64 {
 }
 
 impl Lanes {
-    /// A chunk with nothing to report, lane by lane.
+    /// A chunk with nothing to report, lane by lane. Without a gap (`GAP` false, `g`
+    /// all zero) the gap's sums stay zero and the deviation is `es` itself, so those
+    /// lanes are left to [`Lanes::finish`] instead of being summed twice.
     #[inline(always)]
-    fn add(
+    fn add<const GAP: bool>(
         &mut self,
         es: &[f64; LANES],
         hu: &[f64; LANES],
@@ -227,21 +231,99 @@ impl Lanes {
         g: &[f64; LANES],
         w0: &[f32],
     ) {
+        // The largest ratio |es|/bound, without a division per chunk: a quotient
+        // can exceed lane j's maximum r only where |es| > r·bound exactly, which
+        // implies |es| > fl(fl(r·bound)·(1 − 2⁻⁵⁰)) (two roundings lift a product by
+        // less than 2⁻⁵¹ of it). Only such chunks (a few per lane and target once the
+        // maximum settles) are divided, so the maxima are the same quotients as
+        // dividing every element.
+        let mut rising = false;
+        for j in 0..LANES {
+            rising |= es[j].abs() > self.ratio[j] * bound[j] * BELOW_ONE;
+        }
+        if rising {
+            for j in 0..LANES {
+                self.ratio[j] = fmax(self.ratio[j], es[j].abs() / bound[j]);
+            }
+        }
         for j in 0..LANES {
             let (ea, w0v) = (es[j].abs(), w0[j] as f64);
-            self.ratio[j] = fmax(self.ratio[j], ea / bound[j]);
             self.es_sq[j] += es[j] * es[j];
             self.max_abs[j] = fmax(self.max_abs[j], ea);
             self.hu_sq[j] += hu[j] * hu[j];
             self.bound_max_abs[j] = fmax(self.bound_max_abs[j], hu[j]);
             self.w0_sq[j] += w0v * w0v;
-            self.g_sq[j] += g[j] * g[j];
-            self.g_max[j] = fmax(self.g_max[j], g[j].abs());
-            let dev = es[j] - g[j];
-            self.dev_sq[j] += dev * dev;
-            self.dev_max[j] = fmax(self.dev_max[j], dev.abs());
+            if GAP {
+                self.g_sq[j] += g[j] * g[j];
+                self.g_max[j] = fmax(self.g_max[j], g[j].abs());
+                let dev = es[j] - g[j];
+                self.dev_sq[j] += dev * dev;
+                self.dev_max[j] = fmax(self.dev_max[j], dev.abs());
+            }
         }
     }
+
+    /// After the chunks of a block without a gap: the deviation's lanes are those of
+    /// `es` (`es − 0` squares and compares as `es`; both start from zero), the gap's
+    /// stay zero.
+    fn finish(&mut self, gap: bool) {
+        if !gap {
+            self.dev_sq = self.es_sq;
+            self.dev_max = self.max_abs;
+        }
+    }
+}
+
+/// Chunks of `LANES` elements from `k0` while every `W̃0` is finite and within its
+/// bound, added to `lanes`; returns where it stopped (`full`, or the first chunk with
+/// something to report). No calls inside, so the accumulators stay in registers
+/// (through `self`, or around a call, every chunk stored and reloaded them).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn plain_run<const GAP: bool, const STEP: u32>(
+    lanes: &mut Lanes,
+    bdt: FloatDtype,
+    mut k0: usize,
+    full: usize,
+    wt: &[f32],
+    w0: &[f32],
+    res: &[f64],
+    gap: &[f64],
+) -> usize {
+    let mut l = *lanes;
+    while k0 < full {
+        let wts: &[f32; LANES] = wt[k0..k0 + LANES].try_into().expect("a full chunk");
+        let w0s: &[f32; LANES] = w0[k0..k0 + LANES].try_into().expect("a full chunk");
+        let rs: &[f64; LANES] = res[k0..k0 + LANES].try_into().expect("a full chunk");
+        let mut g = [0f64; LANES];
+        if GAP {
+            g.copy_from_slice(&gap[k0..k0 + LANES]);
+        }
+        let es: [f64; LANES] = std::array::from_fn(|j| wts[j] as f64 - (w0s[j] as f64 - rs[j]));
+        let hu: [f64; LANES] = if STEP != 0 {
+            // ½ the spacing above |W̃0| (`stored_ulp`) from the bits.
+            std::array::from_fn(|j| {
+                let a = wts[j].abs();
+                0.5 * (f32::from_bits(a.to_bits().wrapping_add(STEP)) as f64 - a as f64)
+            })
+        } else {
+            std::array::from_fn(|j| 0.5 * stored_ulp(bdt, wts[j]))
+        };
+        let bound: [f64; LANES] = std::array::from_fn(|j| {
+            hu[j] + SLACK * ((w0s[j] as f64).abs() + (wts[j] as f64).abs())
+        });
+        let mut plain = true;
+        for j in 0..LANES {
+            plain &= wts[j].is_finite() & (es[j].abs() <= bound[j]);
+        }
+        if !plain {
+            break;
+        }
+        l.add::<GAP>(&es, &hu, &bound, &g, w0s);
+        k0 += LANES;
+    }
+    *lanes = l;
+    k0
 }
 
 impl Acc {
@@ -260,53 +342,59 @@ impl Acc {
         gap: Option<&[f64]>,
     ) {
         let full = wt.len() / LANES * LANES;
-        // The bit step of one ulp, for the dtypes whose spacing is a bit increment.
-        let step = match bdt {
-            FloatDtype::F32 => Some(1u32),
-            FloatDtype::Bf16 => Some(1 << 16),
-            FloatDtype::F16 => None,
-        };
-        // Dispatched (util::simd): the chunk loop runs in the widest vectors.
-        crate::util::simd::dispatch(
-            #[inline(always)]
-            || {
-                for k0 in (0..full).step_by(LANES) {
-                    let wts: &[f32; LANES] = wt[k0..k0 + LANES].try_into().expect("a full chunk");
-                    let w0s: &[f32; LANES] = w0[k0..k0 + LANES].try_into().expect("a full chunk");
-                    let rs: &[f64; LANES] = res[k0..k0 + LANES].try_into().expect("a full chunk");
-                    let mut g = [0f64; LANES];
-                    if let Some(gp) = gap {
-                        g.copy_from_slice(&gp[k0..k0 + LANES]);
-                    }
-                    let es: [f64; LANES] =
-                        std::array::from_fn(|j| wts[j] as f64 - (w0s[j] as f64 - rs[j]));
-                    let hu: [f64; LANES] = match step {
-                        // ½ the spacing above |W̃0| (`stored_ulp`) from the bits.
-                        Some(step) => std::array::from_fn(|j| {
-                            let a = wts[j].abs();
-                            0.5 * (f32::from_bits(a.to_bits().wrapping_add(step)) as f64 - a as f64)
-                        }),
-                        None => std::array::from_fn(|j| 0.5 * stored_ulp(bdt, wts[j])),
-                    };
-                    let bound: [f64; LANES] = std::array::from_fn(|j| {
-                        hu[j] + SLACK * ((w0s[j] as f64).abs() + (wts[j] as f64).abs())
-                    });
-                    let mut plain = true;
-                    for j in 0..LANES {
-                        plain &= wts[j].is_finite() & (es[j].abs() <= bound[j]);
-                    }
-                    if !plain {
-                        for k in k0..k0 + LANES {
-                            self.element(bdt, base + k, wt[k], w0[k], res[k], gap.map(|g| g[k]));
-                        }
-                        continue;
-                    }
-                    self.lanes.add(&es, &hu, &bound, &g, &w0[k0..k0 + LANES]);
-                }
-            },
-        );
+        let mut lanes = std::mem::take(&mut self.lanes);
+        // Dispatched (util::simd): the chunk loop runs in the widest vectors; the ulp's
+        // bit step (f32, bf16; f16 has none) fixed at compile time.
+        let gp = gap.unwrap_or(&[]);
+        macro_rules! run {
+            ($gap:literal, $step:expr) => {
+                crate::util::simd::dispatch(
+                    #[inline(always)]
+                    || self.chunks::<$gap, { $step }>(&mut lanes, bdt, base, full, wt, w0, res, gp),
+                )
+            };
+        }
+        match (gap.is_some(), bdt) {
+            (true, FloatDtype::F32) => run!(true, 1),
+            (true, FloatDtype::Bf16) => run!(true, 1 << 16),
+            (true, FloatDtype::F16) => run!(true, 0),
+            (false, FloatDtype::F32) => run!(false, 1),
+            (false, FloatDtype::Bf16) => run!(false, 1 << 16),
+            (false, FloatDtype::F16) => run!(false, 0),
+        }
+        lanes.finish(gap.is_some());
+        self.lanes = lanes;
         for k in full..wt.len() {
             self.element(bdt, base + k, wt[k], w0[k], res[k], gap.map(|g| g[k]));
+        }
+    }
+
+    /// [`Acc::block`]'s chunks of `LANES` elements up to `full` (`gap` is empty
+    /// without `GAP`; `STEP` is the bit step of one ulp, 0 for f16): the plain ones in
+    /// [`plain_run`], each one with something to report element by element.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn chunks<const GAP: bool, const STEP: u32>(
+        &mut self,
+        lanes: &mut Lanes,
+        bdt: FloatDtype,
+        base: usize,
+        full: usize,
+        wt: &[f32],
+        w0: &[f32],
+        res: &[f64],
+        gap: &[f64],
+    ) {
+        let mut k0 = 0;
+        while k0 < full {
+            k0 = plain_run::<GAP, STEP>(lanes, bdt, k0, full, wt, w0, res, gap);
+            if k0 < full {
+                for k in k0..k0 + LANES {
+                    let g = GAP.then(|| gap[k]);
+                    self.element(bdt, base + k, wt[k], w0[k], res[k], g);
+                }
+                k0 += LANES;
+            }
         }
     }
 
@@ -376,5 +464,86 @@ impl Acc {
         self.dev_max = max(self.dev_max, l.dev_max);
         self.g_max = max(self.g_max, l.g_max);
         self
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::util::rng::Rng;
+
+    /// A block of `n` elements: `W̃0 = round(W0 − W_res)` to `bdt`; unless `clean`,
+    /// every seventh element pushed 0.4–3 ulps off (some within the bound, some over
+    /// it) and one infinite; a gap on request.
+    fn block(
+        bdt: FloatDtype,
+        n: usize,
+        gap: bool,
+        clean: bool,
+        seed: u64,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f64>, Option<Vec<f64>>) {
+        let mut rng = Rng::new(seed);
+        let w0: Vec<f32> = (0..n).map(|_| (0.05 * rng.normal()) as f32).collect();
+        let res: Vec<f64> = (0..n).map(|_| 0.01 * rng.normal()).collect();
+        let mut wt: Vec<f32> = (0..n)
+            .map(|k| bdt.round_f64(w0[k] as f64 - res[k]))
+            .collect();
+        for k in (3..n).step_by(7).filter(|_| !clean) {
+            let off = (0.4 + 2.6 * rng.uniform()) * if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
+            wt[k] = bdt.round_f64(wt[k] as f64 + off * bdt.ulp(wt[k]));
+        }
+        if !clean {
+            wt[n / 2] = f32::INFINITY;
+        }
+        let g = gap.then(|| (0..n).map(|_| 1e-4 * rng.normal()).collect());
+        (wt, w0, res, g)
+    }
+
+    #[test]
+    fn the_vector_pass_agrees_with_the_element_by_element_checks() {
+        for bdt in [FloatDtype::F32, FloatDtype::Bf16, FloatDtype::F16] {
+            for (gap, clean) in [(false, false), (true, false), (false, true), (true, true)] {
+                // 1003 elements: chunks, the odd ones among them, and a tail of 3. A
+                // clean block takes its largest ratio (< 1) from the lanes alone.
+                let (wt, w0, res, g) = block(bdt, 1003, gap, clean, 7);
+                let mut fast = Acc::default();
+                fast.block(bdt, 0, &wt, &w0, &res, g.as_deref());
+                let fast = fast.total();
+                let mut slow = Acc::default();
+                for k in 0..wt.len() {
+                    slow.element(bdt, k, wt[k], w0[k], res[k], g.as_ref().map(|g| g[k]));
+                }
+                let slow = slow.total();
+                let what = format!("{bdt:?}, gap {gap}, clean {clean}");
+                // Maxima, counts and first positions exactly; sums (another order)
+                // to a few ulps.
+                assert_eq!(fast.st.worst_ratio, slow.st.worst_ratio, "{what}");
+                assert_eq!(fast.st.max_abs, slow.st.max_abs, "{what}");
+                assert_eq!(fast.st.bound_max_abs, slow.st.bound_max_abs, "{what}");
+                assert_eq!(fast.dev_max, slow.dev_max, "{what}");
+                assert_eq!(fast.g_max, slow.g_max, "{what}");
+                assert_eq!(fast.st.violations, slow.st.violations, "{what}");
+                assert_eq!(fast.st.violations > 0, !clean, "{what}: violations");
+                assert!(fast.st.worst_ratio > 0.9, "{what}: {}", fast.st.worst_ratio);
+                assert_eq!(
+                    fast.st.rounding_mismatches, slow.st.rounding_mismatches,
+                    "{what}"
+                );
+                assert_eq!(fast.worst_violation, slow.worst_violation, "{what}");
+                assert_eq!(fast.first_mismatch, slow.first_mismatch, "{what}");
+                let inf = (!clean).then_some(wt.len() / 2);
+                assert_eq!(fast.non_finite.map(|x| x.0), inf, "{what}");
+                for (a, b) in [
+                    (fast.es_sq, slow.es_sq),
+                    (fast.hu_sq, slow.hu_sq),
+                    (fast.w0_sq, slow.w0_sq),
+                    (fast.dev_sq, slow.dev_sq),
+                    (fast.g_sq, slow.g_sq),
+                ] {
+                    assert!((a - b).abs() <= 1e-13 * b.abs(), "{what}: {a} vs {b}");
+                }
+                assert_eq!(gap, fast.g_sq > 0.0, "{what}");
+            }
+        }
     }
 }
