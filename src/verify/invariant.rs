@@ -9,12 +9,12 @@ pub(super) fn invariant(
     cx: &Cx,
     t: &Target,
     tb: &TensorInfo,
-    (bdt, bytes): (FloatDtype, &[u8]),
+    (bdt, stored): (FloatDtype, &StoredWt<'_>),
     f: &TargetFactors,
     w0: &[f32],
     tc: &mut TargetCheck,
     fails: &mut Vec<Failure>,
-) {
+) -> Result<()> {
     let cfg = cx.cfg;
     let (m, n) = (t.shape[0], t.shape[1]);
     let module = t.module.as_str();
@@ -33,11 +33,10 @@ pub(super) fn invariant(
     let mut res = vec![0f64; rows * n];
     let mut gap = vec![0f64; if gap_sum.is_some() { rows * n } else { 0 }];
     let mut acc = Acc::default();
-    let mut r0 = 0;
-    while r0 < m {
-        let nr = rows.min(m - r0);
+    stored.rows(rows, n * bdt.size(), |r0, bytes| {
+        let nr = bytes.len() / (n * bdt.size()).max(1);
         let wt = &mut wt[..nr * n];
-        bdt.decode_into(&bytes[r0 * n * bdt.size()..(r0 + nr) * n * bdt.size()], wt);
+        bdt.decode_into(bytes, wt);
         res_sum.rows(r0, nr, &mut res[..nr * n]);
         if let Some(g) = &gap_sum {
             g.rows(r0, nr, &mut gap[..nr * n]);
@@ -45,8 +44,7 @@ pub(super) fn invariant(
         let w0b = &w0[r0 * n..(r0 + nr) * n];
         let gapb: Option<&[f64]> = gap_sum.as_ref().map(|_| &gap[..nr * n]);
         acc.block(bdt, r0 * n, wt, w0b, &res[..nr * n], gapb);
-        r0 += nr;
-    }
+    })?;
     let Acc {
         mut st,
         dev_sq,
@@ -125,6 +123,7 @@ pub(super) fn invariant(
         ));
     }
     tc.storage = Some(st);
+    Ok(())
 }
 
 /// The reference convention's gap aggregated per target kind (`None` without a gap).

@@ -49,7 +49,7 @@ use crate::gse::routing::{RoutingStats, ROUTING_STATS_FILE};
 use crate::gse::scales::{expected_weight, noise_floor_per_rank, residual_weight, scales};
 use crate::io::checkpoint::{Checkpoint, TensorInfo};
 use crate::io::dtype::FloatDtype;
-use crate::model::plan::{Plan, Target};
+use crate::model::plan::{Plan, Slot, Target};
 use crate::util::progress::Reporter;
 
 /// Version of the JSON report.
@@ -201,9 +201,20 @@ pub fn run(
             let elements = p.elements(to);
             match p.target.map(|k| &plan.targets[k]) {
                 Some(t) if structural_ok.contains(&t.name) => {
-                    let bytes = backbone.piece(tb, elements, Some(t))?;
-                    let view = t.slice_matrix(&bytes, backbone.float_dtype(tb)?.size());
-                    let (tc, f) = check_target(&cx, t, to, (tb, &view))?;
+                    let size = backbone.float_dtype(tb)?.size();
+                    let transposed = matches!(t.slot, Slot::Expert { transposed: true, .. });
+                    let (tc, f) = match backbone {
+                        Backbone::Stored(ck) if !transposed => {
+                            let part = elements.start * size..elements.end * size;
+                            let wt = StoredWt::Read { ck, t: tb, part };
+                            check_target(&cx, t, to, (tb, &wt))?
+                        }
+                        _ => {
+                            let bytes = backbone.piece(tb, elements, Some(t))?;
+                            let view = t.slice_matrix(&bytes, size);
+                            check_target(&cx, t, to, (tb, &StoredWt::Bytes(&view)))?
+                        }
+                    };
                     Ok(PieceCheck::Target(Box::new(tc), f))
                 }
                 Some(t) => {

@@ -4,12 +4,56 @@
 
 use super::*;
 
+/// A target's `W̃0` as stored, `[m, n]` row-major in the backbone's dtype.
+pub(super) enum StoredWt<'a> {
+    /// Bytes at hand: a rebuilt backbone's, or a transposed expert gathered.
+    Bytes(&'a [u8]),
+    /// Bytes `part` of tensor `t` of `base/`, read with `pread` as they are checked
+    /// (each byte is read once: cheaper than faulting the mapped pages in and
+    /// unmapping them, [`Checkpoint::read_chunks`]).
+    Read {
+        ck: &'a Checkpoint,
+        t: &'a TensorInfo,
+        part: std::ops::Range<usize>,
+    },
+}
+
+impl StoredWt<'_> {
+    /// Feeds the rows in blocks of `rows` (`row_bytes` bytes each; the last block
+    /// shorter) to `f(first row, bytes)`, in order.
+    pub(super) fn rows(
+        &self,
+        rows: usize,
+        row_bytes: usize,
+        mut f: impl FnMut(usize, &[u8]),
+    ) -> Result<()> {
+        let block = (rows * row_bytes).max(1);
+        let mut r0 = 0;
+        let mut feed = |b: &[u8]| {
+            f(r0, b);
+            r0 += rows;
+        };
+        match self {
+            StoredWt::Bytes(b) => {
+                b.chunks(block).for_each(&mut feed);
+                Ok(())
+            }
+            StoredWt::Read { ck, t, part } => {
+                ck.read_chunks(t, part.clone(), block, |b| -> Result<()> {
+                    feed(b);
+                    Ok(())
+                })
+            }
+        }
+    }
+}
+
 /// The numeric checks of one target whose tensors are all present and well-shaped.
 pub(super) fn check_target(
     cx: &Cx,
     t: &Target,
     to: &TensorInfo,
-    (tb, bytes): (&TensorInfo, &[u8]),
+    (tb, wt): (&TensorInfo, &StoredWt<'_>),
 ) -> Result<(TargetCheck, Vec<Failure>)> {
     let cfg = cx.cfg;
     let (m, n) = (t.shape[0], t.shape[1]);
@@ -62,22 +106,26 @@ pub(super) fn check_target(
         // Trained (or unusable) factors: W̃0 must still be finite.
         let rows = rows_per_block(m, n);
         let mut buf = vec![0f32; rows * n];
-        let mut r0 = 0;
-        while r0 < m {
-            let nr = rows.min(m - r0);
-            let blk = &mut buf[..nr * n];
-            bdt.decode_into(&bytes[r0 * n * bdt.size()..(r0 + nr) * n * bdt.size()], blk);
-            if let Some((i, x)) = blk.iter().enumerate().find(|(_, x)| !x.is_finite()) {
-                fails.push(fail(
-                    Check::Finite,
-                    target_label(t),
-                    cx.base_file(tb),
-                    Some(module),
-                    format!("W̃0 element {} is {x}", at(r0 * n + i, n)),
-                ));
-                break;
+        let mut first: Option<(usize, f32)> = None;
+        wt.rows(rows, n * bdt.size(), |r0, bytes| {
+            if first.is_some() {
+                return;
             }
-            r0 += nr;
+            let blk = &mut buf[..bytes.len() / bdt.size()];
+            bdt.decode_into(bytes, blk);
+            first = blk
+                .iter()
+                .position(|x| !x.is_finite())
+                .map(|i| (r0 * n + i, blk[i]));
+        })?;
+        if let Some((i, x)) = first {
+            fails.push(fail(
+                Check::Finite,
+                target_label(t),
+                cx.base_file(tb),
+                Some(module),
+                format!("W̃0 element {} is {x}", at(i, n)),
+            ));
         }
         tc.ok = fails.is_empty();
         return Ok((tc, fails));
@@ -115,7 +163,7 @@ pub(super) fn check_target(
         sigma_ref = f.sigma.iter().map(|&x| x as f64).collect();
     }
     scale_rule(cx, t, &f, &sigma_ref, scale_tol, &mut fails);
-    invariant(cx, t, tb, (bdt, bytes), &f, &w0, &mut tc, &mut fails);
+    invariant(cx, t, tb, (bdt, wt), &f, &w0, &mut tc, &mut fails)?;
     tc.ok = fails.is_empty();
     Ok((tc, fails))
 }
