@@ -131,7 +131,10 @@ pub(super) fn check_target(
         return Ok((tc, fails));
     }
 
-    let w0 = t.read(cx.original, to)?;
+    // W0 into this worker's buffer of the run before: a fresh target-sized vector
+    // had every page faulted in and cleared again.
+    let mut w0 = W0.take();
+    t.read_into(cx.original, to, &mut w0, None, None)?;
     let sigma_ref: Vec<f64>;
     let mut scale_tol = SCALE_TOL;
     if cfg.init == Init::Svd {
@@ -164,8 +167,14 @@ pub(super) fn check_target(
     }
     scale_rule(cx, t, &f, &sigma_ref, scale_tol, &mut fails);
     invariant(cx, t, tb, (bdt, wt), &f, &w0, &mut tc, &mut fails)?;
+    W0.set(w0);
     tc.ok = fails.is_empty();
     Ok((tc, fails))
+}
+
+thread_local! {
+    /// [`check_target`]'s W0, reused from target to target on a worker.
+    static W0: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// Stored scales against the configured rule evaluated on `sigma`.
