@@ -64,6 +64,7 @@ mod certificate;
 mod invariant;
 mod label;
 mod report;
+mod stored;
 mod structure;
 mod target;
 
@@ -72,6 +73,7 @@ pub use report::*;
 use certificate::*;
 use invariant::*;
 use label::*;
+use stored::*;
 use structure::*;
 use target::*;
 
@@ -202,7 +204,13 @@ pub fn run(
             match p.target.map(|k| &plan.targets[k]) {
                 Some(t) if structural_ok.contains(&t.name) => {
                     let size = backbone.float_dtype(tb)?.size();
-                    let transposed = matches!(t.slot, Slot::Expert { transposed: true, .. });
+                    let transposed = matches!(
+                        t.slot,
+                        Slot::Expert {
+                            transposed: true,
+                            ..
+                        }
+                    );
                     let (tc, f) = match backbone {
                         Backbone::Stored(ck) if !transposed => {
                             let part = elements.start * size..elements.end * size;
