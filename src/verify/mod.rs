@@ -28,7 +28,9 @@
 //!
 //! Trained adapters (`at_init: false`) skip the invariant, rounding, scale-rule and
 //! certificate checks. Tensors stream through the ordered worker pool in storage
-//! order; one worker holds one target's `W0` (f32) and a few MB of f64 blocks.
+//! order; one worker holds one target's `W0` (f32, in a buffer reused from target to
+//! target) and a few MB of f64 blocks, and reads the target's stored `W̃0` with `pread`
+//! block by block as it checks it ([`StoredWt`]).
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::Path;
