@@ -30,7 +30,7 @@
 //! certificate checks. Tensors stream through the ordered worker pool in storage
 //! order; one worker holds one target's `W0` (f32, in a buffer reused from target to
 //! target) and a few MB of f64 blocks, and reads the target's stored `W̃0` with `pread`
-//! block by block as it checks it ([`StoredWt`]).
+//! block by block as it checks it (`stored::StoredWt`).
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::Path;
