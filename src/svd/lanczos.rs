@@ -306,17 +306,25 @@ impl<'a> Lanczos<'a> {
     ) -> Result<Svd, SvdError> {
         let b = self.b;
         let mut target = opts.tol;
+        let mut last_est = f64::INFINITY;
         loop {
             if self.step().is_none() {
                 return Err(product_failure(w));
             }
-            let rz = self.ritz_rect(false)?;
+            // The step that stops needs the left Ritz vectors too. Asking for them in the
+            // one dense SVD of this step when the last estimate was within
+            // [`LIKELY_LAST`] of the target saves the second SVD that stopping would
+            // otherwise take (faer's θ and Y are the same bits with or without X, so
+            // the estimates and the result are too).
+            let with_x = last_est <= LIKELY_LAST * target;
+            let rz = self.ritz_rect(with_x)?;
             let theta1 = rz.theta[0];
             let est_max = rz.est[..k].iter().copied().fold(0.0f64, f64::max);
             let est_rel = if theta1 > 0.0 { est_max / theta1 } else { 0.0 };
+            last_est = est_rel;
             let can_step = self.passes + STEP_PASSES + CERTIFICATE_PASSES <= opts.max_passes;
             if est_rel <= target || !can_step {
-                let rz = self.ritz_rect(true)?;
+                let rz = if with_x { rz } else { self.ritz_rect(true)? };
                 let (u, v) = self.vectors(&rz, k);
                 let s = rz.theta[..k].to_vec();
                 let res = residuals(self.a, &s, u.as_ref(), v.as_ref());

@@ -73,6 +73,14 @@ const DEFICIENT: f64 = 1e-9;
 const CERTIFICATE_PASSES: usize = 2;
 /// Passes one Lanczos step costs.
 const STEP_PASSES: usize = 2;
+/// A step whose predecessor's estimate was within this factor of the target is taken
+/// to be the last: its projection's dense SVD computes the left vectors too (0.36 ms
+/// more at 120×144, where the repeat it saves costs 1.58 ms; faer 0.24, AMD EPYC).
+/// On the full-size 4B at `--svd-tol 1e-5` the estimate before the stopping step was at
+/// most 397× the tolerance (the last step took it down 172–1136×): with 1e3 every
+/// stopping step of the 356 targets was foreseen, and 29 other steps computed left
+/// vectors they did not use (docs/PERFORMANCE.md).
+const LIKELY_LAST: f64 = 1e3;
 
 /// Which engine [`svd`] runs (`svd.method` of `adapter_config.json`: `truncated`,
 /// `exact`).

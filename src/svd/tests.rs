@@ -461,3 +461,33 @@ fn tighter_tolerance_costs_more_passes() {
     assert!(loose.passes < tight.passes);
     assert!(tight.residuals.iter().all(|&r| r <= 1e-7));
 }
+
+/// The stopping step asks its one projection SVD for the left vectors too
+/// ([`LIKELY_LAST`]); that leaves its estimates, and so the result, as they were only
+/// if faer's singular values and right vectors are the same bits with or without the
+/// left ones. Checked on rectangular projections of the Lanczos shapes (c × (c + b)).
+#[test]
+fn the_projection_svd_has_the_same_right_vectors_with_or_without_left_ones() {
+    let mut rng = Rng::new(7);
+    for c in [24usize, 72, 120] {
+        let k = Mat::<f64>::from_fn(c, c + 24, |i, j| {
+            // Upper-banded with a decaying scale, as `[H | E Lᵀ]` is.
+            if j + 24 >= i {
+                rng.normal() / (1.0 + i as f64)
+            } else {
+                0.0
+            }
+        });
+        let without = dense_svd(k.as_ref(), false, true).unwrap();
+        let with = dense_svd(k.as_ref(), true, true).unwrap();
+        assert!(with.u.is_some() && without.u.is_none());
+        let bits = |s: &[f64]| s.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&without.s), bits(&with.s), "{c}: singular values");
+        let (a, b) = (without.v.unwrap(), with.v.unwrap());
+        for j in 0..a.ncols() {
+            for i in 0..a.nrows() {
+                assert_eq!(a[(i, j)].to_bits(), b[(i, j)].to_bits(), "{c}: v[{i}, {j}]");
+            }
+        }
+    }
+}
