@@ -13,7 +13,10 @@
 # Environment: THREADS (default 2), RANK (default 16), SCALE=tiny for a smoke run,
 #   RUNS (default 1: gse then torch, repeated RUNS times, alternating), SIMD=avx2 to
 #   run both as on a CPU without AVX-512 (gse `--simd avx2`; torch with
-#   ATEN_CPU_CAPABILITY=avx2, and MKL_ENABLE_INSTRUCTIONS=AVX2 for its BLAS and LAPACK).
+#   ATEN_CPU_CAPABILITY=avx2, and MKL_ENABLE_INSTRUCTIONS=AVX2 for its BLAS and LAPACK),
+#   EQUAL=1 to add one pair at equal accuracy: torch again, its 16 triplets measured by
+#   gse's certificate (untimed), then gse certified at that tolerance (`--svd-tol` =
+#   svd_lowrank's worst residual), and their ratio.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # shellcheck source=bench-common.sh
@@ -47,3 +50,21 @@ for i in $(seq 1 "$runs"); do
   "$py" -c 'import sys; w,s,t=map(float,sys.argv[1:4]); print(f"== run {sys.argv[4]}: gse init --no-base {w:.1f} s (SVD stage {s:.1f} worker-s), torch.svd_lowrank {t:.1f} s: ratio {w/t:.2f}")' \
     "$wall" "$svd" "$torch_s" "$i"
 done
+if [ "${EQUAL:-0}" = 1 ]; then
+  # svd_lowrank's accuracy by gse's own measure, then gse certified at exactly that.
+  timed torch-svd-lowrank-accuracy env "${torch_env[@]}" GSE_RESIDUALS=1 "$py" scripts/bench_svd_lowrank.py "$base" \
+    "$work/nb/adapter_config.json" "$threads"
+  torch_s=$(sed -n 's/^svd_lowrank_seconds //p' "$work/torch-svd-lowrank-accuracy.log.out")
+  tol=$(sed -n 's/^residual_worst \([^ ]*\) .*/\1/p' "$work/torch-svd-lowrank-accuracy.log.out")
+  rm -rf "$work/nb-equal"
+  timed gse-no-base-equal "$gse" --threads "$threads" --no-progress "${gse_simd[@]}" init "$base" --no-base \
+    --rank "$rank" --svd-tol "$tol" --out "$work/nb-equal"
+  "$py" - "$work/nb-equal/init_report.json" "$torch_s" "$tol" <<'PY'
+import json, sys
+s = json.load(open(sys.argv[1]))["summary"]
+w, t, tol = s["wall_seconds"], float(sys.argv[2]), sys.argv[3]
+print(f"== at equal accuracy (--svd-tol {tol}, svd_lowrank's worst residual; gse's worst "
+      f"{s['worst_residual']:.2e}): gse init --no-base {w:.1f} s, torch.svd_lowrank {t:.1f} s: "
+      f"ratio {w / t:.2f}")
+PY
+fi
