@@ -44,6 +44,7 @@ pub(super) fn invariant(
         let w0b = &w0[r0 * n..(r0 + nr) * n];
         let gapb: Option<&[f64]> = gap_sum.as_ref().map(|_| &gap[..nr * n]);
         acc.block(bdt, r0 * n, wt, w0b, &res[..nr * n], gapb);
+        std::ops::ControlFlow::Continue(())
     })?;
     let Acc {
         mut st,

@@ -64,15 +64,18 @@ pub(super) fn check_target(
         let mut buf = vec![0f32; rows * n];
         let mut first: Option<(usize, f32)> = None;
         wt.rows(rows, n * bdt.size(), |r0, bytes| {
-            if first.is_some() {
-                return;
-            }
             let blk = &mut buf[..bytes.len() / bdt.size()];
             bdt.decode_into(bytes, blk);
             first = blk
                 .iter()
                 .position(|x| !x.is_finite())
                 .map(|i| (r0 * n + i, blk[i]));
+            // The first non-finite element is the one reported: the rest is not read.
+            if first.is_some() {
+                std::ops::ControlFlow::Break(())
+            } else {
+                std::ops::ControlFlow::Continue(())
+            }
         })?;
         if let Some((i, x)) = first {
             fails.push(fail(

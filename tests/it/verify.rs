@@ -645,6 +645,40 @@ fn trained_adapters_skip_init_checks_but_keep_structure() {
     assert_eq!(f.len(), 3, "{f:?}");
 }
 
+/// Sets element `k` of a bf16 tensor to the raw bit pattern `bits`.
+fn set_bf16_bits(file: &Path, name: &str, k: usize, bits: u16) {
+    let (dtype, _, r) = locate(file, name);
+    assert_eq!(dtype, "BF16");
+    let mut bytes = std::fs::read(file).unwrap();
+    let at = r.start + 2 * k;
+    bytes[at..at + 2].copy_from_slice(&bits.to_le_bytes());
+    std::fs::write(file, bytes).unwrap();
+}
+
+#[test]
+fn a_trained_adapter_names_the_first_non_finite_backbone_element() {
+    let (model, _) = fixture();
+    let t = tmp();
+    let a = copy_adapter(t.path());
+    let cfg_path = a.join("adapter_config.json");
+    let mut cfg: Value =
+        serde_json::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
+    cfg["at_init"] = Value::Bool(false);
+    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+    // W̃0 [64, 64]: +inf at [2, 5] (bf16 0x7f80), NaN at [40, 1] (0x7fc0).
+    let name = format!("{Q}.weight");
+    let shard = base_shard(&a, &name);
+    set_bf16_bits(&shard, &name, 40 * 64 + 1, 0x7fc0);
+    set_bf16_bits(&shard, &name, 2 * 64 + 5, 0x7f80);
+    let (code, v, _) = verify_json(&a, model, &[]);
+    assert_eq!(code, 1, "{v}");
+    let f = failures(&v);
+    let finite: Vec<_> = f.iter().filter(|(c, _, _)| c == "finite").collect();
+    assert_eq!(finite.len(), 1, "{f:?}");
+    let (_, _, msg) = finite[0];
+    assert!(msg.contains("[2, 5]") && msg.contains("inf"), "{f:?}");
+}
+
 #[test]
 fn unreadable_inputs_exit_2() {
     let (model, adapter) = fixture();
