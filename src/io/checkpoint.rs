@@ -482,7 +482,7 @@ impl Checkpoint {
     }
 
     /// Tells the kernel that this tensor's bytes are no longer needed
-    /// ([`MappedFile::release`]): the resident set of a pass stays at the tensors in
+    /// (`MappedFile::release`): the resident set of a pass stays at the tensors in
     /// flight, and the pages it brought into the page cache leave it again.
     pub fn release(&self, t: &TensorInfo) {
         self.release_range(t, 0..t.range.len());
@@ -496,12 +496,12 @@ impl Checkpoint {
     }
 
     /// Unmaps the bytes `part` of `t`'s data but keeps them in the page cache
-    /// ([`MappedFile::unmap`]), for a pass that reads them again soon.
+    /// (`MappedFile::unmap`), for a pass that reads them again soon.
     pub fn unmap_range(&self, t: &TensorInfo, part: Range<usize>) {
         self.shards[t.shard].map.unmap(self.absolute(t, part));
     }
 
-    /// Reads the bytes `part` of `t`'s data ahead ([`MappedFile::prefetch`]).
+    /// Reads the bytes `part` of `t`'s data ahead (`MappedFile::prefetch`).
     pub fn prefetch(&self, t: &TensorInfo, part: Range<usize>) {
         self.shards[t.shard].map.prefetch(self.absolute(t, part));
     }

@@ -4,7 +4,7 @@
 //! the next tensor ahead (`prefetch`).
 //!
 //! A page of an input that was not in the page cache when gse mapped the file
-//! ([`Residency`]) is evicted again once it has been read (`posix_fadvise(DONTNEED)`):
+//! (`Residency`) is evicted again once it has been read (`posix_fadvise(DONTNEED)`):
 //! a pass reads each input once, and a page cache full of other data (the usual state
 //! after a download or a conversion) would otherwise reclaim one of its pages for
 //! each page gse reads, which is what bounded the reads: 4.5 GB in 4.5 s of system
@@ -236,7 +236,7 @@ impl MappedFile {
 /// Bytes per step of a chunked pass over one tensor (`Checkpoint::release_range`).
 pub const CHUNK: usize = 64 << 20;
 
-/// Bytes per read-ahead request ([`MappedFile::prefetch`]): the kernel's default
+/// Bytes per read-ahead request (`MappedFile::prefetch`): the kernel's default
 /// read-ahead size, so that a device with default settings reads each request whole.
 pub const AHEAD_STEP: usize = 128 << 10;
 

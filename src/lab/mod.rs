@@ -5,7 +5,7 @@
 //! Model (f64 throughout, batch `[T, H]` row-major): `K` text MLP blocks of a
 //! checkpoint, each `h ← h + down(silu(gate(n)) ⊙ up(n))` with
 //! `n = RMSNorm(h) ⊙ w_norm` (`post_attention_layernorm`, frozen, `rms_norm_eps` of
-//! the config), every projection a [`GseLayer`](crate::gse::layer::GseLayer); then an
+//! the config), every projection a [`GseLayer`]; then an
 //! OpenVLA-OFT MLP action head on `H` (`h = 2H`): `LayerNorm → Linear(H, h) → ReLU →
 //! 2 × [LayerNorm → Linear(h, h) → ReLU → +residual] → LayerNorm → Linear(h, A)`
 //! with `A = chunk · action_dim`, LayerNorm ε = 1e-5, PyTorch's default init

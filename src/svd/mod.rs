@@ -11,12 +11,12 @@
 //! re-orthogonalization and thick restarts. Working on the tall orientation `A`
 //! (`A = W` if m ≥ n, else `Wᵀ`; m ≥ n below) with block width `b = k + p`, it keeps
 //! orthonormal bases `U = [U₁ … U_j]` (m × jb) and `V = [V₁ … V_j V_{j+1}]` (n × (j+1)b)
-//! (`p` = 8, or 16 for a tolerance below 1e-6: [`OVERSAMPLE`])
+//! (`p` = 8, or 16 for a tolerance below 1e-6: `OVERSAMPLE`)
 //! and the projection `H = Uᵀ A V₁..ⱼ` (jb × jb) such that
 //!   `A V₁..ⱼ = U H` and `Aᵀ U = V₁..ⱼ Hᵀ + V_{j+1} L E_jᵀ`,
 //! where `L` (b × b) is the R factor of the last V remainder (`R_j` is that of U_j).
 //! One step costs two passes over `W` (one f32 product `A·V_pending`, one `Aᵀ·U_j`, b
-//! columns each, the f64 vectors rounded to f32, in [`kernel`]'s fixed FMA chains);
+//! columns each, the f64 vectors rounded to f32, in `kernel`'s fixed FMA chains);
 //! everything else is f64. Orthogonalization
 //! subtracts the coupling the recurrence already knows (`Lᵀ` resp. `Rᵀ`), then one
 //! block classical Gram–Schmidt sweep against the whole basis (more while a sweep
@@ -334,7 +334,7 @@ pub fn product_svd(l: MatRef<'_, f64>, r: MatRef<'_, f64>) -> Result<Svd, SvdErr
 
 /// Certificate residuals of given triplets: `max(‖W vᵢ − sᵢ uᵢ‖₂, ‖Wᵀ uᵢ − sᵢ vᵢ‖₂) / σ₁`
 /// with `σ₁ = maxᵢ sᵢ`, the products accumulated in f64 (W's f32 entries are exact in
-/// f64; [`kernel`]'s fixed FMA chains, the same bits at every `--simd` level). When
+/// f64; `kernel`'s fixed FMA chains, the same bits at every `--simd` level). When
 /// `σ₁ = 0` a zero residual is reported as 0 and a non-zero one as +∞. NaN in `W` gives
 /// NaN.
 ///

@@ -2,7 +2,7 @@
 //! `hiargs`): every verb hands its clap arguments here and gets back the plain values
 //! the library takes ([`Context`], [`AdapterSpec`], [`Routing`], …), with the checks
 //! that need more than one flag or the model's config. What clap can check (ranges,
-//! flags that require or exclude each other) is declared in [`super::args`].
+//! flags that require or exclude each other) is declared in `super::args`.
 //!
 //! One file per concern: `init` (init, its parts, extract), `export` (merge, export,
 //! check, routing), `train`, `inputs` (budget, synth, import); what several share

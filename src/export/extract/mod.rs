@@ -25,7 +25,7 @@
 //! `--modules-to-save`) are the join's, as the join of an init takes them from the
 //! checkpoint.
 //!
-//! The parts of a split extraction (`--part I/N`) and their join are in [`part`].
+//! The parts of a split extraction (`--part I/N`) and their join are in `part`.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};

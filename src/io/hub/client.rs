@@ -3,7 +3,7 @@
 //!
 //! Redirects are followed here, not by ureq: a `HEAD` of `/resolve/` stops at the
 //! redirect that carries the file's metadata (`X-Linked-Etag`, as the hub's redirect
-//! of an LFS file to its CDN does), and a `GET` follows at most [`MAX_REDIRECTS`]
+//! of an LFS file to its CDN does), and a `GET` follows at most `MAX_REDIRECTS`
 //! hops, sending the token only to the endpoint's own origin (scheme, host, port):
 //! a CDN never sees it.
 
