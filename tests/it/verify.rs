@@ -36,6 +36,18 @@ fn copy_adapter(into: &Path) -> PathBuf {
     dst
 }
 
+/// A private copy of the fixture adapter marked as trained (`at_init: false`), and its
+/// config.
+fn trained_copy(into: &Path) -> (PathBuf, Value) {
+    let a = copy_adapter(into);
+    let cfg_path = a.join("adapter_config.json");
+    let mut cfg: Value =
+        serde_json::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
+    cfg["at_init"] = Value::Bool(false);
+    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+    (a, cfg)
+}
+
 fn verify_json(dir: &Path, model: &Path, extra: &[&str]) -> (i32, Value, String) {
     let mut args = vec![
         "verify",
@@ -95,17 +107,21 @@ fn edit_f32(file: &Path, name: &str, k: usize, f: impl Fn(f32) -> f32) -> f32 {
     old
 }
 
-/// Adds `delta` to the raw 16-bit pattern of element `k` of a bf16 tensor (a shift by
-/// `delta` ulps for a value away from a binade edge).
-fn edit_bf16_bits(file: &Path, name: &str, k: usize, delta: i32) {
+/// Replaces the raw 16-bit pattern of element `k` of a bf16 tensor by `f(old)`.
+fn edit_bf16(file: &Path, name: &str, k: usize, f: impl Fn(u16) -> u16) {
     let (dtype, _, r) = locate(file, name);
     assert_eq!(dtype, "BF16");
     let mut bytes = std::fs::read(file).unwrap();
     let at = r.start + 2 * k;
     let old = u16::from_le_bytes([bytes[at], bytes[at + 1]]);
-    let new = (old as i32 + delta) as u16;
-    bytes[at..at + 2].copy_from_slice(&new.to_le_bytes());
+    bytes[at..at + 2].copy_from_slice(&f(old).to_le_bytes());
     std::fs::write(file, bytes).unwrap();
+}
+
+/// Adds `delta` to the raw 16-bit pattern of element `k` of a bf16 tensor (a shift by
+/// `delta` ulps for a value away from a binade edge).
+fn edit_bf16_bits(file: &Path, name: &str, k: usize, delta: i32) {
+    edit_bf16(file, name, k, |old| (old as i32 + delta) as u16);
 }
 
 /// Rewrites a safetensors file without `drop` (offsets of the rest recomputed).
@@ -580,12 +596,7 @@ fn reference_convention_gap_matches_the_exact_svd_formula() {
 fn trained_adapters_skip_init_checks_but_keep_structure() {
     let (model, _) = fixture();
     let t = tmp();
-    let a = copy_adapter(t.path());
-    let cfg_path = a.join("adapter_config.json");
-    let mut cfg: Value =
-        serde_json::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
-    cfg["at_init"] = Value::Bool(false);
-    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+    let (a, cfg) = trained_copy(t.path());
     // "Training" moved a factor and a scale: no longer an init, still a valid adapter.
     let file = a.join("adapter_model.safetensors");
     edit_f32(&file, &format!("{Q}.gse.specialized.lora_A"), 17, |x| {
@@ -645,31 +656,16 @@ fn trained_adapters_skip_init_checks_but_keep_structure() {
     assert_eq!(f.len(), 3, "{f:?}");
 }
 
-/// Sets element `k` of a bf16 tensor to the raw bit pattern `bits`.
-fn set_bf16_bits(file: &Path, name: &str, k: usize, bits: u16) {
-    let (dtype, _, r) = locate(file, name);
-    assert_eq!(dtype, "BF16");
-    let mut bytes = std::fs::read(file).unwrap();
-    let at = r.start + 2 * k;
-    bytes[at..at + 2].copy_from_slice(&bits.to_le_bytes());
-    std::fs::write(file, bytes).unwrap();
-}
-
 #[test]
 fn a_trained_adapter_names_the_first_non_finite_backbone_element() {
     let (model, _) = fixture();
     let t = tmp();
-    let a = copy_adapter(t.path());
-    let cfg_path = a.join("adapter_config.json");
-    let mut cfg: Value =
-        serde_json::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
-    cfg["at_init"] = Value::Bool(false);
-    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+    let (a, _) = trained_copy(t.path());
     // W̃0 [64, 64]: +inf at [2, 5] (bf16 0x7f80), NaN at [40, 1] (0x7fc0).
     let name = format!("{Q}.weight");
     let shard = base_shard(&a, &name);
-    set_bf16_bits(&shard, &name, 40 * 64 + 1, 0x7fc0);
-    set_bf16_bits(&shard, &name, 2 * 64 + 5, 0x7f80);
+    edit_bf16(&shard, &name, 40 * 64 + 1, |_| 0x7fc0);
+    edit_bf16(&shard, &name, 2 * 64 + 5, |_| 0x7f80);
     let (code, v, _) = verify_json(&a, model, &[]);
     assert_eq!(code, 1, "{v}");
     let f = failures(&v);
