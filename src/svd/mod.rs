@@ -20,8 +20,8 @@
 //! everything else is f64. Orthogonalization
 //! subtracts the coupling the recurrence already knows (`Lᵀ` resp. `Rᵀ`), then one
 //! block classical Gram–Schmidt sweep against the whole basis (more while a sweep
-//! removes over half a column, Kahan–Parlett), then CholeskyQR2 (Householder QR when
-//! the block is ill-conditioned). Rayleigh–Ritz on the rectangular projection
+//! removes over half a column, Kahan–Parlett), then Cholesky QR, a second time when the
+//! first leaves the block's condition above 100 (Householder QR when it is ill-conditioned). Rayleigh–Ritz on the rectangular projection
 //! `K = Uᵀ A [V₁..ⱼ V_{j+1}] = [H | E_j Lᵀ]` (dense f64 SVD `K = X Θ Yᵀ`, which uses the
 //! pending block too: half a step better than `H` alone) gives Ritz triplets
 //! `(θᵢ, U xᵢ, V yᵢ)` with `Aᵀ uᵢ = θᵢ vᵢ` and `‖A vᵢ − θᵢ uᵢ‖ = ‖R_{j+1} y_{i,j+1}‖`,

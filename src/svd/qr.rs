@@ -1,5 +1,5 @@
-//! Orthonormalization: CholeskyQR2 with a Householder fallback, and projection
-//! against a basis (twice, for stability).
+//! Orthonormalization: Cholesky QR (twice when needed) with a Householder fallback,
+//! and projection against a basis (twice, for stability).
 
 use super::*;
 use crate::util::sumsq::sum_of_squares;
@@ -19,15 +19,26 @@ pub(super) fn col_norm(a: MatRef<'_, f64>, j: usize) -> f64 {
     }
 }
 
-/// Cholesky QR, twice (CholeskyQR2): GEMM-shaped, and as accurate as Householder
-/// when cond(a) ≲ 1e6; `None` when the Gram matrix is too ill-conditioned for that
-/// (the caller falls back to Householder).
-pub(super) fn chol_qr2(a: MatRef<'_, f64>) -> Option<(Mat<f64>, Mat<f64>)> {
+/// A first Cholesky QR pass is kept alone when `‖R‖_F ‖R⁻¹‖_F`, an upper bound on
+/// cond₂(a), is at most this: its Q is then orthonormal to about u·cond² ≤ 1e-12, far
+/// below the 1e-7 of the f32 products the Lanczos blocks come from, and a second pass
+/// would only cost time (4·m·w² flops). On the full-size 4B every block of every target
+/// is below it (3,940 of 3,940 below 100; docs/PERFORMANCE.md).
+const ONE_PASS_COND: f64 = 100.0;
+
+/// Cholesky QR, twice when the first pass may have left Q visibly non-orthogonal
+/// (CholeskyQR2, [`ONE_PASS_COND`]): GEMM-shaped, and as accurate as Householder when
+/// cond(a) ≲ 1e6; `None` when the Gram matrix is too ill-conditioned for that (the
+/// caller falls back to Householder).
+pub(super) fn chol_qr(a: MatRef<'_, f64>) -> Option<(Mat<f64>, Mat<f64>)> {
     let w = a.ncols();
     // Pivot floors: R_jj ≥ 1e-6·max‖a_j‖ in the first pass (orthogonality after it
     // ≈ u·cond² ≤ 1e-4), ≥ 0.1 in the second (then ≈ u·100).
-    let (q1, r1) = chol_qr_once(a, 1e-12)?;
-    let (q2, r2) = chol_qr_once(q1.as_ref(), 1e-2)?;
+    let (q1, r1, rinv1) = chol_qr_once(a, 1e-12)?;
+    if r1.norm_l2() * rinv1.norm_l2() <= ONE_PASS_COND {
+        return Some((q1, r1));
+    }
+    let (q2, r2, _) = chol_qr_once(q1.as_ref(), 1e-2)?;
     let mut r = Mat::<f64>::zeros(w, w);
     matmul(
         r.as_mut(),
@@ -40,9 +51,13 @@ pub(super) fn chol_qr2(a: MatRef<'_, f64>) -> Option<(Mat<f64>, Mat<f64>)> {
     Some((q2, r))
 }
 
-/// One Cholesky QR pass: `aᵀa = RᵀR`, `Q = a R⁻¹`; `None` when a pivot R_jj² falls
-/// below `min_pivot · max_j ‖a_j‖²`.
-pub(super) fn chol_qr_once(a: MatRef<'_, f64>, min_pivot: f64) -> Option<(Mat<f64>, Mat<f64>)> {
+/// One Cholesky QR pass: `aᵀa = RᵀR`, `Q = a R⁻¹`, returned with `R⁻¹`; `None` when a
+/// pivot R_jj² falls below `min_pivot · max_j ‖a_j‖²`.
+#[allow(clippy::type_complexity)]
+pub(super) fn chol_qr_once(
+    a: MatRef<'_, f64>,
+    min_pivot: f64,
+) -> Option<(Mat<f64>, Mat<f64>, Mat<f64>)> {
     let (m, w) = a.shape();
     let mut g = Mat::<f64>::zeros(w, w);
     matmul(g.as_mut(), Accum::Replace, a.transpose(), a, 1.0, PAR);
@@ -82,7 +97,7 @@ pub(super) fn chol_qr_once(a: MatRef<'_, f64>, min_pivot: f64) -> Option<(Mat<f6
     }
     let mut q = Mat::<f64>::zeros(m, w);
     matmul(q.as_mut(), Accum::Replace, a, rinv.as_ref(), 1.0, PAR);
-    Some((q, r))
+    Some((q, r, rinv))
 }
 
 /// Thin Householder QR (`Par::Seq`) of `a` (m × w, m ≥ w): (Q m × w, R w × w).
@@ -203,7 +218,7 @@ pub(super) fn orthonormalize(
     let w = p.ncols();
     let mut coeff = Mat::<f64>::zeros(basis.ncols(), w);
     project_out(basis, p.as_mut(), &mut coeff, known);
-    let (q, r) = chol_qr2(p.as_ref()).unwrap_or_else(|| thin_qr(p.as_ref()));
+    let (q, r) = chol_qr(p.as_ref()).unwrap_or_else(|| thin_qr(p.as_ref()));
     if (0..w).all(|j| r[(j, j)].abs() > thr) {
         *p = q;
         return (coeff, r);

@@ -491,3 +491,72 @@ fn the_projection_svd_has_the_same_right_vectors_with_or_without_left_ones() {
         }
     }
 }
+
+/// `Q₁ diag(s) Q₂ᵀ` (m × w) with singular values from 1 down to `1/cond`, geometric.
+fn conditioned(m: usize, w: usize, cond: f64, seed: u64) -> Mat<f64> {
+    let mut rng = Rng::new(seed);
+    let (q1, q2) = (orthonormal(m, w, &mut rng), orthonormal(w, w, &mut rng));
+    let mut a = Mat::<f64>::zeros(m, w);
+    let s = Mat::<f64>::from_fn(w, w, |i, j| {
+        q2[(j, i)] * cond.powf(-(i as f64) / (w - 1) as f64)
+    });
+    matmul(
+        a.as_mut(),
+        Accum::Replace,
+        q1.as_ref(),
+        s.as_ref(),
+        1.0,
+        PAR,
+    );
+    a
+}
+
+/// max |QᵀQ − I| and max |Q R − a|.
+fn qr_errors(a: MatRef<'_, f64>, q: MatRef<'_, f64>, r: MatRef<'_, f64>) -> (f64, f64) {
+    let w = a.ncols();
+    let mut g = Mat::<f64>::zeros(w, w);
+    matmul(g.as_mut(), Accum::Replace, q.transpose(), q, 1.0, PAR);
+    let mut qr = Mat::<f64>::zeros(a.nrows(), w);
+    matmul(qr.as_mut(), Accum::Replace, q, r, 1.0, PAR);
+    let orth = (0..w)
+        .flat_map(|i| (0..w).map(move |j| (i, j)))
+        .map(|(i, j)| (g[(i, j)] - if i == j { 1.0 } else { 0.0 }).abs())
+        .fold(0.0f64, f64::max);
+    let fit = (0..w)
+        .flat_map(|j| (0..a.nrows()).map(move |i| (i, j)))
+        .map(|(i, j)| (qr[(i, j)] - a[(i, j)]).abs())
+        .fold(0.0f64, f64::max);
+    (orth, fit)
+}
+
+#[test]
+fn a_well_conditioned_block_takes_one_cholesky_pass() {
+    // cond 10, singular values 1 … 0.1 geometric: ‖R‖_F ‖R⁻¹‖_F = √(Σ sᵢ²) √(Σ sᵢ⁻²)
+    // = 2.338 · 23.38 = 54.7 (worked in Python), under the bound of 100.
+    let a = conditioned(2000, 24, 10.0, 5);
+    let (q, r) = chol_qr(a.as_ref()).expect("well conditioned");
+    let (q1, r1, _) = chol_qr_once(a.as_ref(), 1e-12).expect("well conditioned");
+    assert!(q == q1 && r == r1, "a second pass was taken");
+    let (orth, fit) = qr_errors(a.as_ref(), q.as_ref(), r.as_ref());
+    // One pass: ‖QᵀQ − I‖ ≈ u·cond² ≈ 1e-14.
+    assert!(
+        orth < 1e-13 && fit < 1e-14,
+        "orthogonality {orth:e}, fit {fit:e}"
+    );
+}
+
+#[test]
+fn an_ill_conditioned_block_takes_a_second_cholesky_pass() {
+    // ‖R‖_F ‖R⁻¹‖_F = 1.257 · 1.257e5 = 1.58e5 (as above), over the bound.
+    let a = conditioned(2000, 24, 1e5, 6);
+    let (q1, r1, _) = chol_qr_once(a.as_ref(), 1e-12).expect("cond 1e5 passes the floor");
+    // One pass alone leaves u·cond² ≈ 1e-6: what the second pass is for.
+    let (orth1, _) = qr_errors(a.as_ref(), q1.as_ref(), r1.as_ref());
+    assert!(orth1 > 1e-10, "one pass already orthonormal to {orth1:e}");
+    let (q, r) = chol_qr(a.as_ref()).expect("cond 1e5 passes the floor");
+    let (orth, fit) = qr_errors(a.as_ref(), q.as_ref(), r.as_ref());
+    assert!(
+        orth < 1e-14 && fit < 1e-14,
+        "orthogonality {orth:e}, fit {fit:e}"
+    );
+}
