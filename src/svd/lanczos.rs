@@ -87,8 +87,7 @@ fn put_cols(basis: &mut Mat<f64>, at: usize, block: MatRef<'_, f64>) {
 /// Ritz triplets of a projection `X Θ Yᵀ`: `(θᵢ, U xᵢ, V[:, ..v_cols] yᵢ)`.
 pub(super) struct Ritz {
     theta: Vec<f64>,
-    /// Left vectors, only when the Ritz vectors are to be formed.
-    x: Option<Mat<f64>>,
+    x: Mat<f64>,
     y: Mat<f64>,
     /// Columns of V the right vectors refer to.
     v_cols: usize,
@@ -202,7 +201,7 @@ impl<'a> Lanczos<'a> {
     fn ritz_square(&self) -> Result<Ritz, SvdError> {
         let c = self.cu;
         let d = dense_svd(self.h.as_ref().submatrix(0, 0, c, c), true, true)?;
-        let (theta, x, y) = (d.s, d.u, d.v.expect("asked for v"));
+        let (theta, x, y) = (d.s, d.u.expect("asked for u"), d.v.expect("asked for v"));
         Ok(Ritz {
             theta,
             x,
@@ -216,7 +215,11 @@ impl<'a> Lanczos<'a> {
     /// which also uses the pending block: `Aᵀ uᵢ = θᵢ vᵢ` exactly and
     /// `A vᵢ − θᵢ uᵢ = (I − UUᵀ) A V_pending y_{i,pending}`, estimated by
     /// `‖R_last‖₂ ‖y_{i,pending}‖` (the next R is not known before the next pass).
-    fn ritz_rect(&self, with_x: bool) -> Result<Ritz, SvdError> {
+    /// The leading `r` triplets, from the eigendecomposition of `K Kᵀ = X Θ² Xᵀ` and
+    /// `Y = Kᵀ X Θ⁻¹`, which costs about 0.7 of the SVD of `K` at 120 × 144
+    /// (docs/PERFORMANCE.md); from the SVD of `K` when `θ_r < EIGH_FLOOR·θ₁`, below
+    /// which squaring would cost the small triplets their accuracy.
+    fn ritz_rect(&self, r: usize) -> Result<Ritz, SvdError> {
         let (b, c) = (self.b, self.cu);
         let mut k = Mat::<f64>::zeros(c, c + b);
         k.as_mut()
@@ -226,9 +229,19 @@ impl<'a> Lanczos<'a> {
         k.as_mut()
             .submatrix_mut(off, c, cpl.nrows(), b)
             .copy_from(cpl);
-        let d = dense_svd(k.as_ref(), with_x, true)?;
-        let (theta, x, y) = (d.s, d.u, d.v.expect("asked for v"));
-        let est = (0..c)
+        let (theta, x, y) = match leading_by_eigh(k.as_ref(), r) {
+            Some(t) => t,
+            None => {
+                let d = dense_svd(k.as_ref(), true, true)?;
+                let (x, y) = (d.u.expect("asked for u"), d.v.expect("asked for v"));
+                (
+                    d.s[..r].to_vec(),
+                    x.subcols(0, r).to_owned(),
+                    y.subcols(0, r).to_owned(),
+                )
+            }
+        };
+        let est = (0..r)
             .map(|i| self.r_norm * col_norm(y.as_ref().subrows(c, b), i))
             .collect();
         Ok(Ritz {
@@ -250,10 +263,7 @@ impl<'a> Lanczos<'a> {
             u.as_mut(),
             Accum::Replace,
             ub,
-            ritz.x
-                .as_ref()
-                .expect("left Ritz vectors computed")
-                .subcols(0, r),
+            ritz.x.as_ref().subcols(0, r),
             1.0,
             PAR,
         );
@@ -283,8 +293,7 @@ impl<'a> Lanczos<'a> {
             self.h[(i, i)] = ritz.theta[i];
         }
         let mut lx = Mat::<f64>::zeros(b, r);
-        let x = ritz.x.as_ref().expect("square Ritz has left vectors");
-        let last = x.as_ref().submatrix(c - b, 0, b, r);
+        let last = ritz.x.as_ref().submatrix(c - b, 0, b, r);
         matmul(
             lx.as_mut(),
             Accum::Replace,
@@ -306,25 +315,16 @@ impl<'a> Lanczos<'a> {
     ) -> Result<Svd, SvdError> {
         let b = self.b;
         let mut target = opts.tol;
-        let mut last_est = f64::INFINITY;
         loop {
             if self.step().is_none() {
                 return Err(product_failure(w));
             }
-            // The step that stops needs the left Ritz vectors too. Asking for them in the
-            // one dense SVD of this step when the last estimate was within
-            // [`LIKELY_LAST`] of the target saves the second SVD that stopping would
-            // otherwise take (faer's θ and Y are the same bits with or without X, so
-            // the estimates and the result are too).
-            let with_x = last_est <= LIKELY_LAST * target;
-            let rz = self.ritz_rect(with_x)?;
+            let rz = self.ritz_rect(k)?;
             let theta1 = rz.theta[0];
             let est_max = rz.est[..k].iter().copied().fold(0.0f64, f64::max);
             let est_rel = if theta1 > 0.0 { est_max / theta1 } else { 0.0 };
-            last_est = est_rel;
             let can_step = self.passes + STEP_PASSES + CERTIFICATE_PASSES <= opts.max_passes;
             if est_rel <= target || !can_step {
-                let rz = if with_x { rz } else { self.ritz_rect(true)? };
                 let (u, v) = self.vectors(&rz, k);
                 let s = rz.theta[..k].to_vec();
                 let res = residuals(self.a, &s, u.as_ref(), v.as_ref());
@@ -349,4 +349,56 @@ impl<'a> Lanczos<'a> {
             }
         }
     }
+}
+
+/// The leading `r` singular triplets of `k` (c × (c + b), c ≥ r) from the
+/// eigendecomposition of `k kᵀ` (faer, eigenvalues ascending): `(θ, X, Y)` with
+/// `Y = kᵀ X Θ⁻¹`, or `None` when `θ_r ≤ EIGH_FLOOR·θ₁` (or the decomposition fails).
+/// The squared problem resolves `θᵢ` to about `u·θ₁²/θᵢ` and keeps `Y` orthonormal to
+/// about `u·(θ₁/θᵢ)²`: 1e-12 at the floor.
+pub(super) fn leading_by_eigh(
+    k: MatRef<'_, f64>,
+    r: usize,
+) -> Option<(Vec<f64>, Mat<f64>, Mat<f64>)> {
+    use faer::linalg::evd::{self_adjoint_evd, self_adjoint_evd_scratch, ComputeEigenvectors};
+    let c = k.nrows();
+    let mut g = Mat::<f64>::zeros(c, c);
+    matmul(g.as_mut(), Accum::Replace, k, k.transpose(), 1.0, PAR);
+    let mut lambda = faer::diag::Diag::<f64>::zeros(c);
+    let mut e = Mat::<f64>::zeros(c, c);
+    let mut buf = MemBuffer::new(self_adjoint_evd_scratch::<f64>(
+        c,
+        ComputeEigenvectors::Yes,
+        PAR,
+        Default::default(),
+    ));
+    self_adjoint_evd(
+        g.as_ref(),
+        lambda.as_mut(),
+        Some(e.as_mut()),
+        PAR,
+        MemStack::new(&mut buf),
+        Default::default(),
+    )
+    .ok()?;
+    let lambda = lambda.column_vector();
+    let theta: Vec<f64> = (0..r).map(|i| lambda[c - 1 - i].max(0.0).sqrt()).collect();
+    if !(theta[0].is_finite() && theta[r - 1] > EIGH_FLOOR * theta[0]) {
+        return None;
+    }
+    let x = Mat::<f64>::from_fn(c, r, |i, j| e[(i, c - 1 - j)]);
+    let mut y = Mat::<f64>::zeros(k.ncols(), r);
+    matmul(
+        y.as_mut(),
+        Accum::Replace,
+        k.transpose(),
+        x.as_ref(),
+        1.0,
+        PAR,
+    );
+    for (j, &t) in theta.iter().enumerate() {
+        let inv = 1.0 / t;
+        y.col_as_slice_mut(j).iter_mut().for_each(|v| *v *= inv);
+    }
+    Some((theta, x, y))
 }

@@ -21,9 +21,11 @@
 //! subtracts the coupling the recurrence already knows (`Lᵀ` resp. `Rᵀ`), then one
 //! block classical Gram–Schmidt sweep against the whole basis (more while a sweep
 //! removes over half a column, Kahan–Parlett), then Cholesky QR, a second time when the
-//! first leaves the block's condition above 100 (Householder QR when it is ill-conditioned). Rayleigh–Ritz on the rectangular projection
-//! `K = Uᵀ A [V₁..ⱼ V_{j+1}] = [H | E_j Lᵀ]` (dense f64 SVD `K = X Θ Yᵀ`, which uses the
-//! pending block too: half a step better than `H` alone) gives Ritz triplets
+//! first leaves the block's condition above 100 (Householder QR when it is
+//! ill-conditioned). Rayleigh–Ritz on the rectangular projection
+//! `K = Uᵀ A [V₁..ⱼ V_{j+1}] = [H | E_j Lᵀ]` (its leading k triplets `K ≈ X Θ Yᵀ` from
+//! the f64 eigendecomposition of `K Kᵀ`, or its dense SVD when `θ_k < 10⁻²θ₁`; `K`
+//! uses the pending block too: half a step better than `H` alone) gives Ritz triplets
 //! `(θᵢ, U xᵢ, V yᵢ)` with `Aᵀ uᵢ = θᵢ vᵢ` and `‖A vᵢ − θᵢ uᵢ‖ = ‖R_{j+1} y_{i,j+1}‖`,
 //! estimated with the last `‖R_j‖₂` (measured 1.1–2× above the truth). Once the
 //! estimates are ≤ tol·θ₁ for all k triplets the certificate is computed, and the
@@ -73,14 +75,9 @@ const DEFICIENT: f64 = 1e-9;
 const CERTIFICATE_PASSES: usize = 2;
 /// Passes one Lanczos step costs.
 const STEP_PASSES: usize = 2;
-/// A step whose predecessor's estimate was within this factor of the target is taken
-/// to be the last: its projection's dense SVD computes the left vectors too (0.36 ms
-/// more at 120×144, where the repeat it saves costs 1.58 ms; faer 0.24, AMD EPYC).
-/// On the full-size 4B at `--svd-tol 1e-5` the estimate before the stopping step was at
-/// most 397× the tolerance (the last step took it down 172–1136×): with 1e3 every
-/// stopping step of the 356 targets was foreseen, and 29 other steps computed left
-/// vectors they did not use (docs/PERFORMANCE.md).
-const LIKELY_LAST: f64 = 1e3;
+/// Below `θ_r = EIGH_FLOOR·θ₁` a projection's Ritz triplets come from its SVD instead
+/// of the eigendecomposition of its square (`lanczos::leading_by_eigh`).
+const EIGH_FLOOR: f64 = 1e-2;
 
 /// Which engine [`svd`] runs (`svd.method` of `adapter_config.json`: `truncated`,
 /// `exact`).

@@ -462,34 +462,102 @@ fn tighter_tolerance_costs_more_passes() {
     assert!(tight.residuals.iter().all(|&r| r <= 1e-7));
 }
 
-/// The stopping step asks its one projection SVD for the left vectors too
-/// ([`LIKELY_LAST`]); that leaves its estimates, and so the result, as they were only
-/// if faer's singular values and right vectors are the same bits with or without the
-/// left ones. Checked on rectangular projections of the Lanczos shapes (c × (c + b)).
+/// A projection of the Lanczos shape, c × (c + 24): upper-banded, its scale decaying
+/// down the rows as `[H | E Lᵀ]`'s does, times `tail` from row `r` on.
+fn projection(c: usize, r: usize, tail: f64, rng: &mut Rng) -> Mat<f64> {
+    Mat::<f64>::from_fn(c, c + 24, |i, j| {
+        let scale = if i >= r { tail } else { 1.0 };
+        if j + 24 >= i {
+            scale * rng.normal() / (1.0 + i as f64)
+        } else {
+            0.0
+        }
+    })
+}
+
+/// The leading triplets of a projection from the eigendecomposition of its square
+/// against faer's SVD of it: the same singular values to 1e-13 of θ₁, the same vectors
+/// up to sign, `Y` orthonormal and `K Y = X Θ`.
 #[test]
-fn the_projection_svd_has_the_same_right_vectors_with_or_without_left_ones() {
+fn the_squared_projection_gives_its_leading_singular_triplets() {
     let mut rng = Rng::new(7);
     for c in [24usize, 72, 120] {
-        let k = Mat::<f64>::from_fn(c, c + 24, |i, j| {
-            // Upper-banded with a decaying scale, as `[H | E Lᵀ]` is.
-            if j + 24 >= i {
-                rng.normal() / (1.0 + i as f64)
-            } else {
-                0.0
+        let r = 16;
+        let k = projection(c, c, 1.0, &mut rng);
+        let (theta, x, y) = leading_by_eigh(k.as_ref(), r).expect("θ_r well above the floor");
+        let d = dense_svd(k.as_ref(), true, true).unwrap();
+        let (dx, dy) = (d.u.unwrap(), d.v.unwrap());
+        for i in 0..r {
+            assert!(
+                (theta[i] - d.s[i]).abs() <= 1e-13 * d.s[0],
+                "{c}: θ{i} {} against {}",
+                theta[i],
+                d.s[i]
+            );
+            let dot = |a: MatRef<'_, f64>, b: MatRef<'_, f64>| -> f64 {
+                (0..a.nrows())
+                    .map(|l| a[(l, i)] * b[(l, i)])
+                    .sum::<f64>()
+                    .abs()
+            };
+            assert!(
+                (dot(x.as_ref(), dx.as_ref()) - 1.0).abs() < 1e-9,
+                "{c}: x{i}"
+            );
+            assert!(
+                (dot(y.as_ref(), dy.as_ref()) - 1.0).abs() < 1e-9,
+                "{c}: y{i}"
+            );
+        }
+        let mut g = Mat::<f64>::zeros(r, r);
+        matmul(
+            g.as_mut(),
+            Accum::Replace,
+            y.transpose(),
+            y.as_ref(),
+            1.0,
+            PAR,
+        );
+        let mut ky = Mat::<f64>::zeros(c, r);
+        matmul(
+            ky.as_mut(),
+            Accum::Replace,
+            k.as_ref(),
+            y.as_ref(),
+            1.0,
+            PAR,
+        );
+        for j in 0..r {
+            for i in 0..r {
+                let want = if i == j { 1.0 } else { 0.0 };
+                assert!((g[(i, j)] - want).abs() < 1e-12, "{c}: YᵀY[{i}, {j}]");
             }
-        });
-        let without = dense_svd(k.as_ref(), false, true).unwrap();
-        let with = dense_svd(k.as_ref(), true, true).unwrap();
-        assert!(with.u.is_some() && without.u.is_none());
-        let bits = |s: &[f64]| s.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        assert_eq!(bits(&without.s), bits(&with.s), "{c}: singular values");
-        let (a, b) = (without.v.unwrap(), with.v.unwrap());
-        for j in 0..a.ncols() {
-            for i in 0..a.nrows() {
-                assert_eq!(a[(i, j)].to_bits(), b[(i, j)].to_bits(), "{c}: v[{i}, {j}]");
+            for i in 0..c {
+                let e = ky[(i, j)] - x[(i, j)] * theta[j];
+                assert!(e.abs() < 1e-13 * theta[0], "{c}: (KY − XΘ)[{i}, {j}]");
             }
         }
     }
+}
+
+/// Below the floor (θ_r ≤ 1e-2·θ₁) the squared problem is refused, for the SVD.
+#[test]
+fn a_projection_with_a_small_leading_triplet_is_left_to_the_svd() {
+    let mut rng = Rng::new(8);
+    // Rows from 8 on scaled by 1e-4: θ₉ … are at most ~1e-4 of θ₁ (rows 0–7 give
+    // the first 8 singular values, the others come from the scaled rows).
+    let k = projection(72, 8, 1e-4, &mut rng);
+    let d = dense_svd(k.as_ref(), false, false).unwrap();
+    assert!(
+        d.s[15] < 1e-2 * d.s[0],
+        "the construction: θ₁₆/θ₁ = {}",
+        d.s[15] / d.s[0]
+    );
+    assert!(leading_by_eigh(k.as_ref(), 16).is_none());
+    assert!(
+        leading_by_eigh(k.as_ref(), 8).is_some(),
+        "the first 8 are above the floor"
+    );
 }
 
 /// `Q₁ diag(s) Q₂ᵀ` (m × w) with singular values from 1 down to `1/cond`, geometric.

@@ -339,7 +339,7 @@ a582956e4cfa0217 moe/tokenizer.json
 f9fb046b97fbe27a moe/tokenizer_config.json
 7ab7abc9cd2c50f9 moe/video_preprocessor_config.json
 66cdf82084f152b7 t/.gse-output
-69c51b67a1ed3410 t/dataset.json
+b2f0546829fa2d3c t/dataset.json
 9a6d488e01c76979 t/dataset.safetensors
 e2445c6501e6f29a t/gradient_probe.json
 66cdf82084f152b7 t/model/.gse-output
@@ -401,7 +401,7 @@ f9fb046b97fbe27a t2/adapters/no-svd/base/tokenizer_config.json
 2d4c205520830bf5 t2/adapters/no-svd/init_adapter_model.safetensors
 e8c6d5ec1fbcf54c t2/adapters/no-svd/routing_stats.json
 5b717a68cc825e38 t2/curves.svg
-7de7454f960c8ecb t2/dataset.json
+7c2f750e8e4df95d t2/dataset.json
 78c24655967fbf4d t2/dataset.safetensors
 66cdf82084f152b7 t2/model/.gse-output
 fee9427c9b6415a9 t2/model/chat_template.jinja
@@ -413,7 +413,7 @@ a582956e4cfa0217 t2/model/tokenizer.json
 f9fb046b97fbe27a t2/model/tokenizer_config.json
 7ab7abc9cd2c50f9 t2/model/video_preprocessor_config.json
 3450c97d71773fc4 t2/train_log.csv
-a8ec42e9f5169116 t2/train_log.json
+dbfb82e77ac65f19 t2/train_log.json
 309c9e8c5461d3a1 y.safetensors
 ";
 
