@@ -58,6 +58,120 @@ pub(super) fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64
     })
 }
 
+/// The start block `V₁` (n × b) of the block iteration on `a` (m × n) and its product
+/// `a V₁` (m × b), without a pass over `a`: `c = START_SAMPLES·b` columns `S` of `a`
+/// drawn uniformly in groups of [`START_GROUP`] adjacent ones, `G = a[:, S]`, the
+/// leading `b` eigenvectors `Z` of `GᵀG`, and `V₁ = E_S Z` (distinct coordinate
+/// vectors rotated: orthonormal), so that `a V₁ = G Z`, formed in f32 as every other
+/// product of the iteration. `V₁` spans a sketch of `a`'s leading right singular
+/// subspace, and the first step's product is free (docs/PERFORMANCE.md).
+pub(super) fn sampled_start(a: MatRef<'_, f32>, b: usize, rng: &mut Rng) -> (Mat<f64>, Mat<f64>) {
+    use faer::linalg::evd::{self_adjoint_evd, self_adjoint_evd_scratch, ComputeEigenvectors};
+    let (m, n) = a.shape();
+    let c = (START_SAMPLES * b).min(n);
+    let group = if n >= 4 * c { START_GROUP } else { 1 };
+    let (groups, take) = (n / group, c.div_ceil(group));
+    // A partial Fisher–Yates shuffle draws the groups; sorted, they are read in order.
+    let mut order: Vec<usize> = (0..groups).collect();
+    for i in 0..take {
+        let pick = i + (rng.next_u64() % (groups - i) as u64) as usize;
+        order.swap(i, pick);
+    }
+    let mut picked = order[..take].to_vec();
+    picked.sort_unstable();
+    let cols: Vec<usize> = picked
+        .iter()
+        .flat_map(|&g| g * group..(g + 1) * group)
+        .take(c)
+        .collect();
+    // G (m × c) in `a`'s own layout: a row-major `a` (`W` itself) is read row by row,
+    // each row's sampled groups in order and the rows ahead prefetched, into a
+    // row-major G; any other column by column into a column-major G (written across
+    // the rows, a 9728-row G left L2 at every column).
+    let mut g = vec![0.0f32; m * c];
+    match a.row(0).try_as_row_major() {
+        Some(_) => {
+            const AHEAD: usize = 8;
+            let base = a.as_ptr();
+            let rs = a.row_stride();
+            for i in 0..m {
+                if i + AHEAD < m {
+                    for &col in cols.iter().step_by(group) {
+                        // SAFETY: row i + AHEAD < m, column col < n: inside `a`.
+                        unsafe { prefetch(base.offset((i + AHEAD) as isize * rs).add(col)) };
+                    }
+                }
+                let row = a.row(i).try_as_row_major().expect("row-major").as_slice();
+                for (d, &col) in g[i * c..(i + 1) * c].iter_mut().zip(&cols) {
+                    *d = row[col];
+                }
+            }
+        }
+        None => {
+            for (j, &col) in cols.iter().enumerate() {
+                let src = a.col(col);
+                for (i, d) in g[j * m..(j + 1) * m].iter_mut().enumerate() {
+                    *d = src[i];
+                }
+            }
+        }
+    }
+    let g = match a.row(0).try_as_row_major() {
+        Some(_) => MatRef::from_row_major_slice(&g, m, c),
+        None => MatRef::from_column_major_slice(&g, m, c),
+    };
+    let mut gram = Mat::<f32>::zeros(c, c);
+    matmul(gram.as_mut(), Accum::Replace, g.transpose(), g, 1.0, PAR);
+    let gram = Mat::<f64>::from_fn(c, c, |i, j| f64::from(gram[(i, j)]));
+    let mut lambda = faer::diag::Diag::<f64>::zeros(c);
+    let mut e = Mat::<f64>::zeros(c, c);
+    let mut buf = MemBuffer::new(self_adjoint_evd_scratch::<f64>(
+        c,
+        ComputeEigenvectors::Yes,
+        PAR,
+        Default::default(),
+    ));
+    let finite = (0..c).all(|j| gram.col_as_slice(j).iter().all(|x| x.is_finite()));
+    let evd = finite
+        && self_adjoint_evd(
+            gram.as_ref(),
+            lambda.as_mut(),
+            Some(e.as_mut()),
+            PAR,
+            MemStack::new(&mut buf),
+            Default::default(),
+        )
+        .is_ok();
+    let z = if evd {
+        // Eigenvalues ascending: the last b columns, largest first.
+        Mat::<f64>::from_fn(c, b, |i, j| e[(i, c - 1 - j)])
+    } else {
+        // A non-finite sample (the first step then reports it) or, not seen, an
+        // eigendecomposition that failed: the first b sampled columns themselves.
+        Mat::<f64>::from_fn(c, b, |i, j| f64::from(u8::from(i == j)))
+    };
+    let mut start = Mat::<f64>::zeros(n, b);
+    for (t, &col) in cols.iter().enumerate() {
+        for j in 0..b {
+            start[(col, j)] = z[(t, j)];
+        }
+    }
+    let z32 = Mat::<f32>::from_fn(c, b, |i, j| z[(i, j)] as f32);
+    let mut first = Mat::<f32>::zeros(m, b);
+    matmul(first.as_mut(), Accum::Replace, g, z32.as_ref(), 1.0, PAR);
+    let first = Mat::<f64>::from_fn(m, b, |i, j| f64::from(first[(i, j)]));
+    (start, first)
+}
+
+/// A hint to bring the line of `p` into the caches (nothing off x86-64).
+#[inline(always)]
+unsafe fn prefetch(p: *const f32) {
+    #[cfg(target_arch = "x86_64")]
+    core::arch::x86_64::_mm_prefetch::<{ core::arch::x86_64::_MM_HINT_T0 }>(p.cast());
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
+}
+
 thread_local! {
     /// [`product`]'s f32 block and result, reused from pass to pass on a worker (at most
     /// `(m + n)·stride(b)` floats: a pass no longer maps and faults in fresh pages).
@@ -114,18 +228,28 @@ pub(super) struct Lanczos<'a> {
     /// ‖R‖₂ of the last U-side step, a proxy for the next one.
     r_norm: f64,
     passes: usize,
+    /// `A · V₁` of the start block ([`sampled_start`]), until the first step takes it.
+    start: Option<Mat<f64>>,
     /// Running estimate of ‖A‖ (largest product column norm seen).
     scale: f64,
     rng: Rng,
 }
 
 impl<'a> Lanczos<'a> {
-    pub(super) fn new(a: MatRef<'a, f32>, b: usize, mut rng: Rng) -> Self {
+    /// The iteration on `a` with blocks of `b` columns, started from [`sampled_start`]
+    /// when `sampled`, else from a Gaussian block (its first step then takes a pass).
+    pub(super) fn new(a: MatRef<'a, f32>, b: usize, sampled: bool, mut rng: Rng) -> Self {
         let (m, n) = a.shape();
         let cap = (MAX_BASIS_BLOCKS * b).min(n);
-        let mut start = Mat::<f64>::from_fn(n, b, |_, _| rng.normal());
-        let empty = Mat::<f64>::zeros(n, 0);
-        orthonormalize(empty.as_ref(), &mut start, None, 0.0, &mut rng);
+        let (start, first) = if sampled {
+            let (start, first) = sampled_start(a, b, &mut rng);
+            (start, Some(first))
+        } else {
+            let mut start = Mat::<f64>::from_fn(n, b, |_, _| rng.normal());
+            let empty = Mat::<f64>::zeros(n, 0);
+            orthonormalize(empty.as_ref(), &mut start, None, 0.0, &mut rng);
+            (start, None)
+        };
         // The bases reserve their whole capacity but grow column by column as the
         // iteration fills them: the pages of columns never used (half of them in a
         // 5-step run) are never touched, where zeroing all of them took 10 % of a
@@ -146,17 +270,30 @@ impl<'a> Lanczos<'a> {
             coupling: (0, Mat::zeros(0, b)),
             r_norm: 0.0,
             passes: 0,
+            start: first,
             scale: 0.0,
             rng,
         }
     }
 
-    /// One block step: U_j from A V_pending, the next V_pending from Aᵀ U_j. Two passes.
+    /// One block step: U_j from A V_pending, the next V_pending from Aᵀ U_j. Two passes;
+    /// one for the first step, whose `A V₁` the start brought.
     fn step(&mut self) -> Option<()> {
         let (b, cu) = (self.b, self.cu);
         debug_assert!(cu + 2 * b <= self.cap);
-        let (mut p, pn) = product(self.a, self.v.as_ref().subcols(cu, b))?;
-        self.passes += 1;
+        let (mut p, pn) = match self.start.take() {
+            Some(p) => {
+                let pn = (0..b).map(|j| col_norm(p.as_ref(), j)).fold(0.0, f64::max);
+                if !pn.is_finite() {
+                    return None;
+                }
+                (p, pn)
+            }
+            None => {
+                self.passes += 1;
+                product(self.a, self.v.as_ref().subcols(cu, b))?
+            }
+        };
         self.scale = self.scale.max(pn);
         let (off, ref cpl) = self.coupling;
         let known = (cpl.nrows() > 0).then(|| (off, cpl.as_ref()));

@@ -75,6 +75,25 @@ const DEFICIENT: f64 = 1e-9;
 const CERTIFICATE_PASSES: usize = 2;
 /// Passes one Lanczos step costs.
 const STEP_PASSES: usize = 2;
+/// At a tolerance of at least [`TIGHT_TOL`], on a matrix of at least
+/// [`START_MIN_ELEMENTS`], the block iteration starts from the
+/// leading `b`-dimensional subspace of `START_SAMPLES·b` sampled columns
+/// (`lanczos::sampled_start`), whose product costs no pass. Measured on the full-size 4B
+/// at `--svd-tol 1e-5` (docs/PERFORMANCE.md): every target then certifies in 11
+/// passes, where the Gaussian start took 12 on 344 and 14 on 12; `b` sampled columns
+/// used as they are left 44 targets at 13, 2b rotated 5. Below `TIGHT_TOL` the start
+/// stays Gaussian: the sampled one puts products of size σ₁ into the first block,
+/// whose f32 rounding lifts the leading triplet's floor (1.0e-7 after 63 passes where
+/// the Gaussian start certifies 1e-7 in 12: `tighter_tolerance_costs_more_passes`).
+const START_SAMPLES: usize = 3;
+/// Below this many elements the pass the sampled start saves costs less than the start
+/// itself (a 1024×1024 pass at 24 columns is about 0.4 ms, the start's 72×72
+/// eigendecomposition and its gathers about 0.35), and the start stays Gaussian.
+const START_MIN_ELEMENTS: usize = 1 << 20;
+/// Adjacent columns sampled together for the start (one cache line's worth of a
+/// row-major row in two groups), when the matrix has at least 4·START_SAMPLES·b
+/// columns.
+const START_GROUP: usize = 16;
 /// Below `θ_r = EIGH_FLOOR·θ₁` a projection's Ritz triplets come from its SVD instead
 /// of the eigendecomposition of its square (`lanczos::leading_by_eigh`).
 const EIGH_FLOOR: f64 = 1e-2;
@@ -190,7 +209,8 @@ pub fn svd(w: MatRef<'_, f32>, opts: &SvdOptions) -> Result<Svd, SvdError> {
     let a = if tall { w } else { w.transpose() };
     let mut out = match b {
         Some(b) if lanczos => {
-            let mut engine = Lanczos::new(a, b, Rng::new(opts.seed));
+            let sampled = opts.tol >= TIGHT_TOL && m * n >= START_MIN_ELEMENTS;
+            let mut engine = Lanczos::new(a, b, sampled, Rng::new(opts.seed));
             engine.run(w, k, opts)?
         }
         _ => exact(a, w, k)?,

@@ -628,3 +628,93 @@ fn an_ill_conditioned_block_takes_a_second_cholesky_pass() {
         "orthogonality {orth:e}, fit {fit:e}"
     );
 }
+
+#[test]
+fn the_sampled_start_is_orthonormal_on_adjacent_sampled_columns_and_brings_its_product() {
+    // 200 × 1000 (n ≥ 4c: groups of START_GROUP) and 200 × 150 (single columns), the
+    // matrix row-major and column-major: the same draws, so the same start.
+    let b = 24;
+    let c = START_SAMPLES * b;
+    for (m, n) in [(200, 1000), (200, 150)] {
+        let buf = gaussian(m, n, 17);
+        let row_major = MatRef::from_row_major_slice(&buf, m, n);
+        let col_buf: Vec<f32> = (0..n)
+            .flat_map(|j| (0..m).map(move |i| (i, j)))
+            .map(|(i, j)| buf[i * n + j])
+            .collect();
+        let col_major = MatRef::from_column_major_slice(&col_buf, m, n);
+        let (s1, p1) = lanczos::sampled_start(row_major, b, &mut Rng::new(3));
+        let (s2, p2) = lanczos::sampled_start(col_major, b, &mut Rng::new(3));
+        assert!(max_ortho_err(s1.as_ref()) < 1e-13);
+        // The rows the start uses: c of them, in aligned groups when n ≥ 4c.
+        let used: Vec<usize> = (0..n)
+            .filter(|&r| (0..b).any(|j| s1[(r, j)] != 0.0))
+            .collect();
+        assert_eq!(used.len(), c.min(n), "{m}×{n}");
+        if n >= 4 * c {
+            for g in used.chunks(START_GROUP) {
+                assert_eq!(g[0] % START_GROUP, 0, "{m}×{n}: group at {}", g[0]);
+                assert!(g.windows(2).all(|w| w[1] == w[0] + 1));
+            }
+        }
+        for j in 0..b {
+            for r in 0..n {
+                assert_eq!(s1[(r, j)].to_bits(), s2[(r, j)].to_bits());
+            }
+            // Its product against a · V₁ in f64 by plain loops: f32 rounding of the
+            // start and of c-term sums, far below 1e-5 of the column.
+            let exact: Vec<f64> = (0..m)
+                .map(|i| {
+                    (0..n)
+                        .map(|r| f64::from(buf[i * n + r]) * s1[(r, j)])
+                        .sum::<f64>()
+                })
+                .collect();
+            let norm = exact.iter().map(|x| x * x).sum::<f64>().sqrt();
+            for (got, name) in [(&p1, "row-major"), (&p2, "column-major")] {
+                let err = (0..m)
+                    .map(|i| (got[(i, j)] - exact[i]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                assert!(err < 1e-5 * norm, "{m}×{n} {name}: column {j} off by {err}");
+            }
+        }
+    }
+}
+
+#[test]
+fn a_matrix_of_low_rank_is_certified_in_three_passes_and_the_certificate() {
+    // Rank 8, k = 4 (b = 12), 1200 × 1000 (above START_MIN_ELEMENTS): the free first
+    // product A V₁ already spans A's column
+    // space (V₁ is 12-dimensional, generic against the row space), pass 1 (Aᵀ U₁)
+    // its row space; step 2's A V₂ (pass 2) leaves nothing (‖R₂‖ ≈ 0, the estimate
+    // 0), Aᵀ U₂ is pass 3, then the certificate's 2: 5 in all, where the Gaussian
+    // start (below TIGHT_TOL, or below START_MIN_ELEMENTS) needs one more, for the
+    // first product.
+    let (m, n) = (1200, 1000);
+    let buf = spectral(m, n, &power_law(8, 3.0), 0.0, 23);
+    let w = MatRef::from_row_major_slice(&buf, m, n);
+    let o = SvdOptions {
+        tol: 1e-5,
+        ..opts(4)
+    };
+    let r = svd(w, &o).unwrap();
+    check_invariants(w, &r, &o);
+    assert_eq!(r.passes, 5, "residuals {:?}", r.residuals);
+    let g = svd(
+        w,
+        &SvdOptions {
+            tol: 0.99 * TIGHT_TOL,
+            ..o.clone()
+        },
+    )
+    .unwrap();
+    assert_eq!(g.passes, 6, "residuals {:?}", g.residuals);
+    let (m, n) = (400, 300);
+    assert!(m * n < START_MIN_ELEMENTS);
+    let buf = spectral(m, n, &power_law(8, 3.0), 0.0, 23);
+    let w = MatRef::from_row_major_slice(&buf, m, n);
+    let small = svd(w, &o).unwrap();
+    check_invariants(w, &small, &o);
+    assert_eq!(small.passes, 6, "residuals {:?}", small.residuals);
+}
