@@ -17,7 +17,9 @@
 //! where `L` (b × b) is the R factor of the last V remainder (`R_j` is that of U_j).
 //! One step costs two passes over `W` (one f32 product `A·V_pending`, one `Aᵀ·U_j`, b
 //! columns each, the f64 vectors rounded to f32, in `kernel`'s fixed FMA chains);
-//! everything else is f64. Orthogonalization
+//! everything else is f64. The start `V₁` is the leading b-dimensional subspace of 3b
+//! sampled columns of `A`, whose product `A·V₁` costs no pass (`lanczos::sampled_start`;
+//! a seeded Gaussian block below 2^20 elements or a tolerance of 1e-6). Orthogonalization
 //! subtracts the coupling the recurrence already knows (`Lᵀ` resp. `Rᵀ`), then one
 //! block classical Gram–Schmidt sweep against the whole basis (more while a sweep
 //! removes over half a column, Kahan–Parlett), then Cholesky QR, a second time when the
