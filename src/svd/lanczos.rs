@@ -66,7 +66,6 @@ pub(super) fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64
 /// product of the iteration. `V₁` spans a sketch of `a`'s leading right singular
 /// subspace, and the first step's product is free (docs/PERFORMANCE.md).
 pub(super) fn sampled_start(a: MatRef<'_, f32>, b: usize, rng: &mut Rng) -> (Mat<f64>, Mat<f64>) {
-    use faer::linalg::evd::{self_adjoint_evd, self_adjoint_evd_scratch, ComputeEigenvectors};
     let (m, n) = a.shape();
     let c = (START_SAMPLES * b).min(n);
     let group = if n >= 4 * c { START_GROUP } else { 1 };
@@ -123,26 +122,13 @@ pub(super) fn sampled_start(a: MatRef<'_, f32>, b: usize, rng: &mut Rng) -> (Mat
     let mut gram = Mat::<f32>::zeros(c, c);
     matmul(gram.as_mut(), Accum::Replace, g.transpose(), g, 1.0, PAR);
     let gram = Mat::<f64>::from_fn(c, c, |i, j| f64::from(gram[(i, j)]));
-    let mut lambda = faer::diag::Diag::<f64>::zeros(c);
-    let mut e = Mat::<f64>::zeros(c, c);
-    let mut buf = MemBuffer::new(self_adjoint_evd_scratch::<f64>(
-        c,
-        ComputeEigenvectors::Yes,
-        PAR,
-        Default::default(),
-    ));
     let finite = (0..c).all(|j| gram.col_as_slice(j).iter().all(|x| x.is_finite()));
-    let evd = finite
-        && self_adjoint_evd(
-            gram.as_ref(),
-            lambda.as_mut(),
-            Some(e.as_mut()),
-            PAR,
-            MemStack::new(&mut buf),
-            Default::default(),
-        )
-        .is_ok();
-    let z = if evd {
+    let evd = if finite {
+        sym_eigh(gram.as_ref())
+    } else {
+        None
+    };
+    let z = if let Some((_, e)) = evd {
         // Eigenvalues ascending: the last b columns, largest first.
         Mat::<f64>::from_fn(c, b, |i, j| e[(i, c - 1 - j)])
     } else {
@@ -488,19 +474,11 @@ impl<'a> Lanczos<'a> {
     }
 }
 
-/// The leading `r` singular triplets of `k` (c × (c + b), c ≥ r) from the
-/// eigendecomposition of `k kᵀ` (faer, eigenvalues ascending): `(θ, X, Y)` with
-/// `Y = kᵀ X Θ⁻¹`, or `None` when `θ_r ≤ EIGH_FLOOR·θ₁` (or the decomposition fails).
-/// The squared problem resolves `θᵢ` to about `u·θ₁²/θᵢ` and keeps `Y` orthonormal to
-/// about `u·(θ₁/θᵢ)²`: 1e-12 at the floor.
-pub(super) fn leading_by_eigh(
-    k: MatRef<'_, f64>,
-    r: usize,
-) -> Option<(Vec<f64>, Mat<f64>, Mat<f64>)> {
+/// The eigenvalues (ascending) and eigenvectors of the symmetric `g` (faer's
+/// self-adjoint decomposition), or `None` when it fails.
+fn sym_eigh(g: MatRef<'_, f64>) -> Option<(Vec<f64>, Mat<f64>)> {
     use faer::linalg::evd::{self_adjoint_evd, self_adjoint_evd_scratch, ComputeEigenvectors};
-    let c = k.nrows();
-    let mut g = Mat::<f64>::zeros(c, c);
-    matmul(g.as_mut(), Accum::Replace, k, k.transpose(), 1.0, PAR);
+    let c = g.nrows();
     let mut lambda = faer::diag::Diag::<f64>::zeros(c);
     let mut e = Mat::<f64>::zeros(c, c);
     let mut buf = MemBuffer::new(self_adjoint_evd_scratch::<f64>(
@@ -510,7 +488,7 @@ pub(super) fn leading_by_eigh(
         Default::default(),
     ));
     self_adjoint_evd(
-        g.as_ref(),
+        g,
         lambda.as_mut(),
         Some(e.as_mut()),
         PAR,
@@ -518,7 +496,22 @@ pub(super) fn leading_by_eigh(
         Default::default(),
     )
     .ok()?;
-    let lambda = lambda.column_vector();
+    Some((lambda.column_vector().iter().copied().collect(), e))
+}
+
+/// The leading `r` singular triplets of `k` (c × (c + b), c ≥ r) from the
+/// eigendecomposition of `k kᵀ` (faer, eigenvalues ascending): `(θ, X, Y)` with
+/// `Y = kᵀ X Θ⁻¹`, or `None` when `θ_r ≤ EIGH_FLOOR·θ₁` (or the decomposition fails).
+/// The squared problem resolves `θᵢ` to about `u·θ₁²/θᵢ` and keeps `Y` orthonormal to
+/// about `u·(θ₁/θᵢ)²`: 1e-12 at the floor.
+pub(super) fn leading_by_eigh(
+    k: MatRef<'_, f64>,
+    r: usize,
+) -> Option<(Vec<f64>, Mat<f64>, Mat<f64>)> {
+    let c = k.nrows();
+    let mut g = Mat::<f64>::zeros(c, c);
+    matmul(g.as_mut(), Accum::Replace, k, k.transpose(), 1.0, PAR);
+    let (lambda, e) = sym_eigh(g.as_ref())?;
     let theta: Vec<f64> = (0..r).map(|i| lambda[c - 1 - i].max(0.0).sqrt()).collect();
     if !(theta[0].is_finite() && theta[r - 1] > EIGH_FLOOR * theta[0]) {
         return None;
