@@ -84,40 +84,30 @@ pub(super) fn sampled_start(a: MatRef<'_, f32>, b: usize, rng: &mut Rng) -> (Mat
         .take(c)
         .collect();
     // G (m × c) in `a`'s own layout: a row-major `a` (`W` itself) is read row by row,
-    // each row's sampled groups in order and the rows ahead prefetched, into a
-    // row-major G; any other column by column into a column-major G (written across
-    // the rows, a 9728-row G left L2 at every column).
+    // each row's sampled groups in order, into a row-major G; any other column by
+    // column into a column-major G (written across its rows instead, a 9728-row G left
+    // L2 at every column).
     let mut g = vec![0.0f32; m * c];
-    match a.row(0).try_as_row_major() {
-        Some(_) => {
-            const AHEAD: usize = 8;
-            let base = a.as_ptr();
-            let rs = a.row_stride();
-            for i in 0..m {
-                if i + AHEAD < m {
-                    for &col in cols.iter().step_by(group) {
-                        // SAFETY: row i + AHEAD < m, column col < n: inside `a`.
-                        unsafe { prefetch(base.offset((i + AHEAD) as isize * rs).add(col)) };
-                    }
-                }
-                let row = a.row(i).try_as_row_major().expect("row-major").as_slice();
-                for (d, &col) in g[i * c..(i + 1) * c].iter_mut().zip(&cols) {
-                    *d = row[col];
-                }
+    let row_major = a.row(0).try_as_row_major().is_some();
+    if row_major {
+        for i in 0..m {
+            let row = a.row(i).try_as_row_major().expect("row-major").as_slice();
+            for (d, &col) in g[i * c..(i + 1) * c].iter_mut().zip(&cols) {
+                *d = row[col];
             }
         }
-        None => {
-            for (j, &col) in cols.iter().enumerate() {
-                let src = a.col(col);
-                for (i, d) in g[j * m..(j + 1) * m].iter_mut().enumerate() {
-                    *d = src[i];
-                }
+    } else {
+        for (j, &col) in cols.iter().enumerate() {
+            let src = a.col(col);
+            for (i, d) in g[j * m..(j + 1) * m].iter_mut().enumerate() {
+                *d = src[i];
             }
         }
     }
-    let g = match a.row(0).try_as_row_major() {
-        Some(_) => MatRef::from_row_major_slice(&g, m, c),
-        None => MatRef::from_column_major_slice(&g, m, c),
+    let g = if row_major {
+        MatRef::from_row_major_slice(&g, m, c)
+    } else {
+        MatRef::from_column_major_slice(&g, m, c)
     };
     let mut gram = Mat::<f32>::zeros(c, c);
     matmul(gram.as_mut(), Accum::Replace, g.transpose(), g, 1.0, PAR);
@@ -147,15 +137,6 @@ pub(super) fn sampled_start(a: MatRef<'_, f32>, b: usize, rng: &mut Rng) -> (Mat
     matmul(first.as_mut(), Accum::Replace, g, z32.as_ref(), 1.0, PAR);
     let first = Mat::<f64>::from_fn(m, b, |i, j| f64::from(first[(i, j)]));
     (start, first)
-}
-
-/// A hint to bring the line of `p` into the caches (nothing off x86-64).
-#[inline(always)]
-unsafe fn prefetch(p: *const f32) {
-    #[cfg(target_arch = "x86_64")]
-    core::arch::x86_64::_mm_prefetch::<{ core::arch::x86_64::_MM_HINT_T0 }>(p.cast());
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = p;
 }
 
 thread_local! {
