@@ -107,7 +107,7 @@ unsafe fn paired_tile<const NV: usize, const P: usize, const ROWS: bool>(
                     main[0][v] = _mm512_fmadd_ps(b0, xv, main[0][v]);
                     main[1][v] = _mm512_fmadd_ps(b1, xv, main[1][v]);
                 }
-                *half = _mm512_fmadd_ps(_mm512_mask_blend_ps(0xFF00, b0, b1), xh, *half);
+                *half = _mm512_fmadd_ps(blend_halves(b0, b1), xh, *half);
             }
         }
         t0 = t1;
@@ -124,4 +124,29 @@ unsafe fn paired_tile<const NV: usize, const P: usize, const ROWS: bool>(
             _mm512_extractf32x8_ps::<1>(*half),
         );
     }
+}
+
+/// `b0`'s lanes 0–7 and `b1`'s 8–15, by `vblendmps`, which runs beside the FMAs. Written
+/// as `_mm512_mask_blend_ps`, LLVM turned the blend of two broadcasts into a
+/// `vpermt2ps`, which takes an FMA unit's slot: 16 slots a chain step for 12 FMAs (a
+/// loop of 12 FMAs took 2.66 ns with 4 `vpermt2ps`, 2.01 ns with 4 `vblendmps`, 2.00 ns
+/// alone; a 9728×2560 `A·X` at 24 columns 6.66–6.90 → 5.95–6.18 ms; AMD EPYC Zen 5,
+/// docs/PERFORMANCE.md). The same values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn blend_halves(b0: __m512, b1: __m512) -> __m512 {
+    let r: __m512;
+    // SAFETY: register operands only; AVX-512F is enabled for this function.
+    unsafe {
+        core::arch::asm!(
+            "vblendmps {r}{{{k}}}, {a}, {b}",
+            r = lateout(zmm_reg) r,
+            k = in(kreg) 0xFF00u16,
+            a = in(zmm_reg) b0,
+            b = in(zmm_reg) b1,
+            options(pure, nomem, nostack, preserves_flags),
+        );
+    }
+    r
 }
