@@ -190,6 +190,8 @@ pub(super) struct Lanczos<'a> {
     cu: usize,
     /// R factor of the last V remainder (b × b): `Aᵀ U_last = … + V_pending L`.
     tail: Mat<f64>,
+    /// `‖tail‖₂`, a proxy for the next one; `None` before the first V-side half step.
+    l_norm: Option<f64>,
     /// `Uᵀ A V_pending` (row offset into U, block), known from the recurrence.
     coupling: (usize, Mat<f64>),
     /// ‖R‖₂ of the last U-side step, a proxy for the next one.
@@ -200,12 +202,21 @@ pub(super) struct Lanczos<'a> {
     /// Running estimate of ‖A‖ (largest product column norm seen).
     scale: f64,
     rng: Rng,
+    /// Whether half-step stops are tried ([`Lanczos::run`]).
+    half: bool,
 }
 
 impl<'a> Lanczos<'a> {
     /// The iteration on `a` with blocks of `b` columns, started from [`sampled_start`]
-    /// when `sampled`, else from a Gaussian block (its first step then takes a pass).
-    pub(super) fn new(a: MatRef<'a, f32>, b: usize, sampled: bool, mut rng: Rng) -> Self {
+    /// when `sampled`, else from a Gaussian block (its first step then takes a pass);
+    /// half-step stops are tried when `half`.
+    pub(super) fn new(
+        a: MatRef<'a, f32>,
+        b: usize,
+        sampled: bool,
+        half: bool,
+        mut rng: Rng,
+    ) -> Self {
         let (m, n) = a.shape();
         let cap = (MAX_BASIS_BLOCKS * b).min(n);
         let (start, first) = if sampled {
@@ -234,18 +245,21 @@ impl<'a> Lanczos<'a> {
             h: Mat::zeros(cap, cap),
             cu: 0,
             tail: Mat::zeros(b, b),
+            l_norm: None,
             coupling: (0, Mat::zeros(0, b)),
             r_norm: 0.0,
             passes: 0,
             start: first,
             scale: 0.0,
             rng,
+            half,
         }
     }
 
-    /// One block step: U_j from A V_pending, the next V_pending from Aᵀ U_j. Two passes;
-    /// one for the first step, whose `A V₁` the start brought.
-    fn step(&mut self) -> Option<()> {
+    /// The U-side half of a block step: U_j from A V_pending, one pass (none for the
+    /// first step, whose `A V₁` the start brought). Afterwards `A V[:, ..cu] = U H`
+    /// with the square `H`; returns `R_j`, which the V-side half needs.
+    fn left(&mut self) -> Option<Mat<f64>> {
         let (b, cu) = (self.b, self.cu);
         debug_assert!(cu + 2 * b <= self.cap);
         let (mut p, pn) = match self.start.take() {
@@ -280,7 +294,14 @@ impl<'a> Lanczos<'a> {
         put_cols(&mut self.u, cu, p.as_ref());
         self.cu = cu + b;
         self.r_norm = dense_svd(r.as_ref(), false, false).map_or(f64::INFINITY, |d| d.s[0]);
+        Some(r)
+    }
 
+    /// The V-side half of a block step: the next V_pending from `Aᵀ U_j`, one pass;
+    /// `r` is `R_j` from [`Lanczos::left`].
+    fn right(&mut self, r: Mat<f64>) -> Option<()> {
+        let b = self.b;
+        let cu = self.cu - b;
         let (mut z, zn) = product(self.a.transpose(), self.u.as_ref().subcols(cu, b))?;
         self.passes += 1;
         self.scale = self.scale.max(zn);
@@ -296,6 +317,7 @@ impl<'a> Lanczos<'a> {
         );
         put_cols(&mut self.v, cu + b, z.as_ref());
         self.coupling = (cu, l.transpose().to_owned());
+        self.l_norm = Some(dense_svd(l.as_ref(), false, false).map_or(f64::INFINITY, |d| d.s[0]));
         self.tail = l;
         Some(())
     }
@@ -315,24 +337,41 @@ impl<'a> Lanczos<'a> {
         })
     }
 
-    /// Rayleigh–Ritz on the rectangular `K = Uᵀ A V = [H | coupling]` (cu × (cu + b)),
-    /// which also uses the pending block: `Aᵀ uᵢ = θᵢ vᵢ` exactly and
+    /// Rayleigh–Ritz for the stopping test, on one of two projections, `r` triplets.
+    ///
+    /// After a whole step (`pending`), the rectangular `K = Uᵀ A V = [H | coupling]`
+    /// (cu × (cu + b)), which also uses the pending block: `Aᵀ uᵢ = θᵢ vᵢ` exactly and
     /// `A vᵢ − θᵢ uᵢ = (I − UUᵀ) A V_pending y_{i,pending}`, estimated by
     /// `‖R_last‖₂ ‖y_{i,pending}‖` (the next R is not known before the next pass).
+    ///
+    /// After the U-side half of a step (not `pending`), the square `K = H` (cu × cu):
+    /// `A vᵢ = θᵢ uᵢ` exactly and `Aᵀ uᵢ − θᵢ vᵢ = V_next L_j x_{i,last}`, with `L_j`
+    /// not known before the V-side pass; estimated by `‖L_{j−1}‖₂ ‖x_{i,last}‖`, the last
+    /// block's part of `xᵢ` ([`HALF_TRY`] says how far to trust it). `None` before the
+    /// first V-side half, when no L is known.
+    ///
     /// The leading `r` triplets, from the eigendecomposition of `K Kᵀ = X Θ² Xᵀ` and
     /// `Y = Kᵀ X Θ⁻¹`, which costs about 0.7 of the SVD of `K` at 120 × 144
     /// (docs/PERFORMANCE.md); from the SVD of `K` when `θ_r < EIGH_FLOOR·θ₁`, below
     /// which squaring would cost the small triplets their accuracy.
-    fn ritz_rect(&self, r: usize) -> Result<Ritz, SvdError> {
+    fn ritz_leading(&self, r: usize, pending: bool) -> Result<Option<Ritz>, SvdError> {
         let (b, c) = (self.b, self.cu);
-        let mut k = Mat::<f64>::zeros(c, c + b);
+        let l_norm = match (pending, self.l_norm) {
+            (true, _) => 0.0,
+            (false, Some(l)) => l,
+            (false, None) => return Ok(None),
+        };
+        let cols = if pending { c + b } else { c };
+        let mut k = Mat::<f64>::zeros(c, cols);
         k.as_mut()
             .submatrix_mut(0, 0, c, c)
             .copy_from(self.h.as_ref().submatrix(0, 0, c, c));
-        let (off, ref cpl) = self.coupling;
-        k.as_mut()
-            .submatrix_mut(off, c, cpl.nrows(), b)
-            .copy_from(cpl);
+        if pending {
+            let (off, ref cpl) = self.coupling;
+            k.as_mut()
+                .submatrix_mut(off, c, cpl.nrows(), b)
+                .copy_from(cpl);
+        }
         let (theta, x, y) = match leading_by_eigh(k.as_ref(), r) {
             Some(t) => t,
             None => {
@@ -346,15 +385,21 @@ impl<'a> Lanczos<'a> {
             }
         };
         let est = (0..r)
-            .map(|i| self.r_norm * col_norm(y.as_ref().subrows(c, b), i))
+            .map(|i| {
+                if pending {
+                    self.r_norm * col_norm(y.as_ref().subrows(c, b), i)
+                } else {
+                    l_norm * col_norm(x.as_ref().subrows(c - b, b), i)
+                }
+            })
             .collect();
-        Ok(Ritz {
+        Ok(Some(Ritz {
             theta,
             x,
             y,
-            v_cols: c + b,
+            v_cols: cols,
             est,
-        })
+        }))
     }
 
     /// The leading `r` Ritz vectors: (U X_r, V Y_r).
@@ -419,31 +464,40 @@ impl<'a> Lanczos<'a> {
     ) -> Result<Svd, SvdError> {
         let b = self.b;
         let mut target = opts.tol;
+        // Half-step stops are tried until one fails its certificate, from the step
+        // after a whole step's estimate within HALF_AHEAD of the target.
+        let mut half = self.half;
+        let mut last_est = f64::INFINITY;
         loop {
-            if self.step().is_none() {
-                return Err(product_failure(w));
+            let r = self.left().ok_or_else(|| product_failure(w))?;
+            // A failed half-step certificate must leave room for the V-side pass and
+            // the whole step's certificate.
+            if half
+                && last_est <= HALF_AHEAD * target
+                && self.passes + 1 + 2 * CERTIFICATE_PASSES <= opts.max_passes
+            {
+                if let Some(rz) = self.ritz_leading(k, false)? {
+                    if rz.est_rel(k) <= HALF_TRY * target {
+                        let done = self.certify(&rz, k, opts);
+                        if done.converged {
+                            return Ok(done);
+                        }
+                        half = false;
+                    }
+                }
             }
-            let rz = self.ritz_rect(k)?;
-            let theta1 = rz.theta[0];
-            let est_max = rz.est[..k].iter().copied().fold(0.0f64, f64::max);
-            let est_rel = if theta1 > 0.0 { est_max / theta1 } else { 0.0 };
+            self.right(r).ok_or_else(|| product_failure(w))?;
+            let rz = self
+                .ritz_leading(k, true)?
+                .expect("a whole step's projection");
+            let est_rel = rz.est_rel(k);
+            last_est = est_rel;
             let can_step = self.passes + STEP_PASSES + CERTIFICATE_PASSES <= opts.max_passes;
             if est_rel <= target || !can_step {
-                let (u, v) = self.vectors(&rz, k);
-                let s = rz.theta[..k].to_vec();
-                let res = residuals(self.a, &s, u.as_ref(), v.as_ref());
-                self.passes += CERTIFICATE_PASSES;
-                let ok = res.iter().all(|&r| r <= opts.tol);
+                let done = self.certify(&rz, k, opts);
                 let can_step = self.passes + STEP_PASSES + CERTIFICATE_PASSES <= opts.max_passes;
-                if ok || !can_step {
-                    return Ok(Svd {
-                        s,
-                        u,
-                        v,
-                        residuals: res,
-                        passes: self.passes,
-                        converged: ok,
-                    });
+                if done.converged || !can_step {
+                    return Ok(done);
                 }
                 // The estimate was optimistic (or the f32 floor is near): aim lower.
                 target = target.min(est_rel) * 0.1;
@@ -451,6 +505,36 @@ impl<'a> Lanczos<'a> {
             if self.cu + 2 * b > self.cap {
                 self.restart(b)?;
             }
+        }
+    }
+
+    /// The leading `k` triplets of `rz` with their certificate (two passes, counted):
+    /// `converged` when every residual is within `opts.tol`.
+    fn certify(&mut self, rz: &Ritz, k: usize, opts: &SvdOptions) -> Svd {
+        let (u, v) = self.vectors(rz, k);
+        let s = rz.theta[..k].to_vec();
+        let res = residuals(self.a, &s, u.as_ref(), v.as_ref());
+        self.passes += CERTIFICATE_PASSES;
+        let converged = res.iter().all(|&r| r <= opts.tol);
+        Svd {
+            s,
+            u,
+            v,
+            residuals: res,
+            passes: self.passes,
+            converged,
+        }
+    }
+}
+
+impl Ritz {
+    /// The largest of the first `k` estimated residuals relative to θ₁ (0 when θ₁ is).
+    fn est_rel(&self, k: usize) -> f64 {
+        let est_max = self.est[..k].iter().copied().fold(0.0f64, f64::max);
+        if self.theta[0] > 0.0 {
+            est_max / self.theta[0]
+        } else {
+            0.0
         }
     }
 }

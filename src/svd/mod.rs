@@ -31,7 +31,13 @@
 //! `(θᵢ, U xᵢ, V yᵢ)` with `Aᵀ uᵢ = θᵢ vᵢ` and `‖A vᵢ − θᵢ uᵢ‖ = ‖R_{j+1} y_{i,j+1}‖`,
 //! estimated with the last `‖R_j‖₂` (measured 1.1–2× above the truth). Once the
 //! estimates are ≤ tol·θ₁ for all k triplets the certificate is computed, and the
-//! iteration resumes (aiming 10× lower) if it fails. When the basis is full (10
+//! iteration resumes (aiming 10× lower) if it fails. Half a step earlier, after the
+//! U-side pass, the square `H` gives triplets with `A vᵢ = θᵢ uᵢ` and an `Aᵀ` residual
+//! `‖L_j x_{i,j}‖` estimated with the previous `‖L‖₂`; on the step after a whole-step
+//! estimate within 10³·tol, when that estimate is ≤ 8·tol (`HALF_TRY`), they are
+//! certified at once, and when they pass the step's V-side pass is never taken (on
+//! matrices of at least 2^22 elements, `HALF_MIN_ELEMENTS`; on the 4B's largest
+//! targets mostly in 10 passes instead of 11). When the basis is full (10
 //! blocks, or n columns) the leading b Ritz triplets of `H` are kept (thick restart:
 //! `A V_r = U_r Θ_r`, `Aᵀ U_r = V_r Θ_r + V_{j+1} L X_{last,r}`) and the pending
 //! block continues the recurrence.
@@ -96,6 +102,23 @@ const START_MIN_ELEMENTS: usize = 1 << 20;
 /// row-major row in two groups), when the matrix has at least 4·START_SAMPLES·b
 /// columns.
 const START_GROUP: usize = 16;
+/// The half-step stop: after the U-side pass of a step, the square projection's Ritz
+/// triplets are certified at once, saving the step's V-side pass, when their estimate
+/// (`lanczos::Lanczos::ritz_leading`, with the previous step's `‖L‖₂`) is within
+/// `HALF_TRY`·tol. That estimate ran 6–11× above the certificate at the step that
+/// stops (the full-size 4B's 356 targets at `--svd-tol 1e-5`, docs/PERFORMANCE.md): at
+/// 8, 280 of 282 tries certified; a failed try costs one certificate, and no more are
+/// tried on that matrix.
+const HALF_TRY: f64 = 8.0;
+/// Half-step stops are tried only on the step after a whole step's estimate within
+/// `HALF_AHEAD`·tol: each try costs a Rayleigh–Ritz (about 1 ms at 120 × 120), and a
+/// whole step took the estimate down 172–1136× on the 4B, where it was at most 397×
+/// the tolerance one step before the stop (docs/PERFORMANCE.md).
+const HALF_AHEAD: f64 = 1e3;
+/// Below this many elements no half-step stop is tried: a try's Rayleigh–Ritz (about
+/// 1.3 ms at 120 × 120) costs more than the pass it saves (about 0.3 ns an element at
+/// 24 columns: 1.3 ms at 2^22), so the iteration stops after whole steps only.
+const HALF_MIN_ELEMENTS: usize = 1 << 22;
 /// Below `θ_r = EIGH_FLOOR·θ₁` a projection's Ritz triplets come from its SVD instead
 /// of the eigendecomposition of its square (`lanczos::leading_by_eigh`).
 const EIGH_FLOOR: f64 = 1e-2;
@@ -212,7 +235,8 @@ pub fn svd(w: MatRef<'_, f32>, opts: &SvdOptions) -> Result<Svd, SvdError> {
     let mut out = match b {
         Some(b) if lanczos => {
             let sampled = opts.tol >= TIGHT_TOL && m * n >= START_MIN_ELEMENTS;
-            let mut engine = Lanczos::new(a, b, sampled, Rng::new(opts.seed));
+            let half = m * n >= HALF_MIN_ELEMENTS;
+            let mut engine = Lanczos::new(a, b, sampled, half, Rng::new(opts.seed));
             engine.run(w, k, opts)?
         }
         _ => exact(a, w, k)?,

@@ -718,3 +718,21 @@ fn a_matrix_of_low_rank_is_certified_in_three_passes_and_the_certificate() {
     check_invariants(w, &small, &o);
     assert_eq!(small.passes, 6, "residuals {:?}", small.residuals);
 }
+
+#[test]
+fn a_half_step_stop_leaves_out_the_last_v_side_pass() {
+    // At 2^22 elements and tol ≥ TIGHT_TOL the start is sampled and its product free:
+    // a run that stops after a whole step j has taken 2j − 1 passes and the
+    // certificate's 2, an odd count, and one that stops after the U-side half of step
+    // j (the square projection certified, Aᵀ·U_j never formed) 2j − 2 and 2, an even
+    // one. On this slowly decaying spectrum (σᵢ ∝ i^(-1/2), 300 of them, noise 1e-3)
+    // the half-step stop certifies.
+    let (m, n) = (4096, 1024);
+    assert!(m * n >= HALF_MIN_ELEMENTS && m * n >= START_MIN_ELEMENTS);
+    let buf = spectral(m, n, &power_law(300, 1.0), 1e-3, 4);
+    let w = MatRef::from_row_major_slice(&buf, m, n);
+    let o = opts(16);
+    assert!(o.tol >= TIGHT_TOL);
+    let t = check_against_exact(w, &o);
+    assert_eq!(t.passes % 2, 0, "{} passes: a whole-step stop", t.passes);
+}
