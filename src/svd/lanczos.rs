@@ -190,7 +190,8 @@ pub(super) struct Lanczos<'a> {
     cu: usize,
     /// R factor of the last V remainder (b × b): `Aᵀ U_last = … + V_pending L`.
     tail: Mat<f64>,
-    /// `‖tail‖₂`, a proxy for the next one; `None` before the first V-side half step.
+    /// `‖tail‖₂`, a proxy for the next one; `None` before the first V-side half step,
+    /// and always when half-step stops are not tried.
     l_norm: Option<f64>,
     /// `Uᵀ A V_pending` (row offset into U, block), known from the recurrence.
     coupling: (usize, Mat<f64>),
@@ -317,7 +318,10 @@ impl<'a> Lanczos<'a> {
         );
         put_cols(&mut self.v, cu + b, z.as_ref());
         self.coupling = (cu, l.transpose().to_owned());
-        self.l_norm = Some(dense_svd(l.as_ref(), false, false).map_or(f64::INFINITY, |d| d.s[0]));
+        if self.half {
+            self.l_norm =
+                Some(dense_svd(l.as_ref(), false, false).map_or(f64::INFINITY, |d| d.s[0]));
+        }
         self.tail = l;
         Some(())
     }

@@ -728,7 +728,8 @@ fn a_half_step_stop_leaves_out_the_last_v_side_pass() {
     // one. On this slowly decaying spectrum (σᵢ ∝ i^(-1/2), 300 of them, noise 1e-3)
     // the half-step stop certifies.
     let (m, n) = (4096, 1024);
-    assert!(m * n >= HALF_MIN_ELEMENTS && m * n >= START_MIN_ELEMENTS);
+    // HALF_MIN_ELEMENTS (2^22) is above START_MIN_ELEMENTS (2^20).
+    assert!(m * n >= HALF_MIN_ELEMENTS);
     let buf = spectral(m, n, &power_law(300, 1.0), 1e-3, 4);
     let w = MatRef::from_row_major_slice(&buf, m, n);
     let o = opts(16);
