@@ -294,7 +294,7 @@ impl<'a> Lanczos<'a> {
         self.h.as_mut().submatrix_mut(cu, cu, b, b).copy_from(&r);
         put_cols(&mut self.u, cu, p.as_ref());
         self.cu = cu + b;
-        self.r_norm = dense_svd(r.as_ref(), false, false).map_or(f64::INFINITY, |d| d.s[0]);
+        self.r_norm = norm2(r.as_ref());
         Some(r)
     }
 
@@ -319,8 +319,7 @@ impl<'a> Lanczos<'a> {
         put_cols(&mut self.v, cu + b, z.as_ref());
         self.coupling = (cu, l.transpose().to_owned());
         if self.half {
-            self.l_norm =
-                Some(dense_svd(l.as_ref(), false, false).map_or(f64::INFINITY, |d| d.s[0]));
+            self.l_norm = Some(norm2(l.as_ref()));
         }
         self.tail = l;
         Some(())
@@ -541,6 +540,11 @@ impl Ritz {
             0.0
         }
     }
+}
+
+/// `‖m‖₂` of a small block (its largest singular value), infinite when the SVD fails.
+fn norm2(m: MatRef<'_, f64>) -> f64 {
+    dense_svd(m, false, false).map_or(f64::INFINITY, |d| d.s[0])
 }
 
 /// The eigenvalues (ascending) and eigenvectors of the symmetric `g` (faer's

@@ -111,13 +111,14 @@ const START_GROUP: usize = 16;
 /// tried on that matrix.
 const HALF_TRY: f64 = 8.0;
 /// Half-step stops are tried only on the step after a whole step's estimate within
-/// `HALF_AHEAD`·tol: each try costs a Rayleigh–Ritz (about 1 ms at 120 × 120), and a
+/// `HALF_AHEAD`·tol: each try costs a Rayleigh–Ritz (about 1.1 ms at 120 × 120), and a
 /// whole step took the estimate down 172–1136× on the 4B, where it was at most 397×
 /// the tolerance one step before the stop (docs/PERFORMANCE.md).
 const HALF_AHEAD: f64 = 1e3;
 /// Below this many elements no half-step stop is tried: a try's Rayleigh–Ritz (about
-/// 1.3 ms at 120 × 120) costs more than the pass it saves (about 0.3 ns an element at
-/// 24 columns: 1.3 ms at 2^22), so the iteration stops after whole steps only.
+/// 1.1 ms at 120 × 120, its eigendecomposition 0.94 ms) costs more than the pass it
+/// saves (about 0.3 ns an element at 24 columns: 1.3 ms at 2^22), so the iteration
+/// stops after whole steps only.
 const HALF_MIN_ELEMENTS: usize = 1 << 22;
 /// Below `θ_r = EIGH_FLOOR·θ₁` a projection's Ritz triplets come from its SVD instead
 /// of the eigendecomposition of its square (`lanczos::leading_by_eigh`).
