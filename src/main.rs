@@ -33,7 +33,50 @@ fn reset_sigpipe() {}
 /// per-thread heaps fragment (a 4B init once peaked at 2.8 GiB of anonymous memory).
 #[cfg(target_os = "linux")]
 #[global_allocator]
-static ALLOC: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+static ALLOC: Zeroing = Zeroing(tikv_jemallocator::Jemalloc);
+
+/// jemalloc, with zeroed blocks (`vec![0.0; n]`, `Mat::zeros`) cleared by `memset`.
+/// jemalloc's own `calloc` zeroes a reused extent by handing its pages back to the
+/// kernel (`MADV_DONTNEED`), so the next write faults each 4 KiB page in again and the
+/// kernel clears it: an adapter-only init of the full 4B took 560,000 page faults for
+/// a peak of 0.4 GB, and 3.1–3.7 s of system time. Cleared here, the reused pages stay
+/// mapped: 151,000–172,000 faults, 2.0–2.3 s (docs/PERFORMANCE.md). jemalloc's
+/// `thp:always` also clears by `memset`, but its huge pages took 2.5–2.9 s of system
+/// time (the kernel clears 2 MiB at a fault) and 0.1 GB more memory.
+#[cfg(target_os = "linux")]
+struct Zeroing(tikv_jemallocator::Jemalloc);
+
+// SAFETY: every method forwards to jemalloc's, which upholds `GlobalAlloc`'s contract;
+// `alloc_zeroed` returns jemalloc's block of `layout.size()` bytes with every byte
+// written 0, which is what the contract asks of it.
+#[cfg(target_os = "linux")]
+unsafe impl std::alloc::GlobalAlloc for Zeroing {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        // SAFETY: the caller's guarantees for `layout` are jemalloc's.
+        unsafe { self.0.alloc(layout) }
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
+        // SAFETY: as `alloc`; a non-null block holds `layout.size()` writable bytes.
+        unsafe {
+            let p = self.0.alloc(layout);
+            if !p.is_null() {
+                p.write_bytes(0, layout.size());
+            }
+            p
+        }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        // SAFETY: `ptr` came from this allocator, that is from jemalloc, with `layout`.
+        unsafe { self.0.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, new_size: usize) -> *mut u8 {
+        // SAFETY: as `dealloc`, with the caller's guarantees for `new_size`.
+        unsafe { self.0.realloc(ptr, layout, new_size) }
+    }
+}
 
 /// jemalloc's options, read when it starts. `oversize_threshold:0`: blocks of 8 MiB
 /// and more stay in the ordinary arenas, which keep freed pages for reuse (by default
