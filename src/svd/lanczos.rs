@@ -114,13 +114,12 @@ pub(super) fn sampled_start(a: MatRef<'_, f32>, b: usize, rng: &mut Rng) -> (Mat
     let gram = Mat::<f64>::from_fn(c, c, |i, j| f64::from(gram[(i, j)]));
     let finite = (0..c).all(|j| gram.col_as_slice(j).iter().all(|x| x.is_finite()));
     let evd = if finite {
-        sym_eigh(gram.as_ref())
+        leading_eigh(gram.as_ref(), b)
     } else {
         None
     };
-    let z = if let Some((_, e)) = evd {
-        // Eigenvalues ascending: the last b columns, largest first.
-        Mat::<f64>::from_fn(c, b, |i, j| e[(i, c - 1 - j)])
+    let z = if let Some((_, z)) = evd {
+        z
     } else {
         // A non-finite sample (the first step then reports it) or, not seen, an
         // eigendecomposition that failed: the first b sampled columns themselves.
@@ -547,31 +546,6 @@ fn norm2(m: MatRef<'_, f64>) -> f64 {
     dense_svd(m, false, false).map_or(f64::INFINITY, |d| d.s[0])
 }
 
-/// The eigenvalues (ascending) and eigenvectors of the symmetric `g` (faer's
-/// self-adjoint decomposition), or `None` when it fails.
-fn sym_eigh(g: MatRef<'_, f64>) -> Option<(Vec<f64>, Mat<f64>)> {
-    use faer::linalg::evd::{self_adjoint_evd, self_adjoint_evd_scratch, ComputeEigenvectors};
-    let c = g.nrows();
-    let mut lambda = faer::diag::Diag::<f64>::zeros(c);
-    let mut e = Mat::<f64>::zeros(c, c);
-    let mut buf = MemBuffer::new(self_adjoint_evd_scratch::<f64>(
-        c,
-        ComputeEigenvectors::Yes,
-        PAR,
-        Default::default(),
-    ));
-    self_adjoint_evd(
-        g,
-        lambda.as_mut(),
-        Some(e.as_mut()),
-        PAR,
-        MemStack::new(&mut buf),
-        Default::default(),
-    )
-    .ok()?;
-    Some((lambda.column_vector().iter().copied().collect(), e))
-}
-
 /// The leading `r` singular triplets of `k` (c × (c + b), c ≥ r) from the
 /// eigendecomposition of `k kᵀ` (faer, eigenvalues ascending): `(θ, X, Y)` with
 /// `Y = kᵀ X Θ⁻¹`, or `None` when `θ_r ≤ EIGH_FLOOR·θ₁` (or the decomposition fails).
@@ -584,12 +558,11 @@ pub(super) fn leading_by_eigh(
     let c = k.nrows();
     let mut g = Mat::<f64>::zeros(c, c);
     matmul(g.as_mut(), Accum::Replace, k, k.transpose(), 1.0, PAR);
-    let (lambda, e) = sym_eigh(g.as_ref())?;
-    let theta: Vec<f64> = (0..r).map(|i| lambda[c - 1 - i].max(0.0).sqrt()).collect();
+    let (lambda, x) = leading_eigh(g.as_ref(), r)?;
+    let theta: Vec<f64> = lambda.iter().map(|&l| l.max(0.0).sqrt()).collect();
     if !(theta[0].is_finite() && theta[r - 1] > EIGH_FLOOR * theta[0]) {
         return None;
     }
-    let x = Mat::<f64>::from_fn(c, r, |i, j| e[(i, c - 1 - j)]);
     let mut y = Mat::<f64>::zeros(k.ncols(), r);
     matmul(
         y.as_mut(),

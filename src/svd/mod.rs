@@ -26,7 +26,8 @@
 //! first leaves the block's condition above 100 (Householder QR when it is
 //! ill-conditioned). Rayleigh–Ritz on the rectangular projection
 //! `K = Uᵀ A [V₁..ⱼ V_{j+1}] = [H | E_j Lᵀ]` (its leading k triplets `K ≈ X Θ Yᵀ` from
-//! the f64 eigendecomposition of `K Kᵀ`, or its dense SVD when `θ_k < 10⁻²θ₁`; `K`
+//! the leading k eigenpairs of `K Kᵀ` in f64 (`eigh`: tridiagonal bisection and
+//! inverse iteration from order 64), or its dense SVD when `θ_k < 10⁻²θ₁`; `K`
 //! uses the pending block too: half a step better than `H` alone) gives Ritz triplets
 //! `(θᵢ, U xᵢ, V yᵢ)` with `Aᵀ uᵢ = θᵢ vᵢ` and `‖A vᵢ − θᵢ uᵢ‖ = ‖R_{j+1} y_{i,j+1}‖`,
 //! estimated with the last `‖R_j‖₂` (measured 1.1–2× above the truth). Once the
@@ -553,6 +554,7 @@ fn normalize_signs(mut u: MatMut<'_, f64>, mut v: MatMut<'_, f64>) {
 }
 
 mod dense;
+mod eigh;
 pub mod householder;
 mod kernel;
 mod lanczos;
@@ -561,5 +563,6 @@ mod qr;
 mod tests;
 
 use dense::*;
+use eigh::*;
 use lanczos::*;
 use qr::*;
