@@ -1,15 +1,12 @@
 //! `Σ x²` of f32 or f64 values in f64, in a fixed order: element `i` (counted over everything
-//! added) goes to lane `i mod 32`, each lane in element order, and the lanes are added
-//! pairwise at the end. Independent chains instead of one (a single f64 chain costs an
-//! add's latency per element: 28 ms of a 9728×2560 weight, measured); 32 lanes are four
-//! vectors of adds in flight, where 8 were one (the decode's `‖W0‖_F` of that weight,
-//! 64 Ki values at a time from L2: 2.2 ms with 8 lanes, 1.25 with 16, 1.13 with 32 and
-//! 64). The same bits at every `--simd` level, and whether the values arrive at once
-//! or in chunks.
+//! added) goes to lane `i mod 8`, each lane in element order, and the lanes are added
+//! pairwise at the end. Eight independent chains instead of one (a single f64 chain
+//! costs an add's latency per element: 28 ms of a 9728×2560 weight, measured); the same
+//! bits at every `--simd` level, and whether the values arrive at once or in chunks.
 
 use crate::util::simd::dispatch;
 
-const LANES: usize = 32;
+const LANES: usize = 8;
 
 /// A running [`sum_of_squares`], fed chunk by chunk ([`SquareSum::add`]).
 #[derive(Clone, Debug, Default)]
@@ -21,7 +18,7 @@ pub struct SquareSum {
 impl SquareSum {
     /// Adds the squares of `x`, the next values in order.
     pub fn add<T: Copy + Into<f64>>(&mut self, x: &[T]) {
-        // Up to the next multiple of LANES values one at a time, then all lanes at once.
+        // Up to the next multiple of 8 values one at a time, then 8 lanes at once.
         let head = ((LANES - self.seen % LANES) % LANES).min(x.len());
         for (i, &v) in x[..head].iter().enumerate() {
             let v: f64 = v.into();
@@ -52,18 +49,8 @@ impl SquareSum {
 
     /// The sum of everything added.
     pub fn total(&self) -> f64 {
-        pairwise(&self.lanes)
-    }
-}
-
-/// The sum of `x` (a power of two long) as a balanced tree: halves summed, then added.
-fn pairwise(x: &[f64]) -> f64 {
-    match x {
-        [a] => *a,
-        _ => {
-            let (l, r) = x.split_at(x.len() / 2);
-            pairwise(l) + pairwise(r)
-        }
+        let [a0, a1, a2, a3, a4, a5, a6, a7] = self.lanes;
+        ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7))
     }
 }
 
@@ -100,18 +87,15 @@ mod tests {
             .map(|i| ((i * 7919) % 1013) as f32 / 97.0 - 5.0)
             .collect();
         let whole = sum_of_squares(&x);
-        // Against the definition, written out here: 32 lane sums, then the pairwise
-        // tree (pairs, then pairs of pairs, five levels).
-        let mut level = vec![0.0f64; 32];
+        // Against the definition, written out here: lane sums, then the pairwise tree.
+        let mut lanes = [0.0f64; 8];
         for (i, &v) in x.iter().enumerate() {
-            level[i % 32] += f64::from(v) * f64::from(v);
+            lanes[i % 8] += f64::from(v) * f64::from(v);
         }
-        while level.len() > 1 {
-            level = level.chunks(2).map(|p| p[0] + p[1]).collect();
-        }
-        let want = level[0];
+        let [a0, a1, a2, a3, a4, a5, a6, a7] = lanes;
+        let want = ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7));
         assert_eq!(whole.to_bits(), want.to_bits());
-        for step in [1, 3, 5, 8, 13, 31, 32, 33, 64, 999] {
+        for step in [1, 3, 5, 8, 13, 64, 999] {
             let mut s = SquareSum::default();
             for c in x.chunks(step) {
                 s.add(c);
