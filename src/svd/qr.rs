@@ -5,7 +5,7 @@ use super::*;
 use crate::util::sumsq::sum_of_squares;
 
 /// ‖a[:, j]‖₂ by a sum of squares (f64 holds any f32-range value squared), in
-/// [`sum_of_squares`]' eight lanes when the column is contiguous: one chain of adds
+/// [`sum_of_squares`]' sixteen lanes when the column is contiguous: one chain of adds
 /// waited an add's latency per element (2 % of a whole `init`'s samples, in the
 /// Gram–Schmidt sweeps' norms).
 pub(super) fn col_norm(a: MatRef<'_, f64>, j: usize) -> f64 {
