@@ -39,8 +39,8 @@ static ALLOC: Zeroing = Zeroing(tikv_jemallocator::Jemalloc);
 /// jemalloc's own `calloc` zeroes a reused extent by handing its pages back to the
 /// kernel (`MADV_DONTNEED`), so the next write faults each 4 KiB page in again and the
 /// kernel clears it: an adapter-only init of the full 4B took 560,000 page faults for
-/// a peak of 0.4 GB, and 3.1–3.7 s of system time. Cleared here, the reused pages stay
-/// mapped: 151,000–172,000 faults, 2.0–2.3 s (docs/PERFORMANCE.md). jemalloc's
+/// a peak of 0.4 GB, and 3.1–3.8 s of system time. Cleared here, the reused pages stay
+/// mapped: 151,000–196,000 faults, 2.0–2.7 s (docs/PERFORMANCE.md). jemalloc's
 /// `thp:always` also clears by `memset`, but its huge pages took 2.5–2.9 s of system
 /// time (the kernel clears 2 MiB at a fault) and 0.1 GB more memory.
 #[cfg(target_os = "linux")]
