@@ -352,8 +352,8 @@ impl<'a> Lanczos<'a> {
     /// block's part of `xᵢ` ([`HALF_TRY`] says how far to trust it). `None` before the
     /// first V-side half, when no L is known.
     ///
-    /// The leading `r` triplets, from the eigendecomposition of `K Kᵀ = X Θ² Xᵀ` and
-    /// `Y = Kᵀ X Θ⁻¹`, which costs about 0.7 of the SVD of `K` at 120 × 144
+    /// The leading `r` triplets, from the leading `r` eigenpairs of `K Kᵀ = X Θ² Xᵀ`
+    /// ([`leading_eigh`]) and `Y = Kᵀ X Θ⁻¹`, cheaper than the SVD of `K`
     /// (docs/PERFORMANCE.md); from the SVD of `K` when `θ_r < EIGH_FLOOR·θ₁`, below
     /// which squaring would cost the small triplets their accuracy.
     fn ritz_leading(&self, r: usize, pending: bool) -> Result<Option<Ritz>, SvdError> {
@@ -547,7 +547,7 @@ fn norm2(m: MatRef<'_, f64>) -> f64 {
 }
 
 /// The leading `r` singular triplets of `k` (c × (c + b), c ≥ r) from the
-/// eigendecomposition of `k kᵀ` (faer, eigenvalues ascending): `(θ, X, Y)` with
+/// leading eigenpairs of `k kᵀ` ([`leading_eigh`]): `(θ, X, Y)` with
 /// `Y = kᵀ X Θ⁻¹`, or `None` when `θ_r ≤ EIGH_FLOOR·θ₁` (or the decomposition fails).
 /// The squared problem resolves `θᵢ` to about `u·θ₁²/θᵢ` and keeps `Y` orthonormal to
 /// about `u·(θ₁/θᵢ)²`: 1e-12 at the floor.
