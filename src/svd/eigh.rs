@@ -306,7 +306,7 @@ impl TridiagonalLu {
         let c = d.len();
         let mut u0: Vec<f64> = d.iter().map(|&x| x - shift).collect();
         let mut u1: Vec<f64> = e.to_vec();
-        let mut u2 = vec![0.0; c.saturating_sub(2)];
+        let mut u2 = vec![0.0; c - 2];
         let mut l = vec![0.0; c - 1];
         let mut swap = vec![false; c - 1];
         let floor = f64::EPSILON;
@@ -364,11 +364,10 @@ impl TridiagonalLu {
                 b[i + 1] -= self.l[i] * b[i];
             }
         }
+        // c ≥ 2 (`tridiagonal_route`).
         b[c - 1] /= self.u0[c - 1];
-        if c >= 2 {
-            b[c - 2] = (b[c - 2] - self.u1[c - 2] * b[c - 1]) / self.u0[c - 2];
-        }
-        for i in (0..c.saturating_sub(2)).rev() {
+        b[c - 2] = (b[c - 2] - self.u1[c - 2] * b[c - 1]) / self.u0[c - 2];
+        for i in (0..c - 2).rev() {
             b[i] = (b[i] - self.u1[i] * b[i + 1] - self.u2[i] * b[i + 2]) / self.u0[i];
         }
     }
