@@ -511,16 +511,17 @@ impl<'a> Assembler<'a> {
             None => 0,
         };
         let layout = self.settings.config.file_layout;
-        let adapter_bytes = self
+        let adapter = self
             .adapter
             .finish(Some(crate::gse::adapter::file_metadata_of(layout)))?;
+        let adapter_bytes = adapter.data_bytes;
         // An adapter-only directory records its initial factors' hash: they define W̃0.
-        let adapter_hash = match self.settings.config.original {
-            Some(_) => Some(crate::gse::original::file_hash(
-                &self.dir.join(crate::gse::adapter::MODEL_FILE),
-            )?),
-            None => None,
-        };
+        let adapter_hash = self
+            .settings
+            .config
+            .original
+            .as_ref()
+            .map(|_| adapter.blake3);
         self.write_s += tw.elapsed().as_secs_f64();
         self.bar.finish_and_clear();
         let reports = &self.reports;

@@ -61,11 +61,13 @@ pub fn tensor_hash(ck: &Checkpoint, t: &TensorInfo) -> String {
     hasher.finalize().to_hex().to_string()
 }
 
-/// BLAKE3 of a whole regular file, read 1 MiB at a time, as 64 lowercase hex digits.
+/// BLAKE3 of a whole regular file, read 64 KiB at a time, as 64 lowercase hex digits.
 pub fn file_hash(path: &std::path::Path) -> crate::error::Result<String> {
     use crate::error::IoContext;
     let mut f = crate::io::file::open_regular(path)?;
     let mut hasher = blake3::Hasher::new();
-    std::io::copy(&mut f, &mut hasher).at("read", path)?;
+    // `update_reader`'s buffer is wide enough for BLAKE3's AVX-512 path; `io::copy`'s
+    // 8 KiB was not (the crate's documentation).
+    hasher.update_reader(&mut f).at("read", path)?;
     Ok(hasher.finalize().to_hex().to_string())
 }

@@ -219,19 +219,6 @@ pub fn digest(head: &str, cks: &[&Checkpoint]) -> String {
     format!("{:016x}", fnv1a64(text.as_bytes()))
 }
 
-/// The BLAKE3 of each file a part of `kind` wrote into `dir`, for its manifest.
-pub fn file_hashes(dir: &Path, kind: Kind) -> Result<BTreeMap<String, String>> {
-    kind.files()
-        .iter()
-        .map(|&name| {
-            Ok((
-                name.to_string(),
-                crate::gse::original::file_hash(&dir.join(name))?,
-            ))
-        })
-        .collect()
-}
-
 /// Writes `manifest` into the part directory `dir`: the last file of a part.
 pub fn write_manifest<J: Serialize>(dir: &Path, manifest: &Manifest<J>) -> Result<()> {
     crate::io::writer::write_json(
@@ -297,8 +284,10 @@ pub fn run_shard(
         },
     )?;
     bar.finish_and_clear();
-    adapter.finish(None)?;
-    base.finish(None)?;
+    let files = BTreeMap::from([
+        (ADAPTER_PART.to_string(), adapter.finish(None)?.blake3),
+        (BASE_PART.to_string(), base.finish(None)?.blake3),
+    ]);
     let manifest = Manifest {
         format: FORMAT.into(),
         format_version: FORMAT_VERSION,
@@ -318,7 +307,7 @@ pub fn run_shard(
         },
         plan_targets: plan.targets.len(),
         inputs,
-        files: file_hashes(dir, Kind::Init)?,
+        files,
     };
     write_manifest(dir, &manifest)?;
     Ok(manifest)

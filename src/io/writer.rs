@@ -422,13 +422,27 @@ pub fn write_mirror<'a>(
 
 /// A safetensors file whose tensor list is only known at the end: data is spilled
 /// to a temporary file as it comes, and the header + data are assembled by
-/// [`finish`](Self::finish) (one extra sequential copy of the data, memory bounded).
+/// [`finish`](Self::finish) (one extra sequential copy of the data, memory bounded),
+/// which also hashes the file as it writes it.
 pub struct DeferredSafetensorsWriter {
     path: PathBuf,
     spill_path: PathBuf,
     spill: BufWriter<File>,
     specs: Vec<TensorMeta>,
 }
+
+/// A file [`DeferredSafetensorsWriter::finish`] wrote.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Finished {
+    /// Bytes of tensor data (the file less its header).
+    pub data_bytes: u64,
+    /// BLAKE3 of the whole file as written, 64 lowercase hex digits (what
+    /// [`crate::gse::original::file_hash`] gives for the file on disk).
+    pub blake3: String,
+}
+
+/// Bytes per read of the spill in [`DeferredSafetensorsWriter::finish`].
+const COPY_CHUNK: usize = 1 << 20;
 
 impl DeferredSafetensorsWriter {
     pub fn create(path: &Path) -> Result<Self> {
@@ -459,7 +473,11 @@ impl DeferredSafetensorsWriter {
         Ok(())
     }
 
-    pub fn finish(self, metadata: Option<HashMap<String, String>>) -> Result<u64> {
+    /// Writes the file (header, then the spilled data) and removes the spill. The
+    /// file is hashed from the bytes as they go out: the [`Sink`] writes around the
+    /// page cache, so hashing the file afterwards read it back from the disk (0.4 s
+    /// for the 4B's 194 MB adapter, docs/PERFORMANCE.md).
+    pub fn finish(self, metadata: Option<HashMap<String, String>>) -> Result<Finished> {
         let DeferredSafetensorsWriter {
             path,
             spill_path,
@@ -472,14 +490,32 @@ impl DeferredSafetensorsWriter {
         let header = header_bytes(metadata, &specs)
             .map_err(|e| Error::bad_safetensors(&path, format!("cannot build header: {e}")))?;
         let mut out = Sink::create(&path).at("create", &path)?;
-        out.write_all(&(header.len() as u64).to_le_bytes())
-            .at("write", &path)?;
-        out.write_all(&header).at("write", &path)?;
+        let mut hasher = blake3::Hasher::new();
+        let mut put = |out: &mut Sink, bytes: &[u8]| {
+            hasher.update(bytes);
+            out.write_all(bytes).at("write", &path)
+        };
+        put(&mut out, &(header.len() as u64).to_le_bytes())?;
+        put(&mut out, &header)?;
         let mut data = File::open(&spill_path).at("open", &spill_path)?;
-        let n = std::io::copy(&mut data, &mut out).at("write", &path)?;
+        let mut chunk = vec![0u8; COPY_CHUNK];
+        let mut data_bytes = 0u64;
+        loop {
+            let k = match std::io::Read::read(&mut data, &mut chunk) {
+                Ok(0) => break,
+                Ok(k) => k,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(Error::io("read", &spill_path, e)),
+            };
+            put(&mut out, &chunk[..k])?;
+            data_bytes += k as u64;
+        }
         out.finish().at("write", &path)?;
         std::fs::remove_file(&spill_path).at("remove", &spill_path)?;
-        Ok(n)
+        Ok(Finished {
+            data_bytes,
+            blake3: hasher.finalize().to_hex().to_string(),
+        })
     }
 }
 
@@ -539,5 +575,25 @@ mod tests {
         // Order by offset is the given order, not the alphabetical one.
         let (_, meta) = safetensors::SafeTensors::read_metadata(&file).unwrap();
         assert_eq!(meta.offset_keys(), vec!["b".to_string(), "a".to_string()]);
+    }
+
+    #[test]
+    fn a_deferred_file_is_hashed_as_written() {
+        // 1.5 MiB of data, so the copy takes more than one chunk of the spill.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("out.safetensors");
+        let big: Vec<u8> = (0..3 << 19).map(|i: u32| (i % 251) as u8).collect();
+        let small = [7u8; 12];
+        let mut w = DeferredSafetensorsWriter::create(&path).unwrap();
+        w.write("big", Dtype::U8, &[big.len()], &big).unwrap();
+        w.write("small", Dtype::F32, &[3], &small).unwrap();
+        let done = w.finish(None).unwrap();
+        let file = std::fs::read(&path).unwrap();
+        assert_eq!(done.blake3, blake3::hash(&file).to_hex().to_string());
+        assert_eq!(done.data_bytes, (big.len() + small.len()) as u64);
+        let st = safetensors::SafeTensors::deserialize(&file).unwrap();
+        assert_eq!(st.tensor("big").unwrap().data(), &big[..]);
+        assert_eq!(st.tensor("small").unwrap().data(), &small[..]);
+        assert!(!path.with_extension("spill").exists());
     }
 }

@@ -511,14 +511,16 @@ fn write(
         base_model_name: set.base_model_name,
         model_config: set.model_config,
     });
-    summary.bytes_written = writer.finish(Some(
-        [
-            ("format".to_string(), "pt".to_string()),
-            ("exported_by".to_string(), set.exported_by.clone()),
-        ]
-        .into_iter()
-        .collect(),
-    ))?;
+    summary.bytes_written = writer
+        .finish(Some(
+            [
+                ("format".to_string(), "pt".to_string()),
+                ("exported_by".to_string(), set.exported_by.clone()),
+            ]
+            .into_iter()
+            .collect(),
+        ))?
+        .data_bytes;
     crate::io::writer::write_json(&out_dir.join("adapter_config.json"), &config)?;
     summary.rank = r;
     summary.max_rel_error = summary

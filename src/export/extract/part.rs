@@ -104,7 +104,7 @@ pub fn run_part(
         },
     )?;
     bar.finish_and_clear();
-    writer.finish(None)?;
+    let files = BTreeMap::from([(ADAPTER_PART.to_string(), writer.finish(None)?.blake3)]);
     let manifest = Manifest {
         format: shard::FORMAT.into(),
         format_version: shard::FORMAT_VERSION,
@@ -119,7 +119,7 @@ pub fn run_part(
         },
         plan_targets: plan.targets.len(),
         inputs,
-        files: shard::file_hashes(dir, Kind::Extract)?,
+        files,
     };
     shard::write_manifest(dir, &manifest)?;
     Ok(manifest)
