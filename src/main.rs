@@ -81,11 +81,17 @@ unsafe impl std::alloc::GlobalAlloc for Zeroing {
 /// jemalloc's options, read when it starts. `oversize_threshold:0`: blocks of 8 MiB
 /// and more stay in the ordinary arenas, which keep freed pages for reuse (by default
 /// they go to an arena of their own that returns them to the kernel at once, which is
-/// glibc's behaviour again). Freed pages still go back after `dirty_decay_ms` (10 s).
-/// `_RJEM_MALLOC_CONF` in the environment overrides these.
+/// glibc's behaviour again). `dirty_decay_ms:-1`: freed pages are never handed back
+/// to the kernel while gse runs. With the default 10 s, jemalloc purged about 1 GB of
+/// them during an adapter-only init of the 4B (bases and blocks of the SVD freed and
+/// allocated again target after target), and each page faulted in again: 180,000
+/// faults against 90,000, for a lower peak (305–320 MiB against 341–433 MiB, with
+/// the decode buffers sized once; docs/PERFORMANCE.md). What gse frees it allocates
+/// again soon, so the peak bounds what is kept. `_RJEM_MALLOC_CONF` in the
+/// environment overrides these.
 #[cfg(target_os = "linux")]
 #[export_name = "_rjem_malloc_conf"]
-static MALLOC_CONF: ConfString = ConfString(c"oversize_threshold:0".as_ptr());
+static MALLOC_CONF: ConfString = ConfString(c"oversize_threshold:0,dirty_decay_ms:-1".as_ptr());
 
 /// A `const char *` that C reads at start-up.
 #[cfg(target_os = "linux")]

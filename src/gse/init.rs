@@ -641,12 +641,13 @@ pub fn warn_about(rep: &Reporter, r: &TargetReport, tol: f64) {
 }
 
 /// Decodes and initializes target `target` of tensor `t` of `ck` (the per-target job
-/// of every init).
+/// of every init); `largest` is the run's [`Plan::largest_target`].
 pub fn compute(
     ck: &Checkpoint,
     settings: &InitSettings,
     t: &TensorInfo,
     target: &Target,
+    largest: usize,
 ) -> Result<TargetOutcome> {
     thread_local! {
         /// The worker's W0 buffer, reused from target to target: a fresh 100 MB
@@ -663,6 +664,13 @@ pub fn compute(
     // cache (afterwards a pass over W0 from memory: 6 ms of a 9728×2560 target).
     let mut squares = SquareSum::default();
     let mut o = W0.with_borrow_mut(|w0| {
+        // Sized once for the run's largest target: grown target by target, a worker's
+        // buffer faulted in 4.2 to 99.6 MB four or five times over (213 MB a worker
+        // on the 4B, docs/PERFORMANCE.md).
+        if w0.capacity() < largest {
+            *w0 = Vec::new();
+            w0.reserve_exact(largest);
+        }
         target.read_into(ck, t, w0, hasher.as_mut(), Some(&mut squares))?;
         let decode = t0.elapsed().as_secs_f64();
         init_target(settings, target, w0, squares.total(), decode)
@@ -687,13 +695,21 @@ pub fn run(
 ) -> Result<(RunSummary, AdapterConfig)> {
     let mut out = Assembler::new(ck, plan, settings, dir, rep)?;
     let items = plan.pieces(ck.storage_order());
+    let largest = plan.largest_target();
     crate::model::pass::run(
         &items,
         threads,
         &[ck],
         |p| match p.target {
             None => Ok(None),
-            Some(i) => compute(ck, settings, &ck.tensors[p.tensor], &plan.targets[i]).map(Some),
+            Some(i) => compute(
+                ck,
+                settings,
+                &ck.tensors[p.tensor],
+                &plan.targets[i],
+                largest,
+            )
+            .map(Some),
         },
         |p, outcome| out.put(&ck.tensors[p.tensor], p.bytes.clone(), outcome),
     )?;

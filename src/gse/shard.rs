@@ -254,13 +254,17 @@ pub fn run_shard(
     let mut inputs = std::collections::BTreeMap::new();
     let bar = rep.bytes_bar(items.iter().map(|p| p.bytes.len() as u64).sum(), "init");
     let target_of = |p: &Piece| &plan.targets[p.target.unwrap_or_default()];
+    let largest = plan.largest_target();
     crate::model::pass::run(
         &items,
         threads,
         &[ck],
         |p| {
             let (t, target) = (&ck.tensors[p.tensor], target_of(p));
-            Ok((input_hash(ck, t, target), compute(ck, settings, t, target)?))
+            Ok((
+                input_hash(ck, t, target),
+                compute(ck, settings, t, target, largest)?,
+            ))
         },
         |p, (input, o): (String, TargetOutcome)| {
             let (t, target) = (&ck.tensors[p.tensor], target_of(p));

@@ -338,9 +338,16 @@ impl<'a> FiniteDecode<'a> {
     /// while it is checked, hashed and decoded.
     pub const CHUNK_ELEMENTS: usize = 1 << 16;
 
+    /// A decode of `n` elements into `out` (cleared). An `out` too small for them is
+    /// replaced by one of exactly `n`, the old one freed first: growing it in place
+    /// copied its whole old capacity into fresh pages and doubled it (a worker's
+    /// reused W0 buffer, docs/PERFORMANCE.md).
     pub fn new(dt: FloatDtype, n: usize, out: &'a mut Vec<f32>) -> Self {
         out.clear();
-        out.reserve(n);
+        if out.capacity() < n {
+            *out = Vec::new();
+            out.reserve_exact(n);
+        }
         FiniteDecode {
             dt,
             out,

@@ -574,6 +574,16 @@ impl Plan {
         self.targets.iter().find(|t| t.name == name)
     }
 
+    /// Elements of the largest target (0 without targets): what a worker's decode
+    /// buffer is sized to once ([`crate::gse::init::compute`]).
+    pub fn largest_target(&self) -> usize {
+        self.targets
+            .iter()
+            .map(|t| t.shape[0] * t.shape[1])
+            .max()
+            .unwrap_or(0)
+    }
+
     /// The targets of each tensor (an expert tensor's in expert order).
     pub fn by_tensor(&self) -> HashMap<&str, Vec<usize>> {
         let mut out: HashMap<&str, Vec<usize>> = HashMap::new();
