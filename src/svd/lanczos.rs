@@ -90,7 +90,21 @@ pub(super) fn sampled_start(a: MatRef<'_, f32>, b: usize, rng: &mut Rng) -> (Mat
     let mut g = vec![0.0f32; m * c];
     let row_major = a.row(0).try_as_row_major().is_some();
     if row_major {
+        // The rows lie 10 KB apart (a 2560-column W), beyond what the hardware
+        // prefetcher follows, so each group's first and last line of the row
+        // `GATHER_AHEAD` rows down are asked for: the gather waited on one cache miss
+        // after another (88 % of the start's samples on the 4B, docs/PERFORMANCE.md).
+        let lines: Vec<usize> = picked
+            .iter()
+            .flat_map(|&g| [g * group, ((g + 1) * group).min(n) - 1])
+            .collect();
         for i in 0..m {
+            if i + GATHER_AHEAD < m {
+                let ahead = a.row(i + GATHER_AHEAD).as_ptr();
+                for &col in &lines {
+                    kernel::prefetch_line(ahead.wrapping_add(col));
+                }
+            }
             let row = a.row(i).try_as_row_major().expect("row-major").as_slice();
             for (d, &col) in g[i * c..(i + 1) * c].iter_mut().zip(&cols) {
                 *d = row[col];
@@ -137,6 +151,9 @@ pub(super) fn sampled_start(a: MatRef<'_, f32>, b: usize, rng: &mut Rng) -> (Mat
     let first = Mat::<f64>::from_fn(m, b, |i, j| f64::from(first[(i, j)]));
     (start, first)
 }
+
+/// Rows ahead of the sampled start's gather that its prefetch asks for.
+const GATHER_AHEAD: usize = 16;
 
 thread_local! {
     /// [`product`]'s f32 block and result, reused from pass to pass on a worker (at most

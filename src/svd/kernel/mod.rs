@@ -551,6 +551,20 @@ pub(super) unsafe fn prefetch_next_rows(rows_at: *const f32, n: usize, r: usize)
     }
 }
 
+/// Asks for the cache line of `at` (into L1): a hint that never faults, so `at` may
+/// lie anywhere; nothing where the target has no prefetch instruction.
+#[inline(always)]
+pub(in crate::svd) fn prefetch_line(at: *const f32) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch reads no memory and never faults, whatever the address; SSE
+    // is part of every x86-64 CPU.
+    unsafe {
+        _mm_prefetch::<_MM_HINT_T0>(at as *const i8)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = at;
+}
+
 /// See [`prefetch_next_rows`]: the `Cols` tile at output row `o0` of `r`.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
