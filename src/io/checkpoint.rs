@@ -60,7 +60,7 @@ pub struct Shard {
 
 impl Shard {
     pub fn file_len(&self) -> usize {
-        self.map.mmap.len()
+        self.map.len()
     }
 }
 
@@ -296,7 +296,7 @@ impl Checkpoint {
         // truncation makes a later access fault with SIGBUS: the map is registered with
         // `guard`, whose handler names this file, removes staging and exits 2.
         let map = unsafe { MappedFile::map(file) }.at("memory-map", &path)?;
-        let mmap = &map.mmap;
+        let mmap = map.for_header();
         let map_token = crate::io::guard::register_map(mmap.as_ptr(), mmap.len(), &path);
         if mmap.starts_with(LFS_MAGIC) {
             return Err(Error::LfsPointer { path });
@@ -428,7 +428,7 @@ impl Checkpoint {
 
     /// The raw little-endian bytes of a tensor, straight from the map.
     pub fn bytes(&self, t: &TensorInfo) -> &[u8] {
-        &self.shards[t.shard].map.mmap[t.range.clone()]
+        self.shards[t.shard].map.data(t.range.clone())
     }
 
     /// Checks that the tensor is BF16, F16 or F32 and returns that dtype.

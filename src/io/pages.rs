@@ -27,37 +27,62 @@ struct Residency {
 }
 
 impl Residency {
-    /// The residency of the pages of `map`, a mapping of a whole file from offset 0.
-    fn of(map: &[u8]) -> Residency {
+    /// The residency of the pages `pages` of `map`, a mapping of the whole file `file`
+    /// from offset 0 (bits outside `pages` stay clear). Each 2 MiB is first counted by
+    /// `cachestat` (Linux 6.5), 2.5 times faster than `mincore` page by page (0.094
+    /// against 0.239 s for the 4B's 8.9 GB, docs/PERFORMANCE.md); only a range neither
+    /// wholly cached nor wholly uncached is asked of `mincore`. Unknown (nothing
+    /// evicted) when `mincore` fails.
+    #[cfg_attr(not(unix), allow(unused_variables))]
+    fn of(map: &[u8], file: &std::fs::File, pages: std::ops::Range<usize>) -> Residency {
         #[cfg(unix)]
         {
             let page = page_size();
-            let pages = map.len().div_ceil(page);
-            let mut uncached = vec![0u64; pages.div_ceil(64)];
-            // 256 MiB of mapping per call, so the vector stays small.
+            let total = map.len().div_ceil(page);
+            let pages = pages.start.min(total)..pages.end.min(total);
+            let mut uncached = vec![0u64; total.div_ceil(64)];
+            // 256 MiB of mapping per `mincore`, so the vector stays small.
             const STEP: usize = 1 << 16;
-            let mut vec = vec![0u8; STEP.min(pages)];
-            for p0 in (0..pages).step_by(STEP) {
-                let n = STEP.min(pages - p0);
-                let len = (n * page).min(map.len() - p0 * page);
-                // SAFETY: the range lies inside `map`, which starts page-aligned (a
-                // mapping), and `vec` holds one byte for each of its `n` pages.
-                let rc = unsafe {
-                    libc::mincore(
-                        map.as_ptr().add(p0 * page) as *mut libc::c_void,
-                        len,
-                        vec.as_mut_ptr(),
-                    )
-                };
-                if rc != 0 {
-                    return Residency::default();
-                }
-                for (k, &v) in vec[..n].iter().enumerate() {
-                    if v & 1 == 0 {
-                        let p = p0 + k;
-                        uncached[p / 64] |= 1 << (p % 64);
+            let mut vec = Vec::new();
+            let counted = (COUNT_BYTES / page).max(1);
+            let mut count = cachestat_counter(file);
+            let mut p0 = pages.start;
+            while p0 < pages.end {
+                let n = counted.min(pages.end - p0);
+                let cached = count
+                    .as_mut()
+                    .and_then(|c| c(p0 * page, (n * page).min(map.len() - p0 * page)));
+                match cached {
+                    Some(c) if c >= n => {}
+                    Some(0) => (p0..p0 + n).for_each(|p| uncached[p / 64] |= 1 << (p % 64)),
+                    _ => {
+                        for q0 in (p0..p0 + n).step_by(STEP) {
+                            let k = STEP.min(p0 + n - q0);
+                            vec.resize(k, 0u8);
+                            let len = (k * page).min(map.len() - q0 * page);
+                            // SAFETY: the range lies inside `map`, which starts
+                            // page-aligned (a mapping), and `vec` holds one byte for each
+                            // of its `k` pages.
+                            let rc = unsafe {
+                                libc::mincore(
+                                    map.as_ptr().add(q0 * page) as *mut libc::c_void,
+                                    len,
+                                    vec.as_mut_ptr(),
+                                )
+                            };
+                            if rc != 0 {
+                                return Residency::default();
+                            }
+                            for (j, &v) in vec[..k].iter().enumerate() {
+                                if v & 1 == 0 {
+                                    let p = q0 + j;
+                                    uncached[p / 64] |= 1 << (p % 64);
+                                }
+                            }
+                        }
                     }
                 }
+                p0 += n;
             }
             Residency {
                 uncached,
@@ -66,9 +91,22 @@ impl Residency {
         }
         #[cfg(not(unix))]
         {
-            let _ = map;
             Residency::default()
         }
+    }
+
+    /// `self` with the bits of the pages `pages` taken from `from`.
+    fn with_pages_of(mut self, from: &Residency, pages: std::ops::Range<usize>) -> Residency {
+        if !(self.known && from.known) {
+            return Residency::default();
+        }
+        for p in pages {
+            let (w, b) = (p / 64, 1u64 << (p % 64));
+            if let (Some(dst), Some(&src)) = (self.uncached.get_mut(w), from.uncached.get(w)) {
+                *dst = (*dst & !b) | (src & b);
+            }
+        }
+        self
     }
 
     /// The bytes of `bytes` on pages that were not cached (`page` bytes a page), as
@@ -109,18 +147,26 @@ impl Residency {
 }
 
 /// A read-only, private memory map of a whole input file with its descriptor and
-/// the residency of its pages when it was mapped: what the advice below acts on.
+/// the residency of its pages before gse read them: what the advice below acts on.
 /// Offsets are absolute byte offsets in the file.
 pub(crate) struct MappedFile {
-    pub(crate) mmap: memmap2::Mmap,
+    mmap: memmap2::Mmap,
     file: std::fs::File,
-    residency: Residency,
+    /// The residency of the first [`HEAD_BYTES`], taken when the file was mapped
+    /// (before its header was read, and the kernel's read-ahead with it).
+    head: Residency,
+    /// The whole file's, taken at the first access to its data
+    /// ([`MappedFile::data`], [`MappedFile::read_at`], the advice), with the first
+    /// [`HEAD_BYTES`] from `head`. A command that reads only headers (`budget`,
+    /// `inspect`) never takes it: 0.24 s for the 4B's 8.9 GB.
+    residency: std::sync::OnceLock<Residency>,
 }
 
 impl MappedFile {
-    /// Maps `file` whole, records which of its pages are cached (before anything is
-    /// read: that is what [`MappedFile::release`] restores) and tells the kernel the
-    /// file is read front to back.
+    /// Maps `file` whole, records which of its first pages are cached (before
+    /// anything is read: that is what [`MappedFile::release`] restores, the rest is
+    /// recorded before the first access to the data) and tells the kernel the file is
+    /// read front to back.
     ///
     /// # Safety
     /// As [`memmap2::Mmap::map`]: the file must not be truncated or written while
@@ -130,13 +176,40 @@ impl MappedFile {
     pub(crate) unsafe fn map(file: std::fs::File) -> std::io::Result<MappedFile> {
         // SAFETY: the caller's contract (see above).
         let mmap = unsafe { memmap2::Mmap::map(&file) }?;
-        let residency = Residency::of(&mmap);
+        let head = Residency::of(&mmap, &file, 0..head_pages());
         #[cfg(unix)]
         let _ = mmap.advise(memmap2::Advice::Sequential);
         Ok(MappedFile {
             mmap,
             file,
-            residency,
+            head,
+            residency: std::sync::OnceLock::new(),
+        })
+    }
+
+    /// The mapped file's length in bytes.
+    pub(crate) fn len(&self) -> usize {
+        self.mmap.len()
+    }
+
+    /// The whole map, for reading the file's header without recording the residency
+    /// of the rest (the first [`HEAD_BYTES`] were recorded when it was mapped).
+    pub(crate) fn for_header(&self) -> &[u8] {
+        &self.mmap
+    }
+
+    /// The mapped bytes `range` of the file's data.
+    pub(crate) fn data(&self, range: std::ops::Range<usize>) -> &[u8] {
+        self.residency();
+        &self.mmap[range]
+    }
+
+    /// The residency before gse read the data, taken the first time it is asked for.
+    fn residency(&self) -> &Residency {
+        self.residency.get_or_init(|| {
+            let pages = self.mmap.len().div_ceil(page_size());
+            let head = head_pages().min(pages);
+            Residency::of(&self.mmap, &self.file, head..pages).with_pages_of(&self.head, 0..head)
         })
     }
 
@@ -145,6 +218,7 @@ impl MappedFile {
     /// after). A file that ends before `offset + buf.len()` is an `UnexpectedEof`.
     pub(crate) fn read_at(&self, buf: &mut [u8], offset: usize) -> std::io::Result<()> {
         use std::os::unix::fs::FileExt;
+        self.residency();
         self.file.read_exact_at(buf, offset as u64)
     }
 
@@ -182,7 +256,7 @@ impl MappedFile {
                 };
                 if evict {
                     use std::os::fd::AsRawFd;
-                    for run in self.residency.uncached_runs(first..end) {
+                    for run in self.residency().uncached_runs(first..end) {
                         // SAFETY: plain advice on an open descriptor; unmapped clean
                         // pages of a file gse only reads are dropped, nothing else.
                         unsafe {
@@ -223,13 +297,85 @@ impl MappedFile {
                 at += len;
             }
         };
-        if !self.residency.known {
+        let residency = self.residency();
+        if !residency.known {
             return ask(range.start, end);
         }
         #[cfg(unix)]
-        for r in self.residency.uncached_bytes(range.start..end, page_size()) {
+        for r in residency.uncached_bytes(range.start..end, page_size()) {
             ask(r.start, r.end);
         }
+    }
+}
+
+/// Bytes of a file whose residency is recorded when it is mapped, before its header is
+/// read: the header and what the kernel reads ahead of it (its read-ahead window is
+/// 128 KiB by default, a few MiB on some devices).
+pub const HEAD_BYTES: usize = 16 << 20;
+
+/// Bytes per `cachestat` count in `Residency::of`.
+const COUNT_BYTES: usize = 2 << 20;
+
+fn head_pages() -> usize {
+    HEAD_BYTES.div_ceil(page_size())
+}
+
+/// A counter of the cached pages of byte ranges of `file` (`cachestat(2)`, Linux 6.5
+/// and later), or `None` where the kernel has no such call (or a sandbox refuses it):
+/// then `mincore` answers alone. After a first refusal the counter answers `None`.
+#[allow(clippy::type_complexity)]
+fn cachestat_counter(
+    file: &std::fs::File,
+) -> Option<Box<dyn FnMut(usize, usize) -> Option<usize> + '_>> {
+    #[cfg(all(target_os = "linux", target_arch = "x86_64"))]
+    {
+        use std::os::fd::AsRawFd;
+        #[repr(C)]
+        struct Range {
+            off: u64,
+            len: u64,
+        }
+        #[repr(C)]
+        #[derive(Default)]
+        struct Stat {
+            nr_cache: u64,
+            nr_dirty: u64,
+            nr_writeback: u64,
+            nr_evicted: u64,
+            nr_recently_evicted: u64,
+        }
+        /// `__NR_cachestat`, the same on every architecture (the unified table).
+        const SYS_CACHESTAT: libc::c_long = 451;
+        let fd = file.as_raw_fd();
+        let mut works = true;
+        Some(Box::new(move |off, len| {
+            if !works {
+                return None;
+            }
+            let range = Range {
+                off: off as u64,
+                len: len as u64,
+            };
+            let mut stat = Stat::default();
+            // SAFETY: both pointers are to live, properly laid out structs for the
+            // duration of the call; the kernel only writes `stat`.
+            let rc = unsafe {
+                libc::syscall(
+                    SYS_CACHESTAT,
+                    fd,
+                    &range as *const Range,
+                    &mut stat as *mut Stat,
+                    0u32,
+                )
+            };
+            works = rc == 0;
+            works.then_some(stat.nr_cache as usize)
+        }))
+    }
+    #[cfg(not(all(target_os = "linux", target_arch = "x86_64")))]
+    {
+        let _ = file;
+        None
     }
 }
 
@@ -242,6 +388,11 @@ pub const AHEAD_STEP: usize = 128 << 10;
 
 /// The OS page size (4 KiB on x86-64, 16 or 64 KiB on some ARM kernels), for the
 /// page-aligned ranges of `madvise`.
+#[cfg(not(unix))]
+fn page_size() -> usize {
+    4096
+}
+
 #[cfg(unix)]
 fn page_size() -> usize {
     static PAGE: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
@@ -257,7 +408,7 @@ fn page_size() -> usize {
 
 #[cfg(test)]
 mod tests {
-    use super::Residency;
+    use super::*;
 
     #[test]
     fn read_ahead_asks_for_the_bytes_of_uncached_pages_only() {
@@ -297,5 +448,92 @@ mod tests {
         // Beyond the snapshot (or with none) every page counts as cached.
         assert_eq!(r.uncached_runs(128..200).count(), 0);
         assert_eq!(Residency::default().uncached_runs(0..10).count(), 0);
+    }
+
+    #[test]
+    fn the_head_snapshot_overrides_its_pages_only() {
+        // The late snapshot has pages 0, 3 and 70 uncached, the early one pages 1 and
+        // 70: taking pages 0..2 from the early one gives 1, 3 and 70.
+        let late = Residency {
+            uncached: vec![0b1001, 1 << 6],
+            known: true,
+        };
+        let early = Residency {
+            uncached: vec![0b10, 1 << 6],
+            known: true,
+        };
+        let r = late.with_pages_of(&early, 0..2);
+        assert_eq!(r.uncached, vec![0b1010, 1 << 6]);
+        // Unknown either way: unknown (nothing evicted).
+        assert!(!Residency::default().with_pages_of(&early, 0..2).known);
+    }
+
+    /// `cachestat`'s counts and `mincore`'s pages agree: a 6 MiB file (three counted
+    /// ranges) with its first 2 MiB dropped from the page cache, single pages of the
+    /// next 2 MiB read back (without read-ahead) and the rest cached again, against
+    /// `mincore` alone.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn counted_and_paged_residency_agree() {
+        use std::io::Write;
+        use std::os::fd::AsRawFd;
+        use std::os::unix::fs::FileExt;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("pages.bin");
+        let mut f = std::fs::File::create(&path).unwrap();
+        f.write_all(&vec![1u8; 6 << 20]).unwrap();
+        f.sync_all().unwrap();
+        drop(f);
+        let file = std::fs::File::open(&path).unwrap();
+        let advise = |off: usize, len: usize, what: libc::c_int| {
+            // SAFETY: advice on an open descriptor.
+            unsafe { libc::posix_fadvise(file.as_raw_fd(), off as i64, len as i64, what) };
+        };
+        advise(0, 6 << 20, libc::POSIX_FADV_DONTNEED);
+        advise(0, 6 << 20, libc::POSIX_FADV_RANDOM);
+        let mut page = [0u8; 4096];
+        for k in (0..32).step_by(2) {
+            file.read_exact_at(&mut page, ((2 << 20) + k * (64 << 10)) as u64)
+                .unwrap();
+        }
+        let mut rest = vec![0u8; 2 << 20];
+        file.read_exact_at(&mut rest, 4 << 20).unwrap();
+        // SAFETY: a test file nobody else writes.
+        let map = unsafe { memmap2::Mmap::map(&file) }.unwrap();
+        let pages = map.len().div_ceil(page_size());
+        let got = Residency::of(&map, &file, 0..pages);
+        let mut vec = vec![0u8; pages];
+        // SAFETY: the whole mapping, one byte a page.
+        let rc = unsafe {
+            libc::mincore(
+                map.as_ptr() as *mut libc::c_void,
+                map.len(),
+                vec.as_mut_ptr(),
+            )
+        };
+        assert_eq!(rc, 0);
+        assert!(got.known);
+        for (p, &v) in vec.iter().enumerate() {
+            assert_eq!(got.was_cached(p), v & 1 == 1, "page {p}");
+        }
+        // The file was laid out as intended (or the comparison proves little).
+        assert!(!got.was_cached(0) && got.was_cached(pages - 1));
+        assert!((pages / 3..2 * pages / 3).any(|p| got.was_cached(p)));
+        assert!((pages / 3..2 * pages / 3).any(|p| !got.was_cached(p)));
+    }
+
+    /// A map records the residency of its data at the first access, not when it is
+    /// opened (a command that reads only headers never pays for it).
+    #[test]
+    fn the_data_residency_is_taken_at_the_first_access() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("lazy.bin");
+        std::fs::write(&path, vec![2u8; 1 << 16]).unwrap();
+        // SAFETY: a test file nobody else writes.
+        let m = unsafe { MappedFile::map(std::fs::File::open(&path).unwrap()) }.unwrap();
+        assert_eq!(m.for_header()[0], 2);
+        assert!(m.residency.get().is_none());
+        assert_eq!(m.data(10..12), &[2, 2]);
+        assert!(m.residency.get().is_some());
     }
 }
