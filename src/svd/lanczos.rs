@@ -236,14 +236,11 @@ impl<'a> Lanczos<'a> {
     ) -> Self {
         let (m, n) = a.shape();
         let cap = (MAX_BASIS_BLOCKS * b).min(n);
-        let (start, first) = if sampled {
+        let (mut start, first) = if sampled {
             let (start, first) = sampled_start(a, b, &mut rng);
             (start, Some(first))
         } else {
-            let mut start = Mat::<f64>::from_fn(n, b, |_, _| rng.normal());
-            let empty = Mat::<f64>::zeros(n, 0);
-            orthonormalize(empty.as_ref(), &mut start, None, 0.0, &mut rng);
-            (start, None)
+            (Mat::<f64>::from_fn(n, b, |_, _| rng.normal()), None)
         };
         // The bases reserve their whole capacity but grow column by column as the
         // iteration fills them: the pages of columns never used (half of them in a
@@ -252,7 +249,11 @@ impl<'a> Lanczos<'a> {
         let (mut u, mut v) = (Mat::with_capacity(m, cap), Mat::with_capacity(n, cap));
         u.resize_with(m, 0, |_, _| 0.0);
         v.resize_with(n, 0, |_, _| 0.0);
-        put_cols(&mut v, 0, start.as_ref());
+        if first.is_some() {
+            put_cols(&mut v, 0, start.as_ref());
+        } else {
+            orthonormalize(&mut v, 0, &mut start, None, 0.0, &mut rng);
+        }
         Lanczos {
             a,
             b,
@@ -296,19 +297,12 @@ impl<'a> Lanczos<'a> {
         let (off, ref cpl) = self.coupling;
         let known = (cpl.nrows() > 0).then(|| (off, cpl.as_ref()));
         let thr = DEFICIENT * self.scale;
-        let (coeff, r) = orthonormalize(
-            self.u.as_ref().subcols(0, cu),
-            &mut p,
-            known,
-            thr,
-            &mut self.rng,
-        );
+        let (coeff, r) = orthonormalize(&mut self.u, cu, &mut p, known, thr, &mut self.rng);
         self.h
             .as_mut()
             .submatrix_mut(0, cu, cu, b)
             .copy_from(&coeff);
         self.h.as_mut().submatrix_mut(cu, cu, b, b).copy_from(&r);
-        put_cols(&mut self.u, cu, p.as_ref());
         self.cu = cu + b;
         self.r_norm = norm2(r.as_ref());
         Some(r)
@@ -326,13 +320,13 @@ impl<'a> Lanczos<'a> {
         let rt = r.transpose().to_owned();
         let thr = DEFICIENT * self.scale;
         let (_, l) = orthonormalize(
-            self.v.as_ref().subcols(0, cu + b),
+            &mut self.v,
+            cu + b,
             &mut z,
             Some((cu, rt.as_ref())),
             thr,
             &mut self.rng,
         );
-        put_cols(&mut self.v, cu + b, z.as_ref());
         self.coupling = (cu, l.transpose().to_owned());
         if self.half {
             self.l_norm = Some(norm2(l.as_ref()));

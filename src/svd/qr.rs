@@ -26,19 +26,24 @@ pub(super) fn col_norm(a: MatRef<'_, f64>, j: usize) -> f64 {
 /// is below it (3,940 of 3,940 below 100; docs/PERFORMANCE.md).
 const ONE_PASS_COND: f64 = 100.0;
 
-/// Cholesky QR, twice when the first pass may have left Q visibly non-orthogonal
-/// (CholeskyQR2, [`ONE_PASS_COND`]): GEMM-shaped, and as accurate as Householder when
-/// cond(a) ≲ 1e6; `None` when the Gram matrix is too ill-conditioned for that (the
-/// caller falls back to Householder).
-pub(super) fn chol_qr(a: MatRef<'_, f64>) -> Option<(Mat<f64>, Mat<f64>)> {
-    let w = a.ncols();
+/// Cholesky QR of `a`, twice when the first pass may have left Q visibly
+/// non-orthogonal (CholeskyQR2, [`ONE_PASS_COND`]): GEMM-shaped, and as accurate as
+/// Householder when cond(a) ≲ 1e6. Q is written into `q` (the shape of `a`) and R
+/// returned; `None`, with `q` as it was, when the Gram matrix is too ill-conditioned
+/// for that (the caller falls back to Householder).
+pub(super) fn chol_qr_into(a: MatRef<'_, f64>, q: MatMut<'_, f64>) -> Option<Mat<f64>> {
+    let (m, w) = a.shape();
     // Pivot floors: R_jj ≥ 1e-6·max‖a_j‖ in the first pass (orthogonality after it
     // ≈ u·cond² ≤ 1e-4), ≥ 0.1 in the second (then ≈ u·100).
-    let (q1, r1, rinv1) = chol_qr_once(a, 1e-12)?;
+    let (r1, rinv1) = chol_factor(a, 1e-12)?;
     if r1.norm_l2() * rinv1.norm_l2() <= ONE_PASS_COND {
-        return Some((q1, r1));
+        matmul(q, Accum::Replace, a, rinv1.as_ref(), 1.0, PAR);
+        return Some(r1);
     }
-    let (q2, r2, _) = chol_qr_once(q1.as_ref(), 1e-2)?;
+    let mut q1 = Mat::<f64>::zeros(m, w);
+    matmul(q1.as_mut(), Accum::Replace, a, rinv1.as_ref(), 1.0, PAR);
+    let (r2, rinv2) = chol_factor(q1.as_ref(), 1e-2)?;
+    matmul(q, Accum::Replace, q1.as_ref(), rinv2.as_ref(), 1.0, PAR);
     let mut r = Mat::<f64>::zeros(w, w);
     matmul(
         r.as_mut(),
@@ -48,17 +53,13 @@ pub(super) fn chol_qr(a: MatRef<'_, f64>) -> Option<(Mat<f64>, Mat<f64>)> {
         1.0,
         PAR,
     );
-    Some((q2, r))
+    Some(r)
 }
 
-/// One Cholesky QR pass: `aᵀa = RᵀR`, `Q = a R⁻¹`, returned with `R⁻¹`; `None` when a
+/// The factor of one Cholesky QR pass: R with `aᵀa = RᵀR`, and `R⁻¹`; `None` when a
 /// pivot R_jj² falls below `min_pivot · max_j ‖a_j‖²`.
-#[allow(clippy::type_complexity)]
-pub(super) fn chol_qr_once(
-    a: MatRef<'_, f64>,
-    min_pivot: f64,
-) -> Option<(Mat<f64>, Mat<f64>, Mat<f64>)> {
-    let (m, w) = a.shape();
+pub(super) fn chol_factor(a: MatRef<'_, f64>, min_pivot: f64) -> Option<(Mat<f64>, Mat<f64>)> {
+    let w = a.ncols();
     let mut g = Mat::<f64>::zeros(w, w);
     matmul(g.as_mut(), Accum::Replace, a.transpose(), a, 1.0, PAR);
     let gmax = (0..w).map(|j| g[(j, j)]).fold(0.0f64, f64::max);
@@ -95,9 +96,7 @@ pub(super) fn chol_qr_once(
             rinv[(i, j)] = -x / r[(i, i)];
         }
     }
-    let mut q = Mat::<f64>::zeros(m, w);
-    matmul(q.as_mut(), Accum::Replace, a, rinv.as_ref(), 1.0, PAR);
-    Some((q, r, rinv))
+    Some((r, rinv))
 }
 
 /// Thin Householder QR (`Par::Seq`) of `a` (m × w, m ≥ w): (Q m × w, R w × w).
@@ -204,23 +203,44 @@ pub(super) fn project_out(
     }
 }
 
-/// Orthonormalize the block `p` against the orthonormal `basis` and within itself:
-/// on return `p` holds Q with `p_original = basis·C + Q·R` (up to `thr` per column)
-/// and `[basis Q]` orthonormal; returns (C, R). Columns whose remainder is ≤ `thr`
-/// are replaced by random orthonormal directions (their row of R is zero).
+/// Orthonormalize the block `p` (w columns) against the orthonormal first `at`
+/// columns of `basis` and within itself, into `basis`'s columns `at .. at + w`
+/// (appended where `basis` has fewer): `p_original = basis[:, ..at]·C + Q·R` (up to
+/// `thr` per column) with `[basis[:, ..at] Q]` orthonormal; returns (C, R) and leaves
+/// `p` as scratch. Q goes straight into the basis: a copy of each block into it was
+/// 1.2 % of an adapter-only init of the 4B (docs/PERFORMANCE.md). Columns whose
+/// remainder is ≤ `thr` are replaced by random orthonormal directions (their row of
+/// R is zero).
 pub(super) fn orthonormalize(
-    basis: MatRef<'_, f64>,
+    basis: &mut Mat<f64>,
+    at: usize,
     p: &mut Mat<f64>,
     known: Option<(usize, MatRef<'_, f64>)>,
     thr: f64,
     rng: &mut Rng,
 ) -> (Mat<f64>, Mat<f64>) {
-    let w = p.ncols();
-    let mut coeff = Mat::<f64>::zeros(basis.ncols(), w);
-    project_out(basis, p.as_mut(), &mut coeff, known);
-    let (q, r) = chol_qr(p.as_ref()).unwrap_or_else(|| thin_qr(p.as_ref()));
+    let (rows, w) = p.shape();
+    assert!(
+        basis.nrows() == rows && basis.ncols() >= at,
+        "orthonormalize: {rows} rows into a basis of {:?} at column {at}",
+        basis.shape()
+    );
+    if basis.ncols() < at + w {
+        basis.resize_with(rows, at + w, |_, _| 0.0);
+    }
+    let (done, rest) = basis.as_mut().split_at_col_mut(at);
+    let (done, mut q) = (done.rb(), rest.subcols_mut(0, w));
+    let mut coeff = Mat::<f64>::zeros(at, w);
+    project_out(done, p.as_mut(), &mut coeff, known);
+    let r = match chol_qr_into(p.as_ref(), q.rb_mut()) {
+        Some(r) => r,
+        None => {
+            let (qh, r) = thin_qr(p.as_ref());
+            q.copy_from(&qh);
+            r
+        }
+    };
     if (0..w).all(|j| r[(j, j)].abs() > thr) {
-        *p = q;
         return (coeff, r);
     }
     // Rare path (a deficient block, e.g. W = 0 or exactly low rank): column-wise
@@ -228,13 +248,13 @@ pub(super) fn orthonormalize(
     let mut r = Mat::<f64>::zeros(w, w);
     for j in 0..w {
         for _ in 0..2 {
-            let (done, mut rest) = p.as_mut().split_at_col_mut(j);
-            let mut col = rest.rb_mut().subcols_mut(0, 1);
-            let c = project_out_once(basis, col.rb_mut());
+            let (cols_done, mut cols_rest) = p.as_mut().split_at_col_mut(j);
+            let mut col = cols_rest.rb_mut().subcols_mut(0, 1);
+            let c = project_out_once(done, col.rb_mut());
             for (i, ci) in c.iter().enumerate() {
                 coeff[(i, j)] += ci;
             }
-            let d = project_out_once(done.rb(), col.rb_mut());
+            let d = project_out_once(cols_done.rb(), col.rb_mut());
             for (i, di) in d.iter().enumerate() {
                 r[(i, j)] += di;
             }
@@ -251,10 +271,10 @@ pub(super) fn orthonormalize(
                 }
                 let n0 = p.col(j).norm_l2();
                 for _ in 0..2 {
-                    let (done, mut rest) = p.as_mut().split_at_col_mut(j);
-                    let mut col = rest.rb_mut().subcols_mut(0, 1);
-                    project_out_once(basis, col.rb_mut());
-                    project_out_once(done.rb(), col.rb_mut());
+                    let (cols_done, mut cols_rest) = p.as_mut().split_at_col_mut(j);
+                    let mut col = cols_rest.rb_mut().subcols_mut(0, 1);
+                    project_out_once(done, col.rb_mut());
+                    project_out_once(cols_done.rb(), col.rb_mut());
                 }
                 if p.col(j).norm_l2() > 1e-3 * n0 {
                     break;
@@ -264,6 +284,7 @@ pub(super) fn orthonormalize(
         let inv = 1.0 / p.col(j).norm_l2();
         p.col_as_slice_mut(j).iter_mut().for_each(|x| *x *= inv);
     }
+    q.copy_from(&*p);
     (coeff, r)
 }
 

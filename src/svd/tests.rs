@@ -597,6 +597,22 @@ fn qr_errors(a: MatRef<'_, f64>, q: MatRef<'_, f64>, r: MatRef<'_, f64>) -> (f64
     (orth, fit)
 }
 
+/// Cholesky QR as the Lanczos blocks take it (`chol_qr_into`), into a fresh Q.
+fn chol_qr(a: MatRef<'_, f64>) -> Option<(Mat<f64>, Mat<f64>)> {
+    let mut q = Mat::<f64>::zeros(a.nrows(), a.ncols());
+    let r = chol_qr_into(a, q.as_mut())?;
+    Some((q, r))
+}
+
+/// One Cholesky QR pass alone: `Q = a R⁻¹` with its R and R⁻¹.
+#[allow(clippy::type_complexity)]
+fn chol_qr_once(a: MatRef<'_, f64>, min_pivot: f64) -> Option<(Mat<f64>, Mat<f64>, Mat<f64>)> {
+    let (r, rinv) = chol_factor(a, min_pivot)?;
+    let mut q = Mat::<f64>::zeros(a.nrows(), a.ncols());
+    matmul(q.as_mut(), Accum::Replace, a, rinv.as_ref(), 1.0, PAR);
+    Some((q, r, rinv))
+}
+
 #[test]
 fn a_well_conditioned_block_takes_one_cholesky_pass() {
     // cond 10, singular values 1 … 0.1 geometric: ‖R‖_F ‖R⁻¹‖_F = √(Σ sᵢ²) √(Σ sᵢ⁻²)
