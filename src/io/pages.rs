@@ -3,8 +3,9 @@
 //! found it (`release`, chunk by chunk with `release_range`), and lets the kernel read
 //! the next tensor ahead (`prefetch`).
 //!
-//! A page of an input that was not in the page cache when gse mapped the file
-//! (`Residency`) is evicted again once it has been read (`posix_fadvise(DONTNEED)`):
+//! A page of an input that was not in the page cache before gse read the file
+//! (`Residency`: its first 16 MiB recorded when it is mapped, the rest at the first
+//! access to its data) is evicted again once it has been read (`posix_fadvise(DONTNEED)`):
 //! a pass reads each input once, and a page cache full of other data (the usual state
 //! after a download or a conversion) would otherwise reclaim one of its pages for
 //! each page gse reads, which is what bounded the reads: 4.5 GB in 4.5 s of system
@@ -15,8 +16,9 @@
 //! All of it is advisory: gse never writes to its inputs, so a page dropped here is
 //! read back unchanged by a later access.
 
-/// Which pages of a mapped file were in the page cache when gse mapped it, one bit a
-/// page (`mincore`); all of them where that cannot be told, so that nothing is evicted.
+/// Which pages of a mapped file were in the page cache before gse read them, one bit a
+/// page (`cachestat` and `mincore`); all of them where that cannot be told, so that
+/// nothing is evicted.
 #[derive(Debug, Default)]
 struct Residency {
     /// Bit `p` set: page `p` was not cached.
@@ -281,7 +283,7 @@ impl MappedFile {
     /// read-ahead size and its largest request per call (`force_page_cache_ra`; the
     /// read-ahead is 128 KiB by default) and drops the rest of a longer range, so the
     /// range is asked for [`AHEAD_STEP`] at a time. Purely advisory.
-    /// Pages that were cached when the file was mapped are not asked for: asking
+    /// Pages that were cached before gse read the file are not asked for: asking
     /// walks the page cache for nothing (2.9 % of the samples of a `verify` with
     /// every input cached). Pages evicted since then are read when touched.
     pub(crate) fn prefetch(&self, range: std::ops::Range<usize>) {
@@ -311,7 +313,7 @@ impl MappedFile {
 /// Bytes of a file whose residency is recorded when it is mapped, before its header is
 /// read: the header and what the kernel reads ahead of it (its read-ahead window is
 /// 128 KiB by default, a few MiB on some devices).
-pub const HEAD_BYTES: usize = 16 << 20;
+const HEAD_BYTES: usize = 16 << 20;
 
 /// Bytes per `cachestat` count in `Residency::of`.
 const COUNT_BYTES: usize = 2 << 20;
