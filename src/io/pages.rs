@@ -47,13 +47,16 @@ impl Residency {
             const STEP: usize = 1 << 16;
             let mut vec = Vec::new();
             let counted = (COUNT_BYTES / page).max(1);
-            let mut count = cachestat_counter(file);
+            // After a first refusal, `mincore` alone.
+            let mut counting = true;
             let mut p0 = pages.start;
             while p0 < pages.end {
                 let n = counted.min(pages.end - p0);
-                let cached = count
-                    .as_mut()
-                    .and_then(|c| c(p0 * page, (n * page).min(map.len() - p0 * page)));
+                let len = (n * page).min(map.len() - p0 * page);
+                let cached = counting
+                    .then(|| cached_pages(file, p0 * page, len))
+                    .flatten();
+                counting &= cached.is_some();
                 match cached {
                     Some(c) if c >= n => {}
                     Some(0) => (p0..p0 + n).for_each(|p| uncached[p / 64] |= 1 << (p % 64)),
@@ -322,13 +325,10 @@ fn head_pages() -> usize {
     HEAD_BYTES.div_ceil(page_size())
 }
 
-/// A counter of the cached pages of byte ranges of `file` (`cachestat(2)`, Linux 6.5
-/// and later), or `None` where the kernel has no such call (or a sandbox refuses it):
-/// then `mincore` answers alone. After a first refusal the counter answers `None`.
-#[allow(clippy::type_complexity)]
-fn cachestat_counter(
-    file: &std::fs::File,
-) -> Option<Box<dyn FnMut(usize, usize) -> Option<usize> + '_>> {
+/// The cached pages of the bytes `off .. off + len` of `file` (`cachestat(2)`, Linux
+/// 6.5 and later), or `None` where the kernel has no such call or a sandbox refuses
+/// it (then `mincore` answers alone).
+fn cached_pages(file: &std::fs::File, off: usize, len: usize) -> Option<usize> {
     #[cfg(all(target_os = "linux", target_arch = "x86_64"))]
     {
         use std::os::fd::AsRawFd;
@@ -348,35 +348,27 @@ fn cachestat_counter(
         }
         /// `__NR_cachestat`, the same on every architecture (the unified table).
         const SYS_CACHESTAT: libc::c_long = 451;
-        let fd = file.as_raw_fd();
-        let mut works = true;
-        Some(Box::new(move |off, len| {
-            if !works {
-                return None;
-            }
-            let range = Range {
-                off: off as u64,
-                len: len as u64,
-            };
-            let mut stat = Stat::default();
-            // SAFETY: both pointers are to live, properly laid out structs for the
-            // duration of the call; the kernel only writes `stat`.
-            let rc = unsafe {
-                libc::syscall(
-                    SYS_CACHESTAT,
-                    fd,
-                    &range as *const Range,
-                    &mut stat as *mut Stat,
-                    0u32,
-                )
-            };
-            works = rc == 0;
-            works.then_some(stat.nr_cache as usize)
-        }))
+        let range = Range {
+            off: off as u64,
+            len: len as u64,
+        };
+        let mut stat = Stat::default();
+        // SAFETY: both pointers are to live, properly laid out structs for the duration
+        // of the call; the kernel only writes `stat`.
+        let rc = unsafe {
+            libc::syscall(
+                SYS_CACHESTAT,
+                file.as_raw_fd(),
+                &range as *const Range,
+                &mut stat as *mut Stat,
+                0u32,
+            )
+        };
+        (rc == 0).then_some(stat.nr_cache as usize)
     }
     #[cfg(not(all(target_os = "linux", target_arch = "x86_64")))]
     {
-        let _ = file;
+        let _ = (file, off, len);
         None
     }
 }

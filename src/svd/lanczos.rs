@@ -249,7 +249,7 @@ impl<'a> Lanczos<'a> {
         let (mut u, mut v) = (Mat::with_capacity(m, cap), Mat::with_capacity(n, cap));
         u.resize_with(m, 0, |_, _| 0.0);
         v.resize_with(n, 0, |_, _| 0.0);
-        if first.is_some() {
+        if sampled {
             put_cols(&mut v, 0, start.as_ref());
         } else {
             orthonormalize(&mut v, 0, &mut start, None, 0.0, &mut rng);
