@@ -43,14 +43,12 @@ impl Residency {
             let total = map.len().div_ceil(page);
             let pages = pages.start.min(total)..pages.end.min(total);
             let mut uncached = vec![0u64; total.div_ceil(64)];
-            // 256 MiB of mapping per `mincore`, so the vector stays small.
-            const STEP: usize = 1 << 16;
-            let mut vec = Vec::new();
+            let mut mark = |p: usize| uncached[p / 64] |= 1 << (p % 64);
             let counted = (COUNT_BYTES / page).max(1);
+            let mut vec = vec![0u8; counted];
             // After a first refusal, `mincore` alone.
             let mut counting = true;
-            let mut p0 = pages.start;
-            while p0 < pages.end {
+            for p0 in pages.clone().step_by(counted) {
                 let n = counted.min(pages.end - p0);
                 let len = (n * page).min(map.len() - p0 * page);
                 let cached = counting
@@ -59,35 +57,25 @@ impl Residency {
                 counting &= cached.is_some();
                 match cached {
                     Some(c) if c >= n => {}
-                    Some(0) => (p0..p0 + n).for_each(|p| uncached[p / 64] |= 1 << (p % 64)),
+                    Some(0) => (p0..p0 + n).for_each(&mut mark),
                     _ => {
-                        for q0 in (p0..p0 + n).step_by(STEP) {
-                            let k = STEP.min(p0 + n - q0);
-                            vec.resize(k, 0u8);
-                            let len = (k * page).min(map.len() - q0 * page);
-                            // SAFETY: the range lies inside `map`, which starts
-                            // page-aligned (a mapping), and `vec` holds one byte for each
-                            // of its `k` pages.
-                            let rc = unsafe {
-                                libc::mincore(
-                                    map.as_ptr().add(q0 * page) as *mut libc::c_void,
-                                    len,
-                                    vec.as_mut_ptr(),
-                                )
-                            };
-                            if rc != 0 {
-                                return Residency::default();
-                            }
-                            for (j, &v) in vec[..k].iter().enumerate() {
-                                if v & 1 == 0 {
-                                    let p = q0 + j;
-                                    uncached[p / 64] |= 1 << (p % 64);
-                                }
-                            }
+                        // SAFETY: the range lies inside `map`, which starts page-aligned
+                        // (a mapping), and `vec` holds one byte for each of its `n` pages.
+                        let rc = unsafe {
+                            libc::mincore(
+                                map.as_ptr().add(p0 * page) as *mut libc::c_void,
+                                len,
+                                vec.as_mut_ptr(),
+                            )
+                        };
+                        if rc != 0 {
+                            return Residency::default();
                         }
+                        (p0..p0 + n)
+                            .filter(|p| vec[p - p0] & 1 == 0)
+                            .for_each(&mut mark);
                     }
                 }
-                p0 += n;
             }
             Residency {
                 uncached,
