@@ -9,10 +9,13 @@
 //! `A` once per group of at most [`Elem::GROUP`] columns. A group whose columns end in
 //! half a vector (the Lanczos block's 24 columns in a 32-column stride) shares that
 //! half between two output rows ([`paired`]) instead of padding it: a quarter fewer
-//! fused multiply-adds, the same chains. The certificate's two f64 products are
-//! independent and run in one sweep over `A` ([`both`], in [`fused`]). The f32 tiles
-//! ask for the entries of `A` the next tile reads ahead of it ([`prefetch_next_rows`]),
-//! which the hardware prefetcher fetched late.
+//! fused multiply-adds, the same chains. The f32 `Aᵀ·Y` at the AVX-512 level reads `A`
+//! along its rows as `A·X` does, a band of 8 rows at a time adding to output rows held
+//! in L2 ([`bands`]), where tiles down the columns of `A` waited on memory. The
+//! certificate's two f64 products are independent and run in one sweep over `A`
+//! ([`both`], in [`fused`]). The f32 kernels ask for the entries of `A` the next tile
+//! or band reads ahead of it ([`prefetch_next_rows`]), which the hardware prefetcher
+//! fetched late.
 //!
 //! Every output element is one chain of fused multiply-adds in a fixed order starting
 //! from 0: `out[i, j] = fma(a[i, n−1], x[n−1, j], … fma(a[i, 0], x[0, j], 0))` (`k`
@@ -29,6 +32,7 @@ use std::borrow::Cow;
 
 use crate::util::simd::{detected, level, Level};
 
+mod bands;
 mod fused;
 mod paired;
 #[cfg(test)]
@@ -41,7 +45,8 @@ pub(in crate::svd) use fused::both;
 /// of `A` down the block, so 256 rows keep the block's cache lines of `A` in L1 for the
 /// next tile, which reads the rest of each line (measured on the 4B's MLP shapes: 256
 /// took 7.4–7.7 ms a pass, 2048 19.6 ms, unblocked 29.7 ms; `A·X` within noise of
-/// unblocked from 512 up).
+/// unblocked from 512 up). The `Aᵀ·Y` tiles run at the AVX2 level and in f64; f32 at
+/// the AVX-512 level uses [`bands`].
 const ROWS_CHAIN_BLOCK: usize = 4096;
 const COLS_CHAIN_BLOCK: usize = 256;
 
@@ -56,14 +61,15 @@ pub(super) trait Elem: Copy + Default + 'static {
     type Wide: Vector<E = Self>;
     #[cfg(target_arch = "x86_64")]
     type Narrow: Vector<E = Self>;
-    /// Runs a group at the AVX-512 level with [`paired::tiles`] when its `need` columns
-    /// end in half a vector, else returns false.
+    /// Runs a group at the AVX-512 level with a kernel of the element type's own
+    /// (f32: [`bands::bands`] for `Aᵀ·Y`, [`paired::tiles`] for an `A·X` whose `need`
+    /// columns end in half a vector), else returns false.
     ///
     /// # Safety
     /// As [`avx512`]: AVX-512 is supported and the slices hold the group's shapes.
     #[cfg(target_arch = "x86_64")]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn paired(
+    unsafe fn special(
         _form: Form,
         _a: &[f32],
         _m: usize,
@@ -88,7 +94,7 @@ impl Elem for f32 {
     #[cfg(target_arch = "x86_64")]
     type Narrow = __m256;
     #[cfg(target_arch = "x86_64")]
-    unsafe fn paired(
+    unsafe fn special(
         form: Form,
         a: &[f32],
         m: usize,
@@ -98,10 +104,16 @@ impl Elem for f32 {
         need: usize,
         out: &mut [f32],
     ) -> bool {
-        match (need / 16, need % 16) {
-            (0, 1..=8) => paired::tiles::<0, 8>(form, a, m, n, x, g, out),
-            (1, 1..=8) => paired::tiles::<1, 4>(form, a, m, n, x, g, out),
-            _ => return false,
+        // The needed columns as full vectors and a half (the group's width is a
+        // multiple of 16 columns, at most 32: every case below fits in it).
+        match (form, need / 16, need % 16) {
+            (Form::Cols, 0, 1..=8) => bands::bands::<0, true>(a, m, n, x, g, out),
+            (Form::Cols, 0, _) | (Form::Cols, 1, 0) => bands::bands::<1, false>(a, m, n, x, g, out),
+            (Form::Cols, 1, 1..=8) => bands::bands::<1, true>(a, m, n, x, g, out),
+            (Form::Cols, _, _) => bands::bands::<2, false>(a, m, n, x, g, out),
+            (Form::Rows, 0, 1..=8) => paired::tiles::<0, 8>(a, m, n, x, g, out),
+            (Form::Rows, 1, 1..=8) => paired::tiles::<1, 4>(a, m, n, x, g, out),
+            (Form::Rows, _, _) => return false,
         }
         true
     }
@@ -286,7 +298,7 @@ fn run<E: Elem>(
         // shapes asserted above and the group lies within the stride.
         #[cfg(target_arch = "x86_64")]
         unsafe {
-            if !(at == Level::Avx512 && E::paired(form, a, m, n, x, g, need, out)) {
+            if !(at == Level::Avx512 && E::special(form, a, m, n, x, g, need, out)) {
                 match at {
                     Level::Avx512 => avx512::<E::Wide>(form, a, m, n, x, g, out),
                     _ => avx2::<E::Narrow>(form, a, m, n, x, g, out),
@@ -472,7 +484,7 @@ unsafe fn avx2<V: Vector>(
 /// what the tiles share in cache; a tile's accumulators go through `out` between blocks
 /// (stored and reloaded exactly, so the chains are unchanged).
 ///
-/// [`paired::tiles`] and [`fused`]'s sweep repeat this loop over blocks and tiles
+/// [`paired::tiles`], [`bands`] and [`fused`]'s sweep repeat this loop over blocks and tiles
 /// instead of sharing it through a closure: a closure defined in these
 /// `#[inline(always)]` functions is compiled on its own, without the caller's target
 /// features (tried: its fused multiply-adds became calls into the C library).

@@ -1,21 +1,21 @@
-//! AVX-512 f32 tiles for a group whose needed columns end in half a vector.
+//! AVX-512 f32 `A·X` tiles for a group whose needed columns end in half a vector.
 
 #[cfg(target_arch = "x86_64")]
 use core::arch::x86_64::*;
 
 #[cfg(target_arch = "x86_64")]
-use super::{prefetch_next_line, prefetch_next_rows, tile, Form, Group, PREFETCH_STEPS};
+use super::{prefetch_next_rows, tile, Form, Group, PREFETCH_STEPS};
 
-/// Groups whose needed columns end in half a vector (24 of a 32-column stride, or 8 of
-/// 16), f32 at the AVX-512 level: each pair of output rows shares one vector for that
-/// half, its lanes 0–7 row 2s's and 8–15 row 2s + 1's, multiplied by the two rows'
-/// entries blended into one vector. Tiles of `2·P` rows with `NV` full vectors each;
-/// the same chains as [`tile`] (a 9728×2560 pass at 24 columns 8.1–8.9 → 7.1–8.0 ms,
-/// AMD EPYC Zen 5; docs/PERFORMANCE.md), one FMA in four saved.
+/// `A·X` for a group whose needed columns end in half a vector (24 of a 32-column
+/// stride, or 8 of 16), f32 at the AVX-512 level: each pair of output rows shares one
+/// vector for that half, its lanes 0–7 row 2s's and 8–15 row 2s + 1's, multiplied by
+/// the two rows' entries blended into one vector. Tiles of `2·P` rows with `NV` full
+/// vectors each; the same chains as [`tile`] (a 9728×2560 pass at 24 columns 8.1–8.9 →
+/// 7.1–8.0 ms, AMD EPYC Zen 5; docs/PERFORMANCE.md), one FMA in four saved.
+/// (`Aᵀ·Y` shares its halves the same way in [`bands`](super::bands).)
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
 pub(super) unsafe fn tiles<const NV: usize, const P: usize>(
-    form: Form,
     a: &[f32],
     m: usize,
     n: usize,
@@ -23,23 +23,20 @@ pub(super) unsafe fn tiles<const NV: usize, const P: usize>(
     g: Group,
     out: &mut [f32],
 ) {
-    let (outs, len, block) = form.extent(m, n);
+    let (outs, len, block) = Form::Rows.extent(m, n);
     let mut t0 = 0;
     while t0 < len {
         let t1 = (t0 + block).min(len);
         let mut i = 0;
         while i + 2 * P <= outs {
-            match form {
-                Form::Rows => paired_tile::<NV, P, true>(a, n, x, g, out, i, t0..t1),
-                Form::Cols => paired_tile::<NV, P, false>(a, n, x, g, out, i, t0..t1),
-            }
+            paired_tile::<NV, P>(a, n, x, g, out, i, t0..t1);
             i += 2 * P;
         }
         // The last rows one at a time, all of the group's columns.
         while i < outs {
             match g.w {
-                16 => tile::<__m512, 1, 1>(form, a, n, x, g, out, i, t0..t1),
-                _ => tile::<__m512, 2, 1>(form, a, n, x, g, out, i, t0..t1),
+                16 => tile::<__m512, 1, 1>(Form::Rows, a, n, x, g, out, i, t0..t1),
+                _ => tile::<__m512, 2, 1>(Form::Rows, a, n, x, g, out, i, t0..t1),
             }
             i += 1;
         }
@@ -52,7 +49,7 @@ pub(super) unsafe fn tiles<const NV: usize, const P: usize>(
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn paired_tile<const NV: usize, const P: usize, const ROWS: bool>(
+unsafe fn paired_tile<const NV: usize, const P: usize>(
     a: &[f32],
     n: usize,
     x: &[f32],
@@ -61,7 +58,6 @@ unsafe fn paired_tile<const NV: usize, const P: usize, const ROWS: bool>(
     o0: usize,
     ts: core::ops::Range<usize>,
 ) {
-    let form = if ROWS { Form::Rows } else { Form::Cols };
     let w = g.ld;
     let op = out.as_mut_ptr().add(o0 * w + g.c0);
     let h = 16 * NV;
@@ -80,15 +76,10 @@ unsafe fn paired_tile<const NV: usize, const P: usize, const ROWS: bool>(
         }
     }
     let (ap, xp) = (a.as_ptr(), x.as_ptr().add(g.c0));
-    let (a_step, a_next) = form.steps(n);
     let mut t0 = ts.start;
     while t0 < ts.end {
-        let t1 = if ROWS {
-            prefetch_next_rows(ap.add(t0 + o0 * n), n, 2 * P);
-            (t0 + PREFETCH_STEPS).min(ts.end)
-        } else {
-            ts.end
-        };
+        prefetch_next_rows(ap.add(t0 + o0 * n), n, 2 * P);
+        let t1 = (t0 + PREFETCH_STEPS).min(ts.end);
         for t in t0..t1 {
             let xt = xp.add(t * w);
             let mut xv = [_mm512_setzero_ps(); NV];
@@ -96,13 +87,10 @@ unsafe fn paired_tile<const NV: usize, const P: usize, const ROWS: bool>(
                 *xv = _mm512_loadu_ps(xt.add(16 * v));
             }
             let xh = _mm512_broadcast_f32x8(_mm256_loadu_ps(xt.add(h)));
-            let at = ap.add(t * a_step + o0 * a_next);
-            if !ROWS {
-                prefetch_next_line(at, o0, 2 * P);
-            }
+            let at = ap.add(t + o0 * n);
             for (s, (main, half)) in main.iter_mut().zip(&mut half).enumerate() {
-                let b0 = _mm512_set1_ps(*at.add(2 * s * a_next));
-                let b1 = _mm512_set1_ps(*at.add((2 * s + 1) * a_next));
+                let b0 = _mm512_set1_ps(*at.add(2 * s * n));
+                let b1 = _mm512_set1_ps(*at.add((2 * s + 1) * n));
                 for (v, &xv) in xv.iter().enumerate() {
                     main[0][v] = _mm512_fmadd_ps(b0, xv, main[0][v]);
                     main[1][v] = _mm512_fmadd_ps(b1, xv, main[1][v]);
@@ -135,7 +123,7 @@ unsafe fn paired_tile<const NV: usize, const P: usize, const ROWS: bool>(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn blend_halves(b0: __m512, b1: __m512) -> __m512 {
+pub(super) unsafe fn blend_halves(b0: __m512, b1: __m512) -> __m512 {
     let r: __m512;
     // SAFETY: register operands only; AVX-512F is enabled for this function.
     unsafe {

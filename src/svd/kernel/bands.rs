@@ -1,0 +1,172 @@
+//! AVX-512 f32 `Aᵀ·Y` read along the rows of `A`, as `A·X` reads it.
+
+#[cfg(target_arch = "x86_64")]
+use core::arch::x86_64::*;
+
+#[cfg(target_arch = "x86_64")]
+use super::paired::blend_halves;
+#[cfg(target_arch = "x86_64")]
+use super::{prefetch_next_rows, Group, PREFETCH_STEPS};
+
+/// Output rows (columns of `A`) per block of [`bands`]: their accumulators, 2048 rows
+/// of a 32-column f32 stride (256 KiB), stay in L2 while every band of rows of `A`
+/// adds to them (blocks of 256 or 512 rows were slower, docs/PERFORMANCE.md).
+const BAND_BLOCK: usize = 2048;
+
+/// Rows of `A` per band: their rows of `Y` are held in registers (16 for a 24-column
+/// group: 8 full vectors, 8 half vectors); 16 rows with `Y` read from L1 were slower.
+const BAND_ROWS: usize = 8;
+
+/// `out = Aᵀ·Y` for one group of at most 32 f32 columns at the AVX-512 level: `NV`
+/// full vectors, and with `HALF` half a vector more, of each row of `Y`. By blocks of
+/// [`BAND_BLOCK`] columns of `A`, bands of [`BAND_ROWS`] rows of `A` (ascending; the
+/// last rows one at a time) add their terms to the block's output rows, two at a time
+/// (the two rows' half vectors shared in one register, as in
+/// [`paired`](super::paired)), with the band's rows of `Y` held in registers. `A` is
+/// read row by row, a band's rows side by side, with the next band's rows asked for
+/// ahead ([`prefetch_next_rows`]); the output rows go through `out` between bands
+/// (stored and reloaded exactly). Every chain runs over the rows of `A` in ascending
+/// order from 0: the same chains, and bits, as the tiles'.
+///
+/// The tiles of [`paired`](super::paired) read `A` down its columns instead, 8 entries
+/// of each of 256 rows 10 KB apart before the next 8; from memory that was the slower
+/// form by 15–30 %, and slower still when the other worker streamed its own `A`
+/// (docs/PERFORMANCE.md).
+///
+/// # Safety
+/// AVX-512 (F, VL, DQ) is supported; `a` holds m × n, `y` m rows and `out` n rows of
+/// stride `g.ld`, the group lying within it with `16·NV + 8·HALF ≤ g.w`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+pub(super) unsafe fn bands<const NV: usize, const HALF: bool>(
+    a: &[f32],
+    m: usize,
+    n: usize,
+    y: &[f32],
+    g: Group,
+    out: &mut [f32],
+) {
+    debug_assert!(16 * NV + 8 * usize::from(HALF) <= g.w);
+    let mut k0 = 0;
+    while k0 < n {
+        let k1 = (k0 + BAND_BLOCK).min(n);
+        let mut i = 0;
+        while i + BAND_ROWS <= m {
+            band::<NV, HALF, BAND_ROWS>(a, n, y, g, out, i, k0..k1);
+            i += BAND_ROWS;
+        }
+        while i < m {
+            band::<NV, HALF, 1>(a, n, y, g, out, i, k0..k1);
+            i += 1;
+        }
+        k0 = k1;
+    }
+}
+
+/// Rows `i0 .. i0 + R` of `A` in [`bands`], added to the output rows `ks`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn band<const NV: usize, const HALF: bool, const R: usize>(
+    a: &[f32],
+    n: usize,
+    y: &[f32],
+    g: Group,
+    out: &mut [f32],
+    i0: usize,
+    ks: core::ops::Range<usize>,
+) {
+    let w = g.ld;
+    let h = 16 * NV;
+    // The first band starts every chain from 0; the others continue them from `out`.
+    let first = i0 == 0;
+    let (ap, yp, op) = (
+        a.as_ptr().add(i0 * n),
+        y.as_ptr().add(i0 * w + g.c0),
+        out.as_mut_ptr().add(g.c0),
+    );
+    let mut ym = [[_mm512_setzero_ps(); NV]; R];
+    let mut yh = [_mm512_setzero_ps(); R];
+    for r in 0..R {
+        for (v, ym) in ym[r].iter_mut().enumerate() {
+            *ym = _mm512_loadu_ps(yp.add(r * w + 16 * v));
+        }
+        if HALF {
+            yh[r] = _mm512_broadcast_f32x8(_mm256_loadu_ps(yp.add(r * w + h)));
+        }
+    }
+    let mut k = ks.start;
+    while k + 2 <= ks.end {
+        // Once per cache line of the band's rows (k is even: blocks start at
+        // multiples of BAND_BLOCK).
+        if k.is_multiple_of(PREFETCH_STEPS) {
+            prefetch_next_rows(ap.add(k), n, R);
+        }
+        let (o0, o1) = (op.add(k * w), op.add((k + 1) * w));
+        let mut c = [[_mm512_setzero_ps(); NV]; 2];
+        let mut ch = _mm512_setzero_ps();
+        if !first {
+            for (r, o) in [o0, o1].into_iter().enumerate() {
+                for (v, c) in c[r].iter_mut().enumerate() {
+                    *c = _mm512_loadu_ps(o.add(16 * v));
+                }
+            }
+            if HALF {
+                ch = _mm512_insertf32x8::<1>(
+                    _mm512_castps256_ps512(_mm256_loadu_ps(o0.add(h))),
+                    _mm256_loadu_ps(o1.add(h)),
+                );
+            }
+        }
+        for r in 0..R {
+            let b0 = _mm512_set1_ps(*ap.add(r * n + k));
+            let b1 = _mm512_set1_ps(*ap.add(r * n + k + 1));
+            for v in 0..NV {
+                c[0][v] = _mm512_fmadd_ps(b0, ym[r][v], c[0][v]);
+                c[1][v] = _mm512_fmadd_ps(b1, ym[r][v], c[1][v]);
+            }
+            if HALF {
+                ch = _mm512_fmadd_ps(blend_halves(b0, b1), yh[r], ch);
+            }
+        }
+        for (r, o) in [o0, o1].into_iter().enumerate() {
+            for (v, &c) in c[r].iter().enumerate() {
+                _mm512_storeu_ps(o.add(16 * v), c);
+            }
+        }
+        if HALF {
+            _mm256_storeu_ps(o0.add(h), _mm512_castps512_ps256(ch));
+            _mm256_storeu_ps(o1.add(h), _mm512_extractf32x8_ps::<1>(ch));
+        }
+        k += 2;
+    }
+    if k < ks.end {
+        // An odd last output row alone, its half vector in the low lanes.
+        let o = op.add(k * w);
+        let mut c = [_mm512_setzero_ps(); NV];
+        let mut ch = _mm256_setzero_ps();
+        if !first {
+            for (v, c) in c.iter_mut().enumerate() {
+                *c = _mm512_loadu_ps(o.add(16 * v));
+            }
+            if HALF {
+                ch = _mm256_loadu_ps(o.add(h));
+            }
+        }
+        for r in 0..R {
+            let b = _mm512_set1_ps(*ap.add(r * n + k));
+            for v in 0..NV {
+                c[v] = _mm512_fmadd_ps(b, ym[r][v], c[v]);
+            }
+            if HALF {
+                let yr = _mm512_castps512_ps256(yh[r]);
+                ch = _mm256_fmadd_ps(_mm512_castps512_ps256(b), yr, ch);
+            }
+        }
+        for (v, &c) in c.iter().enumerate() {
+            _mm512_storeu_ps(o.add(16 * v), c);
+        }
+        if HALF {
+            _mm256_storeu_ps(o.add(h), ch);
+        }
+    }
+}
