@@ -14,7 +14,8 @@ use super::{prefetch_next_rows, Group, PREFETCH_STEPS};
 const BAND_BLOCK: usize = 2048;
 
 /// Rows of `A` per band: their rows of `Y` are held in registers (16 for a 24-column
-/// group: 8 full vectors, 8 half vectors); 16 rows with `Y` read from L1 were slower.
+/// group: 8 full vectors, 8 half vectors); 12 rows (24 registers), or 16 with `Y` read
+/// from L1, were slower.
 const BAND_ROWS: usize = 8;
 
 /// `out = Aᵀ·Y` for one group of at most 32 f32 columns at the AVX-512 level: `NV`
@@ -28,10 +29,11 @@ const BAND_ROWS: usize = 8;
 /// (stored and reloaded exactly). Every chain runs over the rows of `A` in ascending
 /// order from 0: the same chains, and bits, as the tiles'.
 ///
-/// The tiles of [`paired`](super::paired) read `A` down its columns instead, 8 entries
-/// of each of 256 rows 10 KB apart before the next 8; from memory that was the slower
-/// form by 15–30 %, and slower still when the other worker streamed its own `A`
-/// (docs/PERFORMANCE.md).
+/// The tiles that ran `Aᵀ·Y` before (still the AVX2 and f64 ones) read `A` down its
+/// columns, 8 entries of each of 256 rows 10 KB apart before the next 8: in a whole
+/// run that took 19–57 % longer than `A·X` over the same matrix, more while the other
+/// worker streamed its own `A`; these bands take 0.70–1.07 of their time on the 4B's
+/// shapes, 0.91 over a whole run (docs/PERFORMANCE.md).
 ///
 /// # Safety
 /// AVX-512 (F, VL, DQ) is supported; `a` holds m × n, `y` m rows and `out` n rows of
