@@ -484,8 +484,8 @@ unsafe fn avx2<V: Vector>(
 /// what the tiles share in cache; a tile's accumulators go through `out` between blocks
 /// (stored and reloaded exactly, so the chains are unchanged).
 ///
-/// [`paired::tiles`], [`bands`] and [`fused`]'s sweep repeat this loop over blocks and tiles
-/// instead of sharing it through a closure: a closure defined in these
+/// [`paired::tiles`], [`bands`] and [`fused`]'s sweep repeat this loop over blocks and
+/// tiles instead of sharing it through a closure: a closure defined in these
 /// `#[inline(always)]` functions is compiled on its own, without the caller's target
 /// features (tried: its fused multiply-adds became calls into the C library).
 #[cfg(target_arch = "x86_64")]
