@@ -9,7 +9,7 @@ use super::paired::blend_halves;
 use super::{prefetch_next_rows, Group, PREFETCH_STEPS};
 
 /// Output rows (columns of `A`) per block of [`bands`]: their accumulators, 2048 rows
-/// of a 32-column f32 stride (256 KiB), stay in L2 while every band of rows of `A`
+/// of a 24-column f32 stride (192 KiB), stay in L2 while every band of rows of `A`
 /// adds to them (blocks of 256 or 512 rows were slower, docs/PERFORMANCE.md).
 const BAND_BLOCK: usize = 2048;
 

@@ -7,11 +7,11 @@
 //! an AMD EPYC with AVX-512, docs/PERFORMANCE.md), so the pass was neither memory- nor
 //! flop-bound. These kernels keep a tile of outputs in vector registers and stream
 //! `A` once per group of at most [`Elem::GROUP`] columns. A group whose columns end in
-//! half a vector (the Lanczos block's 24 columns in a 32-column stride) shares that
-//! half between two output rows ([`paired`]) instead of padding it: a quarter fewer
-//! fused multiply-adds, the same chains. The f32 `Aᵀ·Y` at the AVX-512 level reads `A`
-//! along its rows as `A·X` does, a band of 8 rows at a time adding to output rows held
-//! in L2 ([`bands`]), where tiles down the columns of `A` waited on memory. The
+//! half a vector (the Lanczos block's 24 columns, packed in a 24-column stride) shares
+//! that half between two output rows ([`paired`]) instead of padding it: a quarter
+//! fewer fused multiply-adds, the same chains. The f32 `Aᵀ·Y` at the AVX-512 level
+//! reads `A` along its rows as `A·X` does, a band of 8 rows at a time adding to output
+//! rows held in L2 ([`bands`]), where tiles down the columns of `A` waited on memory. The
 //! certificate's two f64 products are independent and run in one sweep over `A`
 //! ([`both`], in [`fused`]). The f32 kernels ask for the entries of `A` the next tile
 //! or band reads ahead of it ([`prefetch_next_rows`]), which the hardware prefetcher
@@ -40,7 +40,7 @@ mod tests;
 
 pub(in crate::svd) use fused::both;
 
-/// Chain steps per block, per form. `A·X`: 4096 rows of a 32-column f32 `X` (512 KiB)
+/// Chain steps per block, per form. `A·X`: 4096 rows of a 24-column f32 `X` (384 KiB)
 /// stay in L2 while every tile reads them. `Aᵀ·Y`: a tile reads `R` neighbouring columns
 /// of `A` down the block, so 256 rows keep the block's cache lines of `A` in L1 for the
 /// next tile, which reads the rest of each line (measured on the 4B's MLP shapes: 256
@@ -54,6 +54,10 @@ const COLS_CHAIN_BLOCK: usize = 256;
 pub(super) trait Elem: Copy + Default + 'static {
     /// Widest column group one sweep over `A` computes; wider blocks take several.
     const GROUP: usize;
+    /// What the row stride is a multiple of at the AVX-512 level ([`stride`]): a
+    /// vector's lanes, or half of them where [`Elem::special`] takes every group that
+    /// ends in half a vector (f32).
+    const AVX512_UNIT: usize;
     /// `a·x + c`, fused (`a` converted exactly).
     fn fma(a: f32, x: Self, c: Self) -> Self;
     /// Its AVX-512 and AVX2 vector types.
@@ -85,6 +89,11 @@ pub(super) trait Elem: Copy + Default + 'static {
 
 impl Elem for f32 {
     const GROUP: usize = 32;
+    /// Half a vector: the Lanczos block's 24 columns packed, 1.5 cache lines a row,
+    /// where a 32-column stride spread them over 2 (every product of a whole run
+    /// 11.1–12.5 → 10.1–11.1 worker-s, `A·X` 4096×4096 5.2 → 4.3 ms; AMD EPYC Zen 5,
+    /// docs/PERFORMANCE.md). The same chains, and bits.
+    const AVX512_UNIT: usize = 8;
     #[inline(always)]
     fn fma(a: f32, x: f32, c: f32) -> f32 {
         a.mul_add(x, c)
@@ -105,7 +114,8 @@ impl Elem for f32 {
         out: &mut [f32],
     ) -> bool {
         // The needed columns as full vectors and a half (the group's width is a
-        // multiple of 16 columns, at most 32: every case below fits in it).
+        // multiple of 8 columns, at most 32, with the needed ones in its last 8: every
+        // case below fits in it, and every group ending in half a vector has one).
         match (form, need / 16, need % 16) {
             (Form::Cols, 0, 1..=8) => bands::bands::<0, true>(a, m, n, x, g, out),
             (Form::Cols, 0, _) | (Form::Cols, 1, 0) => bands::bands::<1, false>(a, m, n, x, g, out),
@@ -121,6 +131,7 @@ impl Elem for f32 {
 
 impl Elem for f64 {
     const GROUP: usize = 16;
+    const AVX512_UNIT: usize = 8;
     #[inline(always)]
     fn fma(a: f32, x: f64, c: f64) -> f64 {
         f64::from(a).mul_add(x, c)
@@ -143,15 +154,16 @@ fn kernel_level() -> Level {
 }
 
 /// Row stride of a block of `w` columns of `E` in [`rows`] and [`cols`] at the kernels'
-/// level: `w` rounded up to the vector width (the columns beyond `w` must be 0 in the
-/// input; they come out 0 or NaN and are not part of the result).
+/// level: `w` rounded up to the vector width, or at the AVX-512 level to
+/// [`Elem::AVX512_UNIT`] (the columns beyond `w` must be 0 in the input; they come out
+/// 0 or NaN and are not part of the result).
 pub(super) fn stride<E: Elem>(w: usize) -> usize {
     stride_at::<E>(kernel_level(), w)
 }
 
 fn stride_at<E: Elem>(at: Level, w: usize) -> usize {
     let lanes = match at {
-        Level::Avx512 => 64 / size_of::<E>(),
+        Level::Avx512 => E::AVX512_UNIT,
         Level::Avx2 => 32 / size_of::<E>(),
         Level::Baseline => 1,
     };
@@ -276,7 +288,7 @@ fn run<E: Elem>(
     );
     assert!(
         ld == stride_at::<E>(at, ld),
-        "kernel: row stride {ld} is not a multiple of the vector width"
+        "kernel: row stride {ld} is not one of the kernels' strides"
     );
     assert!(
         a.len() >= m * n && x.len() >= rows_x * ld && out.len() >= rows_out * ld && w <= ld,

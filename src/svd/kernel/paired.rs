@@ -4,14 +4,15 @@
 use core::arch::x86_64::*;
 
 #[cfg(target_arch = "x86_64")]
-use super::{prefetch_next_rows, tile, Form, Group, PREFETCH_STEPS};
+use super::{prefetch_next_rows, Form, Group, PREFETCH_STEPS};
 
-/// `A·X` for a group whose needed columns end in half a vector (24 of a 32-column
-/// stride, or 8 of 16), f32 at the AVX-512 level: each pair of output rows shares one
-/// vector for that half, its lanes 0–7 row 2s's and 8–15 row 2s + 1's, multiplied by
-/// the two rows' entries blended into one vector. Tiles of `2·P` rows with `NV` full
-/// vectors each; the same chains as [`tile`] (a 9728×2560 pass at 24 columns 8.1–8.9 →
-/// 7.1–8.0 ms, AMD EPYC Zen 5; docs/PERFORMANCE.md), one FMA in four saved.
+/// `A·X` for a group whose needed columns end in half a vector (24 columns, or 8), f32
+/// at the AVX-512 level: each pair of output rows shares one vector for that half, its
+/// lanes 0–7 row 2s's and 8–15 row 2s + 1's, multiplied by the two rows' entries
+/// blended into one vector. Tiles of `2·P` rows with `NV` full vectors each (the last
+/// rows one at a time, [`single_row`]); the same chains as [`tile`](super::tile) (a
+/// 9728×2560 pass at 24 columns 8.1–8.9 → 7.1–8.0 ms, AMD EPYC Zen 5;
+/// docs/PERFORMANCE.md), one FMA in four saved.
 /// (`Aᵀ·Y` shares its halves the same way in [`bands`](super::bands).)
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
@@ -32,12 +33,9 @@ pub(super) unsafe fn tiles<const NV: usize, const P: usize>(
             paired_tile::<NV, P>(a, n, x, g, out, i, t0..t1);
             i += 2 * P;
         }
-        // The last rows one at a time, all of the group's columns.
+        // The last rows one at a time, their half vector alone.
         while i < outs {
-            match g.w {
-                16 => tile::<__m512, 1, 1>(Form::Rows, a, n, x, g, out, i, t0..t1),
-                _ => tile::<__m512, 2, 1>(Form::Rows, a, n, x, g, out, i, t0..t1),
-            }
+            single_row::<NV>(a, n, x, g, out, i, t0..t1);
             i += 1;
         }
         t0 = t1;
@@ -112,6 +110,45 @@ unsafe fn paired_tile<const NV: usize, const P: usize>(
             _mm512_extractf32x8_ps::<1>(*half),
         );
     }
+}
+
+/// Output row `o` of [`tiles`] alone: `NV` vectors and a half vector, within the
+/// group's columns (the next row starts right after them in a packed stride).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn single_row<const NV: usize>(
+    a: &[f32],
+    n: usize,
+    x: &[f32],
+    g: Group,
+    out: &mut [f32],
+    o: usize,
+    ts: core::ops::Range<usize>,
+) {
+    let w = g.ld;
+    let op = out.as_mut_ptr().add(o * w + g.c0);
+    let h = 16 * NV;
+    let mut main = [_mm512_setzero_ps(); NV];
+    let mut half = _mm256_setzero_ps();
+    if ts.start > 0 {
+        for (v, c) in main.iter_mut().enumerate() {
+            *c = _mm512_loadu_ps(op.add(16 * v));
+        }
+        half = _mm256_loadu_ps(op.add(h));
+    }
+    let (ap, xp) = (a.as_ptr().add(o * n), x.as_ptr().add(g.c0));
+    for t in ts {
+        let xt = xp.add(t * w);
+        let b = _mm512_set1_ps(*ap.add(t));
+        for (v, c) in main.iter_mut().enumerate() {
+            *c = _mm512_fmadd_ps(b, _mm512_loadu_ps(xt.add(16 * v)), *c);
+        }
+        half = _mm256_fmadd_ps(_mm512_castps512_ps256(b), _mm256_loadu_ps(xt.add(h)), half);
+    }
+    for (v, c) in main.iter().enumerate() {
+        _mm512_storeu_ps(op.add(16 * v), *c);
+    }
+    _mm256_storeu_ps(op.add(h), half);
 }
 
 /// `b0`'s lanes 0–7 and `b1`'s 8–15, by `vblendmps`, which runs beside the FMAs. Written
