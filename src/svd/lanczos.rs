@@ -10,14 +10,10 @@ pub(super) fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64
     let ld = kernel::stride::<f32>(w);
     SCRATCH.with_borrow_mut(|(x32, p32)| {
         // The block rounded to f32, row-major with the kernels' stride, 0 beyond w.
-        x32.clear();
         x32.resize(n * ld, 0.0);
-        for j in 0..w {
-            for (k, &v) in x.col(j).iter().enumerate() {
-                x32[k * ld + j] = v as f32;
-            }
-        }
-        p32.clear();
+        kernel::block_rows(x, ld, |v| v as f32, x32);
+        // Not cleared: the kernels write every element of the product before reading
+        // it, and the columns beyond w are never read here.
         p32.resize(m * ld, 0.0);
         if m > 0 && n > 0 {
             match kernel::packed(a) {

@@ -430,11 +430,7 @@ fn residuals_packed(
     // The triplets' vectors row-major with the kernels' stride, 0 beyond k.
     let block = |x: MatRef<'_, f64>| -> Vec<f64> {
         let mut b = vec![0.0f64; x.nrows() * ld];
-        for j in 0..k {
-            for (i, &e) in x.col(j).iter().enumerate() {
-                b[i * ld + j] = e;
-            }
-        }
+        kernel::block_rows(x, ld, |v| v, &mut b);
         b
     };
     let (ub, vb) = (block(u), block(v));

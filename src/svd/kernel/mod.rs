@@ -172,8 +172,9 @@ fn stride_at<E: Elem>(at: Level, w: usize) -> usize {
 
 /// `out = A·X` with `A` m × n row-major (packed), `X` n × w and `out` m × w, both
 /// row-major with row stride `ld` = [`stride`]`(w)`: `out[i, j] = Σₖ a[i, k]·x[k, j]`,
-/// `k` ascending. The columns of `out` from `w` to `ld` are left as they are or
-/// overwritten (with 0 or NaN: the inputs there must be 0).
+/// `k` ascending; what `out` held before is never read. The columns of `out` from `w`
+/// to `ld` are left as they are or overwritten (with 0 or NaN: the inputs there must
+/// be 0).
 ///
 /// # Panics
 /// If a slice is shorter than its shape needs, `w > ld` or `ld` is not
@@ -233,6 +234,48 @@ pub(super) fn packed<'a>(a: faer::MatRef<'a, f32>) -> (Cow<'a, [f32]>, bool) {
             .flat_map(|i| (0..n).map(move |k| a[(i, k)]))
             .collect();
         (Cow::Owned(copy), false)
+    }
+}
+
+/// `x` (column-major f64, rows × w) into `dst` as the row-major block the kernels read:
+/// row stride `ld` ≥ w, element `(i, j)` at `i·ld + j` converted by `conv`, the columns
+/// from `w` to `ld` 0. By blocks of rows, so that a block of `dst` stays in L1 while
+/// each column of `x` is read into it (one column at a time over the whole of `dst`
+/// went out to L2 at every column).
+///
+/// # Panics
+/// If `dst` is not rows × `ld` long or `w > ld`.
+pub(super) fn block_rows<E: Copy + Default>(
+    x: faer::MatRef<'_, f64>,
+    ld: usize,
+    conv: impl Fn(f64) -> E,
+    dst: &mut [E],
+) {
+    let (rows, w) = x.shape();
+    assert!(w <= ld && dst.len() == rows * ld, "block_rows: wrong shape");
+    const CHUNK: usize = 64;
+    for (c, block) in dst.chunks_mut(CHUNK * ld).enumerate() {
+        let (i0, h) = (c * CHUNK, block.len() / ld);
+        for j in 0..w {
+            let col = x.col(j).subrows(i0, h);
+            match col.try_as_col_major() {
+                Some(col) => {
+                    for (d, &v) in block[j..].iter_mut().step_by(ld).zip(col.as_slice()) {
+                        *d = conv(v);
+                    }
+                }
+                None => {
+                    for (d, &v) in block[j..].iter_mut().step_by(ld).zip(col.iter()) {
+                        *d = conv(v);
+                    }
+                }
+            }
+        }
+        if w < ld {
+            for row in block.chunks_exact_mut(ld) {
+                row[w..].fill(E::default());
+            }
+        }
     }
 }
 

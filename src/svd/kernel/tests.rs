@@ -127,3 +127,29 @@ fn check<E: Elem>(
         }
     }
 }
+
+#[test]
+fn block_rows_lays_a_column_major_block_out_by_rows() {
+    // 130 rows cross two of the 64-row blocks; the column view of a wider matrix is
+    // contiguous, its transpose's columns are not (the strided path).
+    let x = faer::Mat::<f64>::from_fn(130, 7, |i, j| (i * 10 + j) as f64);
+    for (view, w) in [
+        (x.as_ref().subcols(1, 5), 5),
+        (x.as_ref().transpose(), 130usize),
+    ] {
+        let rows = view.nrows();
+        let ld = w.next_multiple_of(8);
+        let mut dst = vec![f32::NAN; rows * ld];
+        block_rows(view, ld, |v| v as f32, &mut dst);
+        for i in 0..rows {
+            for j in 0..ld {
+                let want = if j < w { view[(i, j)] as f32 } else { 0.0 };
+                assert_eq!(
+                    dst[i * ld + j].to_bits(),
+                    want.to_bits(),
+                    "({i}, {j}) of {rows}×{w}"
+                );
+            }
+        }
+    }
+}
