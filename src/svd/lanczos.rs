@@ -11,7 +11,7 @@ pub(super) fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64
     SCRATCH.with_borrow_mut(|(x32, p32)| {
         // The block rounded to f32, row-major with the kernels' stride, 0 beyond w.
         x32.resize(n * ld, 0.0);
-        kernel::block_rows(x, ld, |v| v as f32, x32);
+        kernel::block_rows_f32(x, ld, x32);
         // Not cleared: the kernels write every element of the product before reading
         // it, and the columns beyond w are never read here.
         p32.resize(m * ld, 0.0);
@@ -22,33 +22,11 @@ pub(super) fn product(a: MatRef<'_, f32>, x: MatRef<'_, f64>) -> Option<(Mat<f64
                 (s, true) => kernel::cols(&s, n, m, x32, w, ld, p32),
             }
         }
-        // The squared column norms row by row: w independent sums (each still over the
-        // rows in order), where one column at a time made every addition wait for the
-        // one before (1.6 ns an element, 0.37 ms of a 9728-row pass).
-        let mut sq = vec![0.0f64; w];
-        let mut finite = true;
-        for row in p32.chunks_exact(ld).take(m) {
-            for (q, &s) in sq.iter_mut().zip(&row[..w]) {
-                finite &= s.is_finite();
-                let d = f64::from(s);
-                *q += d * d;
-            }
-        }
+        // Into the column-major f64 result, with its squared column norms and its
+        // finiteness.
+        let (p, sq, finite) = kernel::columns_f64(p32, m, w, ld);
         if !finite {
             return None;
-        }
-        // Into the column-major f64 result by blocks of rows (the block of p32 stays in
-        // L1 while its columns are written).
-        let mut p = Mat::<f64>::zeros(m, w);
-        const CHUNK: usize = 64;
-        for i0 in (0..m).step_by(CHUNK) {
-            let h = CHUNK.min(m - i0);
-            for j in 0..w {
-                let dst = &mut p.col_as_slice_mut(j)[i0..i0 + h];
-                for (ii, d) in dst.iter_mut().enumerate() {
-                    *d = f64::from(p32[(i0 + ii) * ld + j]);
-                }
-            }
         }
         Some((p, sq.iter().copied().fold(0.0f64, f64::max).sqrt()))
     })

@@ -15,7 +15,8 @@
 //! certificate's two f64 products are independent and run in one sweep over `A`
 //! ([`both`], in [`fused`]). The f32 kernels ask for the entries of `A` the next tile
 //! or band reads ahead of it ([`prefetch_next_rows`]), which the hardware prefetcher
-//! fetched late.
+//! fetched late. The blocks come from faer's column-major f64 and go back to it
+//! through [`layout`].
 //!
 //! Every output element is one chain of fused multiply-adds in a fixed order starting
 //! from 0: `out[i, j] = fma(a[i, n−1], x[n−1, j], … fma(a[i, 0], x[0, j], 0))` (`k`
@@ -34,11 +35,13 @@ use crate::util::simd::{detected, level, Level};
 
 mod bands;
 mod fused;
+mod layout;
 mod paired;
 #[cfg(test)]
 mod tests;
 
 pub(in crate::svd) use fused::both;
+pub(in crate::svd) use layout::{block_rows, block_rows_f32, columns_f64};
 
 /// Chain steps per block, per form. `A·X`: 4096 rows of a 24-column f32 `X` (384 KiB)
 /// stay in L2 while every tile reads them. `Aᵀ·Y`: a tile reads `R` neighbouring columns
@@ -234,48 +237,6 @@ pub(super) fn packed<'a>(a: faer::MatRef<'a, f32>) -> (Cow<'a, [f32]>, bool) {
             .flat_map(|i| (0..n).map(move |k| a[(i, k)]))
             .collect();
         (Cow::Owned(copy), false)
-    }
-}
-
-/// `x` (column-major f64, rows × w) into `dst` as the row-major block the kernels read:
-/// row stride `ld` ≥ w, element `(i, j)` at `i·ld + j` converted by `conv`, the columns
-/// from `w` to `ld` 0. By blocks of rows, so that a block of `dst` stays in L1 while
-/// each column of `x` is read into it (one column at a time over the whole of `dst`
-/// went out to L2 at every column).
-///
-/// # Panics
-/// If `dst` is not rows × `ld` long or `w > ld`.
-pub(super) fn block_rows<E: Copy + Default>(
-    x: faer::MatRef<'_, f64>,
-    ld: usize,
-    conv: impl Fn(f64) -> E,
-    dst: &mut [E],
-) {
-    let (rows, w) = x.shape();
-    assert!(w <= ld && dst.len() == rows * ld, "block_rows: wrong shape");
-    const CHUNK: usize = 64;
-    for (c, block) in dst.chunks_mut(CHUNK * ld).enumerate() {
-        let (i0, h) = (c * CHUNK, block.len() / ld);
-        for j in 0..w {
-            let col = x.col(j).subrows(i0, h);
-            match col.try_as_col_major() {
-                Some(col) => {
-                    for (d, &v) in block[j..].iter_mut().step_by(ld).zip(col.as_slice()) {
-                        *d = conv(v);
-                    }
-                }
-                None => {
-                    for (d, &v) in block[j..].iter_mut().step_by(ld).zip(col.iter()) {
-                        *d = conv(v);
-                    }
-                }
-            }
-        }
-        if w < ld {
-            for row in block.chunks_exact_mut(ld) {
-                row[w..].fill(E::default());
-            }
-        }
     }
 }
 

@@ -153,3 +153,58 @@ fn block_rows_lays_a_column_major_block_out_by_rows() {
         }
     }
 }
+
+#[test]
+fn the_f32_layouts_are_their_definitions_bit_for_bit() {
+    // 130 rows: 16 tiles of 8 and 2 rows left; widths that take the tiles (multiples of
+    // 8) and one that does not.
+    let mut rng = Rng::new(11);
+    for w in [5usize, 8, 16, 24, 40] {
+        let rows = 130;
+        let ld = w.next_multiple_of(8);
+        let x = faer::Mat::<f64>::from_fn(rows, w, |_, _| rng.normal());
+        let mut got = vec![f32::NAN; rows * ld];
+        block_rows_f32(x.as_ref(), ld, &mut got);
+        for i in 0..rows {
+            for j in 0..ld {
+                let want = if j < w { x[(i, j)] as f32 } else { 0.0 };
+                assert_eq!(
+                    got[i * ld + j].to_bits(),
+                    want.to_bits(),
+                    "x ({i}, {j}), w {w}"
+                );
+            }
+        }
+        // Back: the values in f64, the squares summed over the rows in order.
+        let p: Vec<f32> = (0..rows * ld)
+            .map(|e| {
+                if e % ld < w {
+                    rng.normal() as f32
+                } else {
+                    f32::NAN
+                }
+            })
+            .collect();
+        let (out, sq, finite) = columns_f64(&p, rows, w, ld);
+        assert!(finite, "w {w}");
+        for j in 0..w {
+            let mut want = 0.0f64;
+            for i in 0..rows {
+                let d = f64::from(p[i * ld + j]);
+                assert_eq!(out[(i, j)].to_bits(), d.to_bits(), "p ({i}, {j}), w {w}");
+                want += d * d;
+            }
+            assert_eq!(
+                sq[j].to_bits(),
+                want.to_bits(),
+                "column {j}'s squares, w {w}"
+            );
+        }
+        // One infinity, in a tile and in the rows left, is seen.
+        for i in [77, 129] {
+            let mut bad = p.clone();
+            bad[i * ld + w - 1] = f32::INFINITY;
+            assert!(!columns_f64(&bad, rows, w, ld).2, "row {i}, w {w}");
+        }
+    }
+}
