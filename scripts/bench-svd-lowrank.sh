@@ -6,7 +6,9 @@
 # torch's figure excludes reading and decoding the weights (gse's includes them, and
 # its whole run: plan, decode, SVD, factors, write); gse's SVD stage worker-seconds
 # are printed beside it. The shards are read once first, so both run with the page
-# cache full.
+# cache full. Before each of the two, one more read of the cached shards (`cat`, one
+# thread) is timed and printed as a probe of the memory bandwidth the instance gives
+# at that moment: the instances drift, and gse streams about twice the bytes torch does.
 #
 # Usage: bash scripts/bench-svd-lowrank.sh [WORKDIR]   (default ./gse-bench-extract; the
 #   full-size base model is synthesized there once, 8.9 GB)
@@ -38,17 +40,28 @@ cat "$base"/*.safetensors >/dev/null
 if command -v fincore >/dev/null; then
   echo "== page cache: $(fincore --noheadings --output RES,SIZE "$base"/*.safetensors | awk '{print $1 " of " $2}' | paste -sd ' ' -) resident"
 fi
+# GB/s of one timed `cat` of the cached shards.
+probe() {
+  local t0 t1
+  t0=$(date +%s.%N)
+  cat "$base"/*.safetensors >/dev/null
+  t1=$(date +%s.%N)
+  "$py" -c 'import os,sys; t=float(sys.argv[2])-float(sys.argv[1]); print(f"{sum(map(os.path.getsize,sys.argv[3:]))/t/1e9:.1f}")' \
+    "$t0" "$t1" "$base"/*.safetensors
+}
 for i in $(seq 1 "$runs"); do
   rm -rf "$work/nb"
+  probe_gse=$(probe)
   timed "gse-no-base-$i" "$gse" --threads "$threads" --no-progress "${gse_simd[@]}" init "$base" --no-base \
     --rank "$rank" --out "$work/nb"
   gse_wall=$("$py" -c 'import json,sys; s=json.load(open(sys.argv[1]))["summary"]; print(s["wall_seconds"], s["stage_seconds"]["svd"])' "$work/nb/init_report.json")
+  probe_torch=$(probe)
   timed "torch-svd-lowrank-$i" env "${torch_env[@]}" "$py" scripts/bench_svd_lowrank.py "$base" "$work/nb/adapter_config.json" "$threads" \
     "$work/nb/init_report.json"
   torch_s=$(sed -n 's/^svd_lowrank_seconds //p' "$work/torch-svd-lowrank-$i.log.out")
   read -r wall svd <<<"$gse_wall"
-  "$py" -c 'import sys; w,s,t=map(float,sys.argv[1:4]); print(f"== run {sys.argv[4]}: gse init --no-base {w:.1f} s (SVD stage {s:.1f} worker-s), torch.svd_lowrank {t:.1f} s: ratio {w/t:.2f}")' \
-    "$wall" "$svd" "$torch_s" "$i"
+  "$py" -c 'import sys; w,s,t=map(float,sys.argv[1:4]); print(f"== run {sys.argv[4]}: gse init --no-base {w:.1f} s (SVD stage {s:.1f} worker-s), torch.svd_lowrank {t:.1f} s: ratio {w/t:.2f} (memory probe before each: {sys.argv[5]} / {sys.argv[6]} GB/s)")' \
+    "$wall" "$svd" "$torch_s" "$i" "$probe_gse" "$probe_torch"
 done
 if [ "${EQUAL:-0}" = 1 ]; then
   # svd_lowrank's accuracy by gse's own measure, then gse certified at exactly that.
