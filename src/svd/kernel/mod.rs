@@ -94,8 +94,8 @@ impl Elem for f32 {
     const GROUP: usize = 32;
     /// Half a vector: the Lanczos block's 24 columns packed, 1.5 cache lines a row,
     /// where a 32-column stride spread them over 2 (every product of a whole run
-    /// 10.6–12.5 → 10.1–11.1 worker-s, `A·X` 4096×4096 5.2 → 4.3 ms; AMD EPYC Zen 5,
-    /// docs/PERFORMANCE.md). The same chains, and bits.
+    /// 10.6–12.5 → 10.1–11.1 worker-s, `A·X` 4096×4096 5.1–5.2 → 4.3–4.7 ms; AMD EPYC
+    /// Zen 5, docs/PERFORMANCE.md). The same chains, and bits.
     const AVX512_UNIT: usize = 8;
     #[inline(always)]
     fn fma(a: f32, x: f32, c: f32) -> f32 {
