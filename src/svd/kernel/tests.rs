@@ -141,15 +141,21 @@ fn block_rows_lays_a_column_major_block_out_by_rows() {
         let ld = w.next_multiple_of(8);
         let mut dst = vec![f32::NAN; rows * ld];
         block_rows(view, ld, |v| v as f32, &mut dst);
-        for i in 0..rows {
-            for j in 0..ld {
-                let want = if j < w { view[(i, j)] as f32 } else { 0.0 };
-                assert_eq!(
-                    dst[i * ld + j].to_bits(),
-                    want.to_bits(),
-                    "({i}, {j}) of {rows}×{w}"
-                );
-            }
+        assert_rows_of(&dst, view, ld);
+    }
+}
+
+/// `dst` is `x` rounded to f32, row-major with stride `ld`, 0 beyond x's columns.
+fn assert_rows_of(dst: &[f32], x: faer::MatRef<'_, f64>, ld: usize) {
+    let (rows, w) = x.shape();
+    for i in 0..rows {
+        for j in 0..ld {
+            let want = if j < w { x[(i, j)] as f32 } else { 0.0 };
+            assert_eq!(
+                dst[i * ld + j].to_bits(),
+                want.to_bits(),
+                "({i}, {j}) of {rows}×{w}"
+            );
         }
     }
 }
@@ -165,16 +171,7 @@ fn the_f32_layouts_are_their_definitions_bit_for_bit() {
         let x = faer::Mat::<f64>::from_fn(rows, w, |_, _| rng.normal());
         let mut got = vec![f32::NAN; rows * ld];
         block_rows_f32(x.as_ref(), ld, &mut got);
-        for i in 0..rows {
-            for j in 0..ld {
-                let want = if j < w { x[(i, j)] as f32 } else { 0.0 };
-                assert_eq!(
-                    got[i * ld + j].to_bits(),
-                    want.to_bits(),
-                    "x ({i}, {j}), w {w}"
-                );
-            }
-        }
+        assert_rows_of(&got, x.as_ref(), ld);
         // Back: the values in f64, the squares summed over the rows in order.
         let p: Vec<f32> = (0..rows * ld)
             .map(|e| {
