@@ -8,10 +8,24 @@ use super::paired::blend_halves;
 #[cfg(target_arch = "x86_64")]
 use super::{prefetch_next_rows, Group, PREFETCH_STEPS};
 
-/// Output rows (columns of `A`) per block of [`bands`]: their accumulators, 2048 rows
-/// of a 24-column f32 stride (192 KiB), stay in L2 while every band of rows of `A`
-/// adds to them (blocks of 256 or 512 rows were slower, docs/PERFORMANCE.md).
-const BAND_BLOCK: usize = 2048;
+/// Most output rows (columns of `A`) per block of [`bands`]: their accumulators, at
+/// most 4096 rows of a 24-column f32 stride (384 KiB), stay in L2 while every band of
+/// rows of `A` adds to them. The `n` columns are split into equal blocks (multiples of
+/// 16) of at most this many, so every row length of the 4B (1024, 2560, 4096) is one
+/// block and the bands read whole rows of `A`, as `A·X` does. Blocks of 2048 split
+/// rows of 2560 and 4096 into uneven pieces: every `Aᵀ·Y` of a whole run took 3 % longer
+/// against the run's `A·X`; blocks of 256 or 512 were slower still
+/// (docs/PERFORMANCE.md).
+const BAND_BLOCK: usize = 4096;
+
+/// The width of [`bands`]' blocks for `n` columns of `A`: `n` split into the fewest
+/// blocks of at most [`BAND_BLOCK`], each a multiple of [`PREFETCH_STEPS`] columns (a
+/// block starts at an even column, as the pairs need, and its prefetches fall once per
+/// cache line of each row).
+fn band_block(n: usize) -> usize {
+    let blocks = n.div_ceil(BAND_BLOCK).max(1);
+    n.div_ceil(blocks).div_ceil(PREFETCH_STEPS) * PREFETCH_STEPS
+}
 
 /// Rows of `A` per band: their rows of `Y` are held in registers (16 for a 24-column
 /// group: 8 full vectors, 8 half vectors); 12 rows (24 registers), or 16 with `Y` read
@@ -20,7 +34,7 @@ const BAND_ROWS: usize = 8;
 
 /// `out = Aᵀ·Y` for one group of at most 32 f32 columns at the AVX-512 level: `NV`
 /// full vectors, and with `HALF` half a vector more, of each row of `Y`. By blocks of
-/// [`BAND_BLOCK`] columns of `A`, bands of [`BAND_ROWS`] rows of `A` (ascending; the
+/// [`band_block`] columns of `A`, bands of [`BAND_ROWS`] rows of `A` (ascending; the
 /// last rows one at a time) add their terms to the block's output rows, two at a time
 /// (the two rows' half vectors shared in one register, as in
 /// [`paired`](super::paired)), with the band's rows of `Y` held in registers. `A` is
@@ -49,9 +63,10 @@ pub(super) unsafe fn bands<const NV: usize, const HALF: bool>(
     out: &mut [f32],
 ) {
     debug_assert!(16 * NV + 8 * usize::from(HALF) <= g.w);
+    let block = band_block(n);
     let mut k0 = 0;
     while k0 < n {
-        let k1 = (k0 + BAND_BLOCK).min(n);
+        let k1 = (k0 + block).min(n);
         let mut i = 0;
         while i + BAND_ROWS <= m {
             band::<NV, HALF, BAND_ROWS>(a, n, y, g, out, i, k0..k1);
@@ -99,7 +114,7 @@ unsafe fn band<const NV: usize, const HALF: bool, const R: usize>(
     let mut k = ks.start;
     while k + 2 <= ks.end {
         // Once per cache line of the band's rows (k is even: blocks start at
-        // multiples of BAND_BLOCK).
+        // multiples of PREFETCH_STEPS).
         if k.is_multiple_of(PREFETCH_STEPS) {
             prefetch_next_rows(ap.add(k), n, R);
         }
