@@ -35,8 +35,8 @@ const BAND_ROWS: usize = 8;
 /// `out = Aᵀ·Y` for one group of at most 32 f32 columns at the AVX-512 level: `NV`
 /// full vectors, and with `HALF` half a vector more, of each row of `Y`. By blocks of
 /// [`band_block`] columns of `A`, bands of [`BAND_ROWS`] rows of `A` (ascending; the
-/// last rows one at a time) add their terms to the block's output rows, two at a time
-/// (the two rows' half vectors shared in one register, as in
+/// last rows one at a time) add their terms to the block's output rows, four at a time
+/// as two pairs ([`pairs`]; each pair's half vectors shared in one register, as in
 /// [`paired`](super::paired)), with the band's rows of `Y` held in registers. `A` is
 /// read row by row, a band's rows side by side, with the next band's rows asked for
 /// ahead ([`prefetch_next_rows`]); the output rows go through `out` between bands
@@ -112,48 +112,12 @@ unsafe fn band<const NV: usize, const HALF: bool, const R: usize>(
         }
     }
     let mut k = ks.start;
-    while k + 2 <= ks.end {
-        // Once per cache line of the band's rows (k is even: blocks start at
-        // multiples of PREFETCH_STEPS).
-        if k.is_multiple_of(PREFETCH_STEPS) {
-            prefetch_next_rows(ap.add(k), n, R);
-        }
-        let (o0, o1) = (op.add(k * w), op.add((k + 1) * w));
-        let mut c = [[_mm512_setzero_ps(); NV]; 2];
-        let mut ch = _mm512_setzero_ps();
-        if !first {
-            for (r, o) in [o0, o1].into_iter().enumerate() {
-                for (v, c) in c[r].iter_mut().enumerate() {
-                    *c = _mm512_loadu_ps(o.add(16 * v));
-                }
-            }
-            if HALF {
-                ch = _mm512_insertf32x8::<1>(
-                    _mm512_castps256_ps512(_mm256_loadu_ps(o0.add(h))),
-                    _mm256_loadu_ps(o1.add(h)),
-                );
-            }
-        }
-        for r in 0..R {
-            let b0 = _mm512_set1_ps(*ap.add(r * n + k));
-            let b1 = _mm512_set1_ps(*ap.add(r * n + k + 1));
-            for v in 0..NV {
-                c[0][v] = _mm512_fmadd_ps(b0, ym[r][v], c[0][v]);
-                c[1][v] = _mm512_fmadd_ps(b1, ym[r][v], c[1][v]);
-            }
-            if HALF {
-                ch = _mm512_fmadd_ps(blend_halves(b0, b1), yh[r], ch);
-            }
-        }
-        for (r, o) in [o0, o1].into_iter().enumerate() {
-            for (v, &c) in c[r].iter().enumerate() {
-                _mm512_storeu_ps(o.add(16 * v), c);
-            }
-        }
-        if HALF {
-            _mm256_storeu_ps(o0.add(h), _mm512_castps512_ps256(ch));
-            _mm256_storeu_ps(o1.add(h), _mm512_extractf32x8_ps::<1>(ch));
-        }
+    while k + 4 <= ks.end {
+        pairs::<NV, HALF, R, 2>(ap, n, w, op, first, &ym, &yh, k);
+        k += 4;
+    }
+    if k + 2 <= ks.end {
+        pairs::<NV, HALF, R, 1>(ap, n, w, op, first, &ym, &yh, k);
         k += 2;
     }
     if k < ks.end {
@@ -184,6 +148,77 @@ unsafe fn band<const NV: usize, const HALF: bool, const R: usize>(
         }
         if HALF {
             _mm256_storeu_ps(o.add(h), ch);
+        }
+    }
+}
+
+/// `P` pairs of output rows from `k` (even) in [`band`], their chains advancing side by
+/// side over the band's rows of `A`. At 24 columns one pair is three chains of
+/// `BAND_ROWS` dependent FMAs; two pairs (six chains, 28 of the 32 registers with the
+/// rows of `Y`) took every `Aᵀ·Y` of a whole run down 4 % against the same run's `A·X`
+/// (three rounds alternated, AMD EPYC Zen 5, docs/PERFORMANCE.md).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn pairs<const NV: usize, const HALF: bool, const R: usize, const P: usize>(
+    ap: *const f32,
+    n: usize,
+    w: usize,
+    op: *mut f32,
+    first: bool,
+    ym: &[[__m512; NV]; R],
+    yh: &[__m512; R],
+    k: usize,
+) {
+    let h = 16 * NV;
+    // Once per cache line of the band's rows (k is even: blocks start at multiples of
+    // PREFETCH_STEPS).
+    for p in 0..P {
+        if (k + 2 * p).is_multiple_of(PREFETCH_STEPS) {
+            prefetch_next_rows(ap.add(k + 2 * p), n, R);
+        }
+    }
+    let mut c = [[[_mm512_setzero_ps(); NV]; 2]; P];
+    let mut ch = [_mm512_setzero_ps(); P];
+    if !first {
+        for p in 0..P {
+            let (o0, o1) = (op.add((k + 2 * p) * w), op.add((k + 2 * p + 1) * w));
+            for (r, o) in [o0, o1].into_iter().enumerate() {
+                for (v, c) in c[p][r].iter_mut().enumerate() {
+                    *c = _mm512_loadu_ps(o.add(16 * v));
+                }
+            }
+            if HALF {
+                ch[p] = _mm512_insertf32x8::<1>(
+                    _mm512_castps256_ps512(_mm256_loadu_ps(o0.add(h))),
+                    _mm256_loadu_ps(o1.add(h)),
+                );
+            }
+        }
+    }
+    for r in 0..R {
+        for p in 0..P {
+            let b0 = _mm512_set1_ps(*ap.add(r * n + k + 2 * p));
+            let b1 = _mm512_set1_ps(*ap.add(r * n + k + 2 * p + 1));
+            for v in 0..NV {
+                c[p][0][v] = _mm512_fmadd_ps(b0, ym[r][v], c[p][0][v]);
+                c[p][1][v] = _mm512_fmadd_ps(b1, ym[r][v], c[p][1][v]);
+            }
+            if HALF {
+                ch[p] = _mm512_fmadd_ps(blend_halves(b0, b1), yh[r], ch[p]);
+            }
+        }
+    }
+    for p in 0..P {
+        let (o0, o1) = (op.add((k + 2 * p) * w), op.add((k + 2 * p + 1) * w));
+        for (r, o) in [o0, o1].into_iter().enumerate() {
+            for (v, &c) in c[p][r].iter().enumerate() {
+                _mm512_storeu_ps(o.add(16 * v), c);
+            }
+        }
+        if HALF {
+            _mm256_storeu_ps(o0.add(h), _mm512_castps512_ps256(ch[p]));
+            _mm256_storeu_ps(o1.add(h), _mm512_extractf32x8_ps::<1>(ch[p]));
         }
     }
 }

@@ -28,7 +28,8 @@ fn reference<E: Elem>(form: Form, a: &[f32], m: usize, n: usize, x: &[E], w: usi
 }
 
 /// Every level against [`reference`], bit for bit, on shapes around the tiles
-/// (1–16 rows), the bands (8 rows; an odd number of output rows), the groups (w up to
+/// (1–16 rows), the bands (8 rows; output rows that end in two pairs, one pair, an odd
+/// row: 9, 11, 14), the groups (w up to
 /// 2·GROUP + 1) and the chain blocks (a chain of 600 crosses COLS_CHAIN_BLOCK twice;
 /// 4200 output rows of `Aᵀ·Y` are the bands' two blocks of 2112 and 2088).
 fn same_at_every_level<E: Elem + PartialEq + core::fmt::Debug>(
@@ -40,7 +41,16 @@ fn same_at_every_level<E: Elem + PartialEq + core::fmt::Debug>(
         .filter(|&l| l <= detected())
         .collect();
     let mut rng = Rng::new(7);
-    for &(m, n) in &[(1, 1), (5, 3), (17, 9), (33, 600), (600, 20), (11, 4200)] {
+    for &(m, n) in &[
+        (1, 1),
+        (5, 3),
+        (17, 9),
+        (19, 11),
+        (9, 14),
+        (33, 600),
+        (600, 20),
+        (11, 4200),
+    ] {
         let a: Vec<f32> = (0..m * n).map(|_| rng.normal() as f32).collect();
         for w in [1, 4, 7, 8, 12, 16, 24, 31, 32, 40, 65] {
             for form in [Form::Rows, Form::Cols] {
