@@ -87,8 +87,12 @@ const FUSED_CHAIN_BLOCK: usize = 2048;
 /// `A`'s columns, tiles of `R` rows (ascending, the last rows one at a time) compute
 /// their rows of `A·V` along the block (accumulators in registers, through `av` between
 /// blocks) and add their rows' terms to the block's `Aᵀ·U` accumulators (in `atu`, 0
-/// at the start) with the same broadcast entries: every chain runs in the order of
-/// [`tile`](super::tile)'s, the `Aᵀ·U` ones over the rows in ascending order.
+/// at the start) with the same broadcast entries, two columns of `A` a step: every
+/// chain runs in the order of [`tile`](super::tile)'s, the `Aᵀ·U` ones over the rows in
+/// ascending order. One column a step left each `Aᵀ·U` row a chain of `R` dependent
+/// FMAs at a time; two took a 9728×2560 sweep alone 20.1 → 17.5 ms and 2560×9728
+/// 18.2 → 16.8, every certificate of a whole run 2.71–2.81 → 2.68–2.69 worker-s
+/// (AMD EPYC Zen 5, docs/PERFORMANCE.md).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -149,7 +153,40 @@ unsafe fn fused_tile<const NV: usize, const R: usize>(
         u.as_ptr().add(i0 * ld + g.c0),
         atu.as_mut_ptr().add(g.c0),
     );
-    for k in ks {
+    // Two columns of `A` a step: each row's entry of `U` is loaded once for both, and
+    // the two `Aᵀ·U` rows' chains (R dependent FMAs each) advance side by side.
+    let mut k = ks.start;
+    while k + 2 <= ks.end {
+        let (vk, ck) = (vp.add(k * ld), cp.add(k * ld));
+        let mut vx = [[_mm512_setzero_pd(); NV]; 2];
+        let mut cx = [[_mm512_setzero_pd(); NV]; 2];
+        for t in 0..2 {
+            for q in 0..NV {
+                vx[t][q] = _mm512_loadu_pd(vk.add(t * ld + 8 * q));
+                cx[t][q] = _mm512_loadu_pd(ck.add(t * ld + 8 * q));
+            }
+        }
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let b0 = <__m512d as Vector>::splat(*ap.add(r * n + k));
+            let b1 = <__m512d as Vector>::splat(*ap.add(r * n + k + 1));
+            for q in 0..NV {
+                let ur = _mm512_loadu_pd(up.add(r * ld + 8 * q));
+                // The `A·V` chain takes column k, then k + 1, as one step at a time would.
+                acc[q] = _mm512_fmadd_pd(b0, vx[0][q], acc[q]);
+                acc[q] = _mm512_fmadd_pd(b1, vx[1][q], acc[q]);
+                cx[0][q] = _mm512_fmadd_pd(b0, ur, cx[0][q]);
+                cx[1][q] = _mm512_fmadd_pd(b1, ur, cx[1][q]);
+            }
+        }
+        for (t, cx) in cx.iter().enumerate() {
+            for (q, &c) in cx.iter().enumerate() {
+                _mm512_storeu_pd(ck.add(t * ld + 8 * q), c);
+            }
+        }
+        k += 2;
+    }
+    if k < ks.end {
+        // An odd last column alone.
         let (vk, ck) = (vp.add(k * ld), cp.add(k * ld));
         let mut vx = [_mm512_setzero_pd(); NV];
         let mut cx = [_mm512_setzero_pd(); NV];
@@ -184,13 +221,14 @@ mod tests {
     #[test]
     fn both_products_in_one_sweep_are_the_two_kernels_bit_for_bit() {
         // Shapes around the fused tiles (8 rows and the last rows one at a time), the
-        // groups of 16 columns and FUSED_CHAIN_BLOCK (2100 columns cross it).
+        // groups of 16 columns, the steps of two columns (an odd last one: 3, 2051)
+        // and FUSED_CHAIN_BLOCK (2100 and 2051 columns cross it).
         let mut rng = Rng::new(5);
         let levels: Vec<Level> = [Level::Baseline, Level::Avx2, Level::Avx512]
             .into_iter()
             .filter(|&l| l <= detected())
             .collect();
-        for &(m, n) in &[(1, 1), (9, 3), (17, 40), (33, 2100)] {
+        for &(m, n) in &[(1, 1), (9, 3), (17, 40), (33, 2100), (9, 2051)] {
             let a: Vec<f32> = (0..m * n).map(|_| rng.normal() as f32).collect();
             for w in [1, 8, 13, 16, 24, 33] {
                 for &at in &levels {
