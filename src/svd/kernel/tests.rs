@@ -28,9 +28,9 @@ fn reference<E: Elem>(form: Form, a: &[f32], m: usize, n: usize, x: &[E], w: usi
 }
 
 /// Every level against [`reference`], bit for bit, on shapes around the tiles
-/// (1–16 rows), the bands (8 rows; output rows that end in two pairs, one pair, an odd
-/// row: 9, 11, 14), the groups (w up to
-/// 2·GROUP + 1) and the chain blocks (a chain of 600 crosses COLS_CHAIN_BLOCK twice;
+/// (1–16 rows), the bands (8 rows; their steps of two pairs of output rows end in an
+/// odd row for 9, in a pair and an odd row for 11, in a pair for 14), the groups (w up
+/// to 2·GROUP + 1) and the chain blocks (a chain of 600 crosses COLS_CHAIN_BLOCK twice;
 /// 4200 output rows of `Aᵀ·Y` are the bands' two blocks of 2112 and 2088).
 fn same_at_every_level<E: Elem + PartialEq + core::fmt::Debug>(
     bits: impl Fn(E) -> u64,
