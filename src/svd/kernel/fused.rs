@@ -153,61 +153,65 @@ unsafe fn fused_tile<const NV: usize, const R: usize>(
         u.as_ptr().add(i0 * ld + g.c0),
         atu.as_mut_ptr().add(g.c0),
     );
-    // Two columns of `A` a step: each row's entry of `U` is loaded once for both, and
-    // the two `Aᵀ·U` rows' chains (R dependent FMAs each) advance side by side.
     let mut k = ks.start;
     while k + 2 <= ks.end {
-        let (vk, ck) = (vp.add(k * ld), cp.add(k * ld));
-        let mut vx = [[_mm512_setzero_pd(); NV]; 2];
-        let mut cx = [[_mm512_setzero_pd(); NV]; 2];
-        for t in 0..2 {
-            for q in 0..NV {
-                vx[t][q] = _mm512_loadu_pd(vk.add(t * ld + 8 * q));
-                cx[t][q] = _mm512_loadu_pd(ck.add(t * ld + 8 * q));
-            }
-        }
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let b0 = <__m512d as Vector>::splat(*ap.add(r * n + k));
-            let b1 = <__m512d as Vector>::splat(*ap.add(r * n + k + 1));
-            for q in 0..NV {
-                let ur = _mm512_loadu_pd(up.add(r * ld + 8 * q));
-                // The `A·V` chain takes column k, then k + 1, as one step at a time would.
-                acc[q] = _mm512_fmadd_pd(b0, vx[0][q], acc[q]);
-                acc[q] = _mm512_fmadd_pd(b1, vx[1][q], acc[q]);
-                cx[0][q] = _mm512_fmadd_pd(b0, ur, cx[0][q]);
-                cx[1][q] = _mm512_fmadd_pd(b1, ur, cx[1][q]);
-            }
-        }
-        for (t, cx) in cx.iter().enumerate() {
-            for (q, &c) in cx.iter().enumerate() {
-                _mm512_storeu_pd(ck.add(t * ld + 8 * q), c);
-            }
-        }
+        columns::<NV, R, 2>(ap, n, ld, vp, up, cp, &mut acc, k);
         k += 2;
     }
     if k < ks.end {
         // An odd last column alone.
-        let (vk, ck) = (vp.add(k * ld), cp.add(k * ld));
-        let mut vx = [_mm512_setzero_pd(); NV];
-        let mut cx = [_mm512_setzero_pd(); NV];
-        for q in 0..NV {
-            vx[q] = _mm512_loadu_pd(vk.add(8 * q));
-            cx[q] = _mm512_loadu_pd(ck.add(8 * q));
-        }
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let b = <__m512d as Vector>::splat(*ap.add(r * n + k));
-            for q in 0..NV {
-                acc[q] = _mm512_fmadd_pd(b, vx[q], acc[q]);
-                cx[q] = _mm512_fmadd_pd(b, _mm512_loadu_pd(up.add(r * ld + 8 * q)), cx[q]);
-            }
-        }
-        for (q, &c) in cx.iter().enumerate() {
-            _mm512_storeu_pd(ck.add(8 * q), c);
-        }
+        columns::<NV, R, 1>(ap, n, ld, vp, up, cp, &mut acc, k);
     }
     for (r, acc) in acc.iter().enumerate() {
         for (q, &c) in acc.iter().enumerate() {
             _mm512_storeu_pd(op.add(r * ld + 8 * q), c);
+        }
+    }
+}
+
+/// `T` columns of `A` from `k` in [`fused_tile`]: each row's entry of `U` loaded once
+/// for all of them, the `T` rows' `Aᵀ·U` chains (R dependent FMAs each) side by side,
+/// and every `A·V` chain taking column k, then k + 1, as one column a step would.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn columns<const NV: usize, const R: usize, const T: usize>(
+    ap: *const f32,
+    n: usize,
+    ld: usize,
+    vp: *const f64,
+    up: *const f64,
+    cp: *mut f64,
+    acc: &mut [[__m512d; NV]; R],
+    k: usize,
+) {
+    let (vk, ck) = (vp.add(k * ld), cp.add(k * ld));
+    let mut vx = [[_mm512_setzero_pd(); NV]; T];
+    let mut cx = [[_mm512_setzero_pd(); NV]; T];
+    for t in 0..T {
+        for q in 0..NV {
+            vx[t][q] = _mm512_loadu_pd(vk.add(t * ld + 8 * q));
+            cx[t][q] = _mm512_loadu_pd(ck.add(t * ld + 8 * q));
+        }
+    }
+    for (r, acc) in acc.iter_mut().enumerate() {
+        let mut b = [_mm512_setzero_pd(); T];
+        for (t, b) in b.iter_mut().enumerate() {
+            *b = <__m512d as Vector>::splat(*ap.add(r * n + k + t));
+        }
+        for q in 0..NV {
+            let ur = _mm512_loadu_pd(up.add(r * ld + 8 * q));
+            for t in 0..T {
+                acc[q] = _mm512_fmadd_pd(b[t], vx[t][q], acc[q]);
+            }
+            for t in 0..T {
+                cx[t][q] = _mm512_fmadd_pd(b[t], ur, cx[t][q]);
+            }
+        }
+    }
+    for (t, cx) in cx.iter().enumerate() {
+        for (q, &c) in cx.iter().enumerate() {
+            _mm512_storeu_pd(ck.add(t * ld + 8 * q), c);
         }
     }
 }
